@@ -1,0 +1,73 @@
+"""Image files: 8-bit RGB and masks, 16-bit PNG. All writes are atomic."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from dynadepth.io.atomic import atomic_path
+from dynadepth.io.errors import FormatError
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """Float image in [0, 1] (or uint8) -> uint8, rounding to nearest."""
+    image = np.asarray(image)
+    if image.dtype == np.uint8:
+        return image
+    return np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
+
+
+def write_image(path: str | Path, image: np.ndarray) -> None:
+    """Write an (H, W, 3) RGB or (H, W) gray image, float in [0, 1] or uint8, as 8-bit PNG/JPEG."""
+    with atomic_path(path) as tmp:
+        Image.fromarray(to_uint8(image)).save(tmp, format=_pil_format(path))
+
+
+def _pil_format(path: str | Path) -> str:
+    suffix = Path(path).suffix.lower()
+    return {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}.get(suffix, "PNG")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file as (H, W, 3) uint8 RGB."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such image file")
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"))
+    except OSError as exc:
+        raise FormatError(path, f"cannot decode image ({exc})", "the file is corrupt or not an image") from exc
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """Read a mask image as (H, W) bool: True where the pixel value is above half range."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such mask file")
+    with Image.open(path) as im:
+        return np.asarray(im.convert("L")) > 127
+
+
+def write_png16(path: str | Path, image: np.ndarray) -> None:
+    """Write an (H, W) uint16 array as a 16-bit grayscale PNG."""
+    image = np.asarray(image)
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise ValueError(f"{path}: need (H, W) uint16, got {image.dtype} {image.shape}")
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), image):
+            raise OSError(f"{path}: OpenCV could not write the 16-bit PNG")
+
+
+def read_png16(path: str | Path) -> np.ndarray:
+    """Read a 16-bit grayscale PNG as (H, W) uint16."""
+    path = Path(path)
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise FormatError(path, "cannot decode PNG", "the file is missing, corrupt or not a PNG")
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise FormatError(path, f"expected a 16-bit single-channel PNG, got {image.dtype} {image.shape}")
+    return image

@@ -1,0 +1,140 @@
+"""Render a scene into a clip held in memory, and write it as a Sintel-layout folder."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from dynadepth.io.atomic import atomic_path, atomic_write_json
+from dynadepth.io.images import to_uint8, write_image
+from dynadepth.io.sintel import write_cam, write_dpt, write_flo
+from dynadepth.io.video import write_video
+from dynadepth.synthetic.prior import PriorConfig, simulate_prior
+from dynadepth.synthetic.scene import Scene
+from dynadepth.viz.colormap import colorize_depth, colorize_flow
+
+log = logging.getLogger(__name__)
+
+
+def frame_name(i: int) -> str:
+    """Sintel file stem of 0-based frame i: frame_0001 is frame 0."""
+    return f"frame_{i + 1:04d}"
+
+
+@dataclass
+class SyntheticClip:
+    """A rendered scene with its ground truth, all (N, ...) numpy arrays over the N frames.
+
+    ``flow(i, j)`` and ``scene_flow(i, j)`` give exact correspondences between any two frames.
+    """
+
+    scene: Scene
+    rgb: np.ndarray  # (N, H, W, 3) float32 in [0, 1]
+    depth: np.ndarray  # (N, H, W) float32 z-depth
+    K: np.ndarray  # (N, 3, 3) float64
+    world_from_cam: np.ndarray  # (N, 4, 4) float64
+    dynamic_mask: np.ndarray  # (N, H, W) bool
+    object_index: np.ndarray  # (N, H, W) int16, -1 where no surface
+    prior: np.ndarray  # (N, H, W) float32, the SIMULATED single-frame prior
+    prior_info: dict = field(default_factory=dict)
+    render_seconds: float = 0.0
+
+    @property
+    def frames(self) -> int:
+        return len(self.rgb)
+
+    def flow(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Exact flow i -> j (H, W, 2) and target visibility (H, W) bool; see Scene.flow."""
+        return self.scene.flow(i, j)
+
+    def scene_flow(self, i: int, j: int) -> np.ndarray:
+        """Exact world-space scene flow S_{i->j} (H, W, 3) of frame i's pixels."""
+        return self.scene.scene_flow(i, j)
+
+    def meta(self) -> dict:
+        return self.scene.describe() | {"prior": self.prior_info}
+
+
+def _progress(iterable, desc: str, total: int):
+    return tqdm(iterable, desc=desc, total=total, disable=not sys.stderr.isatty(), leave=False)
+
+
+def render_clip(scene: Scene, prior_config: PriorConfig | None = None) -> SyntheticClip:
+    """Render every frame of ``scene`` with ground truth and the simulated prior."""
+    start = time.perf_counter()
+    n = scene.frames
+    rgb = np.stack([scene.render_rgb(i) for i in _progress(range(n), f"render {scene.name}", n)])
+    depth = np.stack([scene.depth(i) for i in range(n)])
+    object_index = np.stack([scene.truth(i).object_index for i in range(n)]).astype(np.int16)
+    if np.any(object_index < 0):
+        raise RuntimeError(f"scene {scene.name}: {int((object_index < 0).sum())} pixels see no surface")
+    dynamic = np.stack([scene.dynamic_mask(i) for i in range(n)])
+    prior, prior_info = simulate_prior(depth, object_index, scene.moving_objects, scene.seed, prior_config)
+    clip = SyntheticClip(
+        scene=scene, rgb=rgb, depth=depth.astype(np.float32), K=np.repeat(scene.K[None], n, axis=0),
+        world_from_cam=np.stack([scene.world_from_cam(i) for i in range(n)]), dynamic_mask=dynamic,
+        object_index=object_index, prior=prior, prior_info=prior_info,
+        render_seconds=time.perf_counter() - start)
+    log.info("rendered %s: %d frames %dx%d in %.1f s", scene.name, n, scene.height, scene.width,
+             clip.render_seconds)
+    return clip
+
+
+def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool = False) -> Path:
+    """Write the clip in MPI Sintel layout (see README.md), every file atomically.
+
+    clean/ depth/ camdata_left/ flow/ (i -> i+1, N - 1 files) occlusions/ (255: not visible in i+1)
+    dynamic_mask/ prior/ (simulated, .npy float32 depth) video.mp4 meta.json, and with ``previews``
+    a preview/ folder of colour-mapped depth, prior and flow.
+    """
+    out = Path(out_dir)
+    n = clip.frames
+    near, far = float(np.percentile(clip.depth, 1)), float(np.percentile(clip.depth, 99))
+    for i in _progress(range(n), "write", n):
+        name = frame_name(i)
+        write_image(out / "clean" / f"{name}.png", clip.rgb[i])
+        write_dpt(out / "depth" / f"{name}.dpt", clip.depth[i])
+        cam_from_world = np.linalg.inv(clip.world_from_cam[i])
+        write_cam(out / "camdata_left" / f"{name}.cam", clip.K[i], cam_from_world)
+        write_image(out / "dynamic_mask" / f"{name}.png", clip.dynamic_mask[i].astype(np.uint8) * 255)
+        _save_npy(out / "prior" / f"{name}.npy", clip.prior[i])
+        if i + 1 < n:
+            flow, visible = clip.flow(i, i + 1)
+            write_flo(out / "flow" / f"{name}.flo", flow)
+            write_image(out / "occlusions" / f"{name}.png", (~visible).astype(np.uint8) * 255)
+            if previews:
+                write_image(out / "preview" / f"flow_{name}.png", colorize_flow(flow))
+        if previews:
+            write_image(out / "preview" / f"depth_{name}.png", colorize_depth(clip.depth[i], near, far))
+            write_image(out / "preview" / f"prior_{name}.png", colorize_depth(clip.prior[i], near, far))
+    if previews:
+        write_image(out / "preview" / "overview.png", overview_image(clip, near, far))
+    write_video(out / "video.mp4", to_uint8(clip.rgb), fps=clip.scene.fps)
+    atomic_write_json(out / "meta.json", clip.meta())
+    log.info("wrote %s", out)
+    return out
+
+
+def _save_npy(path: Path, array: np.ndarray) -> None:
+    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+        np.save(handle, array)
+
+
+def overview_image(clip: SyntheticClip, near: float, far: float, rows: int = 4) -> np.ndarray:
+    """A contact sheet: for a few frames, colour | depth | simulated prior | flow | dynamic mask."""
+    n = clip.frames
+    picks = np.unique(np.linspace(0, n - 2 if n > 1 else 0, min(rows, n)).round().astype(int))
+    lines = []
+    for i in picks:
+        flow = clip.flow(i, i + 1)[0] if i + 1 < n else np.zeros((*clip.depth.shape[1:], 2))
+        mask = np.repeat(clip.dynamic_mask[i][..., None] * 255, 3, axis=2).astype(np.uint8)
+        tiles = [to_uint8(clip.rgb[i]), colorize_depth(clip.depth[i], near, far),
+                 colorize_depth(clip.prior[i], near, far), colorize_flow(flow), mask]
+        lines.append(np.concatenate(tiles, axis=1))
+    return np.concatenate(lines, axis=0)

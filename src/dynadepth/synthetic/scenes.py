@@ -1,0 +1,134 @@
+"""The named synthetic scenes: ``cube`` (the paper's Sec. 5.1 experiment) and ``room``.
+
+Each builder takes the clip length, image size and a seed. The seed jitters textures, positions,
+speeds and camera wobble within ranges that keep the scene's character (what moves, and how); the
+motions are defined over the whole clip, so a longer clip has the same motion in smaller steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from dynadepth.synthetic.scene import Primitive, Scene, Trajectory
+from dynadepth.synthetic.texture import SolidTexture
+
+INF = math.inf
+_HALF_PI = math.pi / 2
+
+
+def intrinsics(height: int, width: int, horizontal_fov_deg: float = 62.0) -> np.ndarray:
+    """Pinhole K with square pixels and the principal point at the image centre (pixel-centre coords)."""
+    focal = 0.5 * width / math.tan(math.radians(horizontal_fov_deg) / 2)
+    return np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+class _Builder:
+    """Shared helpers: a seeded rng for jitter and texture seeds, and static-plane constructors."""
+
+    def __init__(self, seed: int, frames: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.span = max(frames - 1, 1)  # frames over which the clip's motion is defined
+        self.objects: list[Primitive] = []
+
+    def jitter(self, low: float, high: float) -> float:
+        return float(self.rng.uniform(low, high))
+
+    def texture(self, frequency: float) -> SolidTexture:
+        return SolidTexture(seed=int(self.rng.integers(1 << 30)), frequency=frequency)
+
+    def add(self, name: str, kind: str, size: tuple[float, ...], trajectory: Trajectory,
+            frequency: float) -> None:
+        self.objects.append(Primitive(name, kind, size, trajectory, self.texture(frequency)))  # type: ignore[arg-type]
+
+    def wall(self, name: str, axis: str, offset: float, frequency: float = 0.9) -> None:
+        """An unbounded static plane x = offset, y = offset or z = offset."""
+        rotation = {"x": (0.0, _HALF_PI, 0.0), "y": (_HALF_PI, 0.0, 0.0), "z": (0.0, 0.0, 0.0)}[axis]
+        position = {"x": (offset, 0.0, 0.0), "y": (0.0, offset, 0.0), "z": (0.0, 0.0, offset)}[axis]
+        self.add(name, "plane", (INF, INF), Trajectory(position=position, rotation=rotation), frequency)
+
+    def per_frame(self, displacement: tuple[float, float, float]) -> tuple[float, float, float]:
+        """A displacement over the whole clip as a per-frame velocity."""
+        return tuple(d / self.span for d in displacement)  # type: ignore[return-value]
+
+
+def build_cube(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """A textured cube moving on a straight line toward the camera at constant velocity, while the
+    camera moves side to side on a sine curve (hand-held wobble), in front of a textured background."""
+    b = _Builder(seed, frames)
+    b.wall("background", "z", 9.0 + b.jitter(-0.5, 0.5), frequency=0.8)
+    b.wall("floor", "y", 1.6, frequency=0.9)
+    start = (b.jitter(-0.4, 0.4), b.jitter(0.0, 0.3), 6.5 + b.jitter(-0.3, 0.3))
+    travel = 3.5 + b.jitter(-0.3, 0.3)
+    b.add("cube", "box", (0.5, 0.5, 0.5),
+          Trajectory(position=start, velocity=b.per_frame((0.0, 0.0, -travel)),
+                     rotation=(0.0, b.jitter(0.3, 0.6), 0.0)), frequency=2.5)
+    camera = Trajectory(wobble=(0.3 + b.jitter(-0.05, 0.05), 0.02, 0.0),
+                        wobble_period=b.span / (1.5 + b.jitter(-0.2, 0.2)), wobble_phase=b.jitter(0, 2 * math.pi),
+                        rot_wobble=(0.006, 0.012, 0.0), rot_wobble_period=b.span / 2.3)
+    return Scene("cube", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
+
+
+def build_room(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """A textured room; the camera dollies forward with hand-held wobble; four objects move:
+
+    - ``approaching_box`` moves toward the camera (and spins slowly);
+    - ``crossing_sphere`` crosses the view left to right on an accelerating, bouncing path;
+    - ``aligned_box`` moves with the camera (same dolly and wobble) for the first ~55% of the clip,
+      where its optical flow is near zero and analytic scene flow is ill-posed, then veers away;
+    - ``receding_box`` moves away from the camera, faster, tumbling.
+    """
+    b = _Builder(seed, frames)
+    b.wall("floor", "y", 1.4, frequency=1.1)
+    b.wall("ceiling", "y", -1.7, frequency=0.8)
+    b.wall("left_wall", "x", -2.6, frequency=0.9)
+    b.wall("right_wall", "x", 2.6, frequency=0.9)
+    b.wall("back_wall", "z", 10.0, frequency=0.7)
+    b.wall("front_wall", "z", -3.0, frequency=0.7)
+
+    dolly = b.per_frame((0.0, 0.0, 1.6 + b.jitter(-0.2, 0.2)))
+    wobble = (0.07 + b.jitter(-0.01, 0.01), 0.035, 0.0)
+    wobble_period = b.span / (2.0 + b.jitter(-0.3, 0.3))
+    wobble_phase = b.jitter(0.0, 2 * math.pi)
+    camera = Trajectory(velocity=dolly, wobble=wobble, wobble_period=wobble_period, wobble_phase=wobble_phase,
+                        rot_wobble=(0.012, 0.018, 0.004), rot_wobble_period=b.span / 1.7,
+                        rot_wobble_phase=b.jitter(0.0, 2 * math.pi))
+
+    b.add("approaching_box", "box", (0.35, 0.35, 0.35),
+          Trajectory(position=(-0.9 + b.jitter(-0.2, 0.2), 0.55, 7.6 + b.jitter(-0.3, 0.3)),
+                     velocity=b.per_frame((0.25, 0.0, -(3.0 + b.jitter(-0.3, 0.3)))),
+                     angular_velocity=b.per_frame((0.0, 0.8, 0.0)), rotation=(0.0, 0.4, 0.0)), frequency=2.8)
+    sweep = 3.6 + b.jitter(-0.3, 0.3)
+    b.add("crossing_sphere", "sphere", (0.42,),
+          Trajectory(position=(-sweep / 2 + 0.3, 0.05, 5.2 + b.jitter(-0.3, 0.3)),
+                     velocity=b.per_frame((0.4 * sweep, 0.0, 0.0)),
+                     acceleration=tuple(1.2 * sweep / b.span**2 * np.array([1.0, 0.0, 0.0])),
+                     wobble=(0.0, 0.25, 0.0), wobble_period=b.span / 1.5,
+                     angular_velocity=b.per_frame((0.0, 0.0, -3.0))), frequency=3.0)
+    kink = 0.55 * b.span
+    b.add("aligned_box", "box", (0.3, 0.22, 0.3),
+          Trajectory(position=(0.75 + b.jitter(-0.1, 0.1), 0.62, 2.9 + b.jitter(-0.2, 0.2)),
+                     velocity=dolly, wobble=wobble, wobble_period=wobble_period, wobble_phase=wobble_phase,
+                     kink_time=kink, kink_velocity=b.per_frame((1.6, -0.3, 2.0)), rotation=(0.0, -0.3, 0.0)),
+          frequency=3.2)
+    b.add("receding_box", "box", (0.25, 0.3, 0.2),
+          Trajectory(position=(1.3 + b.jitter(-0.15, 0.15), -0.5, 4.2 + b.jitter(-0.2, 0.2)),
+                     velocity=b.per_frame((-0.3, 0.0, 4.5 + b.jitter(-0.4, 0.4))),
+                     angular_velocity=b.per_frame((1.5, 0.0, 1.0))), frequency=3.0)
+    return Scene("room", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
+
+
+SCENES: dict[str, Callable[..., Scene]] = {"cube": build_cube, "room": build_room}
+
+
+def make_scene(name: str, frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """Build a named scene. Raises ValueError naming the known scenes for an unknown name."""
+    if name not in SCENES:
+        raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(sorted(SCENES))}")
+    if frames < 2:
+        raise ValueError(f"a scene needs at least 2 frames, got {frames}")
+    if height < 8 or width < 8:
+        raise ValueError(f"image size {height}x{width} is too small (at least 8x8)")
+    return SCENES[name](frames=frames, height=height, width=width, seed=seed)

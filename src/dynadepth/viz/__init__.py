@@ -1,0 +1,1 @@
+"""Pictures of depth, flow and masks."""
