@@ -51,7 +51,7 @@ def _render(args: argparse.Namespace, scene_name: str, previews: bool):
     from dynadepth.synthetic import PriorConfig, make_scene, render_clip, write_sintel_folder
 
     if args.frames < 2:
-        raise SystemExit(f"error: --frames must be at least 2, got {args.frames}")
+        raise ValueError(f"--frames must be at least 2, got {args.frames}")
     height, width = args.size
     scene = make_scene(scene_name, frames=args.frames, height=height, width=width, seed=args.seed)
     clip = render_clip(scene, PriorConfig(strength=args.prior_strength))

@@ -10,5 +10,16 @@ from dynadepth.synthetic.prior import PriorConfig, simulate_prior
 from dynadepth.synthetic.scene import Primitive, Scene, Trajectory
 from dynadepth.synthetic.scenes import SCENES, make_scene
 
-__all__ = ["SCENES", "PriorConfig", "Primitive", "Scene", "SyntheticClip", "Trajectory", "frame_name",
-           "make_scene", "render_clip", "simulate_prior", "write_sintel_folder"]
+__all__ = [
+           "SCENES",
+           "Primitive",
+           "PriorConfig",
+           "Scene",
+           "SyntheticClip",
+           "Trajectory",
+           "frame_name",
+           "make_scene",
+           "render_clip",
+           "simulate_prior",
+           "write_sintel_folder",
+]

@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+
+from dynadepth.io import FormatError, atomic_path, atomic_write_json
+from dynadepth.io.images import read_image, read_png16, write_image, write_png16
+from dynadepth.io.video import read_video, write_video
+
+
+def test_atomic_write_failure_keeps_old_file(tmp_path):
+    target = tmp_path / "a.json"
+    atomic_write_json(target, {"v": 1})
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half written")
+        raise RuntimeError("interrupted")
+    assert target.read_text().strip().startswith("{") and '"v": 1' in target.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]  # no temp debris
+
+
+def test_png16_round_trip(tmp_path):
+    image = np.random.default_rng(0).integers(0, 65536, (6, 5), dtype=np.uint16)
+    write_png16(tmp_path / "d.png", image)
+    np.testing.assert_array_equal(read_png16(tmp_path / "d.png"), image)
+
+
+def test_image_round_trip_and_corrupt(tmp_path):
+    image = np.random.default_rng(0).integers(0, 256, (6, 5, 3), dtype=np.uint8)
+    write_image(tmp_path / "c.png", image)
+    np.testing.assert_array_equal(read_image(tmp_path / "c.png"), image)
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(FormatError, match=r"bad\.png"):
+        read_image(tmp_path / "bad.png")
+
+
+def test_video_round_trip(tmp_path):
+    """H.264 is lossy: decoded frames are close to, not equal to, the input; count and size exact."""
+    v, u = np.mgrid[0:32, 0:48]
+    frames = np.stack([np.stack([(u * 5 + 7 * k) % 256, (v * 7) % 256, np.full_like(u, 128)], -1)
+                       for k in range(6)]).astype(np.uint8)
+    write_video(tmp_path / "v.mp4", frames, fps=10)
+    back = read_video(tmp_path / "v.mp4")
+    assert back.shape == frames.shape
+    assert np.abs(back.astype(float) - frames).mean() < 6.0
+
+
+def test_video_corrupt(tmp_path):
+    (tmp_path / "v.mp4").write_bytes(b"\x00" * 100)
+    with pytest.raises(FormatError, match=r"v\.mp4"):
+        read_video(tmp_path / "v.mp4")

@@ -1,0 +1,37 @@
+import json
+
+import numpy as np
+
+from dynadepth.cli import main
+from dynadepth.io.images import read_image
+from dynadepth.io.sintel import read_dpt
+from dynadepth.io.video import read_video
+
+
+def test_synth_writes_the_sintel_layout(tmp_path):
+    out = tmp_path / "cube"
+    assert main(["synth", "cube", "-o", str(out), "--frames", "4", "--size", "24x40", "--seed", "5"]) == 0
+    for folder, suffix, count in [("clean", ".png", 4), ("depth", ".dpt", 4), ("camdata_left", ".cam", 4),
+                                  ("flow", ".flo", 3), ("dynamic_mask", ".png", 4), ("prior", ".npy", 4),
+                                  ("occlusions", ".png", 3)]:
+        names = sorted(p.name for p in (out / folder).iterdir())
+        assert names == [f"frame_{k:04d}{suffix}" for k in range(1, count + 1)], folder
+    assert read_image(out / "clean" / "frame_0001.png").shape == (24, 40, 3)
+    assert read_dpt(out / "depth" / "frame_0004.dpt").shape == (24, 40)
+    assert read_video(out / "video.mp4").shape == (4, 24, 40, 3)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["scene"] == "cube" and meta["seed"] == 5 and meta["frames"] == 4
+    assert meta["prior"]["label"] == "simulated"
+    assert [o["name"] for o in meta["objects"] if o["moving"]] == ["cube"]
+    prior = np.load(out / "prior" / "frame_0002.npy")
+    assert prior.dtype == np.float32 and prior.shape == (24, 40) and np.all(prior > 0)
+
+
+def test_bad_arguments_give_clear_errors(tmp_path, capsys):
+    assert main(["synth", "room", "-o", str(tmp_path), "--frames", "1"]) != 0
+    assert "at least 2" in capsys.readouterr().err
+    try:
+        main(["synth", "room", "-o", str(tmp_path), "--size", "big"])
+    except SystemExit as exc:
+        assert exc.code == 2
+    assert "HxW" in capsys.readouterr().err
