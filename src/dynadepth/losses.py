@@ -1,0 +1,55 @@
+"""The training losses of the paper (Sec. 3.3), as pure functions of tensors.
+
+Units are pinned so that the weights alpha, beta, gamma mean something (docs/architecture.md):
+- L_2D in pixels (L1 norm of the 2D difference);
+- L_disp, L_prior and L_static in a per-video normalised scene: lengths divided by the scene radius,
+  so disparities are multiplied by it.
+Each loss is the mean over the pixels it is defined on (an unbiased estimate of the paper's sums up
+to a constant when pixels are sampled at random), and 0 when there are none.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor
+
+
+def _masked_mean(values: Tensor, mask: Tensor | None) -> Tensor:
+    if mask is None:
+        return values.mean() if values.numel() else values.sum()
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def flow_2d(projected_uv: Tensor, target_uv: Tensor, valid: Tensor | None = None) -> Tensor:
+    """L_2D: |M_j(X_i + S_ij) - (x + v_ij)|_1, in pixels, over valid (non-occluded) pixels.
+
+    projected_uv, target_uv: (..., 2); valid: (...) bool.
+    """
+    return _masked_mean((projected_uv - target_uv).abs().sum(dim=-1), valid)
+
+
+def disparity(reprojected_depth: Tensor, target_depth: Tensor, radius: float, valid: Tensor | None = None,
+              min_disparity: float = 1e-3) -> Tensor:
+    """L_disp: |1 / D_{i->j} - 1 / D_j(p_ij)| in normalised units (disparities times the scene radius).
+
+    Both normalised disparities are clamped below at ``min_disparity``: a point far away or behind
+    the camera (negative depth) gives a small positive disparity instead of inf or NaN.
+    """
+    a = (radius / reprojected_depth.clamp_min(1e-12)).where(reprojected_depth > 0,
+                                                            reprojected_depth.new_tensor(min_disparity))
+    b = (radius / target_depth.clamp_min(1e-12)).where(target_depth > 0, target_depth.new_tensor(min_disparity))
+    return _masked_mean((a.clamp_min(min_disparity) - b.clamp_min(min_disparity)).abs(), valid)
+
+
+def constant_velocity(flow_now: Tensor, flow_next: Tensor, radius: float, valid: Tensor | None = None) -> Tensor:
+    """L_prior: |S_{i->i+1}(x) - G(X_i + S_{i->i+1}, i+1)|_1 in normalised units.
+
+    flow_now, flow_next: (..., 3) world-space scene flow of the same surface point over two
+    consecutive steps.
+    """
+    return _masked_mean((flow_now - flow_next).abs().sum(dim=-1) / radius, valid)
+
+
+def static(flow: Tensor, static_mask: Tensor, radius: float) -> Tensor:
+    """L_static: |S_{i->i+1}(x)|_1 on static pixels, in normalised units."""
+    return _masked_mean(flow.abs().sum(dim=-1) / radius, static_mask)

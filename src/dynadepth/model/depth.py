@@ -1,0 +1,45 @@
+"""Depth models: frames -> positive depth, behind one interface.
+
+``residual``: a small CNN over the frame and a fixed prior depth predicts a log-depth correction;
+its last layer is zero-initialised, so step 0 reproduces the prior exactly. One learnable log-scale
+per frame gives it the per-frame freedom that removes a prior's global flicker (a throw-away
+prototype showed the CNN alone stalls: design.md).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), nn.GroupNorm(4, cout), nn.ReLU(True))
+
+
+class ResidualDepth(nn.Module):
+    """D_i = prior_i * exp(CNN(I_i, log prior_i) + s_i).
+
+    Args:
+        frames: number of frames (one log-scale each).
+        width: channels of the CNN.
+    """
+
+    def __init__(self, frames: int, width: int = 32) -> None:
+        super().__init__()
+        self.encoder = nn.Sequential(_block(4, width), _block(width, width, 2), _block(width, 2 * width, 2))
+        self.decoder = nn.Sequential(_block(2 * width + width, width), _block(width, width))
+        self.head = nn.Conv2d(width, 1, 3, padding=1)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+        self.log_scale = nn.Parameter(torch.zeros(frames))
+
+    def forward(self, frame_indices: Tensor, images: Tensor, prior: Tensor) -> Tensor:
+        """frame_indices (B,) long, images (B, 3, H, W) in [0, 1], prior (B, 1, H, W) -> depth (B, 1, H, W)."""
+        log_prior = prior.clamp_min(1e-6).log()
+        centred = log_prior - log_prior.mean(dim=(2, 3), keepdim=True)
+        x = torch.cat([images, centred], dim=1)
+        skip = self.encoder[0](x)
+        deep = self.encoder[2](self.encoder[1](skip))
+        up = nn.functional.interpolate(deep, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        correction = self.head(self.decoder(torch.cat([up, skip], dim=1)))
+        return prior * torch.exp(correction + self.log_scale[frame_indices].view(-1, 1, 1, 1))

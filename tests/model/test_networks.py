@@ -1,0 +1,76 @@
+import math
+
+import pytest
+import torch
+
+from dynadepth.model import MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion, positional_encoding
+
+
+def test_positional_encoding_values():
+    x = torch.tensor([[0.5, 0.0]])
+    enc = positional_encoding(x, frequencies=3)
+    assert enc.shape == (1, 2 * 2 * 3)
+    # channel 0 = 0.5: [sin(pi/2), cos(pi/2), sin(pi), cos(pi), sin(3pi/2), cos(3pi/2)]
+    expected = [1.0, 0.0, 0.0, -1.0, -1.0, 0.0]
+    torch.testing.assert_close(enc[0, :6], torch.tensor(expected), atol=1e-6, rtol=0)
+    torch.testing.assert_close(enc[0, 6:], torch.tensor([0.0, 1.0] * 3), atol=1e-6, rtol=0)
+
+
+@pytest.fixture
+def mlp():
+    torch.manual_seed(0)
+    normalizer = SceneNormalizer(centre=(0.0, 0.0, 3.0), radius=4.0, frames=10)
+    return SceneFlowMLP(normalizer, output_scale=0.5).double()  # large output so unrolling moves points
+
+
+def test_mlp_shape_and_architecture(mlp):
+    linears = [m for m in mlp.net if isinstance(m, torch.nn.Linear)]
+    assert [m.in_features for m in linears] == [128, 256, 256, 256, 256]
+    assert linears[-1].out_features == 3
+    out = mlp(torch.zeros(7, 5, 3, dtype=torch.float64), 2.0)
+    assert out.shape == (7, 5, 3)
+
+
+def test_unrolling_k_steps_equals_k_single_steps(mlp):
+    points = torch.randn(50, 3, dtype=torch.float64)
+    for k in (1, 2, 4, 8):
+        unrolled = mlp.unroll(points, 1, 1 + k)
+        current = points.clone()
+        for step in range(1, 1 + k):
+            current = current + mlp(current, float(step))
+        torch.testing.assert_close(unrolled, current - points)
+    assert torch.equal(mlp.unroll(points, 3, 3), torch.zeros_like(points))
+    # unrolling composes: S_{1->5} = S_{1->3} + S_{3->5}(X + S_{1->3})
+    first = mlp.unroll(points, 1, 3)
+    torch.testing.assert_close(mlp.unroll(points, 1, 5), first + mlp.unroll(points + first, 3, 5))
+    with pytest.raises(ValueError, match="j >= i"):
+        mlp.unroll(points, 4, 2)
+
+
+def test_time_is_normalised_to_the_clip(mlp):
+    n = mlp.normalizer
+    like = torch.zeros(1)
+    assert n.time(0, like).item() == -1.0 and n.time(9, like).item() == 1.0
+
+
+def test_motion_models(mlp):
+    points = torch.randn(4, 3, dtype=torch.float64)
+    target = points + 1.0
+    assert torch.equal(StaticMotion().scene_flow(points, 0, 3, target), torch.zeros_like(points))
+    torch.testing.assert_close(MLPMotion(mlp).scene_flow(points, 0, 3, target), mlp.unroll(points, 0, 3))
+
+
+def test_residual_depth_starts_at_the_prior_and_learns():
+    torch.manual_seed(0)
+    model = ResidualDepth(frames=5, width=8)
+    images = torch.rand(2, 3, 16, 24)
+    prior = torch.rand(2, 1, 16, 24) * 5 + 1
+    indices = torch.tensor([1, 3])
+    depth = model(indices, images, prior)
+    torch.testing.assert_close(depth, prior, rtol=0, atol=0)
+    (depth.log().mean()).backward()
+    assert model.head.weight.grad.abs().sum() > 0
+    assert model.log_scale.grad[1] != 0 and model.log_scale.grad[0] == 0
+    with torch.no_grad():
+        model.log_scale[3] = math.log(2.0)
+    torch.testing.assert_close(model(indices, images, prior)[1], 2 * prior[1])

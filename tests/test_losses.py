@@ -1,0 +1,77 @@
+"""Every loss is ~0 at ground-truth depth and scene flow, and grows when depth is perturbed."""
+
+import numpy as np
+import pytest
+import torch
+
+from dynadepth import losses
+from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
+from dynadepth.model import AnalyticMotion
+
+
+def _terms(clip, i, j, depth_i, depth_j, scene_flow):
+    """Projected pixels, reprojected depth, target pixels, sampled target depth, visibility."""
+    K, poses = torch.from_numpy(clip.K), torch.from_numpy(clip.world_from_cam)
+    points = unproject(depth_i, K[i], poses[i])
+    uv, z = project(points + scene_flow, K[j], poses[j])
+    flow, visible = clip.flow(i, j)
+    target = pixel_grid(*depth_i.shape, dtype=torch.float64) + torch.from_numpy(flow)
+    sampled, inside = backward_warp(depth_j[None, None], target[None])
+    return uv, z, target, sampled[0, 0], torch.from_numpy(visible) & inside[0], points
+
+
+def _gt(clip, i):
+    return torch.from_numpy(clip.depth[i].astype(np.float64))
+
+
+@pytest.mark.parametrize("gap", [1, 4, 8])
+def test_flow_and_disparity_losses(room_clip, gap, seed):
+    clip, i = room_clip, 1
+    j = i + gap
+    radius = 5.0
+    scene_flow = torch.from_numpy(clip.scene_flow(i, j))
+    uv, z, target, sampled, valid, _ = _terms(clip, i, j, _gt(clip, i), _gt(clip, j), scene_flow)
+    l2d = losses.flow_2d(uv, target, valid)
+    ldisp = losses.disparity(z, sampled, radius, valid)
+    assert l2d < 1e-6, f"seed {seed}"
+    perturbed = _gt(clip, i) * 1.15
+    uv_p, z_p, *_ = _terms(clip, i, j, perturbed, _gt(clip, j), scene_flow)
+    assert losses.flow_2d(uv_p, target, valid) > 0.05 + 100 * l2d
+    # bilinear sampling of frame j's depth mixes surfaces at depth edges (48x80 frames): small, not 0
+    assert ldisp < 0.1 * losses.disparity(z_p, sampled, radius, valid), f"seed {seed}"
+    per_pixel = (radius / z - radius / sampled).abs()[valid]
+    assert per_pixel.median() < 1e-3, f"seed {seed}"
+
+
+def test_constant_velocity_and_static_losses(cube_clip, seed):
+    """The cube moves at constant velocity without rotating: L_prior is 0 at the truth."""
+    clip, i = cube_clip, 2
+    now = torch.from_numpy(clip.scene_flow(i, i + 1))
+    nxt = torch.from_numpy(clip.scene.world_points_at(i, i + 2) - clip.scene.world_points_at(i, i + 1))
+    assert losses.constant_velocity(now, nxt, radius=5.0) < 1e-9
+    static = torch.from_numpy(~clip.dynamic_mask[i])
+    assert losses.static(now, static, radius=5.0) == 0.0
+    assert losses.static(now + 0.01, static, radius=5.0) == pytest.approx(0.03 / 5.0)
+    assert losses.constant_velocity(now, nxt * 1.5, radius=5.0) > 1e-4
+
+
+def test_analytic_scene_flow_matches_the_truth(room_clip):
+    clip, i, j = room_clip, 3, 4
+    depth_i, depth_j = _gt(clip, i), _gt(clip, j)
+    K, poses = torch.from_numpy(clip.K), torch.from_numpy(clip.world_from_cam)
+    _, _, target, sampled, valid, points = _terms(clip, i, j, depth_i, depth_j, torch.zeros(1, dtype=torch.float64))
+    target_points = unproject_points(target, sampled, K[j], poses[j])
+    analytic = AnalyticMotion().scene_flow(points, i, j, target_points)
+    truth = torch.from_numpy(clip.scene_flow(i, j))
+    error = (analytic - truth).norm(dim=-1)
+    moving = valid & torch.from_numpy(clip.dynamic_mask[i])
+    assert error[moving].median() < 0.1 * truth.norm(dim=-1)[moving].median()
+    assert error[valid & ~moving].median() < 5e-3  # metres, in a room of about 10 m
+
+
+def test_disparity_never_nan_or_inf():
+    z = torch.tensor([-1.0, 0.0, 1e-30, 2.0], requires_grad=True)
+    target = torch.tensor([1.0, 1.0, 0.0, 2.0])
+    value = losses.disparity(z, target, radius=1.0)
+    value.backward()
+    assert torch.isfinite(value) and torch.isfinite(z.grad).all()
