@@ -42,8 +42,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_synth_args(synth, default_out=None)
     synth.add_argument("--previews", action="store_true", help="also write colour-mapped previews")
 
-    demo = sub.add_parser("demo", help="the demo: render the room scene, write ground truth, previews, metrics")
+    run = sub.add_parser("run", help="optimise consistent depth and scene flow for a Sintel-layout folder")
+    run.add_argument("input", type=Path, help="Sintel-layout folder (e.g. written by `dynadepth synth`)")
+    run.add_argument("-o", "--output", type=Path, required=True, help="workspace folder")
+    run.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
+    run.add_argument("--cameras", default="gt", choices=["gt"], help="camera source")
+    run.add_argument("--flow", default="gt", choices=["gt"], help="optical flow source")
+    run.add_argument("--prior", default="simulated", choices=["simulated"], help="depth prior")
+    run.add_argument("--motion", choices=["mlp", "analytic", "static"], help="motion model (default mlp)")
+    run.add_argument("--depth-model", choices=["residual"], help="depth model (default residual)")
+    run.add_argument("--no-prior-loss", action="store_true", help="ablation: beta = 0 (no L_prior)")
+    run.add_argument("--static-mask", action="store_true", help="use L_static on the motion masks' static parts")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    run.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint (default: resume)")
+
+    demo = sub.add_parser("demo", help="the demo: render 'room', run the method and baselines, print a table")
     _add_synth_args(demo, default_out="demo_output")
+    demo.add_argument("--preset", default="fast", help="training preset (default fast)")
     return parser
 
 
@@ -67,26 +82,60 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from dynadepth.evaluate import evaluate_sequence
-    from dynadepth.io.atomic import atomic_write_json
+    """Render 'room', optimise it with the method and two baselines, print the comparison table."""
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import run
 
-    clip = _render(args, "room", previews=True)
-    metrics = evaluate_sequence(clip.prior, clip.depth, clip.dynamic_mask)
-    atomic_write_json(Path(args.output) / "prior_metrics.json", metrics)
-    print(f"\nRendered the 'room' scene: {clip.frames} frames, {args.size[0]}x{args.size[1]}, "
-          f"seed {args.seed}, {clip.render_seconds:.1f} s -> {args.output}/")
-    print("Simulated single-frame prior against exact ground truth (one scale per sequence):\n")
-    print(f"  {'region':<8} {'L1 rel':>8} {'log RMSE':>9} {'RMSE':>7} {'d<1.25':>7} {'pixels':>9}")
-    for region in ("full", "dynamic", "static"):
-        m = metrics[region]
-        print(f"  {region:<8} {m['l1_rel']:>8.4f} {m['log_rmse']:>9.4f} {m['rmse']:>7.4f} "
-              f"{m['delta1']:>7.4f} {m['count']:>9d}")
-    print(f"\nOpen {args.output}/preview/overview.png (colour | depth | prior | flow | moving mask), "
-          f"{args.output}/video.mp4, and the per-frame previews in {args.output}/preview/.")
+    scene_dir = Path(args.output) / "scene"
+    clip = _render(argparse.Namespace(**vars(args) | {"output": scene_dir}), "room", previews=True)
+    print(f"rendered 'room': {clip.frames} frames, {args.size[0]}x{args.size[1]}, seed {args.seed}, "
+          f"{clip.render_seconds:.1f} s -> {scene_dir}/", flush=True)
+    rows = {}
+    for label, motion in (("ours (mlp)", "mlp"), ("analytic scene flow", "analytic"), ("static (CVD-style)", "static")):
+        workspace = Path(args.output) / f"ws_{motion}"
+        print(f"optimising with {label} -> {workspace}/ ...", flush=True)
+        metrics = run(scene_dir, workspace, make_config(args.preset, motion=motion), preset=args.preset)
+        rows.setdefault("prior (simulated)", metrics["init"])
+        rows[label] = metrics["final"] | {"seconds": metrics["seconds"]}
+    print(f"\nL1 rel / log RMSE against exact ground truth, '{args.preset}' preset, GT cameras and flow, "
+          "one scale per sequence:\n")
+    print(f"| {'method':<22} | {'Full':^15} | {'Dynamic':^15} | {'Static':^15} | {'time':>6} |")
+    print(f"|{'-' * 24}|{'-' * 17}|{'-' * 17}|{'-' * 17}|{'-' * 8}|")
+    for label, m in rows.items():
+        cells = " | ".join(f"{m[r]['l1_rel']:.3f} / {m[r]['log_rmse']:.3f}" for r in ("full", "dynamic", "static"))
+        seconds = f"{m['seconds']:.0f} s" if "seconds" in m else ""
+        print(f"| {label:<22} | {cells} | {seconds:>6} |")
+    print(f"\nOpen {scene_dir}/preview/overview.png and the disparity maps in {args.output}/ws_mlp/disparity/.")
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "demo": cmd_demo}
+def cmd_run(args: argparse.Namespace) -> int:
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import run
+
+    fields = {}
+    if args.motion:
+        fields["motion"] = args.motion
+    if args.depth_model:
+        fields["depth_model"] = args.depth_model
+    if args.no_prior_loss:
+        fields["beta"] = 0.0
+    if args.static_mask:
+        fields["static_mask"] = True
+    config = make_config(args.preset, args.set, **fields)
+    metrics = run(args.input, args.output, config, preset=args.preset, flow=args.flow, prior=args.prior,
+                  cameras=args.cameras, resume=not args.fresh)
+    print(f"wrote {args.output}: depth/, scene_flow/, disparity/, loss_curves.json")
+    if metrics:
+        print(f"{'':8} {'L1 rel init':>12} {'final':>8}")
+        for region in ("full", "dynamic", "static"):
+            init, final = metrics["init"][region]["l1_rel"], metrics["final"][region]["l1_rel"]
+            if init is not None:
+                print(f"{region:8} {init:>12.4f} {final:>8.4f}")
+    return 0
+
+
+COMMANDS = {"synth": cmd_synth, "demo": cmd_demo, "run": cmd_run}
 
 
 def main(argv: list[str] | None = None) -> int:

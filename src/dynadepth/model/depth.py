@@ -9,6 +9,7 @@ prototype showed the CNN alone stalls: design.md).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -17,16 +18,23 @@ def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class ResidualDepth(nn.Module):
-    """D_i = prior_i * exp(CNN(I_i, log prior_i) + s_i).
+    """D_i = prior_i * exp(c tanh(CNN(I_i, log prior_i) / c) + s_i).
+
+    The CNN runs at half resolution (its correction is smooth; the prior carries the sharp edges) and
+    its output is upsampled bilinearly. The correction is bounded to +-``max_log_correction`` so that
+    no pixel can run off to a depth the prior never hinted at (moving objects pushed to infinity, where
+    the scene-flow MLP could explain anything, are the failure this prevents).
 
     Args:
         frames: number of frames (one log-scale each).
         width: channels of the CNN.
+        max_log_correction: c, the bound of the per-pixel log-depth correction (log 4 by default).
     """
 
-    def __init__(self, frames: int, width: int = 32) -> None:
+    def __init__(self, frames: int, width: int = 32, max_log_correction: float = 1.386) -> None:
         super().__init__()
-        self.encoder = nn.Sequential(_block(4, width), _block(width, width, 2), _block(width, 2 * width, 2))
+        self.max_log_correction = max_log_correction
+        self.encoder = nn.Sequential(_block(4, width, 2), _block(width, width, 2), _block(width, 2 * width, 2))
         self.decoder = nn.Sequential(_block(2 * width + width, width), _block(width, width))
         self.head = nn.Conv2d(width, 1, 3, padding=1)
         nn.init.zeros_(self.head.weight)
@@ -38,8 +46,10 @@ class ResidualDepth(nn.Module):
         log_prior = prior.clamp_min(1e-6).log()
         centred = log_prior - log_prior.mean(dim=(2, 3), keepdim=True)
         x = torch.cat([images, centred], dim=1)
-        skip = self.encoder[0](x)
-        deep = self.encoder[2](self.encoder[1](skip))
-        up = nn.functional.interpolate(deep, size=skip.shape[-2:], mode="bilinear", align_corners=False)
-        correction = self.head(self.decoder(torch.cat([up, skip], dim=1)))
+        skip = self.encoder[0](x)  # 1/2 resolution
+        deep = self.encoder[2](self.encoder[1](skip))  # 1/8
+        up = F.interpolate(deep, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        raw = self.head(self.decoder(torch.cat([up, skip], dim=1)))
+        raw = F.interpolate(raw, size=prior.shape[-2:], mode="bilinear", align_corners=False)
+        correction = self.max_log_correction * torch.tanh(raw / self.max_log_correction)
         return prior * torch.exp(correction + self.log_scale[frame_indices].view(-1, 1, 1, 1))

@@ -1,0 +1,119 @@
+"""Typed configuration of the test-time training, and the named presets.
+
+Every field is documented here; ``--set key=value`` on the command line overrides any of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass
+class TrainConfig:
+    """Test-time training of the depth model and the motion model (paper Sec. 3.3-4)."""
+
+    motion: str = "mlp"
+    """Motion model: mlp (the method), analytic (Sec. 5.1 baseline), static (zero scene flow, CVD-style)."""
+    depth_model: str = "residual"
+    """Depth model: residual (a CNN correction over a fixed prior, with one log-scale per frame)."""
+    warmup_epochs: int = 5
+    """Epochs training only the scene-flow MLP, depth frozen, beta = 0 (paper: 5)."""
+    joint_epochs: int = 20
+    """Epochs training both networks (paper: 20)."""
+    pairs_per_epoch: int = 2000
+    """Frame pairs scored per epoch, whatever the clip length (as the paper's official code)."""
+    gaps: tuple[int, ...] = (1, 2, 4, 6, 8)
+    """Frame gaps k of the pairs (i, i + k)."""
+    window: int = 9
+    """Frames per batch window: depth is computed once per frame and every pair inside is scored."""
+    pixels: int = 0
+    """Pixels sampled per anchor frame for the losses; 0 = every pixel (dense, the paper)."""
+    lr_mlp: float = 1e-3
+    """Adam learning rate of the scene-flow MLP (paper: 1e-3)."""
+    lr_depth: float = 1e-6
+    """Adam learning rate of the depth model (paper: 1e-6 MiDaS-like init, 1e-5 MC-like init)."""
+    lr_scale: float = 0.0
+    """Learning rate of the residual model's per-frame log-scales; 0 = lr_depth."""
+    alpha: float = 0.1
+    """Weight of L_disp."""
+    beta: float = 1.0
+    """Weight of L_prior (constant velocity); 0 disables it (ablation 'w/o L_prior')."""
+    gamma: float = 100.0
+    """Weight of L_static, used only with static masks."""
+    static_mask: bool = False
+    """Use the motion masks' static regions for L_static (the paper's 'w/ mask')."""
+    mlp_output_scale: float = 0.01
+    """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
+    residual_width: int = 32
+    """Channels of the residual depth CNN."""
+    bf16: bool = False
+    """bf16 autocast for the scene-flow MLP on CPU (measured 2.5-4.5x faster, same gradients)."""
+    checkpoint_minutes: float = 3.0
+    """Write a checkpoint at least this often (and at the end)."""
+    seed: int = 0
+    """Seeds the networks' initialisation and the pair and pixel sampling."""
+
+    @property
+    def total_steps(self) -> int:
+        return self.warmup_steps + self.joint_epochs * self.steps_per_epoch
+
+    @property
+    def warmup_steps(self) -> int:
+        return self.warmup_epochs * self.steps_per_epoch if self.motion == "mlp" else 0
+
+    @property
+    def steps_per_epoch(self) -> int:
+        pairs_per_window = sum(max(self.window - k, 0) for k in self.gaps)
+        return max(1, round(self.pairs_per_epoch / max(pairs_per_window, 1)))
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+PRESETS: dict[str, dict] = {
+    # The paper's schedule and hyperparameters exactly (Sec. 4): dense losses, 5 + 20 epochs.
+    "paper": {},
+    # What runs well on 2 CPU cores: sampled pixels, fewer pairs, a faster depth learning rate (the
+    # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP.
+    "fast": {"warmup_epochs": 2, "joint_epochs": 6, "pairs_per_epoch": 600, "pixels": 768,
+             "lr_depth": 3e-4, "lr_scale": 3e-3, "bf16": True},
+    # CI: a few steps on a tiny clip.
+    "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
+              "lr_depth": 1e-4, "residual_width": 8},
+}
+
+
+def make_config(preset: str = "fast", overrides: list[str] | None = None, **fields) -> TrainConfig:
+    """The preset's config, then ``fields``, then ``key=value`` strings (as --set gives them)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+    values = dict(PRESETS[preset]) | fields
+    types = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for item in overrides or []:
+        key, sep, text = item.partition("=")
+        if not sep or key not in types:
+            raise ValueError(f"--set {item!r}: expected key=value with key one of {', '.join(types)}")
+        values[key] = _parse(key, text, types[key])
+    return TrainConfig(**values)
+
+
+def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
+    kind = spec.type if isinstance(spec.type, str) else spec.type.__name__
+    try:
+        if kind == "bool":
+            if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                raise ValueError(text)
+            return text.lower() in ("1", "true", "yes")
+        if kind == "int":
+            return int(text)
+        if kind == "float":
+            return float(text)
+        if kind.startswith("tuple"):
+            return tuple(int(x) for x in text.split(","))
+        return text
+    except ValueError:
+        raise ValueError(f"--set {key}={text}: not a valid {kind}") from None
+
+
+__all__ = ["PRESETS", "TrainConfig", "make_config"]

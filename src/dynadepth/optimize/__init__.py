@@ -1,0 +1,1 @@
+"""Test-time training: inputs, the trainer loop, checkpoints."""

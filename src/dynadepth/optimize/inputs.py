@@ -1,0 +1,116 @@
+"""What the trainer consumes: frames, prior depth, cameras, optical flow with occlusion masks.
+
+Loaded from a Sintel-layout folder (``dynadepth synth`` output or MPI Sintel). ``--flow gt`` on a
+synthetic folder rebuilds the scene from meta.json to get exact flow for every gap; on other folders
+only the gap-1 flow files exist.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dynadepth.io.errors import FormatError
+from dynadepth.io.images import read_image, read_mask
+from dynadepth.io.sintel import read_cam, read_dpt, read_flo
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ClipInputs:
+    """All (N, ...) tensors of one clip, float32 unless noted."""
+
+    images: Tensor  # (N, 3, H, W) in [0, 1]
+    prior: Tensor  # (N, 1, H, W) positive depth
+    K: Tensor  # (N, 3, 3)
+    world_from_cam: Tensor  # (N, 4, 4)
+    flows: dict[tuple[int, int], Tensor] = field(default_factory=dict)  # (i, j) -> (H, W, 2)
+    valid: dict[tuple[int, int], Tensor] = field(default_factory=dict)  # (i, j) -> (H, W) bool, not occluded
+    dynamic_mask: Tensor | None = None  # (N, H, W) bool
+    gt_depth: np.ndarray | None = None  # (N, H, W) for evaluation only
+    names: list[str] = field(default_factory=list)
+
+    @property
+    def frames(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return tuple(self.images.shape[-2:])  # type: ignore[return-value]
+
+
+def _stems(folder: Path, sub: str, suffix: str) -> list[Path]:
+    files = sorted((folder / sub).glob(f"*{suffix}"))
+    if not files:
+        raise FileNotFoundError(f"{folder / sub}: no {suffix} files (is {folder} a Sintel-layout folder?)")
+    return files
+
+
+def load_sintel_folder(folder: str | Path, flow: str = "gt", prior: str = "simulated",
+                       gaps: tuple[int, ...] = (1, 2, 4, 6, 8)) -> ClipInputs:
+    """Load a Sintel-layout folder with ground-truth cameras, the given flow and prior."""
+    folder = Path(folder)
+    images = [read_image(p) for p in _stems(folder, "clean", ".png")]
+    names = [p.stem for p in _stems(folder, "clean", ".png")]
+    shapes = {im.shape for im in images}
+    if len(shapes) != 1:
+        raise FormatError(folder / "clean", f"frames of different sizes {sorted(shapes)}", "resize them to one size")
+    if len(images) < 2:
+        raise FormatError(folder / "clean", "only one frame", "a video needs at least 2 frames")
+    cams = [read_cam(folder / "camdata_left" / f"{n}.cam") for n in names]
+    K = np.stack([c[0] for c in cams])
+    poses = []
+    for _, cam_from_world in cams:
+        full = np.eye(4)
+        full[:3] = cam_from_world
+        poses.append(np.linalg.inv(full))
+    if prior != "simulated":
+        raise ValueError(f"--prior {prior}: only 'simulated' is available for Sintel-layout folders so far")
+    prior_maps = np.stack([np.load(folder / "prior" / f"{n}.npy") for n in names])
+    if not np.all(np.isfinite(prior_maps)) or np.any(prior_maps <= 0):
+        raise FormatError(folder / "prior", "the prior has NaN, inf or non-positive depth", "recompute it")
+    inputs = ClipInputs(
+        images=torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0,
+        prior=torch.from_numpy(prior_maps).float()[:, None],
+        K=torch.from_numpy(K).float(), world_from_cam=torch.from_numpy(np.stack(poses)).float(), names=names)
+    if (folder / "dynamic_mask").is_dir():
+        inputs.dynamic_mask = torch.from_numpy(np.stack([read_mask(folder / "dynamic_mask" / f"{n}.png")
+                                                         for n in names]))
+    if (folder / "depth").is_dir():
+        inputs.gt_depth = np.stack([read_dpt(folder / "depth" / f"{n}.dpt") for n in names])
+    if flow != "gt":
+        raise ValueError(f"--flow {flow}: only 'gt' is available for Sintel-layout folders so far")
+    _load_gt_flow(folder, inputs, gaps)
+    return inputs
+
+
+def _load_gt_flow(folder: Path, inputs: ClipInputs, gaps: tuple[int, ...]) -> None:
+    meta_path = folder / "meta.json"
+    n = inputs.frames
+    if meta_path.is_file():
+        from dynadepth.synthetic import make_scene
+
+        meta = json.loads(meta_path.read_text())
+        scene = make_scene(meta["scene"], frames=meta["frames"], height=meta["height"], width=meta["width"],
+                           seed=meta["seed"])
+        for k in gaps:
+            for i in range(n - k):
+                flow, visible = scene.flow(i, i + k)
+                inputs.flows[(i, i + k)] = torch.from_numpy(flow).float()
+                inputs.valid[(i, i + k)] = torch.from_numpy(visible)
+        log.info("exact flow for gaps %s from the synthetic scene in %s", gaps, meta_path)
+        return
+    for i in range(n - 1):
+        path = folder / "flow" / f"{inputs.names[i]}.flo"
+        inputs.flows[(i, i + 1)] = torch.from_numpy(read_flo(path))
+        occ = folder / "occlusions" / f"{inputs.names[i]}.png"
+        inputs.valid[(i, i + 1)] = (torch.from_numpy(~read_mask(occ)) if occ.is_file()
+                                    else torch.ones(inputs.size, dtype=torch.bool))
+    log.warning("%s: ground-truth flow exists only for gap 1; training uses gap 1 only", folder)

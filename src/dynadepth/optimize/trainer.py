@@ -1,0 +1,295 @@
+"""The test-time training loop: a depth model and a motion model fitted to one video.
+
+One step = one window of consecutive frames: depth is computed once for every frame of the window and
+every pair (i, i + k) inside it is scored from it (design idea 3). For each anchor frame i the MLP is
+unrolled once to the largest gap and S_{i->i+k} is read off at every k on the way; L_prior uses its
+first two steps. Losses use ``pixels`` random pixels per anchor (0 = dense); outputs are dense.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from dynadepth import losses
+from dynadepth.config import TrainConfig
+from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
+from dynadepth.io.atomic import atomic_path
+from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
+from dynadepth.optimize.inputs import ClipInputs
+
+log = logging.getLogger(__name__)
+
+TERMS = ("total", "flow_2d", "disparity", "prior", "static")
+
+
+def scene_normalizer(inputs: ClipInputs, stride: int = 4) -> SceneNormalizer:
+    """Centre = median of the prior's world points; radius = 1.25 x their 99th-percentile distance to it."""
+    depth = inputs.prior[:, 0, ::stride, ::stride]
+    points = []
+    for i in range(inputs.frames):
+        K = inputs.K[i].clone()
+        K[:2] /= stride
+        points.append(unproject(depth[i], K, inputs.world_from_cam[i]).reshape(-1, 3))
+    cloud = torch.cat(points)
+    centre = cloud.median(dim=0).values
+    # the encoding is periodic (period 2 in normalised units): keep every point well inside [-1, 1]
+    radius = 1.25 * torch.quantile((cloud - centre).norm(dim=-1), 0.99).item()
+    return SceneNormalizer(tuple(centre.tolist()), max(radius, 1e-6), inputs.frames)
+
+
+def _sample(values: Tensor, index: Tensor) -> Tensor:
+    """values (H, W, ...) at flat pixel indices (P,) -> (P, ...)."""
+    return values.reshape(-1, *values.shape[2:])[index]
+
+
+def _sample_map(image: Tensor, uv: Tensor) -> tuple[Tensor, Tensor]:
+    """image (C, H, W) bilinearly at uv (P, 2) -> (P, C) and inside (P,)."""
+    sampled, inside = backward_warp(image[None], uv[None, None])
+    return sampled[0, :, 0].T, inside[0, 0]
+
+
+class Trainer:
+    """Owns the models, optimisers, sampling RNG and step counter; checkpointable and resumable."""
+
+    def __init__(self, inputs: ClipInputs, config: TrainConfig) -> None:
+        self.inputs, self.config = inputs, config
+        torch.manual_seed(config.seed)
+        self.normalizer = scene_normalizer(inputs)
+        self.depth_model = ResidualDepth(inputs.frames, width=config.residual_width)
+        self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale)
+        self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
+                       "static": StaticMotion}[config.motion]()
+        cnn = [p for n, p in self.depth_model.named_parameters() if n != "log_scale"]
+        self.depth_optimizer = torch.optim.Adam(
+            [{"params": cnn, "lr": config.lr_depth},
+             {"params": [self.depth_model.log_scale], "lr": config.lr_scale or config.lr_depth}],
+            betas=(0.9, 0.999))
+        self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.lr_mlp, betas=(0.9, 0.999))
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.step = 0
+        self.history: list[dict] = []
+        height, width = inputs.size
+        self.grid = pixel_grid(height, width).reshape(-1, 2)
+
+    # -- one window --------------------------------------------------------------------------------
+    def _autocast(self):
+        if self.config.bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _mlp_step(self, points: Tensor, t: Tensor | float) -> Tensor:
+        with self._autocast():
+            return self.mlp(points, t).float()
+
+    def window_losses(self, start: int, train_depth: bool, beta: float) -> dict[str, Tensor]:
+        """The loss terms of one window, all its pairs batched together.
+
+        Each term is the mean over every (pair, sampled pixel) where it is defined, an estimate of the
+        paper's sum over pairs and pixels up to a constant factor.
+        """
+        cfg, data = self.config, self.inputs
+        frames = list(range(start, min(start + cfg.window, data.frames)))
+        idx = torch.tensor(frames)
+        with torch.set_grad_enabled(train_depth):
+            depth = self.depth_model(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
+        local = {f: n for n, f in enumerate(frames)}
+        anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in cfg.gaps)]
+        radius = self.normalizer.radius
+        n_pixels = self.grid.shape[0]
+        count = cfg.pixels or n_pixels
+        if cfg.pixels:
+            pix = torch.randint(0, n_pixels, (len(anchors), count), generator=self.generator)  # (A, P)
+        else:
+            pix = torch.arange(n_pixels).expand(len(anchors), n_pixels)
+        rows = torch.tensor([local[a] for a in anchors])
+        uv = self.grid[pix]  # (A, P, 2)
+        depth_a = depth[rows, 0].flatten(1).gather(1, pix)  # (A, P)
+        points = unproject_points(uv, depth_a, data.K[anchors], data.world_from_cam[anchors])  # (A, P, 3)
+        anchor_t = torch.tensor(anchors, dtype=points.dtype)[:, None]  # (A, 1)
+        longest = max(max(k for k in cfg.gaps if a + k in local) for a in anchors) if anchors else 0
+        steps = self._unroll(points, anchor_t, max(longest, 2)) if cfg.motion == "mlp" else []
+
+        sums = {t: points.new_zeros(()) for t in TERMS}
+        counts = {t: points.new_zeros(()) for t in TERMS}
+        for k in cfg.gaps:
+            sel = [n for n, a in enumerate(anchors) if a + k in local and (a, a + k) in data.flows]
+            if not sel:
+                continue
+            targets = [anchors[n] + k for n in sel]
+            sel_t = torch.tensor(sel)
+            flow = torch.stack([data.flows[(anchors[n], anchors[n] + k)] for n in sel]).flatten(1, 2)  # (S, HW, 2)
+            target_uv = uv[sel_t] + flow.gather(1, pix[sel_t, :, None].expand(-1, -1, 2))
+            valid = torch.stack([data.valid[(anchors[n], anchors[n] + k)] for n in sel]).flatten(1)
+            valid = valid.gather(1, pix[sel_t])
+            sampled, inside = backward_warp(depth[[local[j] for j in targets]], target_uv[:, None])
+            depth_j = sampled[:, 0, 0]  # (S, P)
+            valid = valid & inside[:, 0]
+            K_j, pose_j = data.K[targets], data.world_from_cam[targets]
+            if steps:
+                flow3d = steps[k - 1][sel_t]
+            else:
+                target_points = unproject_points(target_uv, depth_j, K_j, pose_j)
+                flow3d = self.motion.scene_flow(points[sel_t], anchors[0], anchors[0] + k, target_points)
+            projected, z = project(points[sel_t] + flow3d, K_j, pose_j)
+            mask = valid.to(points.dtype)
+            sums["flow_2d"] = sums["flow_2d"] + ((projected - target_uv).abs().sum(-1) * mask).sum()
+            sums["disparity"] = sums["disparity"] + losses.disparity(z, depth_j, radius, valid) * mask.sum()
+            counts["flow_2d"] = counts["flow_2d"] + mask.sum()
+            counts["disparity"] = counts["disparity"] + mask.sum()
+            if k == 1:
+                self._first_step_terms(sums, counts, points[sel_t], flow3d, sel, anchors, local, depth,
+                                       pix[sel_t], target_uv, beta, steps)
+        out = {t: sums[t] / counts[t].clamp_min(1.0) for t in TERMS[1:]}
+        out["total"] = (out["flow_2d"] + cfg.alpha * out["disparity"] + beta * out["prior"]
+                        + (cfg.gamma * out["static"] if cfg.static_mask else 0.0))
+        return out
+
+    def _first_step_terms(self, sums, counts, points, now, sel, anchors, local, depth, pix, target_uv, beta, steps):
+        """L_prior (constant velocity over steps i->i+1->i+2) and L_static, on the gap-1 pairs."""
+        cfg, data = self.config, self.inputs
+        radius = self.normalizer.radius
+        if beta > 0:
+            if steps:  # the unrolling's second step is G(X_i + S_{i,i+1}, i+1)
+                nxt, ok = steps[1][sel] - steps[0][sel], torch.ones(len(sel), dtype=torch.bool)
+            else:
+                nxt, ok = self._analytic_next(anchors, sel, local, depth, target_uv)
+            if nxt is not None and ok.any():
+                per_pixel = (now - nxt).abs().sum(-1)[ok] / radius
+                sums["prior"] = sums["prior"] + per_pixel.sum()
+                counts["prior"] = counts["prior"] + per_pixel.numel()
+        if cfg.static_mask and data.dynamic_mask is not None:
+            static = torch.stack([~data.dynamic_mask[anchors[n]] for n in sel]).flatten(1).gather(1, pix)
+            mask = static.to(now.dtype)
+            sums["static"] = sums["static"] + ((now.abs().sum(-1) / radius) * mask).sum()
+            counts["static"] = counts["static"] + mask.sum()
+
+    def _unroll(self, points: Tensor, anchor_t: Tensor, steps: int) -> list[Tensor]:
+        """[S_{a->a+1}, S_{a->a+2}, ...] (each (A, P, 3)) for all anchors at once, from one unrolling."""
+        current, out = points, []
+        for s in range(steps):
+            current = current + self._mlp_step(current, anchor_t + s)
+            out.append(current - points)
+        return out
+
+    def _analytic_next(self, anchors, sel, local, depth, target_uv):
+        """Analytic S_{i+1->i+2} at p_{i->i+1}(x), where frames i+1 and i+2 and their flow exist."""
+        data = self.inputs
+        ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows for n in sel])
+        if self.config.motion != "analytic" or not ok.any():
+            return None, ok
+        rows = []
+        for row, n in enumerate(sel):
+            a = anchors[n]
+            if not ok[row]:
+                rows.append(torch.zeros_like(target_uv[row].new_zeros(target_uv.shape[1], 3)))
+                continue
+            uv1 = target_uv[row]
+            flow_next, _ = _sample_map(data.flows[(a + 1, a + 2)].permute(2, 0, 1), uv1)
+            uv2 = uv1 + flow_next
+            d1, _ = _sample_map(depth[local[a + 1]], uv1)
+            d2, _ = _sample_map(depth[local[a + 2]], uv2)
+            x1 = unproject_points(uv1, d1[:, 0], data.K[a + 1], data.world_from_cam[a + 1])
+            x2 = unproject_points(uv2, d2[:, 0], data.K[a + 2], data.world_from_cam[a + 2])
+            rows.append(x2 - x1)
+        return torch.stack(rows), ok
+
+    # -- the loop ------------------------------------------------------------------------------------
+    def train(self, checkpoint: Path | None = None, stop_after: int | None = None) -> None:
+        """Run to the end of the schedule (or ``stop_after`` more steps), checkpointing on the way."""
+        cfg = self.config
+        total = cfg.total_steps
+        last_save = time.monotonic()
+        bar = tqdm(total=total, initial=self.step, desc=f"optimize ({cfg.motion})", disable=not sys.stderr.isatty())
+        end = total if stop_after is None else min(total, self.step + stop_after)
+        while self.step < end:
+            warmup = self.step < cfg.warmup_steps
+            start = int(torch.randint(0, max(self.inputs.frames - cfg.window, 0) + 1, (1,),
+                                      generator=self.generator))
+            values = self.window_losses(start, train_depth=not warmup, beta=0.0 if warmup else cfg.beta)
+            self.mlp_optimizer.zero_grad(set_to_none=True)
+            self.depth_optimizer.zero_grad(set_to_none=True)
+            if values["total"].requires_grad:
+                values["total"].backward()
+                if cfg.motion == "mlp":
+                    self.mlp_optimizer.step()
+                if not warmup:
+                    self.depth_optimizer.step()
+            self.step += 1
+            record = {"step": self.step, "phase": "warmup" if warmup else "joint"}
+            record |= {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in values.items()}
+            if not all(math.isfinite(record[k]) for k in TERMS):
+                raise FloatingPointError(f"loss became {record} at step {self.step}; lower the learning rates")
+            self.history.append(record)
+            bar.update(1)
+            bar.set_postfix({k[:4]: f"{record[k]:.3g}" for k in TERMS})
+            if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+                self.save(checkpoint)
+                last_save = time.monotonic()
+        bar.close()
+        if checkpoint is not None:
+            self.save(checkpoint)
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"step": self.step, "config": self.config.to_dict(), "depth_model": self.depth_model.state_dict(),
+                "mlp": self.mlp.state_dict(), "depth_optimizer": self.depth_optimizer.state_dict(),
+                "mlp_optimizer": self.mlp_optimizer.state_dict(), "generator": self.generator.get_state(),
+                "torch_rng": torch.get_rng_state(), "history": self.history}
+
+    def save(self, path: Path) -> None:
+        """Write a checkpoint atomically: a killed run never leaves a half-written one."""
+        with atomic_path(path) as tmp:
+            torch.save(self.state(), tmp)
+        log.debug("checkpoint at step %d -> %s", self.step, path)
+
+    def load(self, path: Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state["config"] != self.config.to_dict():
+            raise ValueError(f"{path}: checkpoint was made with another config; rerun without --resume "
+                             "or delete the checkpoint")
+        self.step = state["step"]
+        self.depth_model.load_state_dict(state["depth_model"])
+        self.mlp.load_state_dict(state["mlp"])
+        self.depth_optimizer.load_state_dict(state["depth_optimizer"])
+        self.mlp_optimizer.load_state_dict(state["mlp_optimizer"])
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.history = state["history"]
+
+    # -- dense outputs -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_depth(self) -> np.ndarray:
+        """(N, H, W) float32 dense depth of every frame."""
+        data = self.inputs
+        out = [self.depth_model(torch.tensor([i]), data.images[i:i + 1], data.prior[i:i + 1])[0, 0]
+               for i in range(data.frames)]
+        return torch.stack(out).numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def predict_scene_flow(self, depth: np.ndarray) -> np.ndarray:
+        """(N - 1, H, W, 3) dense S_{i->i+1} in world units, from the motion model."""
+        data = self.inputs
+        height, width = data.size
+        out = []
+        for i in range(data.frames - 1):
+            points = unproject(torch.from_numpy(depth[i]), data.K[i], data.world_from_cam[i]).reshape(-1, 3)
+            if self.config.motion == "mlp":
+                flow3d = torch.cat([self._mlp_step(chunk, float(i)) for chunk in points.split(65536)])
+            elif self.config.motion == "static" or (i, i + 1) not in data.flows:
+                flow3d = torch.zeros_like(points)
+            else:
+                target_uv = self.grid + data.flows[(i, i + 1)].reshape(-1, 2)
+                d_next, _ = _sample_map(torch.from_numpy(depth[i + 1])[None], target_uv)
+                flow3d = unproject_points(target_uv, d_next[:, 0], data.K[i + 1], data.world_from_cam[i + 1]) - points
+            out.append(flow3d.reshape(height, width, 3))
+        return torch.stack(out).numpy().astype(np.float32)
