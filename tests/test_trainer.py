@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dynadepth.config import make_config
+from dynadepth.geometry import backward_warp, pixel_grid, project, unproject
 from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 
@@ -58,18 +59,52 @@ def test_checkpoint_of_another_config_is_refused(inputs, tmp_path):
         Trainer(inputs, _config(alpha=0.5)).load(tmp_path / "last.pt")
 
 
-def test_sampled_window_loss_agrees_in_expectation_with_dense(inputs):
-    """The mean over random pixel subsets converges to the dense loss of the same window."""
-    dense = Trainer(inputs, _config(pixels=0))
+def _plain_reference(trainer, start):
+    """The paper's losses written plainly: every pair of the window on its own, every pixel, summed."""
+    data, cfg = trainer.inputs, trainer.config
+    frames = range(start, min(start + cfg.window, data.frames))
+    depth = {f: trainer.depth_model(torch.tensor([f]), data.images[f:f + 1], data.prior[f:f + 1])[0, 0]
+             for f in frames}
+    grid = pixel_grid(*data.size)
+    sums = {"flow_2d": 0.0, "disparity": 0.0, "prior": 0.0}
+    counts = {"flow_2d": 0, "disparity": 0, "prior": 0}
+    for i in frames:
+        for k in cfg.gaps:
+            j = i + k
+            if j not in depth:
+                continue
+            points = unproject(depth[i], data.K[i], data.world_from_cam[i])  # (H, W, 3)
+            flow3d = trainer.mlp.unroll(points, i, j)
+            uv, z = project(points + flow3d, data.K[j], data.world_from_cam[j])
+            target = grid + data.flows[(i, j)]
+            depth_j, inside = backward_warp(depth[j][None, None], target[None])
+            valid = data.valid[(i, j)] & inside[0]
+            sums["flow_2d"] += float((uv - target).abs().sum(-1)[valid].sum())
+            r = trainer.normalizer.radius
+            sums["disparity"] += float((r / z - r / depth_j[0, 0]).abs()[valid].sum())
+            counts["flow_2d"] += int(valid.sum())
+            counts["disparity"] += int(valid.sum())
+            if k == 1:
+                second = trainer.mlp(points + flow3d, float(i + 1))
+                sums["prior"] += float(((flow3d - second).abs().sum(-1) / r).sum())
+                counts["prior"] += flow3d.shape[0] * flow3d.shape[1]
+    return {t: sums[t] / counts[t] for t in sums}
+
+
+def test_windowed_sampled_loss_agrees_with_the_plain_per_pair_dense_loss(inputs):
+    reference_trainer = Trainer(inputs, _config(pixels=0))
     with torch.no_grad():
-        exact = dense.window_losses(2, train_depth=False, beta=1.0)
-    sampled = Trainer(inputs, _config(pixels=400))
+        reference = _plain_reference(reference_trainer, 2)
+        dense = reference_trainer.window_losses(2, train_depth=False, beta=1.0)
+    for term, value in reference.items():  # batched dense window == plain loops, exactly
+        assert float(dense[term]) == pytest.approx(value, rel=1e-4), term
+    sampled = Trainer(inputs, _config(pixels=400))  # same seed: same networks
     with torch.no_grad():
         draws = [sampled.window_losses(2, train_depth=False, beta=1.0) for _ in range(40)]
-    for term in ("flow_2d", "disparity", "prior"):
+    for term, value in reference.items():  # random pixel subsets: unbiased
         values = np.array([float(d[term]) for d in draws])
         stderr = values.std() / np.sqrt(len(values))
-        assert abs(values.mean() - float(exact[term])) < 4 * stderr + 1e-6, term
+        assert abs(values.mean() - value) < 4 * stderr + 1e-4 * value, term
 
 
 def test_unknown_preset_and_bad_override():
@@ -78,3 +113,28 @@ def test_unknown_preset_and_bad_override():
     with pytest.raises(ValueError, match="not a valid int"):
         make_config("fast", ["pixels=many"])
     assert make_config("fast", ["gaps=1,2", "bf16=false"]).gaps == (1, 2)
+
+
+def test_one_pair_per_step_scores_single_pairs(inputs):
+    trainer = Trainer(inputs, _config(one_pair_per_step=True, pairs_per_epoch=6))
+    assert trainer.config.steps_per_epoch == 6
+    start, pair = trainer._draw()
+    assert pair in inputs.flows and start == pair[0]
+    trainer.train()
+    assert len(trainer.history) == trainer.config.total_steps
+
+
+def test_finetune_depth_model_trains_the_networks_own_weights(inputs):
+    from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
+
+    torch.manual_seed(0)
+    network = SmallDepthNet(width=8)
+    with torch.no_grad():
+        before = (network(inputs.images).log() - inputs.prior.log()).abs().mean().item()
+    after = fit_to_prior(network, inputs.images, inputs.prior, steps=60, lr=3e-3)
+    assert after < 0.5 * before  # the stand-in learned to reproduce the prior
+    model = FinetuneDepth(network)
+    weights = [p.detach().clone() for p in network.parameters()]
+    trainer = Trainer(inputs, _config(lr_depth=1e-4), depth_model=model)
+    trainer.train()
+    assert any(not torch.equal(w, p) for w, p in zip(weights, network.parameters(), strict=True))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -50,11 +51,25 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--flow", default="gt", choices=["gt"], help="optical flow source")
     run.add_argument("--prior", default="simulated", choices=["simulated"], help="depth prior")
     run.add_argument("--motion", choices=["mlp", "analytic", "static"], help="motion model (default mlp)")
-    run.add_argument("--depth-model", choices=["residual"], help="depth model (default residual)")
+    run.add_argument("--depth-model", choices=["residual", "finetune"], help="depth model (default residual)")
     run.add_argument("--no-prior-loss", action="store_true", help="ablation: beta = 0 (no L_prior)")
     run.add_argument("--static-mask", action="store_true", help="use L_static on the motion masks' static parts")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
-    run.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint (default: resume)")
+    mode = run.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true",
+                      help="continue the workspace's checkpoint, and fail if there is none (default: continue if any)")
+    mode.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
+
+    bench = sub.add_parser("bench", help="benchmarks that print JSON and a Markdown table")
+    bench.add_argument("what", choices=["method"], help="method: the method's accuracy and speed criteria")
+    bench.add_argument("--seeds", type=int, nargs="+", default=[0], help="scene seeds (default 0)")
+    bench.add_argument("--preset", default="fast")
+    bench.add_argument("--frames", type=int, default=48)
+    bench.add_argument("--size", type=_size, default=(128, 224))
+    bench.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    bench.add_argument("--workdir", type=Path, help="keep scenes and workspaces here (default: a temp folder)")
+    bench.add_argument("--skip", nargs="*", default=[], choices=["accuracy", "cost", "batching"])
+    bench.add_argument("--json", type=Path, help="also write the JSON here")
 
     demo = sub.add_parser("demo", help="the demo: render 'room', run the method and baselines, print a table")
     _add_synth_args(demo, default_out="demo_output")
@@ -124,7 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         fields["static_mask"] = True
     config = make_config(args.preset, args.set, **fields)
     metrics = run(args.input, args.output, config, preset=args.preset, flow=args.flow, prior=args.prior,
-                  cameras=args.cameras, resume=not args.fresh)
+                  cameras=args.cameras, resume=not args.fresh, require_checkpoint=args.resume)
     print(f"wrote {args.output}: depth/, scene_flow/, disparity/, loss_curves.json")
     if metrics:
         print(f"{'':8} {'L1 rel init':>12} {'final':>8}")
@@ -135,7 +150,52 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "demo": cmd_demo, "run": cmd_run}
+def cmd_bench(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from dynadepth.config import make_config
+    from dynadepth.evaluate import bench
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.workdir or Path(tmp)
+        result: dict = {"benchmark": "method", "preset": args.preset, "frames": args.frames, "size": list(args.size),
+                        "overrides": args.set, "seeds": {}}
+        if "accuracy" not in args.skip:
+            for seed in args.seeds:
+                accuracy = bench.accuracy(root, seed, args.preset, args.frames, args.size, args.set)
+                result["seeds"][str(seed)] = {"accuracy": accuracy, "checks": bench.checks(accuracy)}
+        room = bench._scene_folder(root, "room", args.seeds[0], args.frames, args.size)
+        if "cost" not in args.skip:
+            result["step_cost"] = bench.step_cost(room, make_config(args.preset, args.set))
+        if "batching" not in args.skip:
+            result["batching"] = bench.batching(room, args.preset, args.set)
+    print(json.dumps(result, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    for seed, entry in result["seeds"].items():
+        print(f"\n### seed {seed}: L1 rel (Full / Dynamic / Static)\n")
+        print("| scene | method | Full | Dynamic | Static | time |\n|---|---|---|---|---|---|")
+        for scene, methods in entry["accuracy"].items():
+            for method, m in methods.items():
+                cells = " | ".join(f"{m[r]['l1_rel']:.4f}" for r in ("full", "dynamic", "static"))
+                print(f"| {scene} | {method} | {cells} | {m.get('seconds', 0):.0f} s |")
+        print()
+        for name, ok in entry["checks"].items():
+            print(f"- [{'x' if ok else ' '}] {name}")
+    if "step_cost" in result:
+        c = result["step_cost"]
+        print(f"\nstep: {c['step_s']:.3f} s (depth network {c['depth_network_s']:.3f} s, MLP {c['mlp_s']:.3f} s, "
+              f"losses and the rest {c['losses_and_rest_s']:.3f} s); MLP bf16 {c['mlp_bf16_s']:.3f} s vs fp32 "
+              f"{c['mlp_fp32_s']:.3f} s ({c['bf16_speedup']:.1f}x)")
+    if "batching" in result:
+        b = result["batching"]
+        print(f"windowed batching: {b['windowed']['seconds']:.0f} s, L1 rel {b['windowed']['l1_rel_full']:.4f}; "
+              f"one pair per step: {b['one_pair_per_step']['seconds']:.0f} s, "
+              f"L1 rel {b['one_pair_per_step']['l1_rel_full']:.4f}; speed-up {b['speedup']:.1f}x")
+    return 0
+
+
+COMMANDS = {"synth": cmd_synth, "demo": cmd_demo, "run": cmd_run, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,7 +16,8 @@ class TrainConfig:
     motion: str = "mlp"
     """Motion model: mlp (the method), analytic (Sec. 5.1 baseline), static (zero scene flow, CVD-style)."""
     depth_model: str = "residual"
-    """Depth model: residual (a CNN correction over a fixed prior, with one log-scale per frame)."""
+    """Depth model: residual (a CNN correction over a fixed prior, with one log-scale per frame) or
+    finetune (a single-frame network's own weights fine-tuned, as in the paper)."""
     warmup_epochs: int = 5
     """Epochs training only the scene-flow MLP, depth frozen, beta = 0 (paper: 5)."""
     joint_epochs: int = 20
@@ -27,6 +28,8 @@ class TrainConfig:
     """Frame gaps k of the pairs (i, i + k)."""
     window: int = 9
     """Frames per batch window: depth is computed once per frame and every pair inside is scored."""
+    one_pair_per_step: bool = False
+    """Score one random pair per step instead of a window (the slow baseline of the batching benchmark)."""
     pixels: int = 0
     """Pixels sampled per anchor frame for the losses; 0 = every pixel (dense, the paper)."""
     lr_mlp: float = 1e-3
@@ -46,9 +49,13 @@ class TrainConfig:
     mlp_output_scale: float = 0.01
     """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
     residual_width: int = 32
-    """Channels of the residual depth CNN."""
+    """Channels of the residual depth CNN (and of the small stand-in network of ``finetune``)."""
+    prior_fit_steps: int = 300
+    """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
     """bf16 autocast for the scene-flow MLP on CPU (measured 2.5-4.5x faster, same gradients)."""
+    device: str = "auto"
+    """Where to train: auto (CUDA when available, else CPU), cpu, cuda, cuda:1, ..."""
     checkpoint_minutes: float = 3.0
     """Write a checkpoint at least this often (and at the end)."""
     seed: int = 0
@@ -64,6 +71,8 @@ class TrainConfig:
 
     @property
     def steps_per_epoch(self) -> int:
+        if self.one_pair_per_step:
+            return self.pairs_per_epoch
         pairs_per_window = sum(max(self.window - k, 0) for k in self.gaps)
         return max(1, round(self.pairs_per_epoch / max(pairs_per_window, 1)))
 
@@ -76,11 +85,11 @@ PRESETS: dict[str, dict] = {
     "paper": {},
     # What runs well on 2 CPU cores: sampled pixels, fewer pairs, a faster depth learning rate (the
     # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP.
-    "fast": {"warmup_epochs": 2, "joint_epochs": 6, "pairs_per_epoch": 600, "pixels": 768,
+    "fast": {"warmup_epochs": 4, "joint_epochs": 12, "pairs_per_epoch": 600, "pixels": 768,
              "lr_depth": 3e-4, "lr_scale": 3e-3, "bf16": True},
     # CI: a few steps on a tiny clip.
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
-              "lr_depth": 1e-4, "residual_width": 8},
+              "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},
 }
 
 

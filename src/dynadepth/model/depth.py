@@ -53,3 +53,56 @@ class ResidualDepth(nn.Module):
         raw = F.interpolate(raw, size=prior.shape[-2:], mode="bilinear", align_corners=False)
         correction = self.max_log_correction * torch.tanh(raw / self.max_log_correction)
         return prior * torch.exp(correction + self.log_scale[frame_indices].view(-1, 1, 1, 1))
+
+
+class SmallDepthNet(nn.Module):
+    """A small single-frame depth network, image (B, 3, H, W) -> positive depth (B, 1, H, W).
+
+    The stand-in for a pretrained monocular network on machines without pretrained weights: it is
+    first fitted to reproduce a prior (:func:`fit_to_prior`), then fine-tuned like MiDaS in the paper.
+    """
+
+    def __init__(self, width: int = 32) -> None:
+        super().__init__()
+        self.down = nn.Sequential(_block(3, width, 2), _block(width, width, 2), _block(width, 2 * width, 2),
+                                  _block(2 * width, 2 * width))
+        self.skip = _block(3, width // 2)
+        self.up = nn.Sequential(_block(2 * width + width // 2, width), nn.Conv2d(width, 1, 3, padding=1))
+
+    def forward(self, images: Tensor) -> Tensor:
+        deep = self.down(images)
+        up = F.interpolate(deep, size=images.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.exp(self.up(torch.cat([up, self.skip(images)], dim=1)))
+
+
+class FinetuneDepth(nn.Module):
+    """The paper's depth model: a single-frame network whose own weights are fine-tuned.
+
+    ``network`` maps images (B, 3, H, W) in [0, 1] to positive depth (B, 1, H, W); the prior is not an
+    input (it is what the network was trained to produce).
+    """
+
+    def __init__(self, network: nn.Module) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, frame_indices: Tensor, images: Tensor, prior: Tensor) -> Tensor:
+        return self.network(images)
+
+
+def fit_to_prior(network: nn.Module, images: Tensor, prior: Tensor, steps: int = 300, batch: int = 4,
+                 lr: float = 1e-3, seed: int = 0) -> float:
+    """Fit ``network`` so that network(images) reproduces ``prior`` (L1 in log depth); returns the
+    final mean |log error| over all frames."""
+    generator = torch.Generator().manual_seed(seed)
+    optimizer = torch.optim.Adam(network.parameters(), lr=lr)
+    log_prior = prior.clamp_min(1e-6).log()
+    for _ in range(steps):
+        pick = torch.randint(0, images.shape[0], (batch,), generator=generator)
+        loss = (network(images[pick]).log() - log_prior[pick]).abs().mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        errors = [(network(images[i:i + 1]).log() - log_prior[i:i + 1]).abs().mean() for i in range(len(images))]
+    return float(torch.stack(errors).mean())

@@ -41,6 +41,18 @@ class ClipInputs:
     def frames(self) -> int:
         return self.images.shape[0]
 
+    def to(self, device: torch.device) -> ClipInputs:
+        """The same inputs with every tensor on ``device`` (self when already there)."""
+        if self.images.device == device:
+            return self
+        return ClipInputs(
+            images=self.images.to(device), prior=self.prior.to(device), K=self.K.to(device),
+            world_from_cam=self.world_from_cam.to(device),
+            flows={k: v.to(device) for k, v in self.flows.items()},
+            valid={k: v.to(device) for k, v in self.valid.items()},
+            dynamic_mask=None if self.dynamic_mask is None else self.dynamic_mask.to(device),
+            gt_depth=self.gt_depth, names=self.names)
+
     @property
     def size(self) -> tuple[int, int]:
         return tuple(self.images.shape[-2:])  # type: ignore[return-value]

@@ -47,6 +47,15 @@ def scene_normalizer(inputs: ClipInputs, stride: int = 4) -> SceneNormalizer:
     return SceneNormalizer(tuple(centre.tolist()), max(radius, 1e-6), inputs.frames)
 
 
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> cuda when available, else cpu; otherwise the named device (a clear error if absent)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
+    return torch.device(name)
+
+
 def _sample(values: Tensor, index: Tensor) -> Tensor:
     """values (H, W, ...) at flat pixel indices (P,) -> (P, ...)."""
     return values.reshape(-1, *values.shape[2:])[index]
@@ -61,49 +70,54 @@ def _sample_map(image: Tensor, uv: Tensor) -> tuple[Tensor, Tensor]:
 class Trainer:
     """Owns the models, optimisers, sampling RNG and step counter; checkpointable and resumable."""
 
-    def __init__(self, inputs: ClipInputs, config: TrainConfig) -> None:
-        self.inputs, self.config = inputs, config
+    def __init__(self, inputs: ClipInputs, config: TrainConfig, depth_model: torch.nn.Module | None = None) -> None:
+        """``depth_model`` (frame indices, images, prior) -> depth; by default a fresh ResidualDepth."""
+        self.device = resolve_device(config.device)
+        self.inputs, self.config = inputs.to(self.device), config
         torch.manual_seed(config.seed)
-        self.normalizer = scene_normalizer(inputs)
-        self.depth_model = ResidualDepth(inputs.frames, width=config.residual_width)
-        self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale)
+        self.normalizer = scene_normalizer(self.inputs)
+        depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width)
+        self.depth_model = depth_model.to(self.device)
+        self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
         self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
                        "static": StaticMotion}[config.motion]()
-        cnn = [p for n, p in self.depth_model.named_parameters() if n != "log_scale"]
-        self.depth_optimizer = torch.optim.Adam(
-            [{"params": cnn, "lr": config.lr_depth},
-             {"params": [self.depth_model.log_scale], "lr": config.lr_scale or config.lr_depth}],
-            betas=(0.9, 0.999))
+        groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n != "log_scale"],
+                   "lr": config.lr_depth}]
+        if isinstance(self.depth_model, ResidualDepth):
+            groups.append({"params": [self.depth_model.log_scale], "lr": config.lr_scale or config.lr_depth})
+        self.depth_optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999))
         self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.lr_mlp, betas=(0.9, 0.999))
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.history: list[dict] = []
         height, width = inputs.size
-        self.grid = pixel_grid(height, width).reshape(-1, 2)
+        self.grid = pixel_grid(height, width, device=self.device).reshape(-1, 2)
 
     # -- one window --------------------------------------------------------------------------------
     def _autocast(self):
         if self.config.bf16:
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
     def _mlp_step(self, points: Tensor, t: Tensor | float) -> Tensor:
         with self._autocast():
             return self.mlp(points, t).float()
 
-    def window_losses(self, start: int, train_depth: bool, beta: float) -> dict[str, Tensor]:
-        """The loss terms of one window, all its pairs batched together.
+    def window_losses(self, start: int, train_depth: bool, beta: float,
+                      pair: tuple[int, int] | None = None) -> dict[str, Tensor]:
+        """The loss terms of one window, all its pairs batched together (or of one ``pair`` alone).
 
         Each term is the mean over every (pair, sampled pixel) where it is defined, an estimate of the
         paper's sum over pairs and pixels up to a constant factor.
         """
         cfg, data = self.config, self.inputs
-        frames = list(range(start, min(start + cfg.window, data.frames)))
+        frames = list(pair) if pair else list(range(start, min(start + cfg.window, data.frames)))
+        gaps = (pair[1] - pair[0],) if pair else cfg.gaps
         idx = torch.tensor(frames)
         with torch.set_grad_enabled(train_depth):
             depth = self.depth_model(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
         local = {f: n for n, f in enumerate(frames)}
-        anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in cfg.gaps)]
+        anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in gaps)]
         radius = self.normalizer.radius
         n_pixels = self.grid.shape[0]
         count = cfg.pixels or n_pixels
@@ -111,17 +125,18 @@ class Trainer:
             pix = torch.randint(0, n_pixels, (len(anchors), count), generator=self.generator)  # (A, P)
         else:
             pix = torch.arange(n_pixels).expand(len(anchors), n_pixels)
+        pix = pix.to(self.device)
         rows = torch.tensor([local[a] for a in anchors])
         uv = self.grid[pix]  # (A, P, 2)
         depth_a = depth[rows, 0].flatten(1).gather(1, pix)  # (A, P)
         points = unproject_points(uv, depth_a, data.K[anchors], data.world_from_cam[anchors])  # (A, P, 3)
-        anchor_t = torch.tensor(anchors, dtype=points.dtype)[:, None]  # (A, 1)
-        longest = max(max(k for k in cfg.gaps if a + k in local) for a in anchors) if anchors else 0
+        anchor_t = torch.tensor(anchors, dtype=points.dtype, device=self.device)[:, None]  # (A, 1)
+        longest = max(max(k for k in gaps if a + k in local) for a in anchors) if anchors else 0
         steps = self._unroll(points, anchor_t, max(longest, 2)) if cfg.motion == "mlp" else []
 
         sums = {t: points.new_zeros(()) for t in TERMS}
         counts = {t: points.new_zeros(()) for t in TERMS}
-        for k in cfg.gaps:
+        for k in gaps:
             sel = [n for n, a in enumerate(anchors) if a + k in local and (a, a + k) in data.flows]
             if not sel:
                 continue
@@ -160,7 +175,7 @@ class Trainer:
         radius = self.normalizer.radius
         if beta > 0:
             if steps:  # the unrolling's second step is G(X_i + S_{i,i+1}, i+1)
-                nxt, ok = steps[1][sel] - steps[0][sel], torch.ones(len(sel), dtype=torch.bool)
+                nxt, ok = steps[1][sel] - steps[0][sel], torch.ones(len(sel), dtype=torch.bool, device=self.device)
             else:
                 nxt, ok = self._analytic_next(anchors, sel, local, depth, target_uv)
             if nxt is not None and ok.any():
@@ -184,7 +199,8 @@ class Trainer:
     def _analytic_next(self, anchors, sel, local, depth, target_uv):
         """Analytic S_{i+1->i+2} at p_{i->i+1}(x), where frames i+1 and i+2 and their flow exist."""
         data = self.inputs
-        ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows for n in sel])
+        ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows for n in sel],
+                          device=self.device)
         if self.config.motion != "analytic" or not ok.any():
             return None, ok
         rows = []
@@ -213,9 +229,8 @@ class Trainer:
         end = total if stop_after is None else min(total, self.step + stop_after)
         while self.step < end:
             warmup = self.step < cfg.warmup_steps
-            start = int(torch.randint(0, max(self.inputs.frames - cfg.window, 0) + 1, (1,),
-                                      generator=self.generator))
-            values = self.window_losses(start, train_depth=not warmup, beta=0.0 if warmup else cfg.beta)
+            start, pair = self._draw()
+            values = self.window_losses(start, train_depth=not warmup, beta=0.0 if warmup else cfg.beta, pair=pair)
             self.mlp_optimizer.zero_grad(set_to_none=True)
             self.depth_optimizer.zero_grad(set_to_none=True)
             if values["total"].requires_grad:
@@ -232,12 +247,24 @@ class Trainer:
             self.history.append(record)
             bar.update(1)
             bar.set_postfix({k[:4]: f"{record[k]:.3g}" for k in TERMS})
+            if bar.disable and (self.step % max(total // 10, 1) == 0 or self.step == end):
+                log.info("step %d/%d (%s): %s", self.step, total, record["phase"],
+                         ", ".join(f"{k} {record[k]:.4g}" for k in TERMS))
             if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
                 self.save(checkpoint)
                 last_save = time.monotonic()
         bar.close()
         if checkpoint is not None:
             self.save(checkpoint)
+
+    def _draw(self) -> tuple[int, tuple[int, int] | None]:
+        """A random window start, or with ``one_pair_per_step`` a random pair (i, i + k)."""
+        n = self.inputs.frames
+        if not self.config.one_pair_per_step:
+            return int(torch.randint(0, max(n - self.config.window, 0) + 1, (1,), generator=self.generator)), None
+        pairs = sorted(self.inputs.flows)
+        i, j = pairs[int(torch.randint(0, len(pairs), (1,), generator=self.generator))]
+        return i, (i, j)
 
     # -- checkpoints ---------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -273,7 +300,7 @@ class Trainer:
         data = self.inputs
         out = [self.depth_model(torch.tensor([i]), data.images[i:i + 1], data.prior[i:i + 1])[0, 0]
                for i in range(data.frames)]
-        return torch.stack(out).numpy().astype(np.float32)
+        return torch.stack(out).float().cpu().numpy()
 
     @torch.no_grad()
     def predict_scene_flow(self, depth: np.ndarray) -> np.ndarray:
@@ -282,14 +309,15 @@ class Trainer:
         height, width = data.size
         out = []
         for i in range(data.frames - 1):
-            points = unproject(torch.from_numpy(depth[i]), data.K[i], data.world_from_cam[i]).reshape(-1, 3)
+            points = unproject(torch.from_numpy(depth[i]).to(self.device), data.K[i], data.world_from_cam[i])
+            points = points.reshape(-1, 3)
             if self.config.motion == "mlp":
                 flow3d = torch.cat([self._mlp_step(chunk, float(i)) for chunk in points.split(65536)])
             elif self.config.motion == "static" or (i, i + 1) not in data.flows:
                 flow3d = torch.zeros_like(points)
             else:
                 target_uv = self.grid + data.flows[(i, i + 1)].reshape(-1, 2)
-                d_next, _ = _sample_map(torch.from_numpy(depth[i + 1])[None], target_uv)
+                d_next, _ = _sample_map(torch.from_numpy(depth[i + 1]).to(self.device)[None], target_uv)
                 flow3d = unproject_points(target_uv, d_next[:, 0], data.K[i + 1], data.world_from_cam[i + 1]) - points
             out.append(flow3d.reshape(height, width, 3))
-        return torch.stack(out).numpy().astype(np.float32)
+        return torch.stack(out).float().cpu().numpy()

@@ -1,0 +1,129 @@
+"""`dynadepth bench method`: the acceptance numbers of the method, measured, printed as JSON + a table.
+
+- cube (the paper's Sec. 5.1), GT flow and cameras: ours vs the analytic scene-flow baseline;
+- room with the simulated prior: prior, ours, ours without L_prior, static (CVD-style);
+- the cost of a training step and its parts (depth network, MLP, losses);
+- windowed batching against one pair per step, at the same number of scored pairs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from dynadepth.config import TrainConfig, make_config
+from dynadepth.optimize.inputs import load_sintel_folder
+from dynadepth.optimize.trainer import Trainer
+from dynadepth.pipeline import run
+from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+
+log = logging.getLogger(__name__)
+
+
+def _scene_folder(root: Path, name: str, seed: int, frames: int, size: tuple[int, int]) -> Path:
+    folder = root / f"{name}_{seed}"
+    if not (folder / "meta.json").is_file():
+        write_sintel_folder(render_clip(make_scene(name, frames=frames, height=size[0], width=size[1], seed=seed)),
+                            folder)
+    return folder
+
+
+def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, int],
+             overrides: list[str]) -> dict:
+    """Final-depth metrics of every method on cube and room at one seed."""
+    out: dict = {}
+    runs = {"cube": {"ours": {}, "analytic": {"motion": "analytic"}},
+            "room": {"ours": {}, "ours-noprior": {"beta": 0.0}, "static": {"motion": "static"}}}
+    for scene, methods in runs.items():
+        folder = _scene_folder(root, scene, seed, frames, size)
+        out[scene] = {}
+        for method, fields in methods.items():
+            metrics = run(folder, root / f"ws_{scene}_{seed}_{method}", make_config(preset, overrides, **fields),
+                          preset=preset, resume=False)
+            out[scene].setdefault("prior", metrics["init"])
+            out[scene][method] = metrics["final"] | {"seconds": metrics["seconds"]}
+            log.info("%s seed %d %s: L1 rel %.4f", scene, seed, method, metrics["final"]["full"]["l1_rel"])
+    return out
+
+
+def checks(result: dict) -> dict[str, bool]:
+    """The issue's acceptance criteria on one seed's accuracy result."""
+    cube, room = result["cube"], result["room"]
+
+    def l1(scene, method, region="full"):
+        return scene[method][region]["l1_rel"]
+
+    return {
+        "cube: ours L1 rel <= 0.03": l1(cube, "ours") <= 0.03,
+        "cube: analytic >= 3x worse than ours": l1(cube, "analytic") >= 3 * l1(cube, "ours"),
+        "room: ours >= 40% better than prior (Full)": l1(room, "ours") <= 0.6 * l1(room, "prior"),
+        "room: ours >= 40% better than prior (Dynamic)":
+            l1(room, "ours", "dynamic") <= 0.6 * l1(room, "prior", "dynamic"),
+        "room: without L_prior is worse": l1(room, "ours-noprior") > l1(room, "ours"),
+        "room: static is worse on Dynamic": l1(room, "static", "dynamic") > l1(room, "ours", "dynamic"),
+    }
+
+
+def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
+    """Seconds per joint training step and its parts (medians over ``repeats``)."""
+    inputs = load_sintel_folder(folder, gaps=config.gaps)
+    trainer = Trainer(inputs, config)
+    frames = torch.arange(min(config.window, inputs.frames))
+
+    def timed(fn) -> float:
+        fn()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return sorted(times)[len(times) // 2]
+
+    def depth_only():
+        trainer.depth_model(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
+
+    def frozen_depth_step():
+        trainer.window_losses(0, train_depth=False, beta=config.beta)["total"].backward()
+
+    def full_step():
+        trainer.window_losses(0, train_depth=True, beta=config.beta)["total"].backward()
+
+    points = torch.randn(len(frames) - 1, config.pixels or inputs.size[0] * inputs.size[1], 3)
+    anchor_t = torch.arange(len(frames) - 1, dtype=torch.float32)[:, None]
+
+    def mlp_only():
+        torch.stack(trainer._unroll(points, anchor_t, max(config.gaps))).sum().backward()
+
+    other = Trainer(inputs, dataclasses.replace(config, bf16=not config.bf16))
+
+    def mlp_other_precision():
+        torch.stack(other._unroll(points, anchor_t, max(config.gaps))).sum().backward()
+
+    step, depth, frozen, mlp = timed(full_step), timed(depth_only), timed(frozen_depth_step), timed(mlp_only)
+    mlp_other = timed(mlp_other_precision)
+    bf16, fp32 = (mlp, mlp_other) if config.bf16 else (mlp_other, mlp)
+    return {"step_s": step, "depth_network_s": depth, "mlp_s": mlp, "losses_and_rest_s": max(frozen - mlp, 0.0),
+            "mlp_bf16_s": bf16, "mlp_fp32_s": fp32, "bf16_speedup": fp32 / bf16}
+
+
+BATCHING_SCHEDULE = {"warmup_epochs": 1, "joint_epochs": 4}
+
+
+def batching(folder: Path, preset: str, overrides: list[str]) -> dict:
+    """Windowed batching vs one pair per step, both scoring the same number of pairs.
+
+    Both use the preset with a shortened schedule (BATCHING_SCHEDULE) to keep the slow arm affordable.
+    """
+    out: dict = {"schedule": BATCHING_SCHEDULE}
+    for name, fields in (("windowed", BATCHING_SCHEDULE),
+                         ("one_pair_per_step", BATCHING_SCHEDULE | {"one_pair_per_step": True})):
+        with tempfile.TemporaryDirectory() as ws:
+            metrics = run(folder, ws, make_config(preset, overrides, **fields), preset=preset, resume=False)
+        out[name] = {"seconds": metrics["seconds"], "l1_rel_full": metrics["final"]["full"]["l1_rel"]}
+    out["speedup"] = out["one_pair_per_step"]["seconds"] / out["windowed"]["seconds"]
+    return out
