@@ -36,8 +36,10 @@ class TrainConfig:
     """Adam learning rate of the scene-flow MLP (paper: 1e-3)."""
     lr_depth: float = 1e-6
     """Adam learning rate of the depth model (paper: 1e-6 MiDaS-like init, 1e-5 MC-like init)."""
+    final_lr_fraction: float = 1.0
+    """Learning rates decay on a cosine over the joint phase to this fraction; 1 = constant (the paper)."""
     lr_scale: float = 0.0
-    """Learning rate of the residual model's per-frame log-scales; 0 = lr_depth."""
+    """Learning rate of the residual model's per-frame log-scales and deformation grids; 0 = lr_depth."""
     alpha: float = 0.1
     """Weight of L_disp."""
     beta: float = 1.0
@@ -50,6 +52,8 @@ class TrainConfig:
     """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
     residual_width: int = 32
     """Channels of the residual depth CNN (and of the small stand-in network of ``finetune``)."""
+    deformation_grid: tuple[int, ...] = (6, 10)
+    """Rows, cols of the residual model's per-frame log-depth deformation grid; 0,0 disables it."""
     prior_fit_steps: int = 300
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
@@ -84,9 +88,11 @@ PRESETS: dict[str, dict] = {
     # The paper's schedule and hyperparameters exactly (Sec. 4): dense losses, 5 + 20 epochs.
     "paper": {},
     # What runs well on 2 CPU cores: sampled pixels, fewer pairs, a faster depth learning rate (the
-    # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP.
+    # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP, and
+    # beta = 1000: in our units (L_2D in pixels, L_prior in the normalised scene) beta = 1 leaves
+    # L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube (README, "Presets").
     "fast": {"warmup_epochs": 4, "joint_epochs": 12, "pairs_per_epoch": 600, "pixels": 768,
-             "lr_depth": 3e-4, "lr_scale": 3e-3, "bf16": True},
+             "lr_depth": 3e-4, "lr_scale": 3e-3, "bf16": True, "beta": 1000.0},
     # CI: a few steps on a tiny clip.
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
               "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},

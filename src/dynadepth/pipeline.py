@@ -62,7 +62,7 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path) -> torc
     """The configured depth model. ``finetune`` here uses :class:`SmallDepthNet` fitted to the prior
     (cached in ws/checkpoints/prior_network.pt); real pretrained networks plug into the same slot."""
     if config.depth_model == "residual":
-        return ResidualDepth(inputs.frames, width=config.residual_width)
+        return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid)
     if config.depth_model != "finetune":
         raise ValueError(f"unknown depth model {config.depth_model!r}; use residual or finetune")
     torch.manual_seed(config.seed)

@@ -71,6 +71,24 @@ def test_residual_depth_starts_at_the_prior_and_learns():
     (depth.log().mean()).backward()
     assert model.head.weight.grad.abs().sum() > 0
     assert model.log_scale.grad[1] != 0 and model.log_scale.grad[0] == 0
+    assert model.deformation.grad[3].abs().sum() > 0 and model.deformation.grad[0].abs().sum() == 0
     with torch.no_grad():
         model.log_scale[3] = math.log(2.0)
     torch.testing.assert_close(model(indices, images, prior)[1], 2 * prior[1])
+
+
+def test_residual_correction_is_bounded_and_grid_deforms_smoothly():
+    model = ResidualDepth(frames=2, width=8, grid=(2, 3))
+    images = torch.rand(1, 3, 16, 24)
+    prior = torch.ones(1, 1, 16, 24)
+    with torch.no_grad():
+        model.head.bias.fill_(50.0)  # a runaway correction...
+        depth = model(torch.tensor([0]), images, prior)
+    assert depth.max() <= 4.0 + 1e-4  # ...is held to exp(log 4)
+    with torch.no_grad():
+        model.head.bias.zero_()
+        model.deformation[1, 0, 0, 0] = math.log(2.0)  # top-left grid node
+        depth = model(torch.tensor([1]), images, prior)[0, 0]
+    assert depth[0, 0] == pytest.approx(2.0, rel=1e-5)  # at the node
+    assert depth[-1, -1] == pytest.approx(1.0, rel=1e-5)  # far corner untouched
+    assert 1.0 < depth[4, 6] < 2.0  # in between: interpolated

@@ -18,31 +18,44 @@ def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class ResidualDepth(nn.Module):
-    """D_i = prior_i * exp(c tanh(CNN(I_i, log prior_i) / c) + s_i).
+    """D_i = prior_i * exp(c tanh(CNN(I_i, log prior_i) / c) + s_i + up(G_i)).
 
-    The CNN runs at half resolution (its correction is smooth; the prior carries the sharp edges) and
-    its output is upsampled bilinearly. The correction is bounded to +-``max_log_correction`` so that
+    The CNN runs at half resolution (most of its correction is smooth; the prior carries the sharp
+    edges), its output is upsampled bilinearly, and a two-layer full-resolution path adds per-pixel
+    detail (the prior's pixel noise and blurred edges). The correction is bounded to +-``max_log_correction`` so that
     no pixel can run off to a depth the prior never hinted at (moving objects pushed to infinity, where
     the scene-flow MLP could explain anything, are the failure this prevents).
 
+    Per frame it also learns a log-scale s_i and a coarse grid G_i of log-depth offsets, bilinearly
+    upsampled (as Robust CVD's per-frame deformation): a single-frame network's errors include a
+    smooth, per-frame distortion that no function of the frame's content can predict, so a shared
+    CNN alone cannot remove it.
+
     Args:
-        frames: number of frames (one log-scale each).
+        frames: number of frames (one log-scale and one grid each).
         width: channels of the CNN.
         max_log_correction: c, the bound of the per-pixel log-depth correction (log 4 by default).
+        grid: (rows, cols) of the per-frame deformation grid; (0, 0) disables it.
     """
 
-    def __init__(self, frames: int, width: int = 32, max_log_correction: float = 1.386) -> None:
+    def __init__(self, frames: int, width: int = 32, max_log_correction: float = 1.386,
+                 grid: tuple[int, int] = (6, 10)) -> None:
         super().__init__()
         self.max_log_correction = max_log_correction
         self.encoder = nn.Sequential(_block(4, width, 2), _block(width, width, 2), _block(width, 2 * width, 2))
         self.decoder = nn.Sequential(_block(2 * width + width, width), _block(width, width))
         self.head = nn.Conv2d(width, 1, 3, padding=1)
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        # a light full-resolution path: per-pixel detail (noise, edges) the half-resolution CNN cannot reach
+        self.refine = nn.Sequential(nn.Conv2d(5, 8, 3, padding=1), nn.ReLU(True), nn.Conv2d(8, 1, 3, padding=1))
+        for layer in (self.head, self.refine[2]):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
         self.log_scale = nn.Parameter(torch.zeros(frames))
+        self.deformation = nn.Parameter(torch.zeros(frames, 1, *grid)) if min(grid) > 0 else None
 
     def forward(self, frame_indices: Tensor, images: Tensor, prior: Tensor) -> Tensor:
         """frame_indices (B,) long, images (B, 3, H, W) in [0, 1], prior (B, 1, H, W) -> depth (B, 1, H, W)."""
+        frame_indices = frame_indices.to(self.log_scale.device)
         log_prior = prior.clamp_min(1e-6).log()
         centred = log_prior - log_prior.mean(dim=(2, 3), keepdim=True)
         x = torch.cat([images, centred], dim=1)
@@ -51,8 +64,13 @@ class ResidualDepth(nn.Module):
         up = F.interpolate(deep, size=skip.shape[-2:], mode="bilinear", align_corners=False)
         raw = self.head(self.decoder(torch.cat([up, skip], dim=1)))
         raw = F.interpolate(raw, size=prior.shape[-2:], mode="bilinear", align_corners=False)
+        raw = raw + self.refine(torch.cat([x, raw], dim=1))
         correction = self.max_log_correction * torch.tanh(raw / self.max_log_correction)
-        return prior * torch.exp(correction + self.log_scale[frame_indices].view(-1, 1, 1, 1))
+        correction = correction + self.log_scale[frame_indices].view(-1, 1, 1, 1)
+        if self.deformation is not None:
+            correction = correction + F.interpolate(self.deformation[frame_indices], size=prior.shape[-2:],
+                                                    mode="bilinear", align_corners=True)
+        return prior * torch.exp(correction)
 
 
 class SmallDepthNet(nn.Module):

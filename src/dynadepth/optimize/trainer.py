@@ -26,6 +26,7 @@ from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, un
 from dynadepth.io.atomic import atomic_path
 from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
 from dynadepth.optimize.inputs import ClipInputs
+from dynadepth.optimize.schedule import lr_factor
 
 log = logging.getLogger(__name__)
 
@@ -76,17 +77,23 @@ class Trainer:
         self.inputs, self.config = inputs.to(self.device), config
         torch.manual_seed(config.seed)
         self.normalizer = scene_normalizer(self.inputs)
-        depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width)
+        depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
+                                                   grid=config.deformation_grid)
         self.depth_model = depth_model.to(self.device)
         self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
         self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
                        "static": StaticMotion}[config.motion]()
-        groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n != "log_scale"],
+        per_frame = ("log_scale", "deformation")
+        groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in per_frame],
                    "lr": config.lr_depth}]
         if isinstance(self.depth_model, ResidualDepth):
-            groups.append({"params": [self.depth_model.log_scale], "lr": config.lr_scale or config.lr_depth})
+            params = [p for n, p in self.depth_model.named_parameters() if n in per_frame]
+            groups.append({"params": params, "lr": config.lr_scale or config.lr_depth})
         self.depth_optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999))
         self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.lr_mlp, betas=(0.9, 0.999))
+        for optimizer in (self.mlp_optimizer, self.depth_optimizer):
+            for group in optimizer.param_groups:
+                group["base_lr"] = group["lr"]
         self.generator = torch.Generator().manual_seed(config.seed)
         self.step = 0
         self.history: list[dict] = []
@@ -229,6 +236,10 @@ class Trainer:
         end = total if stop_after is None else min(total, self.step + stop_after)
         while self.step < end:
             warmup = self.step < cfg.warmup_steps
+            factor = lr_factor(self.step, cfg.warmup_steps, total, cfg.final_lr_fraction)
+            for optimizer in (self.mlp_optimizer, self.depth_optimizer):
+                for group in optimizer.param_groups:
+                    group["lr"] = group["base_lr"] * factor
             start, pair = self._draw()
             values = self.window_losses(start, train_depth=not warmup, beta=0.0 if warmup else cfg.beta, pair=pair)
             self.mlp_optimizer.zero_grad(set_to_none=True)
