@@ -160,14 +160,15 @@ class Trainer:
             if steps:
                 flow3d = steps[k - 1][sel_t]
             else:
-                target_points = unproject_points(target_uv, depth_j, K_j, pose_j)
+                target_points = unproject_points(target_uv, depth_j, K_j, pose_j)  # X_j(p_ij(x))
+                # analytic and static motion depend only on the points, not on the frame indices
                 flow3d = self.motion.scene_flow(points[sel_t], anchors[0], anchors[0] + k, target_points)
             projected, z = project(points[sel_t] + flow3d, K_j, pose_j)
-            mask = valid.to(points.dtype)
-            sums["flow_2d"] = sums["flow_2d"] + ((projected - target_uv).abs().sum(-1) * mask).sum()
-            sums["disparity"] = sums["disparity"] + losses.disparity(z, depth_j, radius, valid) * mask.sum()
-            counts["flow_2d"] = counts["flow_2d"] + mask.sum()
-            counts["disparity"] = counts["disparity"] + mask.sum()
+            n_valid = valid.sum()  # the pure losses are means over valid pixels: back to sums for pooling
+            sums["flow_2d"] = sums["flow_2d"] + losses.flow_2d(projected, target_uv, valid) * n_valid
+            sums["disparity"] = sums["disparity"] + losses.disparity(z, depth_j, radius, valid) * n_valid
+            counts["flow_2d"] = counts["flow_2d"] + n_valid
+            counts["disparity"] = counts["disparity"] + n_valid
             if k == 1:
                 self._first_step_terms(sums, counts, points[sel_t], flow3d, sel, anchors, local, depth,
                                        pix[sel_t], target_uv, beta, steps)
