@@ -117,7 +117,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"| {'method':<22} | {'Full':^15} | {'Dynamic':^15} | {'Static':^15} | {'time':>6} |")
     print(f"|{'-' * 24}|{'-' * 17}|{'-' * 17}|{'-' * 17}|{'-' * 8}|")
     for label, m in rows.items():
-        cells = " | ".join(f"{m[r]['l1_rel']:.3f} / {m[r]['log_rmse']:.3f}" for r in ("full", "dynamic", "static"))
+        cells = " | ".join(f"{m[r]['l1_rel']:.3f} / {m[r]['log_rmse']:.3f}".center(15)
+                           for r in ("full", "dynamic", "static"))
         seconds = f"{m['seconds']:.0f} s" if "seconds" in m else ""
         print(f"| {label:<22} | {cells} | {seconds:>6} |")
     print(f"\nOpen {scene_dir}/preview/overview.png and the disparity maps in {args.output}/ws_mlp/disparity/.")
@@ -188,10 +189,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"losses and the rest {c['losses_and_rest_s']:.3f} s); MLP bf16 {c['mlp_bf16_s']:.3f} s vs fp32 "
               f"{c['mlp_fp32_s']:.3f} s ({c['bf16_speedup']:.1f}x)")
     if "batching" in result:
-        b = result["batching"]
-        print(f"windowed batching: {b['windowed']['seconds']:.0f} s, L1 rel {b['windowed']['l1_rel_full']:.4f}; "
-              f"one pair per step: {b['one_pair_per_step']['seconds']:.0f} s, "
-              f"L1 rel {b['one_pair_per_step']['l1_rel_full']:.4f}; speed-up {b['speedup']:.1f}x")
+        b, t = result["batching"], result["batching"]["time_to_error"]
+        print(f"same pairs: windowed {b['windowed']['seconds']:.0f} s (L1 rel {b['windowed']['l1_rel_full']:.4f}), "
+              f"one pair per step {b['one_pair_per_step']['seconds']:.0f} s "
+              f"(L1 rel {b['one_pair_per_step']['l1_rel_full']:.4f}): {b['cost_per_pair_ratio']:.1f}x cost per pair")
+        reached = "never" if t["windowed_seconds"] is None else f"{t['windowed_seconds']:.0f} s"
+        speedup = "n/a" if t["speedup"] is None else f"{t['speedup']:.2f}x"
+        print(f"time to L1 rel {t['target_l1_rel']:.4f}: one pair per step {t['one_pair_seconds']:.0f} s, "
+              f"windowed {reached}: speed-up {speedup}")
     return 0
 
 

@@ -138,3 +138,10 @@ def test_finetune_depth_model_trains_the_networks_own_weights(inputs):
     trainer = Trainer(inputs, _config(lr_depth=1e-4), depth_model=model)
     trainer.train()
     assert any(not torch.equal(w, p) for w, p in zip(weights, network.parameters(), strict=True))
+
+
+def test_callback_runs_every_n_steps(inputs):
+    trainer = Trainer(inputs, _config(pairs_per_epoch=20))
+    seen = []
+    trainer.train(callback=lambda t: seen.append(t.step), every=3)
+    assert seen == list(range(3, trainer.config.total_steps + 1, 3))

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import tempfile
 import time
 from pathlib import Path
 
 import torch
 
 from dynadepth.config import TrainConfig, make_config
+from dynadepth.evaluate.metrics import evaluate_sequence
 from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 from dynadepth.pipeline import run
@@ -115,15 +115,45 @@ BATCHING_SCHEDULE = {"warmup_epochs": 1, "joint_epochs": 4}
 
 
 def batching(folder: Path, preset: str, overrides: list[str]) -> dict:
-    """Windowed batching vs one pair per step, both scoring the same number of pairs.
+    """Windowed batching vs one pair per step.
 
-    Both use the preset with a shortened schedule (BATCHING_SCHEDULE) to keep the slow arm affordable.
+    1. Both score the same number of pairs (the preset with the shortened BATCHING_SCHEDULE): the
+       cost per pair.
+    2. Time to equal error: the one-pair arm's final L1 rel is the target; the windowed arm runs the
+       preset's full schedule, evaluated every 25 steps (evaluation time excluded), until it reaches it.
     """
+    inputs = load_sintel_folder(folder, gaps=make_config(preset, overrides).gaps)
+    dynamic = inputs.dynamic_mask.numpy()
+
+    def l1(trainer: Trainer) -> float:
+        return evaluate_sequence(trainer.predict_depth(), inputs.gt_depth, dynamic)["full"]["l1_rel"]
+
     out: dict = {"schedule": BATCHING_SCHEDULE}
     for name, fields in (("windowed", BATCHING_SCHEDULE),
                          ("one_pair_per_step", BATCHING_SCHEDULE | {"one_pair_per_step": True})):
-        with tempfile.TemporaryDirectory() as ws:
-            metrics = run(folder, ws, make_config(preset, overrides, **fields), preset=preset, resume=False)
-        out[name] = {"seconds": metrics["seconds"], "l1_rel_full": metrics["final"]["full"]["l1_rel"]}
-    out["speedup"] = out["one_pair_per_step"]["seconds"] / out["windowed"]["seconds"]
+        trainer = Trainer(inputs, make_config(preset, overrides, **fields))
+        start = time.perf_counter()
+        trainer.train()
+        out[name] = {"seconds": time.perf_counter() - start, "l1_rel_full": l1(trainer),
+                     "optimizer_steps": trainer.step}
+    out["cost_per_pair_ratio"] = out["one_pair_per_step"]["seconds"] / out["windowed"]["seconds"]
+
+    target = out["one_pair_per_step"]["l1_rel_full"]
+    trainer = Trainer(inputs, make_config(preset, overrides))
+    clock = {"train": 0.0, "last": time.perf_counter(), "reached": None, "curve": []}
+
+    def probe(t: Trainer) -> None:
+        clock["train"] += time.perf_counter() - clock["last"]
+        error = l1(t)
+        clock["curve"].append((t.step, clock["train"], error))
+        if clock["reached"] is None and error <= target:
+            clock["reached"] = clock["train"]
+        clock["last"] = time.perf_counter()
+
+    trainer.train(callback=probe)
+    reached = clock["reached"]
+    out["time_to_error"] = {
+        "target_l1_rel": target, "one_pair_seconds": out["one_pair_per_step"]["seconds"],
+        "windowed_seconds": reached, "speedup": None if reached is None else out["one_pair_per_step"]["seconds"]
+        / reached, "windowed_curve": clock["curve"]}
     return out

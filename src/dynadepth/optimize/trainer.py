@@ -13,6 +13,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -228,8 +229,10 @@ class Trainer:
         return torch.stack(rows), ok
 
     # -- the loop ------------------------------------------------------------------------------------
-    def train(self, checkpoint: Path | None = None, stop_after: int | None = None) -> None:
-        """Run to the end of the schedule (or ``stop_after`` more steps), checkpointing on the way."""
+    def train(self, checkpoint: Path | None = None, stop_after: int | None = None,
+              callback: Callable[[Trainer], None] | None = None, every: int = 25) -> None:
+        """Run to the end of the schedule (or ``stop_after`` more steps), checkpointing on the way;
+        ``callback(trainer)`` runs every ``every`` steps (e.g. to evaluate against ground truth)."""
         cfg = self.config
         total = cfg.total_steps
         last_save = time.monotonic()
@@ -262,6 +265,8 @@ class Trainer:
             if bar.disable and (self.step % max(total // 10, 1) == 0 or self.step == end):
                 log.info("step %d/%d (%s): %s", self.step, total, record["phase"],
                          ", ".join(f"{k} {record[k]:.4g}" for k in TERMS))
+            if callback is not None and self.step % every == 0:
+                callback(self)
             if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
                 self.save(checkpoint)
                 last_save = time.monotonic()
