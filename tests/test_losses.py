@@ -37,10 +37,14 @@ def test_flow_and_disparity_losses(room_clip, gap, seed):
     perturbed = _gt(clip, i) * 1.15
     uv_p, z_p, *_ = _terms(clip, i, j, perturbed, _gt(clip, j), scene_flow)
     assert losses.flow_2d(uv_p, target, valid) > 0.05 + 100 * l2d
-    # bilinear sampling of frame j's depth mixes surfaces at depth edges (48x80 frames): small, not 0
-    assert ldisp < 0.1 * losses.disparity(z_p, sampled, radius, valid), f"seed {seed}"
-    per_pixel = (radius / z - radius / sampled).abs()[valid]
-    assert per_pixel.median() < 1e-3, f"seed {seed}"
+    assert losses.disparity(z_p, sampled, radius, valid) > ldisp
+    # bilinear sampling of frame j's depth mixes surfaces at depth edges (48x80 frames), so the mean
+    # is small, not 0: judge per pixel. At the truth almost every pixel agrees; perturbed, almost none.
+    at_truth = (radius / z - radius / sampled).abs()[valid]
+    perturbed_error = (radius / z_p - radius / sampled).abs()[valid]
+    assert at_truth.median() < 1e-3, f"seed {seed}"
+    assert (at_truth > 0.01).double().mean() < 0.1, f"seed {seed}"
+    assert (perturbed_error > 0.01).double().mean() > 0.8, f"seed {seed}"
 
 
 def test_constant_velocity_and_static_losses(cube_clip, seed):
