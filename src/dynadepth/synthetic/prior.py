@@ -4,10 +4,12 @@ No pretrained weights can be downloaded on the development machines, so syntheti
 a prior that makes the mistakes such networks make, seeded and documented. It is always labelled
 "simulated" (meta.json, file names, logs). Applied to ground-truth depth D, in this order:
 
-1. each moving object's depth is scaled by its own factor, drawn in ``object_scale_range`` and
-   drifting slowly (a single-frame network misjudges how far a moving object is);
-2. a smooth multiplicative distortion exp(spatial_amplitude * n(x, t)) (amplitude 0.3), with n a unit-variance
-   low-frequency field (a few plane waves of 2-4 cycles across the image) whose phases drift;
+1. each moving object's depth is scaled by its own factor f, drawn in ``object_scale_range`` with
+   |f - 1| >= ``object_scale_min_error`` and drifting slowly (a single-frame network misjudges how far
+   a moving object is); after the steps below the object's median depth ratio is set back to exactly f;
+2. a smooth multiplicative distortion exp(spatial_amplitude * n(x, t)) (amplitude 0.3), with n a
+   low-frequency field normalised to zero mean and unit variance in every frame (a few plane waves of
+   2-4 cycles across the image) whose phases drift;
 3. to disparity 1/D, then a per-frame affine error a_i d + b_i with a_i ~ 1 + N(0, affine_scale_std),
    b_i ~ N(0, affine_shift_std * median disparity), independent from frame to frame (flicker);
 4. a Gaussian blur of disparity (sigma ``edge_blur_sigma`` px), which smears depth edges;
@@ -37,7 +39,7 @@ class PriorConfig:
     """Std of the per-frame disparity offset b_i, in units of the frame's median disparity."""
     spatial_amplitude: float = 0.3
     """Amplitude of the smooth log-depth distortion field n (unit variance). The issue's 0.15 put the
-    prior's static-region L1 rel at 0.14-0.16, below the 0.2-0.6 that a real network shows; 0.3 puts it at 0.22-0.32."""
+    prior's static-region L1 rel at 0.14-0.16, below the 0.2-0.6 that a real network shows; 0.3 puts it at 0.25-0.3."""
     spatial_cycles: tuple[float, float] = (2.0, 4.0)
     """Range of the distortion's spatial frequency, in cycles across the image."""
     spatial_waves: int = 4
@@ -46,9 +48,9 @@ class PriorConfig:
     """Phase drift of each wave, in cycles per frame (slow: the distortion wanders over time)."""
     object_scale_range: tuple[float, float] = (0.7, 1.4)
     """Range of each moving object's depth factor."""
-    object_scale_min_error: float = 1.15
-    """Each object's factor f is drawn with max(f, 1/f) >= this: the network is wrong about it."""
-    object_drift: float = 0.08
+    object_scale_min_error: float = 0.22
+    """Each object's factor f is drawn with |f - 1| >= this: the network is clearly wrong about it."""
+    object_drift: float = 0.05
     """Amplitude of the slow drift of each object's log depth factor."""
     edge_blur_sigma: float = 1.5
     """Gaussian blur of disparity, in pixels."""
@@ -60,9 +62,9 @@ class PriorConfig:
 
 
 def _draw_log_factor(rng: np.random.Generator, lo: float, hi: float, min_error: float) -> float:
-    """log f, f uniform on [lo, hi] minus the band (1/min_error, min_error) around 1."""
-    low_band = (lo, min(1.0 / min_error, hi))
-    high_band = (max(min_error, lo), hi)
+    """log f, f uniform on [lo, 1 - min_error] U [1 + min_error, hi]: |f - 1| >= min_error."""
+    low_band = (lo, min(1.0 - min_error, hi))
+    high_band = (max(1.0 + min_error, lo), hi)
     widths = np.array([max(low_band[1] - low_band[0], 0.0), max(high_band[1] - high_band[0], 0.0)])
     if widths.sum() <= 0:
         return math.log(rng.uniform(lo, hi))
@@ -91,7 +93,10 @@ def simulate_prior(depth: np.ndarray, object_index: np.ndarray, moving: np.ndarr
 
     lo, hi = config.object_scale_range
     moving_ids = np.flatnonzero(moving)
-    object_base = {int(o): _draw_log_factor(rng, lo, hi, config.object_scale_min_error) for o in moving_ids}
+    # the base factor leaves room for the drift, so that the factor stays inside [lo, hi] without clipping
+    margin = math.exp(config.object_drift)
+    object_base = {int(o): _draw_log_factor(rng, lo * margin, hi / margin, config.object_scale_min_error)
+                   for o in moving_ids}
     object_period = {int(o): rng.uniform(0.5, 1.5) * max(frames, 8) for o in moving_ids}
     object_phase = {int(o): rng.uniform(0, 2 * math.pi) for o in moving_ids}
 
@@ -122,7 +127,7 @@ def simulate_prior(depth: np.ndarray, object_index: np.ndarray, moving: np.ndarr
         for w in range(waves):
             field += np.cos(2 * math.pi * cycles[w] * (math.cos(angle[w]) * un + math.sin(angle[w]) * vn)
                             + phase0[w] + 2 * math.pi * drift[w] * i)
-        field *= math.sqrt(2.0 / waves)  # unit variance
+        field = (field - field.mean()) / max(float(field.std()), 1e-12)  # exactly unit variance per frame
         log_depth += k * config.spatial_amplitude * field
         disparity = np.exp(-log_depth)
         median = float(np.median(disparity))
@@ -131,7 +136,12 @@ def simulate_prior(depth: np.ndarray, object_index: np.ndarray, moving: np.ndarr
             disparity = gaussian_filter(disparity, config.edge_blur_sigma * min(k, 1.0), mode="nearest")
         disparity *= 1.0 + k * config.noise_std * rng.standard_normal((height, width))
         disparity = np.maximum(disparity, 0.05 * median)
-        prior[i] = (1.0 / disparity).astype(np.float32)
+        frame_prior = 1.0 / disparity
+        for o in moving_ids:  # the object is misjudged by its factor, whatever the other errors did there
+            sel = object_index[i] == o
+            if np.any(sel):
+                frame_prior[sel] *= factors[str(o)][-1] / float(np.median(frame_prior[sel] / depth[i][sel]))
+        prior[i] = frame_prior.astype(np.float32)
 
     info = {"label": "simulated", "seed": seed, "config": config.to_dict(),
             "disparity_gain": gains.tolist(), "disparity_shift_over_median": shifts.tolist(),
