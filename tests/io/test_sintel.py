@@ -4,6 +4,9 @@ import pytest
 from dynadepth.io import FormatError
 from dynadepth.io.sintel import TAG_FLOAT, read_cam, read_dpt, read_flo, write_cam, write_dpt, write_flo
 
+SIZED_FORMATS = [(read_dpt, write_dpt, np.ones((3, 4), np.float32)),
+                 (read_flo, write_flo, np.ones((3, 4, 2), np.float32))]
+
 
 @pytest.fixture
 def rng():
@@ -54,10 +57,7 @@ def test_flo_round_trip(tmp_path, rng):
     np.testing.assert_array_equal(np.frombuffer(raw[12:20], "<f4"), flow[0, 0])
 
 
-@pytest.mark.parametrize("reader, writer, payload", [
-    (read_dpt, write_dpt, np.ones((3, 4), np.float32)),
-    (read_flo, write_flo, np.ones((3, 4, 2), np.float32)),
-])
+@pytest.mark.parametrize("reader, writer, payload", SIZED_FORMATS)
 def test_wrong_tag(tmp_path, reader, writer, payload):
     path = tmp_path / "x.bin"
     writer(path, payload)
@@ -69,10 +69,7 @@ def test_wrong_tag(tmp_path, reader, writer, payload):
     assert str(path) in str(info.value)
 
 
-@pytest.mark.parametrize("reader, writer, payload", [
-    (read_dpt, write_dpt, np.ones((3, 4), np.float32)),
-    (read_flo, write_flo, np.ones((3, 4, 2), np.float32)),
-])
+@pytest.mark.parametrize("reader, writer, payload", SIZED_FORMATS)
 def test_truncated(tmp_path, reader, writer, payload):
     path = tmp_path / "x.bin"
     writer(path, payload)

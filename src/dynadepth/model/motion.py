@@ -29,10 +29,6 @@ class MotionModel(nn.Module, ABC):
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         """(P, 3) world points of frame i -> (P, 3) scene flow to frame j."""
 
-    def next_step(self, points: Tensor, i: int) -> Tensor | None:
-        """G(X, i) for L_prior's second step, or None where the model has no such field."""
-        return None
-
 
 class MLPMotion(MotionModel):
     name = "mlp"
@@ -43,9 +39,6 @@ class MLPMotion(MotionModel):
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         return self.mlp.unroll(points, i, j)
-
-    def next_step(self, points: Tensor, i: int) -> Tensor:
-        return self.mlp(points, float(i))
 
 
 class AnalyticMotion(MotionModel):

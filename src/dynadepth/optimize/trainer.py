@@ -58,11 +58,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _sample(values: Tensor, index: Tensor) -> Tensor:
-    """values (H, W, ...) at flat pixel indices (P,) -> (P, ...)."""
-    return values.reshape(-1, *values.shape[2:])[index]
-
-
 def _sample_map(image: Tensor, uv: Tensor) -> tuple[Tensor, Tensor]:
     """image (C, H, W) bilinearly at uv (P, 2) -> (P, C) and inside (P,)."""
     sampled, inside = backward_warp(image[None], uv[None, None])
