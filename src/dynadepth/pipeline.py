@@ -15,7 +15,7 @@ import torch
 
 from dynadepth.config import TrainConfig
 from dynadepth.evaluate import evaluate_sequence
-from dynadepth.io.atomic import atomic_path, atomic_write_json
+from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
 from dynadepth.io.images import write_image, write_png16
 from dynadepth.model import FinetuneDepth, ResidualDepth, SmallDepthNet, fit_to_prior
 from dynadepth.optimize.inputs import ClipInputs, load_sintel_folder
@@ -95,17 +95,12 @@ def write_outputs(ws: Path, inputs: ClipInputs, depth: np.ndarray, scene_flow: n
     disparity_max = float(np.percentile(disparity, 99.9))
     near, far = (float(np.percentile(depth, q)) for q in (1, 99))
     for i, name in enumerate(inputs.names):
-        _save_npz(ws / "depth" / f"{name}.npz", depth=depth[i])
+        save_npz(ws / "depth" / f"{name}.npz", depth=depth[i])
         if i < len(scene_flow):
-            _save_npz(ws / "scene_flow" / f"{name}.npz", scene_flow=scene_flow[i])
+            save_npz(ws / "scene_flow" / f"{name}.npz", scene_flow=scene_flow[i])
         levels = np.clip(disparity[i] / disparity_max, 0, 1) * 65535
         write_png16(ws / "disparity" / f"{name}.png", np.rint(levels).astype(np.uint16))
         write_image(ws / "preview" / f"{name}.png", colorize_depth(depth[i], near, far))
     atomic_write_json(ws / "disparity" / "scale.json", {"disparity_at_65535": disparity_max,
                                                         "note": "disparity = value / 65535 * disparity_at_65535"})
     atomic_write_json(ws / "loss_curves.json", history)
-
-
-def _save_npz(path: Path, **arrays: np.ndarray) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
-        np.savez_compressed(handle, **arrays)

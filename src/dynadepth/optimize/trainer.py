@@ -211,7 +211,7 @@ class Trainer:
         for row, n in enumerate(sel):
             a = anchors[n]
             if not ok[row]:
-                rows.append(torch.zeros_like(target_uv[row].new_zeros(target_uv.shape[1], 3)))
+                rows.append(target_uv.new_zeros(target_uv.shape[1], 3))
                 continue
             uv1 = target_uv[row]
             flow_next, _ = _sample_map(data.flows[(a + 1, a + 2)].permute(2, 0, 1), uv1)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dynadepth.io.atomic import atomic_path, atomic_write_json
+from dynadepth.io.atomic import atomic_write_json, save_npy
 from dynadepth.io.images import to_uint8, write_image
 from dynadepth.io.sintel import write_cam, write_dpt, write_flo
 from dynadepth.io.video import write_video
@@ -103,7 +103,7 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
         cam_from_world = np.linalg.inv(clip.world_from_cam[i])
         write_cam(out / "camdata_left" / f"{name}.cam", clip.K[i], cam_from_world)
         write_image(out / "dynamic_mask" / f"{name}.png", clip.dynamic_mask[i].astype(np.uint8) * 255)
-        _save_npy(out / "prior" / f"{name}.npy", clip.prior[i])
+        save_npy(out / "prior" / f"{name}.npy", clip.prior[i])
         if i + 1 < n:
             flow, visible = clip.flow(i, i + 1)
             write_flo(out / "flow" / f"{name}.flo", flow)
@@ -119,11 +119,6 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
     atomic_write_json(out / "meta.json", clip.meta())
     log.info("wrote %s", out)
     return out
-
-
-def _save_npy(path: Path, array: np.ndarray) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
-        np.save(handle, array)
 
 
 def overview_image(clip: SyntheticClip, near: float, far: float, rows: int = 4) -> np.ndarray:

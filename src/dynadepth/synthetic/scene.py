@@ -201,13 +201,6 @@ class Scene:
         """(4, 4) pose of frame i."""
         return self.camera.pose(i)
 
-    def cam_from_world(self, i: float) -> np.ndarray:
-        pose = self.world_from_cam(i)
-        inverse = np.eye(4)
-        inverse[:3, :3] = pose[:3, :3].T
-        inverse[:3, 3] = -pose[:3, :3].T @ pose[:3, 3]
-        return inverse
-
     @property
     def moving_objects(self) -> np.ndarray:
         """(num_objects,) bool: which objects move in the world."""
