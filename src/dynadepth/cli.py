@@ -32,6 +32,7 @@ def _add_synth_args(parser: argparse.ArgumentParser, default_out: str | None) ->
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from dynadepth.prepare.workspace import STAGES
     from dynadepth.synthetic import SCENES
 
     parser = argparse.ArgumentParser(prog="dynadepth", description=__doc__)
@@ -43,13 +44,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_synth_args(synth, default_out=None)
     synth.add_argument("--previews", action="store_true", help="also write colour-mapped previews")
 
-    run = sub.add_parser("run", help="optimise consistent depth and scene flow for a Sintel-layout folder")
-    run.add_argument("input", type=Path, help="Sintel-layout folder (e.g. written by `dynadepth synth`)")
+    run = sub.add_parser("run", help="consistent depth and scene flow for a video file, an image folder or a "
+                         "Sintel-layout folder")
+    run.add_argument("input", type=Path, help="video file (mp4, mov, avi, mkv, ...), folder of images, or "
+                     "Sintel-layout folder (e.g. written by `dynadepth synth`)")
     run.add_argument("-o", "--output", type=Path, required=True, help="workspace folder")
     run.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
-    run.add_argument("--cameras", default="gt", choices=["gt"], help="camera source")
-    run.add_argument("--flow", default="gt", choices=["gt"], help="optical flow source")
-    run.add_argument("--prior", default="simulated", choices=["simulated"], help="depth prior")
+    run.add_argument("--cameras", help="sfm | gt | FILE (cameras.json, COLMAP model folder, TUM trajectory); "
+                     "default gt for Sintel-layout input, else sfm")
+    run.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="pinhole intrinsics in the input's pixels "
+                     "(default: SfM estimates them)")
+    run.add_argument("--masks", help="folder of motion masks, white = moving (default: automatic)")
+    run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gt "
+                     "(default gt for Sintel-layout input, else dis)")
+    run.add_argument("--prior", help="hf:MODEL | midas:CHECKPOINT | folder:DIR | sfm | simulated "
+                     "(default simulated for synthetic input, else hf:depth-anything/Depth-Anything-V2-Small-hf)")
+    run.add_argument("--prior-kind", choices=["depth", "disparity"], default="depth",
+                     help="what folder:DIR files hold (default depth)")
+    run.add_argument("--gt", help="Sintel-layout folder to score against (writes WS/metrics.json)")
+    run.add_argument("--start", type=int, default=0, help="first input frame (0-based, default 0)")
+    run.add_argument("--end", type=int, help="stop before this input frame (default: the last)")
+    run.add_argument("--stride", type=int, default=1, help="keep every n-th frame (default 1)")
+    run.add_argument("--max-size", type=int, default=448, help="longest side of the working resolution (default 448)")
+    run.add_argument("--until", choices=list(STAGES), help="stop after this stage")
+    run.add_argument("--force", choices=list(STAGES), help="recompute this stage and every later one")
     run.add_argument("--motion", choices=["mlp", "analytic", "static"], help="motion model (default mlp)")
     run.add_argument("--depth-model", choices=["residual", "finetune"], help="depth model (default residual)")
     run.add_argument("--no-prior-loss", action="store_true", help="ablation: beta = 0 (no L_prior)")
@@ -59,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--resume", action="store_true",
                       help="continue the workspace's checkpoint, and fail if there is none (default: continue if any)")
     mode.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
+
+    export = sub.add_parser("export", help="write a workspace's results in other formats")
+    export.add_argument("what", choices=["cameras"], help="cameras: the workspace's cameras.json")
+    export.add_argument("workspace", type=Path)
+    export.add_argument("--format", required=True, choices=["colmap", "tum", "json"])
+    export.add_argument("-o", "--output", type=Path, help="where (default WS/export/cameras.{txt,json} or "
+                        "WS/export/colmap/)")
 
     bench = sub.add_parser("bench", help="benchmarks that print JSON and a Markdown table")
     bench.add_argument("what", choices=["method"], help="method: the method's accuracy and speed criteria")
@@ -127,7 +152,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from dynadepth.config import make_config
-    from dynadepth.pipeline import run
+    from dynadepth.pipeline import RunOptions, run
+    from dynadepth.prepare.frames import Selection
 
     fields = {}
     if args.motion:
@@ -139,15 +165,43 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.static_mask:
         fields["static_mask"] = True
     config = make_config(args.preset, args.set, **fields)
-    metrics = run(args.input, args.output, config, preset=args.preset, flow=args.flow, prior=args.prior,
-                  cameras=args.cameras, resume=not args.fresh, require_checkpoint=args.resume)
-    print(f"wrote {args.output}: depth/, scene_flow/, disparity/, loss_curves.json")
+    options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
+                         prior=args.prior, prior_kind=args.prior_kind, gt=args.gt,
+                         selection=Selection(args.start, args.end, args.stride, args.max_size),
+                         until=args.until, force=args.force)
+    metrics = run(args.input, args.output, config, preset=args.preset, resume=not args.fresh,
+                  require_checkpoint=args.resume, options=options)
+    if args.until and args.until != "optimize":
+        print(f"stopped after stage '{args.until}'; workspace {args.output}")
+        return 0
+    print(f"wrote {args.output}: depth/, scene_flow/, disparity/, preview/, cameras.json, loss_curves.json")
     if metrics:
         print(f"{'':8} {'L1 rel init':>12} {'final':>8}")
         for region in ("full", "dynamic", "static"):
             init, final = metrics["init"][region]["l1_rel"], metrics["final"][region]["l1_rel"]
             if init is not None:
                 print(f"{region:8} {init:>12.4f} {final:>8.4f}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import json as _json
+
+    from dynadepth.prepare.cameras import export, load_json
+
+    path = args.workspace / "cameras.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no cameras yet; run `dynadepth run INPUT -o {args.workspace} --until scale`")
+    cams = load_json(path)
+    default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[args.format]
+    out = args.output or args.workspace / "export" / default
+    times = None
+    frames_json = args.workspace / "frames" / "frames.json"
+    if frames_json.is_file():
+        records = _json.loads(frames_json.read_text())["frames"]
+        times = [r["time"] for r in records][: len(cams)]
+    export(cams, args.format, out, times)
+    print(f"wrote {out} ({len(cams)} cameras, {args.format})")
     return 0
 
 
@@ -200,7 +254,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "demo": cmd_demo, "run": cmd_run, "bench": cmd_bench}
+COMMANDS = {"synth": cmd_synth, "demo": cmd_demo, "run": cmd_run, "export": cmd_export, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return COMMANDS[args.command](args)
-    except (ValueError, FileNotFoundError, OSError) as exc:
+    except (ValueError, FileNotFoundError, OSError, RuntimeError) as exc:
         log.debug("failed", exc_info=True)
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,13 +1,17 @@
-"""The stage orchestrator. Today: a Sintel-layout folder with ground-truth cameras -> optimize -> outputs.
+"""The stage orchestrator: INPUT -> frames -> flow -> prior -> masks -> cameras -> scale -> optimize.
 
-Reads top to bottom, one call per stage. Video files, SfM cameras, estimated flow and network priors
-are the next stages to arrive (issue "From a video file").
+Reads top to bottom, one call per stage. Each stage writes into the workspace (atomically, item by item)
+and records a fingerprint in WS/stages.json (:mod:`dynadepth.prepare.workspace`): a finished stage whose
+settings and inputs did not change is skipped, an interrupted one continues. The ``sfm`` prior needs
+the cameras, so with it the prior stage runs after the cameras stage.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,45 +20,467 @@ import torch
 from dynadepth.config import TrainConfig
 from dynadepth.evaluate import evaluate_sequence
 from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
+from dynadepth.io.errors import FormatError
 from dynadepth.io.images import write_image, write_png16
 from dynadepth.model import FinetuneDepth, ResidualDepth, SmallDepthNet, fit_to_prior
-from dynadepth.optimize.inputs import ClipInputs, load_sintel_folder
+from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.trainer import Trainer
+from dynadepth.prepare import cameras as cam_io
+from dynadepth.prepare import flow as flow_io
+from dynadepth.prepare import masks as mask_io
+from dynadepth.prepare import priors
+from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames
+from dynadepth.prepare.scale import calibrate, triangulate_from_flow
+from dynadepth.prepare.workspace import STAGES, Workspace
 from dynadepth.viz.colormap import colorize_depth
 
 log = logging.getLogger(__name__)
 
+MASK_GAPS = (1, 2, 4, 8)
+"""Flow gaps the motion masks and the focal self-calibration read (computed whatever the training gaps)."""
 
-def run(input_dir: str | Path, workspace: str | Path, config: TrainConfig, preset: str = "fast",
-        flow: str = "gt", prior: str = "simulated", cameras: str = "gt", resume: bool = True,
-        require_checkpoint: bool = False) -> dict:
-    """Optimise depth and scene flow for a Sintel-layout folder; returns the metrics (or {}).
 
-    With ``resume`` an existing checkpoint in the workspace is continued (bit-for-bit); with
-    ``require_checkpoint`` its absence is an error.
+@dataclass
+class RunOptions:
+    """Where each pre-processing input comes from; None = the default for the kind of input."""
+
+    cameras: str | None = None  # sfm | gt | FILE; default gt for Sintel-layout input, else sfm
+    intrinsics: str | None = None  # fx,fy,cx,cy in the input's own pixels
+    masks: str | None = None  # a folder of masks, white = moving; default: automatic
+    flow: str | None = None  # dis | raft | raft-small | raft:FILE | gt; default gt for Sintel-layout, else dis
+    prior: str | None = None  # see dynadepth.prepare.priors; default simulated for Sintel-layout, else hf:...
+    prior_kind: str = "depth"
+    gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
+    selection: Selection = field(default_factory=Selection)
+    until: str | None = None
+    force: str | None = None
+
+
+def _resolve(options: RunOptions, source: Path) -> RunOptions:
+    kind = input_kind(source)
+    sintel = kind == "sintel"
+    out = RunOptions(**vars(options))
+    out.cameras = options.cameras or ("gt" if sintel else "sfm")
+    out.flow = options.flow or ("gt" if sintel else "dis")
+    if options.prior is None:
+        out.prior = "simulated" if sintel and (source / "prior").is_dir() else priors.DEFAULT_VIDEO_PRIOR
+    if options.gt is None and sintel and (source / "depth").is_dir():
+        out.gt = str(source)
+    if options.masks is None and sintel and (source / "dynamic_mask").is_dir():
+        out.masks = str(source / "dynamic_mask")  # a Sintel-layout folder's motion masks
+    if options.until is not None and options.until not in STAGES:
+        raise ValueError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
+    if not sintel and (out.cameras == "gt" or out.flow == "gt" or out.prior == "simulated"):
+        raise ValueError(f"{source}: --cameras gt, --flow gt and --prior simulated need a Sintel-layout folder "
+                         "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
+    return out
+
+
+def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, preset: str = "fast",
+        flow: str | None = None, prior: str | None = None, cameras: str | None = None, resume: bool = True,
+        require_checkpoint: bool = False, options: RunOptions | None = None) -> dict:
+    """Run every stage for a video file, an image folder or a Sintel-layout folder.
+
+    Returns the metrics when ground truth is available (and writes WS/metrics.json), else {}.
+    With ``resume`` an existing checkpoint is continued (bit-for-bit); with ``require_checkpoint`` its
+    absence is an error.
     """
     start = time.perf_counter()
-    ws = Path(workspace)
-    if cameras != "gt":
-        raise ValueError(f"--cameras {cameras}: only 'gt' is available for Sintel-layout folders so far")
-    inputs = load_sintel_folder(input_dir, flow=flow, prior=prior, gaps=config.gaps)
-    trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws))
-    checkpoint = ws / "checkpoints" / "last.pt"
+    source = Path(input_path)
+    options = options or RunOptions()
+    options = _resolve(RunOptions(**vars(options) | {k: v for k, v in
+                                                     (("flow", flow), ("prior", prior), ("cameras", cameras))
+                                                     if v is not None}), source)
+    ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
+    until = options.until
+
+    meta = stage_frames(ws, source, options)
+    if until == "frames":
+        return {}
+    frames, names = load_frames(ws.path("frames"))
+    gaps = tuple(sorted(set(config.gaps) | set(MASK_GAPS)))
+    stage_flow(ws, source, options, frames, gaps, config.device)
+    if until == "flow":
+        return {}
+    prior_after_cameras = options.prior == "sfm"
+    if not prior_after_cameras:
+        stage_prior(ws, source, options, frames, names, meta, after=("frames",))
+        if until == "prior":
+            return {}
+    K_hint = _intrinsics_hint(options, meta)
+    stage_masks(ws, options, meta, names, gaps, None if prior_after_cameras else "prior", K_hint)
+    if until == "masks":
+        return {}
+    stage_cameras(ws, source, options, meta, names, gaps, K_hint, prior_after_cameras)
+    if until == "cameras":
+        return {}
+    if prior_after_cameras:
+        stage_prior(ws, source, options, frames, names, meta, after=("frames", "cameras", "masks"))
+        if until == "prior":
+            return {}
+    stage_scale(ws, names, meta)
+    if until == "scale":
+        return {}
+    with ws.stage("optimize", {"config": config.to_dict(), "gt": options.gt},
+                  after=("frames", "flow", "prior", "masks", "scale")) as todo:
+        metrics = optimize(ws, source, options, config, preset, names, meta, require_checkpoint, start, todo)
+    return metrics
+
+
+# -- stages --------------------------------------------------------------------------------------
+
+
+def stage_frames(ws: Workspace, source: Path, options: RunOptions) -> dict:
+    stat = source.stat()
+    settings = {"input": str(source.resolve()), "size": stat.st_size if source.is_file() else None,
+                "mtime": stat.st_mtime if source.is_file() else None} | options.selection.settings()
+    with ws.stage("frames", settings) as todo:
+        if todo:
+            extract_frames(source, ws.path("frames"), options.selection)
+    return json.loads(ws.path("frames", "frames.json").read_text())
+
+
+def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, gaps: tuple[int, ...],
+               device: str) -> None:
+    with ws.stage("flow", {"estimator": options.flow, "gaps": list(gaps)}, after=("frames",)) as todo:
+        if not todo:
+            return
+        if options.flow == "gt":
+            flow_io.ground_truth_flow(source, ws.path("flow"), len(frames), gaps, frames.shape[1:3])
+        else:
+            flow_device = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+            flow_io.compute_flow(frames, ws.path("flow"), options.flow, gaps, flow_device)
+
+
+def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, names: list[str], meta: dict,
+                after: tuple[str, ...]) -> None:
+    kind, arg = priors.parse_spec(options.prior)
+    with ws.stage("prior", {"spec": options.prior, "kind": options.prior_kind}, after=after) as todo:
+        if not todo:
+            return
+        out = ws.path("prior")
+        size = frames.shape[1:3]
+        sources = [r["source_index"] for r in meta["frames"]]
+        if kind == "simulated":
+            folder = source / "prior"
+            if not folder.is_dir():
+                raise FileNotFoundError(f"{folder}: no simulated prior here; --prior simulated is for folders written "
+                                        "by `dynadepth synth`")
+            for name, (path, depth) in zip(names, priors.folder_prior(folder, names, sources, "depth"), strict=True):
+                save_npz_or_npy(out, name, _fit_size(depth, size, path))
+        elif kind == "folder":
+            loaded = priors.folder_prior(Path(arg), names, sources, options.prior_kind)
+            for name, (path, depth) in zip(names, loaded, strict=True):
+                save_npz_or_npy(out, name, _fit_size(depth, size, path))
+        elif kind == "sfm":
+            if not ws.path("sfm", "sparse").is_dir():
+                raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
+            priors.sfm_prior(frames, names, ws.path("sfm", "sparse"), final_masks(ws, names), out)
+        else:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+            priors.network_prior(kind, arg, frames, names, out, device)
+
+
+def _fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarray:
+    if depth.shape != tuple(size):
+        ratio = (depth.shape[0] / depth.shape[1]) / (size[0] / size[1])
+        if abs(ratio - 1) > 0.02:
+            raise FormatError(path, f"the prior is {depth.shape[1]}x{depth.shape[0]}, a different aspect ratio from "
+                              f"the frames ({size[1]}x{size[0]})", "give priors computed on the same frames")
+        depth = priors.resize_depth(depth, size)
+    return depth
+
+
+def save_npz_or_npy(folder: Path, name: str, depth: np.ndarray) -> None:
+    from dynadepth.io.atomic import save_npy
+
+    save_npy(folder / f"{name}.npy", depth.astype(np.float32))
+
+
+def load_prior(ws: Workspace, names: list[str]) -> np.ndarray:
+    return np.stack([np.load(ws.path("prior", f"{n}.npy")) for n in names])
+
+
+def _intrinsics_hint(options: RunOptions, meta: dict) -> np.ndarray | None:
+    """--intrinsics rescaled from the input's resolution to the working one, or None."""
+    K = cam_io.parse_intrinsics(options.intrinsics)
+    if K is None:
+        return None
+    (H, W), (h, w) = meta["original_size"], meta["size"]
+    probe = cam_io.Cameras(K[None], np.eye(4)[None], ["x"], W, H)
+    return probe.resized(h, w).K[0]
+
+
+def stage_masks(ws: Workspace, options: RunOptions, meta: dict, names: list[str], gaps: tuple[int, ...],
+                prior_stage: str | None, K_hint: np.ndarray | None) -> None:
+    after = ("frames", "flow") + ((prior_stage,) if prior_stage and not options.masks else ())
+    settings = {"masks": str(Path(options.masks).resolve()) if options.masks else "auto",
+                "intrinsics": options.intrinsics}
+    with ws.stage("masks", settings, after=after) as todo:
+        if not todo:
+            return
+        size = tuple(meta["size"])
+        if options.masks:
+            masks = mask_io.read_user_masks(Path(options.masks), names, [r["source_index"] for r in meta["frames"]],
+                                            size)
+        else:
+            masks = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps)
+            if prior_stage is not None:
+                K = K_hint if K_hint is not None else _self_calibrated(ws, names, size, gaps, masks)
+                if K is not None:
+                    masks = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps,
+                                                 prior=load_prior(ws, names), K=K)
+        mask_io.write_masks(ws.path("masks"), names, masks)
+        log.info("masks: %.1f%% of pixels marked moving", 100 * masks.mean())
+
+
+def _self_calibrated(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
+                     masks: np.ndarray | None) -> np.ndarray | None:
+    from dynadepth.prepare.sfm import estimate_focal
+
+    focal = estimate_focal(ws.path("flow"), len(names), size, masks, gaps)
+    if focal is None:
+        return None
+    return cam_io.intrinsics_matrix(focal, focal, (size[1] - 1) / 2, (size[0] - 1) / 2)
+
+
+def final_masks(ws: Workspace, names: list[str]) -> np.ndarray | None:
+    """The refined masks (after SfM) when they exist, else the masks stage's."""
+    for folder in (ws.path("sfm", "masks"), ws.path("masks")):
+        if folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names):
+            return mask_io.read_masks(folder, names)
+    return None
+
+
+def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, names: list[str],
+                  gaps: tuple[int, ...], K_hint: np.ndarray | None, prior_after_cameras: bool) -> None:
+    after = ("frames", "masks") + (() if prior_after_cameras or options.cameras != "sfm" else ("prior",))
+    settings = {"cameras": options.cameras, "intrinsics": options.intrinsics}
+    with ws.stage("cameras", settings, after=after) as todo:
+        if not todo:
+            return
+        h, w = meta["size"]
+        (H, W) = meta["original_size"]
+        if options.cameras == "sfm":
+            cams = _sfm_cameras(ws, names, (h, w), gaps, K_hint, options, prior_after_cameras)
+        elif options.cameras == "gt":
+            cams = _sintel_cameras(source, meta, names).resized(h, w)
+        else:
+            path = Path(options.cameras)
+            if not path.exists():
+                raise FileNotFoundError(f"--cameras {path}: no such file or folder (sfm, gt, a cameras.json, a "
+                                        "COLMAP model folder or a TUM trajectory)")
+            if path.is_dir():
+                cams = cam_io.load_colmap(path, names)
+            elif path.suffix.lower() == ".json":
+                cams = cam_io.load_json(path)
+            else:
+                K = cam_io.parse_intrinsics(options.intrinsics)
+                cams = cam_io.load_tum(path, names, [_timestamp(r) for r in meta["frames"]], K, (H, W))
+            if len(cams) != len(names):
+                raise FormatError(path, f"{len(cams)} cameras for {len(names)} frames",
+                                  "give one camera per selected frame (check --start/--end/--stride)")
+            cams = cams.resized(h, w)
+        registered = int(cams.registered.sum())
+        first, last = cam_io.registered_range(cams)
+        if first > 0 or last < len(names):
+            log.warning("cameras: frames %s-%s are not registered at the ends of the clip and are trimmed",
+                        ", ".join(names[:first]) or "-", ", ".join(names[last:]) or "-")
+        cams.extra = {"trim": [first, last], "registered_count": registered}
+        cams.names = list(names)
+        cams.save(ws.path("sfm", "cameras_raw.json"))
+        cams.save(ws.path("cameras.json"))
+
+
+def _timestamp(record: dict) -> float:
+    stem = Path(record.get("source_file") or "").stem
+    try:
+        return float(stem)
+    except ValueError:
+        return float(record["time"])
+
+
+def _sintel_cameras(source: Path, meta: dict, names: list[str]) -> cam_io.Cameras:
+    from dynadepth.io.sintel import read_cam
+
+    K, poses = [], []
+    for record in meta["frames"]:
+        stem = Path(record["source_file"]).stem
+        path = source / "camdata_left" / f"{stem}.cam"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no camera file for --cameras gt (use --cameras sfm)")
+        k, cam_from_world = read_cam(path)
+        full = np.eye(4)
+        full[:3] = cam_from_world
+        K.append(k)
+        poses.append(np.linalg.inv(full))
+    H, W = meta["original_size"]
+    return cam_io.Cameras(np.array(K), np.array(poses), list(names), W, H, source="gt")
+
+
+def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
+                 K_hint: np.ndarray | None, options: RunOptions, prior_after_cameras: bool) -> cam_io.Cameras:
+    """Two passes when the masks are automatic: SfM with the first masks, masks refined with those poses,
+    SfM again with the refined masks."""
+    from dynadepth.prepare.sfm import run_sfm
+
+    masks = mask_io.read_masks(ws.path("masks"), names)
+    focal = None
+    if K_hint is None:
+        K_guess = _self_calibrated(ws, names, size, gaps, masks)
+        focal = None if K_guess is None else float(K_guess[0, 0])
+    cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, focal=focal)
+    if options.masks:
+        return cams
+    prior = None if prior_after_cameras else load_prior(ws, names)
+    poses = list(zip(cams.K, cams.world_from_cam, strict=True))
+    refined = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps, prior=prior, K=cams.K[0], cameras=poses)
+    if refined.mean() > 1.2 * masks.mean() + 0.02:
+        # Poses too poor to sharpen the masks (typically a wrong focal length): keep the first masks.
+        log.info("masks: refinement with the first poses marks %.1f%% moving (was %.1f%%); keeping the first masks",
+                 100 * refined.mean(), 100 * masks.mean())
+        refined = masks
+    else:
+        log.info("masks refined with the first poses: %.1f%% moving (was %.1f%%)", 100 * refined.mean(),
+                 100 * masks.mean())
+    mask_io.write_masks(ws.path("sfm", "masks"), names, refined)
+    log.info("sfm: second pass with the refined masks and the first pass's focal length")
+    return run_sfm(ws.path("frames"), names, refined, ws.path("sfm"), size, K=K_hint,
+                   focal=None if K_hint is not None else float(cams.K[0, 0, 0]))
+
+
+def stage_scale(ws: Workspace, names: list[str], meta: dict) -> None:
+    with ws.stage("scale", {"method": "mean of per-frame median ratios"}, after=("cameras", "prior", "flow")) as todo:
+        if not todo:
+            return
+        from dynadepth.prepare.sfm import read_sparse_depth
+
+        cams = cam_io.load_json(ws.path("sfm", "cameras_raw.json"))
+        extra = json.loads(ws.path("sfm", "cameras_raw.json").read_text())
+        prior = load_prior(ws, names)
+        moving = final_masks(ws, names)
+        sparse_dir = ws.path("sfm", "sparse")
+        if cams.source == "sfm" and sparse_dir.is_dir():
+            sparse = [read_sparse_depth(sparse_dir, n) if cams.registered[i] else None for i, n in enumerate(names)]
+            origin = "SfM points"
+        else:
+            sparse = _triangulated(ws, cams, moving)
+            origin = "static pixels triangulated from the flow"
+        result = calibrate(prior, sparse, moving) | {"points": origin}
+        scaled = cams.scaled(result["scale"])
+        scaled.extra = {k: extra[k] for k in ("trim", "registered_count") if k in extra}
+        scaled.save(ws.path("cameras.json"))
+        atomic_write_json(ws.path("scale.json"), result)
+
+
+def _triangulated(ws: Workspace, cams: cam_io.Cameras, moving: np.ndarray | None) -> list:
+    rng = np.random.default_rng(0)
+    n = len(cams)
+    out = []
+    for i in range(n):
+        entry = None
+        for k in (8, 6, 4, 2, 1):
+            for j in (i + k, i - k):
+                pair = flow_io.load_flow(ws.path("flow"), i, j) if 0 <= j < n else None
+                if pair is not None:
+                    flow, valid = pair
+                    if moving is not None:
+                        valid = valid & ~moving[i]
+                    entry = triangulate_from_flow(flow, valid, cams.K[i], cams.world_from_cam[i], cams.K[j],
+                                                  cams.world_from_cam[j], rng)
+                    break
+            if entry is not None:
+                break
+        out.append(entry)
+    return out
+
+
+# -- optimisation ----------------------------------------------------------------------------------
+
+
+def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, options: RunOptions,
+                          meta: dict) -> tuple[ClipInputs, int]:
+    """ClipInputs from the workspace, trimmed to the registered range; returns (inputs, first index)."""
+    from dynadepth.io.images import read_image
+
+    cam_json = json.loads(ws.path("cameras.json").read_text())
+    cams = cam_io.load_json(ws.path("cameras.json"))
+    first, last = cam_json.get("trim", [0, len(names)])
+    keep = list(range(first, last))
+    images = np.stack([read_image(ws.path("frames", f"{names[i]}.png")) for i in keep])
+    prior = load_prior(ws, [names[i] for i in keep])
+    inputs = ClipInputs(images=torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0,
+                        prior=torch.from_numpy(prior).float()[:, None],
+                        K=torch.from_numpy(cams.K[keep]).float(),
+                        world_from_cam=torch.from_numpy(cams.world_from_cam[keep]).float(),
+                        names=[names[i] for i in keep])
+    for k in config.gaps:
+        for a in range(len(keep) - k):
+            pair = flow_io.load_flow(ws.path("flow"), keep[a], keep[a + k])
+            if pair is not None:
+                inputs.flows[(a, a + k)] = torch.from_numpy(pair[0])
+                inputs.valid[(a, a + k)] = torch.from_numpy(pair[1])
+    if not inputs.flows:
+        raise ValueError(f"{ws.path('flow')}: no flow for the training gaps {config.gaps}")
+    masks = final_masks(ws, names)
+    if options.gt:
+        gt_depth, gt_masks = load_ground_truth(Path(options.gt), meta, keep, tuple(meta["size"]))
+        inputs.gt_depth = gt_depth
+        inputs.dynamic_mask = torch.from_numpy(gt_masks) if gt_masks is not None else None
+    if masks is not None:  # L_static trusts the masks the pipeline computed or was given, not --gt's
+        inputs.motion_mask = torch.from_numpy(masks[keep])
+    return inputs, first
+
+
+def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]):
+    """GT depth (and motion masks when present) of the kept frames, resized (nearest) to the working size."""
+    import cv2
+
+    from dynadepth.io.images import read_mask
+    from dynadepth.io.sintel import read_dpt
+
+    files = sorted((folder / "depth").glob("*.dpt"))
+    if not files:
+        raise FileNotFoundError(f"--gt {folder}: no depth/*.dpt files (a Sintel-layout folder)")
+    depth, masks = [], []
+    for i in keep:
+        index = meta["frames"][i]["source_index"]
+        if index >= len(files):
+            raise FormatError(folder / "depth", f"{len(files)} depth files, frame {index} asked for",
+                              "the ground truth must cover every input frame")
+        d = read_dpt(files[index])
+        depth.append(cv2.resize(d, size[::-1], interpolation=cv2.INTER_NEAREST) if d.shape != size else d)
+        mask_path = folder / "dynamic_mask" / f"{files[index].stem}.png"
+        if mask_path.is_file():
+            m = read_mask(mask_path)
+            masks.append(cv2.resize(m.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST) > 0)
+    return np.stack(depth), (np.stack(masks) if len(masks) == len(keep) else None)
+
+
+def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConfig, preset: str, names: list[str],
+             meta: dict, require_checkpoint: bool, start: float, todo: bool) -> dict:
+    metrics_path = ws.path("metrics.json")
+    if not todo:
+        return json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    inputs, _ = load_workspace_inputs(ws, names, config, options, meta)
+    trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root))
+    checkpoint = ws.path("checkpoints", "last.pt")
     if require_checkpoint and not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
-    if resume and checkpoint.is_file():
+    if checkpoint.is_file():
         trainer.load(checkpoint)
         log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, config.total_steps)
     trainer.train(checkpoint=checkpoint)
     depth = trainer.predict_depth()
     scene_flow = trainer.predict_scene_flow(depth)
-    write_outputs(ws, inputs, depth, scene_flow, trainer.history)
+    write_outputs(ws.root, inputs, depth, scene_flow, trainer.history)
     metrics = {}
     if inputs.gt_depth is not None:
         metrics = evaluate(inputs, depth)
-        metrics |= {"seconds": time.perf_counter() - start, "preset": preset, "config": config.to_dict(),
-                    "flow": flow, "cameras": cameras, "prior": prior}
-        atomic_write_json(ws / "metrics.json", metrics)
+        metrics |= {"seconds": time.perf_counter() - start, "stage_seconds": ws.seconds(), "preset": preset,
+                    "config": config.to_dict(), "flow": options.flow, "cameras": options.cameras,
+                    "prior": options.prior}
+        atomic_write_json(metrics_path, metrics)
     return metrics
 
 

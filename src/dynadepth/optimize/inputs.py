@@ -33,7 +33,8 @@ class ClipInputs:
     world_from_cam: Tensor  # (N, 4, 4)
     flows: dict[tuple[int, int], Tensor] = field(default_factory=dict)  # (i, j) -> (H, W, 2)
     valid: dict[tuple[int, int], Tensor] = field(default_factory=dict)  # (i, j) -> (H, W) bool, not occluded
-    dynamic_mask: Tensor | None = None  # (N, H, W) bool
+    dynamic_mask: Tensor | None = None  # (N, H, W) bool, ground truth's moving regions (evaluation)
+    motion_mask: Tensor | None = None  # (N, H, W) bool, the masks L_static trusts; None = dynamic_mask
     gt_depth: np.ndarray | None = None  # (N, H, W) for evaluation only
     names: list[str] = field(default_factory=list)
 
@@ -51,6 +52,7 @@ class ClipInputs:
             flows={k: v.to(device) for k, v in self.flows.items()},
             valid={k: v.to(device) for k, v in self.valid.items()},
             dynamic_mask=None if self.dynamic_mask is None else self.dynamic_mask.to(device),
+            motion_mask=None if self.motion_mask is None else self.motion_mask.to(device),
             gt_depth=self.gt_depth, names=self.names)
 
     @property

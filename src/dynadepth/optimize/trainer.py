@@ -186,8 +186,9 @@ class Trainer:
                 per_pixel = (now - nxt).abs().sum(-1)[ok] / radius
                 sums["prior"] = sums["prior"] + per_pixel.sum()
                 counts["prior"] = counts["prior"] + per_pixel.numel()
-        if cfg.static_mask and data.dynamic_mask is not None:
-            static = torch.stack([~data.dynamic_mask[anchors[n]] for n in sel]).flatten(1).gather(1, pix)
+        moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
+        if cfg.static_mask and moving is not None:
+            static = torch.stack([~moving[anchors[n]] for n in sel]).flatten(1).gather(1, pix)
             mask = static.to(now.dtype)
             sums["static"] = sums["static"] + ((now.abs().sum(-1) / radius) * mask).sum()
             counts["static"] = counts["static"] + mask.sum()

@@ -1,0 +1,293 @@
+"""Stage 4, cameras: intrinsics and poses of every frame, WS/cameras.json.
+
+``{"width", "height", "frames": [{"index", "name", "K": 3x3, "world_from_cam": 4x4, "registered"}],
+"source", "scale"}`` with dynadepth's conventions (pixel centres at integer coordinates, camera looks
+down +z, y down). Sources: ``sfm`` (pycolmap, :mod:`dynadepth.prepare.sfm`), ``gt`` (a Sintel-layout
+input's .cam files), or a FILE: this JSON format, a COLMAP model folder (text or binary), or a TUM
+trajectory (``timestamp tx ty tz qx qy qz qw``, camera-to-world) together with ``--intrinsics``.
+Intrinsics given for the input's own resolution are rescaled to the working resolution.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.io.errors import FormatError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Cameras:
+    """Per-frame intrinsics and camera-to-world poses of one clip."""
+
+    K: np.ndarray  # (N, 3, 3)
+    world_from_cam: np.ndarray  # (N, 4, 4)
+    names: list[str]
+    width: int
+    height: int
+    registered: np.ndarray | None = None  # (N,) bool; False = interpolated
+    source: str = ""
+    scale: float = 1.0
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.registered is None:
+            self.registered = np.ones(len(self.names), bool)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def to_json(self) -> dict:
+        frames = [{"index": i, "name": n, "K": self.K[i].tolist(), "world_from_cam": self.world_from_cam[i].tolist(),
+                   "registered": bool(self.registered[i])} for i, n in enumerate(self.names)]
+        return {"width": self.width, "height": self.height, "frames": frames, "source": self.source,
+                "scale": self.scale} | self.extra
+
+    def save(self, path: Path) -> None:
+        atomic_write_json(path, self.to_json())
+
+    def scaled(self, s: float) -> Cameras:
+        """The same cameras with every translation times ``s`` (the scene's scale times s)."""
+        poses = self.world_from_cam.copy()
+        poses[:, :3, 3] *= s
+        return Cameras(self.K.copy(), poses, list(self.names), self.width, self.height, self.registered.copy(),
+                       self.source, self.scale * s, dict(self.extra))
+
+    def resized(self, height: int, width: int) -> Cameras:
+        """Intrinsics for another resolution of the same images (pixel-centre convention)."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[:, 0, 0] *= sx
+        K[:, 1, 1] *= sy
+        K[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
+        K[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
+        return Cameras(K, self.world_from_cam.copy(), list(self.names), width, height, self.registered.copy(),
+                       self.source, self.scale, dict(self.extra))
+
+    def centres(self) -> np.ndarray:
+        return self.world_from_cam[:, :3, 3]
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def parse_intrinsics(text: str | None) -> np.ndarray | None:
+    """``fx,fy,cx,cy`` (pixels of the input's own resolution) -> 3x3, or None."""
+    if not text:
+        return None
+    try:
+        fx, fy, cx, cy = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy, "
+                         "e.g. 520.9,521.0,325.1,249.7") from None
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"--intrinsics {text!r}: focal lengths must be positive")
+    return intrinsics_matrix(fx, fy, cx, cy)
+
+
+def load_json(path: Path) -> Cameras:
+    try:
+        data = json.loads(path.read_text())
+        frames = data["frames"]
+        K = np.array([f["K"] for f in frames], float)
+        return Cameras(K, np.array([f["world_from_cam"] for f in frames], float),
+                       [f.get("name", f"frame_{i + 1:04d}") for i, f in enumerate(frames)], int(data["width"]),
+                       int(data["height"]), np.array([f.get("registered", True) for f in frames], bool),
+                       data.get("source", str(path)), float(data.get("scale", 1.0)))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise FormatError(path, f"not a dynadepth cameras.json ({exc!r})",
+                          "expected {width, height, frames: [{K, world_from_cam}]}") from exc
+
+
+def _rotation_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+
+
+def load_colmap(path: Path, names: list[str]) -> Cameras:
+    """A COLMAP sparse model folder (cameras/images .txt or .bin); frames matched by image name stem."""
+    import pycolmap
+
+    try:
+        recon = pycolmap.Reconstruction(str(path))
+    except Exception as exc:  # pycolmap raises plain RuntimeError / ValueError on bad models
+        raise FormatError(path, f"pycolmap cannot read a COLMAP model here ({exc})",
+                          "give the folder holding cameras.txt/images.txt or cameras.bin/images.bin") from exc
+    by_stem = {Path(im.name).stem: im for im in recon.images.values() if im.has_pose}
+    width = height = None
+    K, poses, registered = [], [], []
+    for k, name in enumerate(names):
+        image = by_stem.get(name) or (list(by_stem.values())[k] if len(by_stem) == len(names) else None)
+        if image is None:
+            K.append(np.eye(3))
+            poses.append(np.eye(4))
+            registered.append(False)
+            continue
+        cam = recon.cameras[image.camera_id]
+        width, height = cam.width, cam.height
+        Kc = np.array(cam.calibration_matrix(), float)
+        Kc[0, 2] -= 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5)
+        Kc[1, 2] -= 0.5
+        cam_from_world = np.eye(4)
+        cam_from_world[:3] = np.array(image.cam_from_world().matrix())
+        K.append(Kc)
+        poses.append(np.linalg.inv(cam_from_world))
+        registered.append(True)
+    if width is None:
+        raise FormatError(path, "no image of the model matches the frames' names", "name the images like the frames")
+    cams = Cameras(np.array(K), np.array(poses), list(names), width, height, np.array(registered), f"colmap:{path}")
+    return fill_unregistered(cams)
+
+
+def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | None, size: tuple[int, int]) -> Cameras:
+    """A TUM trajectory: one ``timestamp tx ty tz qx qy qz qw`` line per pose (camera-to-world)."""
+    if K is None:
+        raise ValueError(f"--cameras {path}: a TUM trajectory has no intrinsics; add --intrinsics fx,fy,cx,cy")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise FormatError(path, f"line {number} has {len(parts)} fields, not 8",
+                              "TUM format is 'timestamp tx ty tz qx qy qz qw'")
+        rows.append([float(x) for x in parts])
+    if not rows:
+        raise FormatError(path, "no poses", "TUM format is 'timestamp tx ty tz qx qy qz qw'")
+    data = np.array(rows)
+    if len(data) == len(names):
+        chosen = data
+    else:  # match by timestamp (frames named by their time, as TUM's rgb/ files are)
+        stamps = np.array(times)
+        chosen = data[[int(np.argmin(np.abs(data[:, 0] - t))) for t in stamps]]
+    poses = np.repeat(np.eye(4)[None], len(chosen), axis=0)
+    poses[:, :3, :3] = Rotation.from_quat(chosen[:, 4:8]).as_matrix()
+    poses[:, :3, 3] = chosen[:, 1:4]
+    height, width = size
+    return Cameras(np.repeat(K[None], len(names), axis=0), poses, list(names), width, height, source=f"tum:{path}")
+
+
+def fill_unregistered(cams: Cameras) -> Cameras:
+    """Interpolate poses of unregistered frames between registered neighbours (slerp + linear);
+    frames before the first / after the last registered one copy the nearest (the caller trims them)."""
+    reg = np.flatnonzero(cams.registered)
+    if len(reg) == 0 or len(reg) == len(cams):
+        return cams
+    idx = np.arange(len(cams))
+    poses = cams.world_from_cam.copy()
+    K = cams.K.copy()
+    rots = Slerp(reg, Rotation.from_matrix(poses[reg, :3, :3])) if len(reg) > 1 else None
+    inside = (idx > reg[0]) & (idx < reg[-1]) & ~cams.registered
+    if rots is not None and inside.any():
+        poses[inside, :3, :3] = rots(idx[inside]).as_matrix()
+        for axis in range(3):
+            poses[inside, axis, 3] = np.interp(idx[inside], reg, poses[reg, axis, 3])
+    for i in idx[~cams.registered]:
+        nearest = reg[np.argmin(np.abs(reg - i))]
+        K[i] = K[nearest]
+        if not inside[i]:
+            poses[i] = poses[nearest]
+    return Cameras(K, poses, cams.names, cams.width, cams.height, cams.registered.copy(), cams.source, cams.scale,
+                   dict(cams.extra))
+
+
+def registered_range(cams: Cameras) -> tuple[int, int]:
+    """[first, last + 1) of registered frames: unregistered frames at the ends are trimmed."""
+    reg = np.flatnonzero(cams.registered)
+    return int(reg[0]), int(reg[-1]) + 1
+
+
+# -- writing cameras back out -------------------------------------------------------------------
+
+
+def write_tum(cams: Cameras, path: Path, times: list[float] | None = None) -> None:
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world), written by dynadepth"]
+    for i in range(len(cams)):
+        t = cams.world_from_cam[i, :3, 3]
+        q = Rotation.from_matrix(cams.world_from_cam[i, :3, :3]).as_quat()
+        stamp = times[i] if times is not None else float(i)
+        lines.append(f"{stamp:.6f} " + " ".join(f"{x:.9f}" for x in (*t, *q)))
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+
+
+def write_colmap_text(cams: Cameras, folder: Path) -> None:
+    """cameras.txt (PINHOLE, one per frame), images.txt (no 2D points), empty points3D.txt."""
+    cam_lines = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[] (written by dynadepth)"]
+    img_lines = ["# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME / POINTS2D (none)"]
+    for i in range(len(cams)):
+        fx, fy, cx, cy = cams.K[i, 0, 0], cams.K[i, 1, 1], cams.K[i, 0, 2] + 0.5, cams.K[i, 1, 2] + 0.5
+        cam_lines.append(f"{i + 1} PINHOLE {cams.width} {cams.height} {fx:.9f} {fy:.9f} {cx:.9f} {cy:.9f}")
+        cam_from_world = np.linalg.inv(cams.world_from_cam[i])
+        qx, qy, qz, qw = Rotation.from_matrix(cam_from_world[:3, :3]).as_quat()
+        tx, ty, tz = cam_from_world[:3, 3]
+        img_lines += [f"{i + 1} {qw:.12f} {qx:.12f} {qy:.12f} {qz:.12f} {tx:.12f} {ty:.12f} {tz:.12f} {i + 1} "
+                      f"{cams.names[i]}.png", ""]
+    atomic_write_bytes(folder / "cameras.txt", ("\n".join(cam_lines) + "\n").encode())
+    atomic_write_bytes(folder / "images.txt", ("\n".join(img_lines) + "\n").encode())
+    atomic_write_bytes(folder / "points3D.txt", b"# 3D point list: none (written by dynadepth)\n")
+
+
+def export(cams: Cameras, fmt: str, out: Path, times: list[float] | None = None) -> Path:
+    """Write ``cams`` as colmap (a folder), tum or json; returns what was written."""
+    if fmt == "colmap":
+        out.mkdir(parents=True, exist_ok=True)
+        write_colmap_text(cams, out)
+    elif fmt == "tum":
+        write_tum(cams, out, times)
+    elif fmt == "json":
+        cams.save(out)
+    else:
+        raise ValueError(f"--format {fmt}: use colmap, tum or json")
+    return out
+
+
+# -- comparing trajectories ---------------------------------------------------------------------
+
+
+def similarity_align(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """s, R, t of the similarity mapping estimated (N, 4, 4) camera-to-world poses onto the truth.
+
+    R is the rotation that best maps the estimated camera orientations onto the true ones (chordal mean,
+    well defined even when the camera centres lie on a line, as they often do in video; aligning
+    centres alone leaves the rotation about that line free), then s and t are the least-squares fit of
+    the centres given R.
+    """
+    M = sum(g[:3, :3] @ e[:3, :3].T for e, g in zip(estimate, truth, strict=True))
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    a, b = estimate[:, :3, 3], truth[:, :3, 3]
+    mu_a, mu_b = a.mean(0), b.mean(0)
+    ra = (R @ (a - mu_a).T).T
+    s = float(np.sum(ra * (b - mu_b)) / max(np.sum(ra ** 2), 1e-18))
+    return s, R, mu_b - s * R @ mu_a
+
+
+def trajectory_errors(estimate: np.ndarray, truth: np.ndarray) -> dict:
+    """Absolute trajectory error after a similarity alignment, and rotation errors, of (N, 4, 4) poses."""
+    s, R, t = similarity_align(estimate, truth)
+    centres = (s * (R @ estimate[:, :3, 3].T)).T + t
+    err = np.linalg.norm(centres - truth[:, :3, 3], axis=1)
+    path = float(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum())
+    rot = []
+    for e, g in zip(estimate, truth, strict=True):
+        d = (R @ e[:3, :3]).T @ g[:3, :3]
+        rot.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+    rel = []
+    for i in range(len(estimate) - 1):
+        de = estimate[i, :3, :3].T @ estimate[i + 1, :3, :3]
+        dg = truth[i, :3, :3].T @ truth[i + 1, :3, :3]
+        d = de.T @ dg
+        rel.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+    rmse = float(np.sqrt(np.mean(err ** 2)))
+    return {"ate_rmse": rmse, "path_length": path, "ate_fraction_of_path": rmse / max(path, 1e-12),
+            "rotation_error_deg_mean": float(np.mean(rot)), "rotation_error_deg_max": float(np.max(rot)),
+            "relative_rotation_error_deg_mean": float(np.mean(rel)) if rel else 0.0, "scale": s}

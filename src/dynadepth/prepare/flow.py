@@ -1,0 +1,215 @@
+"""Stage 2, flow: forward and backward optical flow for every gap, with occlusion masks, in WS/flow/.
+
+One file per ordered pair, ``WS/flow/0003_0007.npz`` (0-based frame indices i, j) holding ``flow``
+(H, W, 2) in pixels, x then y, from frame i to frame j, float16 for estimated flow (float32 for exact
+ground truth), and ``valid`` (H, W) bool: False where the forward-backward check fails,
+|v_ij(x) + v_ji(x + v_ij(x))| > 1 px, or where x + v_ij(x) leaves the frame.
+
+Estimators: ``dis`` (OpenCV DIS refined to full resolution, the CPU default; ``dis-medium`` is
+OpenCV's MEDIUM preset), ``raft`` / ``raft-small``
+(torchvision RAFT with its standard pretrained weights, or ``raft:FILE`` / ``raft-small:FILE`` for a
+weights file on disk), ``gt`` (a Sintel-layout input: exact flow of a synthetic scene from its
+meta.json, otherwise its gap-1 .flo files).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dynadepth.io.atomic import save_npz
+from dynadepth.io.errors import FormatError
+
+log = logging.getLogger(__name__)
+
+FB_THRESHOLD = 1.0
+"""Forward-backward disagreement (pixels) above which a pixel counts as occluded."""
+
+
+def pair_path(folder: Path, i: int, j: int) -> Path:
+    return folder / f"{i:04d}_{j:04d}.npz"
+
+
+def frame_pairs(n: int, gaps: tuple[int, ...]) -> list[tuple[int, int]]:
+    """Forward pairs (i, i + k) for every gap k that fits in n frames."""
+    return [(i, i + k) for k in sorted(set(gaps)) for i in range(n - k)]
+
+
+def sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of an (H, W, C) field at float pixel coordinates (border clamped)."""
+    return cv2.remap(field.astype(np.float32), x.astype(np.float32), y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def consistency(forward: np.ndarray, backward: np.ndarray, threshold: float = FB_THRESHOLD) -> np.ndarray:
+    """(H, W) bool: the forward flow's target is inside the frame and the backward flow returns within
+    ``threshold`` pixels."""
+    h, w = forward.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    tx, ty = xs + forward[..., 0], ys + forward[..., 1]
+    inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
+    back = sample(backward, tx, ty)
+    error = np.linalg.norm(forward + back, axis=-1)
+    return inside & (error <= threshold)
+
+
+class DISFlow:
+    """OpenCV's DIS optical flow on grayscale frames.
+
+    ``fine`` (the default, ``--flow dis``): OpenCV's MEDIUM preset refined down to full resolution
+    (finest scale 0, 8 px patches every 4 px, 25 gradient-descent and 5 variational iterations).
+    Measured on the synthetic room (128x224, gaps 1-8, against exact flow): median endpoint error
+    0.05 px static / 0.14 px moving vs 0.10 / 0.43 for MEDIUM, at 9 vs 4 ms a pair.
+    ``medium`` (``--flow dis-medium``): OpenCV's preset as it is.
+    """
+
+    def __init__(self, quality: str = "fine") -> None:
+        self.name = "dis" if quality == "fine" else f"dis-{quality}"
+        self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        if quality == "fine":
+            self.dis.setFinestScale(0)
+            self.dis.setPatchSize(8)
+            self.dis.setPatchStride(4)
+            self.dis.setGradientDescentIterations(25)
+            self.dis.setVariationalRefinementIterations(5)
+
+    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
+        return self.dis.calc(ga, gb, None)
+
+
+RAFT_WEIGHTS_HELP = ("download the torchvision RAFT weights once where there is internet "
+                     "(python -c 'import torchvision; torchvision.models.optical_flow.raft_large(weights=\"DEFAULT\")' "
+                     "fills ~/.cache/torch/hub/checkpoints), pass a weights file with --flow raft:FILE, "
+                     "or use --flow dis, which needs no weights")
+
+
+class RAFTFlow:
+    """torchvision RAFT (large or small), from its standard weights or a state-dict file."""
+
+    def __init__(self, variant: str = "large", weights_file: str | Path | None = None,
+                 device: str = "cpu", updates: int = 12) -> None:
+        from torchvision.models import optical_flow as of
+
+        builder = {"large": of.raft_large, "small": of.raft_small}[variant]
+        self.name = f"raft-{variant}"
+        if weights_file is not None:
+            path = Path(weights_file)
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: no such RAFT weights file ({RAFT_WEIGHTS_HELP})")
+            model = builder(weights=None)
+            try:
+                state = torch.load(path, map_location="cpu", weights_only=True)
+                model.load_state_dict(state.get("state_dict", state) if isinstance(state, dict) else state)
+            except Exception as exc:  # torch raises pickle, runtime and key errors for a wrong file
+                raise FormatError(path, f"not a RAFT-{variant} state dict ({str(exc)[:200]})",
+                                  "use raft:FILE for raft_large weights and raft-small:FILE for raft_small") from exc
+        else:
+            try:
+                model = builder(weights="DEFAULT", progress=False)
+            except (OSError, RuntimeError) as exc:  # URLError is an OSError
+                raise RuntimeError(f"RAFT-{variant}: cannot get the pretrained weights ({exc}); "
+                                   f"{RAFT_WEIGHTS_HELP}") from exc
+        self.model = model.eval().to(device)
+        self.device = device
+        self.updates = updates
+
+    @torch.no_grad()
+    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        h, w = a.shape[:2]
+        # RAFT needs sides that are multiples of 8 and at least 128: pad by edge replication, crop after.
+        ph, pw = max(128, -(-h // 8) * 8) - h, max(128, -(-w // 8) * 8) - w
+
+        def prep(x: np.ndarray) -> torch.Tensor:
+            t = torch.from_numpy(x).permute(2, 0, 1)[None].float().to(self.device) / 127.5 - 1.0
+            return torch.nn.functional.pad(t, (0, pw, 0, ph), mode="replicate") if ph or pw else t
+
+        flows = self.model(prep(a), prep(b), num_flow_updates=self.updates)
+        return flows[-1][0, :, :h, :w].permute(1, 2, 0).cpu().numpy()
+
+
+def make_estimator(spec: str, device: str = "cpu") -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``dis``, ``raft``, ``raft-small``, ``raft:FILE`` or ``raft-small:FILE``."""
+    name, _, arg = spec.partition(":")
+    if name == "dis":
+        return DISFlow()
+    if name == "dis-medium":
+        return DISFlow("medium")
+    if name in ("raft", "raft-large", "raft-small"):
+        return RAFTFlow("small" if name == "raft-small" else "large", arg or None, device=device)
+    raise ValueError(f"--flow {spec}: unknown estimator; use dis, dis-medium, raft, raft-small, raft:FILE or gt")
+
+
+def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...], device: str = "cpu") -> None:
+    """Estimate flow for every forward pair and its backward pair; skips pairs already written."""
+    estimator = make_estimator(spec, device)
+    pairs = [p for p in frame_pairs(len(frames), gaps)
+             if not (pair_path(out, *p).is_file() and pair_path(out, p[1], p[0]).is_file())]
+    for i, j in tqdm(pairs, desc=f"flow ({spec})", unit="pair", leave=False, disable=None):
+        forward, backward = estimator(frames[i], frames[j]), estimator(frames[j], frames[i])
+        save_pair(out, i, j, forward, backward, np.float16)
+    log.info("flow: %d pairs (x2 directions) with %s, gaps %s", len(pairs), spec, gaps)
+
+
+def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarray, dtype=np.float16,
+              valid_ij: np.ndarray | None = None, valid_ji: np.ndarray | None = None) -> None:
+    if not (np.all(np.isfinite(forward)) and np.all(np.isfinite(backward))):
+        raise FormatError(pair_path(out, i, j), "the flow estimator returned NaN or inf", "try --flow dis")
+    if valid_ij is None:
+        valid_ij = consistency(forward, backward)
+    if valid_ji is None:
+        valid_ji = consistency(backward, forward)
+    save_npz(pair_path(out, j, i), flow=backward.astype(dtype), valid=valid_ji)
+    save_npz(pair_path(out, i, j), flow=forward.astype(dtype), valid=valid_ij)
+
+
+def ground_truth_flow(source: Path, out: Path, n: int, gaps: tuple[int, ...], size: tuple[int, int]) -> None:
+    """Exact flow of a synthetic scene (from meta.json), or a Sintel folder's gap-1 .flo files."""
+    meta_path = source / "meta.json"
+    if meta_path.is_file():
+        from dynadepth.synthetic import make_scene
+
+        meta = json.loads(meta_path.read_text())
+        if (meta["height"], meta["width"]) != tuple(size):
+            raise ValueError(f"--flow gt: {source} is {meta['width']}x{meta['height']} but the working size is "
+                             f"{size[1]}x{size[0]}; raise --max-size to {max(meta['height'], meta['width'])}")
+        scene = make_scene(meta["scene"], frames=meta["frames"], height=meta["height"], width=meta["width"],
+                           seed=meta["seed"])
+        for i, j in frame_pairs(n, gaps):
+            if pair_path(out, i, j).is_file() and pair_path(out, j, i).is_file():
+                continue
+            (fw, vf), (bw, vb) = scene.flow(i, j), scene.flow(j, i)
+            save_pair(out, i, j, fw, bw, np.float32, vf, vb)
+        log.info("flow: exact ground truth for gaps %s from %s", gaps, meta_path)
+        return
+    from dynadepth.io.images import read_mask
+    from dynadepth.io.sintel import read_flo
+
+    files = sorted((source / "flow").glob("*.flo"))
+    if not files:
+        raise FileNotFoundError(f"{source / 'flow'}: no .flo files for --flow gt; use --flow dis")
+    for i, path in enumerate(files[: n - 1]):
+        flow = read_flo(path)
+        if flow.shape[:2] != tuple(size):
+            raise ValueError(f"--flow gt: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
+                             f"{size[1]}x{size[0]}; raise --max-size or use --flow dis")
+        occ = source / "occlusions" / f"{path.stem}.png"
+        valid = ~read_mask(occ) if occ.is_file() else np.ones(flow.shape[:2], bool)
+        save_npz(pair_path(out, i, i + 1), flow=flow.astype(np.float32), valid=valid)
+    log.warning("%s: ground-truth flow exists only for gap 1; training uses gap 1 only", source)
+
+
+def load_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(flow float32, valid) of pair (i, j), or None when that pair was not computed."""
+    path = pair_path(folder, i, j)
+    if not path.is_file():
+        return None
+    with np.load(path) as data:
+        return data["flow"].astype(np.float32), data["valid"]

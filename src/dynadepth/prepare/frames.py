@@ -1,0 +1,207 @@
+"""Stage 1, frames: decode the input, select frames, resize to the working resolution, write WS/frames/.
+
+Inputs: a video file (anything FFmpeg reads: mp4, mov, avi, mkv, webm, ...), a folder of images, or a
+Sintel-layout folder (``clean/`` or ``final/`` frames). Odd inputs are handled or refused with a clear
+message: rotation metadata is applied, grayscale becomes RGB, 16-bit images are scaled to 8 bits,
+alpha is dropped (with a warning), variable frame rate is reported and the timestamps kept.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+from PIL import Image
+
+from dynadepth.io.atomic import atomic_write_json
+from dynadepth.io.errors import FormatError
+from dynadepth.io.images import read_image, write_image
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+MULTIPLE = 8
+"""Working sides are multiples of this (RAFT and the depth networks' strides accept them)."""
+
+
+@dataclass
+class Selection:
+    """Which frames of the input to keep (0-based, ``end`` exclusive) and the working size."""
+
+    start: int = 0
+    end: int | None = None
+    stride: int = 1
+    max_size: int = 448
+    """Longest side of the working resolution in pixels; smaller inputs are not upscaled."""
+
+    def settings(self) -> dict:
+        return {"start": self.start, "end": self.end, "stride": self.stride, "max_size": self.max_size}
+
+
+def input_kind(path: Path) -> str:
+    """'video', 'images' or 'sintel' (a folder with clean/ or final/)."""
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder (give a video file, an image folder or a "
+                                "Sintel-layout folder)")
+    if path.is_file():
+        return "video"
+    if sintel_frames_dir(path) is not None:
+        return "sintel"
+    return "images"
+
+
+def sintel_frames_dir(path: Path) -> Path | None:
+    for sub in ("clean", "final"):
+        if (path / sub).is_dir() and any((path / sub).glob("*.png")):
+            return path / sub
+    return None
+
+
+def working_size(height: int, width: int, max_size: int) -> tuple[int, int]:
+    """Keep the aspect ratio, longest side at most ``max_size``, both sides multiples of 8."""
+    scale = min(1.0, max_size / max(height, width))
+    h = max(MULTIPLE, round(height * scale / MULTIPLE) * MULTIPLE)
+    w = max(MULTIPLE, round(width * scale / MULTIPLE) * MULTIPLE)
+    return h, w
+
+
+def _image_to_rgb8(path: Path) -> np.ndarray:
+    """Any still image as (H, W, 3) uint8: gray -> RGB, 16-bit scaled, alpha dropped."""
+    try:
+        with Image.open(path) as im:
+            im.load()
+            mode = im.mode
+            if mode in ("I;16", "I;16B", "I;16L", "I"):
+                data = np.asarray(im, dtype=np.float64)
+                top = 65535.0 if mode != "I" or data.max() > 255 else 255.0
+                gray = np.clip(np.rint(data / top * 255.0), 0, 255).astype(np.uint8)
+                return np.repeat(gray[..., None], 3, axis=2)
+            if "A" in mode or (mode == "P" and "transparency" in im.info):
+                log.warning("%s: has an alpha channel; it is ignored (colours kept as they are)", path)
+            return np.asarray(im.convert("RGB"))
+    except OSError as exc:
+        if path.suffix.lower() in (".tif", ".tiff", ".png"):
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if image is not None:
+                return _array_to_rgb8(image[..., ::-1] if image.ndim == 3 else image)
+        raise FormatError(path, f"cannot decode image ({exc})", "the file is corrupt or not an image") from exc
+
+
+def _array_to_rgb8(image: np.ndarray) -> np.ndarray:
+    if image.dtype == np.uint16:
+        image = np.rint(image / 257.0).astype(np.uint8)
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    return np.ascontiguousarray(image[..., :3])
+
+
+def _decode_video(path: Path, selection: Selection) -> tuple[list[np.ndarray], list[int], list[float], float]:
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"FFmpeg cannot open it ({exc})",
+                          "is it a video file? try re-encoding it with ffmpeg -i IN -c:v libx264 OUT.mp4") from exc
+    frames, kept, times = [], [], []
+    with container:
+        if not container.streams.video:
+            raise FormatError(path, "the file has no video stream", "is it an audio file?")
+        stream = container.streams.video[0]
+        fps = float(stream.average_rate) if stream.average_rate else 0.0
+        try:
+            for index, frame in enumerate(container.decode(stream)):
+                if selection.end is not None and index >= selection.end:
+                    break
+                if index < selection.start or (index - selection.start) % selection.stride:
+                    continue
+                image = frame.to_ndarray(format="rgb24")
+                rotation = int(getattr(frame, "rotation", 0) or 0) % 360
+                if rotation:
+                    # The display matrix's angle is counter-clockwise; np.rot90 turns counter-clockwise.
+                    image = np.ascontiguousarray(np.rot90(image, k=rotation // 90))
+                frames.append(image)
+                kept.append(index)
+                times.append(float(frame.time) if frame.time is not None else index / max(fps, 1e-9))
+        except av.error.FFmpegError as exc:
+            if not frames:
+                raise FormatError(path, f"FFmpeg cannot decode it ({exc})",
+                                  "the file is corrupt or truncated") from exc
+            log.warning("%s: decoding stopped at frame %d (%s); keeping the %d frames read", path,
+                        len(kept), exc, len(frames))
+    if len(times) > 2:
+        steps = np.diff(times)
+        if steps.size and steps.max() > 1.5 * np.median(steps) + 1e-6:
+            log.warning("%s: variable frame rate (frame intervals %.4f-%.4f s); frames are used in order and "
+                        "their timestamps kept in frames.json", path, steps.min(), steps.max())
+    return frames, kept, times, fps
+
+
+def _list_images(folder: Path) -> list[Path]:
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    if not files:
+        raise FormatError(folder, "no image files (png, jpg, tif, bmp, webp)",
+                          "give a video file, a folder of frames or a Sintel-layout folder")
+    return files
+
+
+def source_frame_files(path: Path) -> list[Path]:
+    """The image files of an image folder or a Sintel-layout folder, in order."""
+    return _list_images(sintel_frames_dir(path) or path)
+
+
+def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
+    """Decode, select and resize; write ``out/frame_0001.png ...`` and ``out/frames.json``."""
+    kind = input_kind(path)
+    if selection.stride < 1 or selection.start < 0:
+        raise ValueError(f"--stride must be >= 1 and --start >= 0, got {selection.stride} and {selection.start}")
+    if kind == "video":
+        images, kept, times, fps = _decode_video(path, selection)
+        files = None
+    else:
+        files = source_frame_files(path)
+        indices = list(range(len(files)))[selection.start:selection.end:selection.stride]
+        files = [files[i] for i in indices]
+        images = [_image_to_rgb8(f) for f in files]
+        kept, fps = indices, 0.0
+        times = [float(i) for i in indices]
+    if not images:
+        raise FormatError(path, f"no frames selected (start {selection.start}, end {selection.end}, "
+                          f"stride {selection.stride})", "check --start/--end/--stride against the input's length")
+    if len(images) < 2:
+        raise FormatError(path, "only one frame", "dynadepth needs a video of at least 2 frames (10 or more "
+                          "for useful results)")
+    sizes = {im.shape[:2] for im in images}
+    if len(sizes) != 1:
+        first = images[0].shape[:2]
+        odd = next(i for i, im in enumerate(images) if im.shape[:2] != first)
+        where = files[odd] if files else f"frame {kept[odd]}"
+        raise FormatError(path, f"frames of different sizes: {where} is {images[odd].shape[1]}x"
+                          f"{images[odd].shape[0]}, the first is {first[1]}x{first[0]}",
+                          "resize or crop the frames to one size")
+    height, width = images[0].shape[:2]
+    h, w = working_size(height, width, selection.max_size)
+    records = []
+    for k, (image, index, t) in enumerate(zip(images, kept, times, strict=True)):
+        if (h, w) != (height, width):
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        name = f"frame_{k + 1:04d}"
+        write_image(out / f"{name}.png", image)
+        records.append({"index": k, "name": name, "source_index": index, "time": t,
+                        "source_file": str(files[k]) if files else None})
+    meta = {"source": str(path), "kind": kind, "original_size": [height, width], "size": [h, w], "fps": fps,
+            "frames": records}
+    atomic_write_json(out / "frames.json", meta)
+    log.info("frames: %d of %s (%s, %dx%d -> %dx%d)", len(records), path, kind, width, height, w, h)
+    return meta
+
+
+def load_frames(folder: Path) -> tuple[np.ndarray, list[str]]:
+    """The written frames as (N, H, W, 3) uint8 and their names."""
+    import json
+
+    meta = json.loads((folder / "frames.json").read_text())
+    names = [r["name"] for r in meta["frames"]]
+    return np.stack([read_image(folder / f"{n}.png") for n in names]), names

@@ -1,0 +1,263 @@
+"""Stage 5, prior: one single-frame depth map per frame, WS/prior/frame_0001.npy (float32, positive).
+
+``--prior SPEC``:
+
+- ``hf:MODEL``: a Hugging Face model id or local directory, through transformers'
+  AutoModelForDepthEstimation (Depth Anything V2 Small/Base/Large, DPT / MiDaS such as
+  Intel/dpt-hybrid-midas). Relative models predict disparity; it becomes depth with a positive clamp.
+- ``midas:CHECKPOINT``: an original MiDaS v2 or v2.1-small ``.pt`` checkpoint (the paper's prior),
+  built with timm (:mod:`dynadepth.model.midas`).
+- ``folder:DIR``: precomputed per-frame depth or disparity (npy, npz, 16-bit PNG, EXR), with
+  ``--prior-kind depth|disparity``; files matched by frame name, else by position.
+- ``sfm``: no network: each frame's sparse SfM depth densified by an edge-aware, image-guided
+  interpolation, moving regions filled from their surroundings.
+- ``simulated``: the synthetic scenes' simulated prior (a Sintel-layout input's prior/ folder).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dynadepth.io.atomic import save_npy
+from dynadepth.io.errors import FormatError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_VIDEO_PRIOR = "hf:depth-anything/Depth-Anything-V2-Small-hf"
+DISPARITY_CLAMP = 1e-3
+"""Disparity below this fraction of the frame's 99th percentile is clamped (sky, far background)."""
+
+DEPTH_SUFFIXES = (".npy", ".npz", ".png", ".exr", ".pfm", ".tif", ".tiff")
+
+
+def parse_spec(spec: str) -> tuple[str, str]:
+    kind, _, arg = spec.partition(":")
+    if kind not in ("hf", "midas", "folder", "sfm", "simulated"):
+        raise ValueError(f"--prior {spec}: unknown prior; use hf:MODEL, midas:CHECKPOINT, folder:DIR, sfm or "
+                         "simulated")
+    if kind in ("hf", "midas", "folder") and not arg:
+        raise ValueError(f"--prior {spec}: {kind} needs an argument, e.g. {kind}:"
+                         + {"hf": "depth-anything/Depth-Anything-V2-Small-hf", "midas": "midas_v21_small_256.pt",
+                            "folder": "DIR"}[kind])
+    return kind, arg
+
+
+def disparity_to_depth(disparity: np.ndarray) -> np.ndarray:
+    """Relative disparity -> positive depth, clamping near-zero and negative disparity."""
+    top = float(np.percentile(disparity, 99))
+    if not np.isfinite(top) or top <= 0:
+        raise ValueError("the disparity map has no positive values")
+    return (1.0 / np.maximum(disparity, DISPARITY_CLAMP * top)).astype(np.float32)
+
+
+def check_depth(depth: np.ndarray, where: Path | str) -> np.ndarray:
+    if not np.all(np.isfinite(depth)):
+        raise FormatError(where, f"the prior has {int((~np.isfinite(depth)).sum())} NaN or inf values",
+                          "recompute it, or use another --prior")
+    if np.any(depth <= 0):
+        raise FormatError(where, "the prior has zero or negative depth",
+                          "if the file holds disparity use --prior-kind disparity")
+    return depth
+
+
+def read_depth_file(path: Path) -> np.ndarray:
+    """One (H, W) float map from npy, npz (key depth, disparity or the first array), 16-bit PNG, EXR, PFM, TIFF."""
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        data = np.load(path)
+    elif suffix == ".npz":
+        with np.load(path) as z:
+            key = next((k for k in ("depth", "disparity", "prior") if k in z.files), z.files[0] if z.files else None)
+            if key is None:
+                raise FormatError(path, "the npz holds no arrays", "save the map with np.savez(path, depth=...)")
+            data = z[key]
+    elif suffix == ".exr":
+        data = read_exr(path)
+    else:
+        data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if data is None:
+            raise FormatError(path, "cannot decode it", "depth images are 16-bit PNG, EXR, PFM or TIFF")
+    data = np.asarray(data, dtype=np.float32).squeeze()
+    if data.ndim == 3:
+        data = data[..., 0]
+    if data.ndim != 2:
+        raise FormatError(path, f"expected an (H, W) map, got shape {data.shape}")
+    return data
+
+
+def read_exr(path: Path) -> np.ndarray:
+    """The depth channel of an OpenEXR file (Z, depth, Y, R or the first channel)."""
+    import OpenEXR
+
+    try:
+        channels = OpenEXR.File(str(path)).channels()
+    except Exception as exc:  # OpenEXR raises RuntimeError / OSError for bad files
+        raise FormatError(path, f"cannot read it as OpenEXR ({exc})", "is it an EXR file?") from exc
+    for key in ("Z", "depth", "Y", "R", "RGB", "RGBA"):
+        if key in channels:
+            return np.asarray(channels[key].pixels, np.float32)
+    return np.asarray(next(iter(channels.values())).pixels, np.float32)
+
+
+def folder_prior(folder: Path, names: list[str], source_indices: list[int], kind: str) -> list[tuple[Path, np.ndarray]]:
+    if kind not in ("depth", "disparity"):
+        raise ValueError(f"--prior-kind {kind}: use depth or disparity")
+    if not folder.is_dir():
+        raise FileNotFoundError(f"--prior folder:{folder}: no such folder")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in DEPTH_SUFFIXES)
+    if not files:
+        raise FormatError(folder, "no depth files (npy, npz, png, exr, pfm, tif)", "check the folder")
+    by_stem = {p.stem: p for p in files}
+    out = []
+    for k, name in enumerate(names):
+        path = by_stem.get(name)
+        if path is None:
+            if len(files) == len(names):
+                path = files[k]
+            elif source_indices[k] < len(files):
+                path = files[source_indices[k]]
+            else:
+                raise FormatError(folder, f"no prior for frame {name} ({len(files)} files for {len(names)} frames)",
+                                  "name the files like the frames or give one per input frame, in order")
+        data = read_depth_file(path)
+        if not np.all(np.isfinite(data)):
+            raise FormatError(path, f"the prior has {int((~np.isfinite(data)).sum())} NaN or inf values",
+                              "recompute it, or use another --prior")
+        out.append((path, disparity_to_depth(data) if kind == "disparity" else check_depth(data, path)))
+    return out
+
+
+def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize a depth map (in disparity, which interpolates across edges more gracefully)."""
+    if depth.shape == tuple(size):
+        return depth.astype(np.float32)
+    disparity = cv2.resize(1.0 / depth, size[::-1], interpolation=cv2.INTER_AREA if depth.shape[0] > size[0]
+                           else cv2.INTER_LINEAR)
+    return (1.0 / np.maximum(disparity, 1e-12)).astype(np.float32)
+
+
+class HFDepth:
+    """A transformers depth-estimation model: a hub id (downloaded once into the HF cache) or a local folder."""
+
+    def __init__(self, model: str, device: str = "cpu") -> None:
+        from transformers import AutoImageProcessor, AutoModelForDepthEstimation
+
+        local = Path(model).is_dir()
+        try:
+            self.processor = AutoImageProcessor.from_pretrained(model)
+            self.model = AutoModelForDepthEstimation.from_pretrained(model).eval().to(device)
+        except (OSError, ValueError) as exc:
+            where = "the folder" if local else "the Hugging Face hub (or your HF cache)"
+            raise RuntimeError(
+                f"--prior hf:{model}: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
+                "Download it once where there is internet (huggingface-cli download "
+                f"{model if not local else 'MODEL'}, or save_pretrained to a folder and give --prior hf:FOLDER), "
+                "or use --prior sfm, which needs no network") from exc
+        config = self.model.config
+        self.metric = getattr(config, "depth_estimation_type", "relative") == "metric"
+        self.device = device
+        self.name = model
+
+    @torch.no_grad()
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        inputs = self.processor(images=image, return_tensors="pt").to(self.device)
+        predicted = self.model(**inputs).predicted_depth
+        if predicted.ndim == 3:
+            predicted = predicted[:, None]
+        out = torch.nn.functional.interpolate(predicted.float(), size=image.shape[:2], mode="bicubic",
+                                              align_corners=False)[0, 0].cpu().numpy()
+        if self.metric:
+            return np.maximum(out, 1e-3).astype(np.float32)
+        return disparity_to_depth(out)
+
+
+class MiDaSDepth:
+    """An original MiDaS checkpoint (v2 ResNeXt-101 or v2.1 small), see :mod:`dynadepth.model.midas`."""
+
+    def __init__(self, checkpoint: str, device: str = "cpu") -> None:
+        from dynadepth.model.midas import load_midas
+
+        self.model, self.input_size = load_midas(Path(checkpoint))
+        self.model = self.model.eval().to(device)
+        self.device = device
+
+    @torch.no_grad()
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        from dynadepth.model.midas import preprocess
+
+        x = preprocess(image, self.input_size).to(self.device)
+        disparity = self.model(x)[:, None]
+        out = torch.nn.functional.interpolate(disparity, size=image.shape[:2], mode="bicubic", align_corners=False)
+        return disparity_to_depth(out[0, 0].cpu().numpy())
+
+
+def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str], out: Path, device: str) -> None:
+    net = HFDepth(arg, device) if spec_kind == "hf" else MiDaSDepth(arg, device)
+    todo = [i for i, n in enumerate(names) if not (out / f"{n}.npy").is_file()]
+    for i in tqdm(todo, desc=f"prior ({spec_kind})", unit="frame", leave=False, disable=None):
+        depth = net(frames[i])
+        save_npy(out / f"{names[i]}.npy", check_depth(depth, out / f"{names[i]}.npy"))
+    log.info("prior: %d frames with %s:%s", len(todo), spec_kind, arg)
+
+
+def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.ndarray | None,
+            downscale: int = 2, smooth: float = 1.0, sigma: float = 0.06) -> np.ndarray:
+    """Edge-aware interpolation of sparse depth: minimise, over log depth z on a (downscaled) pixel grid,
+    sum_points (z_p - log d_p)^2 + smooth * sum_neighbours w_pq (z_p - z_q)^2 with w_pq =
+    exp(-|I_p - I_q|^2 / sigma^2), so depth follows the image's edges; moving pixels carry no data and are
+    filled from their surroundings."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    H, W = image.shape[:2]
+    h, w = max(2, H // downscale), max(2, W // downscale)
+    small = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
+    n = h * w
+    idx = np.arange(n).reshape(h, w)
+    rows, cols, vals = [], [], []
+    for dy, dx in ((0, 1), (1, 0)):
+        a = idx[: h - dy, : w - dx].ravel()
+        b = idx[dy:, dx:].ravel()
+        diff = small[: h - dy, : w - dx] - small[dy:, dx:]
+        wgt = smooth * (np.exp(-np.sum(diff ** 2, axis=-1) / sigma ** 2).ravel() + 1e-3)
+        rows += [a, b, a, b]
+        cols += [a, b, b, a]
+        vals += [wgt, wgt, -wgt, -wgt]
+    scale = np.array([w / W, h / H])
+    p = np.clip(np.rint((uv + 0.5) * scale - 0.5).astype(int), 0, [w - 1, h - 1])
+    keep = depth > 0
+    if moving is not None:
+        rows_, cols_ = (np.clip(np.rint(uv[:, k]).astype(int), 0, top) for k, top in ((1, H - 1), (0, W - 1)))
+        keep &= ~moving[rows_, cols_]
+    if keep.sum() < 3:
+        raise ValueError("fewer than 3 sparse points")
+    cells = p[keep, 1] * w + p[keep, 0]
+    data_w = np.bincount(cells, minlength=n).astype(np.float64)
+    data_b = np.bincount(cells, weights=np.log(depth[keep]), minlength=n)
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    A = A + sp.diags(data_w + 1e-6)
+    z = spsolve(A.tocsc(), data_b + 1e-6 * np.log(np.median(depth[keep])))
+    dense = np.exp(z.reshape(h, w)).astype(np.float32)
+    return resize_depth(dense, (H, W))
+
+
+def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.ndarray | None, out: Path) -> None:
+    from dynadepth.prepare.sfm import read_sparse_depth
+
+    available = {n: read_sparse_depth(sparse_dir, n) for n in names}
+    registered = [n for n in names if available[n] is not None and len(available[n][1]) >= 3]
+    if not registered:
+        raise ValueError(f"--prior sfm: no frame has sparse SfM depth in {sparse_dir}; it needs --cameras sfm")
+    for i, name in enumerate(tqdm(names, desc="prior (sfm)", unit="frame", leave=False, disable=None)):
+        if (out / f"{name}.npy").is_file():
+            continue
+        source = name if name in registered else min(registered, key=lambda r: abs(names.index(r) - i))
+        uv, depth = available[source]
+        save_npy(out / f"{name}.npy", densify(frames[i], uv, depth, None if masks is None else masks[i]))
+    log.info("prior: sparse SfM depth densified for %d frames", len(names))

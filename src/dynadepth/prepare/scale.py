@@ -1,0 +1,81 @@
+"""Stage 6, scale: bring the cameras to the prior's scale (paper Sec. 3.2).
+
+s = mean over frames of median(D_prior / D_sparse) over each frame's sparse points; every camera
+translation is multiplied by s, so that the prior's depth and the cameras agree before training.
+Sparse points are the SfM reconstruction's (WS/sfm/sparse/) or, for cameras that came with no points
+(``gt``, a FILE), static pixels triangulated from the flow between the frame and a distant one.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def triangulate_from_flow(flow: np.ndarray, valid: np.ndarray, K_i: np.ndarray, T_i: np.ndarray, K_j: np.ndarray,
+                          T_j: np.ndarray, rng: np.random.Generator, count: int = 1500,
+                          min_angle_deg: float = 1.0, max_error_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse (uv, depth in frame i) from flow i -> j and the two cameras (world_from_cam), by midpoint
+    triangulation, keeping points with enough parallax that reproject within ``max_error_px``."""
+    w = flow.shape[1]
+    idx = np.flatnonzero(valid.ravel())
+    if len(idx) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+    idx = rng.choice(idx, size=min(count, len(idx)), replace=False)
+    ys, xs = np.divmod(idx, w)
+    p = np.stack([xs, ys], axis=1).astype(np.float64)
+    q = p + flow.reshape(-1, 2)[idx].astype(np.float64)
+    ray_i = T_i[:3, :3] @ (np.linalg.inv(K_i) @ np.c_[p, np.ones(len(p))].T)  # world directions
+    ray_j = T_j[:3, :3] @ (np.linalg.inv(K_j) @ np.c_[q, np.ones(len(q))].T)
+    ci, cj = T_i[:3, 3], T_j[:3, 3]
+    # Closest points of the two rays: solve [ri, -rj] [a, b]^T = cj - ci per point.
+    d = cj - ci
+    a11 = np.sum(ray_i * ray_i, 0)
+    a12 = -np.sum(ray_i * ray_j, 0)
+    a22 = np.sum(ray_j * ray_j, 0)
+    b1, b2 = ray_i.T @ d, -(ray_j.T @ d)
+    det = a11 * a22 - a12 ** 2
+    ok = np.abs(det) > 1e-12
+    a = np.where(ok, (b1 * a22 - a12 * b2) / np.where(ok, det, 1), 0)
+    b = np.where(ok, (a11 * b2 - a12 * b1) / np.where(ok, det, 1), 0)
+    X = ci[:, None] + ray_i * a
+    cos = np.sum(ray_i * ray_j, 0) / np.sqrt(a11 * a22)
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    # ray_i has unit camera-z, so a is the depth in frame i.
+    cam_j = np.linalg.inv(T_j) @ np.vstack([X, np.ones(X.shape[1])])
+    proj = K_j @ cam_j[:3]
+    err = np.linalg.norm(proj[:2] / np.maximum(proj[2], 1e-9) - q.T, axis=0)
+    keep = ok & (a > 0) & (b > 0) & (angle > min_angle_deg) & (err < max_error_px)
+    return p[keep].astype(np.float32), a[keep].astype(np.float32)
+
+
+def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    h, w = depth.shape
+    u = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    return depth[v, u]
+
+
+def calibrate(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | None],
+              moving: np.ndarray | None = None, min_points: int = 10) -> dict:
+    """s = mean_i median(D_prior / D_sparse) over frames with at least ``min_points`` static points."""
+    per_frame = {}
+    for i, entry in enumerate(sparse):
+        if entry is None:
+            continue
+        uv, d = entry
+        if moving is not None and len(uv):
+            keep = ~sample_depth(moving[i].astype(np.float32), uv).astype(bool)
+            uv, d = uv[keep], d[keep]
+        if len(d) >= min_points:
+            per_frame[i] = float(np.median(sample_depth(prior[i], uv) / d))
+    if not per_frame:
+        raise ValueError("scale: no frame has enough sparse points to calibrate the scale; the cameras may have "
+                         "too little translation (try --cameras sfm, or check the camera file)")
+    values = np.array(list(per_frame.values()))
+    s = float(values.mean())
+    log.info("scale: s = %.4g from %d frames (per-frame spread %.1f%%)", s, len(values), 100 * values.std() / s)
+    return {"scale": s, "per_frame": {str(k): v for k, v in per_frame.items()}, "frames_used": len(per_frame)}

@@ -1,0 +1,251 @@
+"""Structure from motion with pycolmap, moving regions masked out of the features.
+
+SIFT features (COLMAP skips pixels where its mask is black: our moving regions), sequential matching
+with quadratic overlap (frames i+1, i+2, i+4, i+8, ...: the wide-baseline pairs), incremental mapping
+with one shared pinhole camera, fixed when ``--intrinsics`` are given, refined otherwise. Writes the
+COLMAP database and model under WS/sfm/, the sparse depth of each registered frame
+(WS/sfm/sparse/frame_0001.npz: ``uv`` (M, 2) pixel coordinates, ``depth`` (M,)) and returns the
+cameras. Unregistered frames at the ends are flagged for trimming; in the middle their poses are
+interpolated; fewer than half registered is an error that says what to try.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from dynadepth.io.atomic import save_npz
+from dynadepth.io.images import write_image
+from dynadepth.prepare.cameras import Cameras, fill_unregistered
+
+log = logging.getLogger(__name__)
+
+SFM_HELP = ("what to try: make sure the camera translates (SfM cannot recover a camera that only rotates "
+            "or stands still), give the intrinsics with --intrinsics fx,fy,cx,cy, give moving-object masks "
+            "with --masks DIR if large parts of the frame move, use --stride 2 for more baseline between "
+            "frames, or bring your own poses with --cameras FILE (COLMAP model, TUM trajectory or cameras.json)")
+
+
+class SfMError(RuntimeError):
+    """COLMAP could not reconstruct enough of the clip."""
+
+
+FOCAL_TRIES = (1.0, 0.85, 1.2, 0.7, 1.45)
+"""Multiples of the self-calibrated focal length tried in turn until COLMAP registers enough frames."""
+
+
+def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
+            K: np.ndarray | None = None, focal: float | None = None, threads: int | None = None,
+            enough: float = 0.95) -> Cameras:
+    """Reconstruct; without ``K`` try focal lengths around ``focal`` (or COLMAP's guess) until at least
+    ``enough`` of the frames register, keeping the best attempt."""
+    if K is not None:
+        return _run_sfm_once(frames_dir, names, masks, work, size, K, None, threads)
+    starts = [focal * m for m in FOCAL_TRIES] if focal else [None]
+    best, best_error = None, None
+    for attempt, start in enumerate(starts):
+        try:
+            cams = _run_sfm_once(frames_dir, names, masks, work, size, None, start, threads)
+        except SfMError as exc:
+            best_error = best_error or exc
+            log.info("sfm: attempt %d (focal start %s) failed: %s", attempt + 1, f"{start:.1f}" if start else "auto",
+                     str(exc).split(" (")[0])
+            continue
+        if best is None or cams.registered.sum() > best.registered.sum():
+            best = cams
+            shutil.rmtree(work / "best_model", ignore_errors=True)
+            shutil.copytree(work / "model", work / "best_model")
+            if (work / "sparse").is_dir():
+                shutil.rmtree(work / "best_sparse", ignore_errors=True)
+                shutil.copytree(work / "sparse", work / "best_sparse")
+        if cams.registered.mean() >= enough:
+            break
+        log.info("sfm: attempt %d registered %d of %d frames; trying another focal start", attempt + 1,
+                 int(cams.registered.sum()), len(names))
+    if best is None:
+        raise best_error
+    if (work / "best_model").is_dir():  # the best attempt's model and sparse depth are the ones kept
+        for name, target in (("best_model", "model"), ("best_sparse", "sparse")):
+            if (work / name).is_dir():
+                shutil.rmtree(work / target, ignore_errors=True)
+                shutil.move(work / name, work / target)
+    return best
+
+
+def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
+                  K: np.ndarray | None, focal: float | None, threads: int | None) -> Cameras:
+    import pycolmap
+
+    height, width = size
+    work.mkdir(parents=True, exist_ok=True)
+    database = work / "database.db"
+    if database.exists():
+        database.unlink()  # an interrupted run leaves a partial database; features are cheap to redo
+    image_names = [f"{n}.png" for n in names]
+    threads = threads or max(1, os.cpu_count() or 1)
+    reader = pycolmap.ImageReaderOptions()
+    if masks is not None:
+        mask_dir = work / "colmap_masks"
+        for name, mask in zip(image_names, masks, strict=True):
+            write_image(mask_dir / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
+        reader.mask_path = str(mask_dir)
+    if K is not None:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
+    else:
+        reader.camera_model = "SIMPLE_PINHOLE"
+        if focal is not None:  # a self-calibrated start; bundle adjustment refines it
+            reader.camera_params = f"{focal:.6f},{(width - 1) / 2 + 0.5:.6f},{(height - 1) / 2 + 0.5:.6f}"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    extraction.sift.max_num_features = 4096
+    pycolmap.extract_features(database, frames_dir, image_names=image_names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = 10
+    pairing.quadratic_overlap = True
+    pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
+                              device=pycolmap.Device.cpu)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = threads
+    options.multiple_models = True  # when a first model stops growing, later ones start from other pairs
+    options.min_model_size = 3
+    options.random_seed = 0
+    options.mapper.init_min_tri_angle = 4.0
+    options.mapper.init_min_num_inliers = 50
+    # COLMAP's pixel thresholds suit photos of ~1000-3000 px; on video frames a few hundred px wide they
+    # let moving features that escaped the masks in. Scale them with the image (floors keep them sane).
+    side = max(width, height) / 1000.0
+    options.mapper.abs_pose_max_error = max(2.0, 12.0 * side)
+    options.mapper.init_max_error = max(1.5, 4.0 * side)
+    options.mapper.filter_max_reproj_error = max(1.5, 4.0 * side)
+    options.triangulation.merge_max_reproj_error = max(1.5, 4.0 * side)
+    options.triangulation.complete_max_reproj_error = max(1.5, 4.0 * side)
+    if K is not None:
+        options.ba_refine_focal_length = False
+        options.ba_refine_extra_params = False
+        options.ba_refine_principal_point = False
+    model_dir = work / "model"
+    if model_dir.exists():
+        shutil.rmtree(model_dir)
+    model_dir.mkdir(parents=True)
+    recons = pycolmap.incremental_mapping(database, frames_dir, model_dir, options)
+    if not recons:
+        raise SfMError(f"{work}: COLMAP reconstructed nothing from {len(names)} frames ({SFM_HELP})")
+    recon = max(recons.values(), key=lambda r: r.num_reg_images())
+    recon.write_text(str(model_dir))
+    cams = cameras_from_reconstruction(recon, names, width, height)
+    shutil.rmtree(work / "sparse", ignore_errors=True)
+    write_sparse_depth(recon, names, work / "sparse")
+    count = int(cams.registered.sum())
+    log.info("sfm: %d of %d frames registered, %d points, mean reprojection error %.2f px", count, len(names),
+             recon.num_points3D(), recon.compute_mean_reprojection_error())
+    if count < len(names) / 2:
+        raise SfMError(f"{work}: COLMAP registered only {count} of {len(names)} frames (fewer than half), too few "
+                       f"to trust the poses ({SFM_HELP})")
+    return cams
+
+
+def estimate_focal(flow_dir: Path, n: int, size: tuple[int, int], masks: np.ndarray | None,
+                   gaps: tuple[int, ...], seed: int = 0) -> float | None:
+    """Self-calibrate one focal length (principal point at the centre, square pixels) from the flow.
+
+    Fundamental matrices are fitted by RANSAC to the static pixels' flow of wide pairs; the focal
+    length f is the one that makes K^T F K most like an essential matrix (two equal singular values),
+    in the median over pairs. COLMAP's default guess (1.2 x the longest side) can be far enough off for
+    short video baselines that the mapper fails; this start lands within a few percent.
+    """
+    import cv2
+
+    from dynadepth.prepare.flow import load_flow
+
+    height, width = size
+    rng = np.random.default_rng(seed)
+    ys, xs = np.mgrid[0:height, 0:width]
+    p = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    wide = [k for k in gaps if k >= 4] or [max(gaps)]  # short gaps have too little parallax
+    fundamentals = []
+    for k in wide:
+        for i in range(0, n - k):
+            pair = load_flow(flow_dir, i, i + k)
+            if pair is None:
+                continue
+            flow, valid = pair
+            keep = valid if masks is None else valid & ~masks[i]
+            idx = np.flatnonzero(keep.ravel())
+            if len(idx) < 100:
+                continue
+            idx = rng.choice(idx, size=min(3000, len(idx)), replace=False)
+            F, _ = cv2.findFundamentalMat(p[idx], p[idx] + flow.reshape(-1, 2)[idx], cv2.FM_RANSAC, 0.5, 0.999)
+            if F is not None and F.shape == (3, 3):
+                fundamentals.append(F)
+    if len(fundamentals) < 3:
+        log.warning("sfm: too few wide pairs to self-calibrate the focal length; COLMAP's default guess is used")
+        return None
+    candidates = np.geomspace(0.3, 3.0, 240) * max(height, width)
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    costs = []
+    for f in candidates:
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+        s = np.linalg.svd(np.einsum("ji,njk,kl->nil", K, np.array(fundamentals), K), compute_uv=False)
+        costs.append((s[:, 0] - s[:, 1]) / (s[:, 0] + s[:, 1]))
+    # Each pair's best focal length, then the median over pairs: single pairs are often ill-conditioned
+    # (forward motion, little parallax) but rarely in the same direction.
+    focal = float(np.median(candidates[np.argmin(np.array(costs), axis=0)]))
+    log.info("sfm: self-calibrated focal length %.1f px (%.0f degrees horizontal field of view) from %d pairs",
+             focal, np.degrees(2 * np.arctan(width / 2 / focal)), len(fundamentals))
+    return focal
+
+
+def cameras_from_reconstruction(recon, names: list[str], width: int, height: int) -> Cameras:
+    by_name = {im.name: im for im in recon.images.values()}
+    K = np.repeat(np.eye(3)[None], len(names), axis=0)
+    poses = np.repeat(np.eye(4)[None], len(names), axis=0)
+    registered = np.zeros(len(names), bool)
+    for i, name in enumerate(names):
+        image = by_name.get(f"{name}.png")
+        if image is None or not image.has_pose:
+            continue
+        Kc = np.array(recon.cameras[image.camera_id].calibration_matrix(), float)
+        Kc[:2, 2] -= 0.5  # COLMAP's pixel centres are at +0.5
+        cam_from_world = np.eye(4)
+        cam_from_world[:3] = np.array(image.cam_from_world().matrix())
+        K[i], poses[i], registered[i] = Kc, np.linalg.inv(cam_from_world), True
+    cams = Cameras(K, poses, list(names), width, height, registered, source="sfm")
+    missing = [names[i] for i in np.flatnonzero(~registered)]
+    if missing:
+        log.warning("sfm: %d frames not registered: %s", len(missing), ", ".join(missing[:10]))
+    return fill_unregistered(cams) if registered.any() else cams
+
+
+def write_sparse_depth(recon, names: list[str], folder: Path) -> None:
+    by_name = {im.name: im for im in recon.images.values()}
+    for name in names:
+        image = by_name.get(f"{name}.png")
+        if image is None or not image.has_pose:
+            continue
+        T = np.array(image.cam_from_world().matrix())
+        uv, depth = [], []
+        for p in image.points2D:
+            if p.has_point3D():
+                X = recon.points3D[p.point3D_id].xyz
+                z = T[2, :3] @ X + T[2, 3]
+                if z > 0:
+                    uv.append(np.asarray(p.xy) - 0.5)
+                    depth.append(z)
+        save_npz(folder / f"{name}.npz", uv=np.array(uv, np.float32).reshape(-1, 2),
+                 depth=np.array(depth, np.float32))
+
+
+def read_sparse_depth(folder: Path, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    path = folder / f"{name}.npz"
+    if not path.is_file():
+        return None
+    with np.load(path) as data:
+        return data["uv"], data["depth"]

@@ -1,0 +1,115 @@
+"""The workspace folder and its stage bookkeeping.
+
+Every stage of ``dynadepth run`` writes into one workspace folder. ``WS/stages.json`` records, per stage,
+a fingerprint of everything its result depends on (its settings and the fingerprints of the stages it
+reads), whether it finished and how long it took. A stage whose recorded fingerprint matches and which
+finished is skipped; one that was interrupted keeps the items it already wrote (every file is written
+atomically) and continues; one whose fingerprint changed starts over. ``--force STAGE`` recomputes that
+stage and every stage after it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from dynadepth.io.atomic import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+STAGES = ("frames", "flow", "prior", "masks", "cameras", "scale", "optimize")
+"""The stages in the order they run (the ``sfm`` prior runs after cameras, see pipeline); ``--until`` and
+``--force`` take these names."""
+
+OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras": ["cameras.json", "sfm"],
+           "prior": ["prior"], "scale": ["scale.json"],
+           "optimize": ["checkpoints", "depth", "scene_flow", "disparity", "preview", "loss_curves.json",
+                        "metrics.json"]}
+"""What each stage writes, relative to the workspace (removed when the stage starts over)."""
+
+
+def fingerprint(obj: object) -> str:
+    """A short stable hash of a JSON-able description."""
+    text = json.dumps(obj, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class Workspace:
+    """Paths of one workspace and the record of its stages."""
+
+    def __init__(self, root: str | Path, force: str | None = None) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        if force is not None and force not in STAGES:
+            raise ValueError(f"--force {force}: unknown stage; stages: {', '.join(STAGES)}")
+        self.force_from = STAGES.index(force) if force else len(STAGES)
+        self.record_path = self.root / "stages.json"
+        self.record: dict[str, dict] = {}
+        if self.record_path.is_file():
+            try:
+                self.record = json.loads(self.record_path.read_text())
+            except json.JSONDecodeError:
+                log.warning("%s is unreadable; every stage will be recomputed", self.record_path)
+        self.fingerprints: dict[str, str] = {}
+        if force is not None:  # the forced stage and every later one start over now
+            for name in STAGES[self.force_from:]:
+                if name in self.record:
+                    self.clear(name)
+            self._save()
+
+    def path(self, *parts: str) -> Path:
+        return self.root.joinpath(*parts)
+
+    def is_done(self, stage: str, key: str) -> bool:
+        entry = self.record.get(stage, {})
+        return entry.get("fingerprint") == key and entry.get("finished", False)
+
+    @contextmanager
+    def stage(self, name: str, settings: dict, after: tuple[str, ...] = ()) -> Iterator[bool]:
+        """Run a stage: yields True when it must (re)compute, False when it is up to date.
+
+        ``settings`` are this stage's own parameters; ``after`` names the stages whose results it reads.
+        """
+        key = fingerprint({"stage": name, "settings": settings, "after": [self.fingerprints[a] for a in after]})
+        self.fingerprints[name] = key
+        entry = self.record.get(name, {})
+        if self.is_done(name, key):
+            log.info("stage %s: up to date, skipped", name)
+            yield False
+            return
+        if entry.get("fingerprint") != key:
+            if entry:
+                log.info("stage %s: settings or inputs changed, starting over", name)
+            self.clear(name)
+        else:
+            log.info("stage %s: continuing an interrupted run", name)
+        self.record[name] = {"fingerprint": key, "finished": False, "settings": settings}
+        self._save()
+        start = time.perf_counter()
+        yield True
+        self.record[name] |= {"finished": True, "seconds": round(time.perf_counter() - start, 2)}
+        self._save()
+        log.info("stage %s: done in %.1f s", name, self.record[name]["seconds"])
+
+    def clear(self, name: str) -> None:
+        """Remove what stage ``name`` wrote."""
+        for rel in OUTPUTS[name]:
+            target = self.root / rel
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+        self.record.pop(name, None)
+
+    def seconds(self) -> dict[str, float]:
+        """Seconds each finished stage took when it last ran."""
+        return {k: v["seconds"] for k, v in self.record.items() if v.get("finished") and "seconds" in v}
+
+    def _save(self) -> None:
+        atomic_write_json(self.record_path, self.record)

@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dynadepth.io.errors import FormatError
+from dynadepth.prepare.cameras import (
+    Cameras,
+    export,
+    fill_unregistered,
+    load_colmap,
+    load_json,
+    load_tum,
+    registered_range,
+    trajectory_errors,
+)
+
+
+def _trajectory(n=8, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.2, (n, 3))).as_matrix()
+    poses[:, :3, 3] = np.cumsum(rng.normal(0, 0.3, (n, 3)), axis=0)
+    K = np.array([[200.0, 0, 63.5], [0, 210.0, 47.5], [0, 0, 1]])
+    return Cameras(np.repeat(K[None], n, axis=0), poses, [f"frame_{i + 1:04d}" for i in range(n)], 128, 96)
+
+
+@pytest.mark.parametrize("fmt", ["json", "colmap", "tum"])
+def test_exported_cameras_read_back_equal(tmp_path, fmt):
+    cams = _trajectory()
+    out = export(cams, fmt, tmp_path / {"json": "c.json", "colmap": "colmap", "tum": "c.txt"}[fmt])
+    if fmt == "json":
+        back = load_json(out)
+    elif fmt == "colmap":
+        back = load_colmap(out, cams.names)
+    else:
+        back = load_tum(out, cams.names, list(range(len(cams))), cams.K[0], (96, 128))
+    np.testing.assert_allclose(back.world_from_cam, cams.world_from_cam, atol=1e-7)
+    np.testing.assert_allclose(back.K, cams.K, atol=1e-7)
+
+
+def test_resized_intrinsics_keep_the_pixel_centre_convention():
+    cams = _trajectory(2)
+    half = cams.resized(48, 64)
+    # The top-left half-size pixel covers full-size pixels 0 and 1: its centre is full-size (0.5, 0.5).
+    ray = np.linalg.inv(cams.K[0]) @ np.array([0.5, 0.5, 1.0])
+    uv = half.K[0] @ ray
+    np.testing.assert_allclose(uv[:2] / uv[2], [0.0, 0.0], atol=1e-9)
+
+
+def test_unregistered_frames_are_interpolated_in_the_middle_and_trimmed_at_the_ends():
+    cams = _trajectory(8)
+    truth = cams.world_from_cam.copy()
+    cams.registered = np.array([False, True, True, False, True, True, True, False])
+    filled = fill_unregistered(cams)
+    assert registered_range(filled) == (1, 7)
+    mid = filled.world_from_cam[3]
+    np.testing.assert_allclose(mid[:3, 3], (truth[2, :3, 3] + truth[4, :3, 3]) / 2, atol=1e-9)
+    halfway = Rotation.from_matrix(truth[2, :3, :3]) * Rotation.from_rotvec(
+        (Rotation.from_matrix(truth[2, :3, :3]).inv() * Rotation.from_matrix(truth[4, :3, :3])).as_rotvec() / 2)
+    np.testing.assert_allclose(mid[:3, :3], halfway.as_matrix(), atol=1e-9)
+
+
+def test_trajectory_errors_ignore_a_similarity_and_see_a_perturbation():
+    cams = _trajectory(10)
+    R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    moved = cams.world_from_cam.copy()
+    moved[:, :3, :3] = R @ moved[:, :3, :3]
+    moved[:, :3, 3] = 2.5 * (R @ moved[:, :3, 3].T).T + [1, 2, 3]
+    e = trajectory_errors(moved, cams.world_from_cam)
+    assert e["ate_rmse"] < 1e-9 and e["rotation_error_deg_max"] < 1e-6 and e["scale"] == pytest.approx(0.4)
+    moved[4, :3, 3] += 0.5
+    assert trajectory_errors(moved, cams.world_from_cam)["ate_rmse"] > 0.01
+
+
+def test_tum_needs_intrinsics_and_eight_fields(tmp_path):
+    path = tmp_path / "t.txt"
+    path.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n")
+    with pytest.raises(ValueError, match="--intrinsics"):
+        load_tum(path, ["a", "b"], [1.0, 2.0], None, (10, 10))
+    with pytest.raises(FormatError, match="line 2 has 7 fields"):
+        load_tum(path, ["a", "b"], [1.0, 2.0], np.eye(3), (10, 10))

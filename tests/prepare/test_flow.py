@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+import torch
+
+from dynadepth.io.errors import FormatError
+from dynadepth.prepare.flow import (
+    DISFlow,
+    RAFTFlow,
+    compute_flow,
+    consistency,
+    frame_pairs,
+    load_flow,
+    make_estimator,
+    pair_path,
+)
+
+
+def test_dis_flow_matches_the_exact_flow(room_video_clip, seed):
+    clip = room_video_clip
+    frames = np.rint(clip.rgb * 255).astype(np.uint8)
+    flow, visible = clip.flow(3, 4)
+    estimate = DISFlow()(frames[3], frames[4])
+    error = np.linalg.norm(estimate - flow, axis=-1)[visible]
+    assert np.median(error) < 0.5, f"seed {seed}: median endpoint error {np.median(error):.2f} px"
+
+
+def test_forward_backward_check_finds_the_occlusions(room_video_clip, seed):
+    (fw, vis_f), (bw, _) = room_video_clip.flow(5, 9), room_video_clip.flow(9, 5)
+    valid = consistency(fw, bw)
+    agree = (valid == vis_f).mean()
+    assert agree > 0.97, f"seed {seed}: forward-backward validity agrees with true visibility on {agree:.3f}"
+    assert (~vis_f).any() and not valid[~vis_f].mean() > 0.5
+
+
+def test_flow_is_stored_as_float16_for_every_gap_and_direction(tmp_path):
+    rng = np.random.default_rng(0)
+    base = np.kron(rng.integers(0, 255, (12, 20, 3)), np.ones((4, 4, 1))).astype(np.uint8)
+    frames = np.stack([np.roll(base, 2 * k, axis=1) for k in range(5)])
+    compute_flow(frames, tmp_path, "dis", gaps=(1, 2))
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [pair_path(tmp_path, i, j).name for i, j in frame_pairs(5, (1, 2))]
+        + [pair_path(tmp_path, j, i).name for i, j in frame_pairs(5, (1, 2))])
+    with np.load(pair_path(tmp_path, 1, 3)) as data:
+        assert data["flow"].dtype == np.float16 and data["valid"].dtype == bool
+    flow, valid = load_flow(tmp_path, 1, 3)
+    inner = valid.copy()
+    inner[:, :8] = inner[:, -8:] = False
+    assert np.median(flow[inner][:, 0]) == pytest.approx(4.0, abs=0.25)  # two frames of a 2 px/frame pan
+    assert np.median(load_flow(tmp_path, 3, 1)[0][inner][:, 0]) == pytest.approx(-4.0, abs=0.25)
+
+
+def test_raft_loads_a_weights_file_through_the_user_path(tmp_path):
+    from torchvision.models.optical_flow import raft_small
+
+    torch.manual_seed(0)
+    model = raft_small(weights=None).eval()  # the real architecture, untrained: no download
+    torch.save(model.state_dict(), tmp_path / "raft_small.pth")
+    estimator = make_estimator(f"raft-small:{tmp_path / 'raft_small.pth'}")
+    assert isinstance(estimator, RAFTFlow)
+    rng = np.random.default_rng(1)
+    a, b = (rng.integers(0, 255, (64, 96, 3)).astype(np.uint8) for _ in range(2))
+    flow = estimator(a, b)
+    assert flow.shape == (64, 96, 2)
+    with torch.no_grad():  # RAFT needs >= 128 px: the estimator pads by replication and crops
+        t = [torch.nn.functional.pad(torch.from_numpy(x).permute(2, 0, 1)[None].float() / 127.5 - 1,
+                                     (0, 32, 0, 64), mode="replicate") for x in (a, b)]
+        direct = model(*t, num_flow_updates=12)[-1][0, :, :64, :96].permute(1, 2, 0).numpy()
+    np.testing.assert_allclose(flow, direct, atol=1e-4)
+
+
+def test_raft_errors_name_the_file_and_suggest_dis(tmp_path):
+    with pytest.raises(FileNotFoundError, match="--flow dis"):
+        make_estimator(f"raft:{tmp_path / 'missing.pth'}")
+    (tmp_path / "bad.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(FormatError, match=r"bad\.pth"):
+        make_estimator(f"raft:{tmp_path / 'bad.pth'}")
+    with pytest.raises(ValueError, match="unknown estimator"):
+        make_estimator("farneback")

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+from PIL import Image
+
+from dynadepth.io.errors import FormatError
+from dynadepth.io.video import write_video
+from dynadepth.prepare.frames import Selection, extract_frames, load_frames, working_size
+
+
+def _frames(n=6, h=60, w=100, seed=0):
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (h // 4, w // 4, 3)).astype(np.uint8)
+    big = np.kron(base, np.ones((4, 4, 1), np.uint8))
+    return np.stack([np.roll(big, k, axis=1) for k in range(n)])
+
+
+def test_working_size_keeps_aspect_and_multiples_of_8():
+    assert working_size(480, 854, 448) == (248, 448)  # 448 x 251.8, rounded to 8
+    assert working_size(128, 224, 448) == (128, 224)  # never upscaled
+    h, w = working_size(1080, 1920, 640)
+    assert h % 8 == 0 and w % 8 == 0 and abs(w / h - 1920 / 1080) < 0.03
+
+
+def test_video_frames_are_selected_and_resized(tmp_path):
+    frames = _frames(10, 64, 96)
+    write_video(tmp_path / "in.mp4", frames, crf=0)
+    meta = extract_frames(tmp_path / "in.mp4", tmp_path / "ws", Selection(start=2, end=9, stride=3, max_size=48))
+    assert [r["source_index"] for r in meta["frames"]] == [2, 5, 8]
+    out, names = load_frames(tmp_path / "ws")
+    assert names == ["frame_0001", "frame_0002", "frame_0003"] and out.shape == (3, 32, 48, 3)
+    import cv2
+
+    from dynadepth.io.video import read_video
+
+    decoded = read_video(tmp_path / "in.mp4")
+    assert np.array_equal(out[1], cv2.resize(decoded[5], (48, 32), interpolation=cv2.INTER_AREA))
+
+
+def test_image_folders_gray_16_bit_and_alpha_become_rgb8(tmp_path):
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    gray = (np.arange(40 * 64).reshape(40, 64) % 256).astype(np.uint8)
+    Image.fromarray(gray).save(folder / "a.png")
+    Image.fromarray(gray.astype(np.uint16) * 257).save(folder / "b.png")
+    rgba = np.dstack([np.stack([gray] * 3, -1), np.full_like(gray, 10)])
+    Image.fromarray(rgba, "RGBA").save(folder / "c.png")
+    extract_frames(folder, tmp_path / "ws", Selection())
+    out, _ = load_frames(tmp_path / "ws")
+    assert out.shape == (3, 40, 64, 3)
+    for k in range(3):
+        assert np.array_equal(out[k, ..., 0], gray) and np.array_equal(out[k, ..., 2], gray), k
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "corrupt", "one_frame", "sizes"])
+def test_bad_inputs_are_refused_naming_the_file(tmp_path, case):
+    path = tmp_path / "in.mp4"
+    if case == "empty":
+        path.write_bytes(b"")
+    elif case == "corrupt":
+        path.write_bytes(np.random.default_rng(0).integers(0, 255, 5000).astype(np.uint8).tobytes())
+    elif case == "one_frame":
+        write_video(path, _frames(1))
+    elif case == "sizes":
+        path = tmp_path / "imgs"
+        path.mkdir()
+        Image.fromarray(_frames(1)[0]).save(path / "a.png")
+        Image.fromarray(_frames(1, 64, 64)[0]).save(path / "b.png")
+    error = FileNotFoundError if case == "missing" else FormatError
+    with pytest.raises(error) as info:
+        extract_frames(path, tmp_path / "ws", Selection())
+    message = str(info.value)
+    assert str(path) in message
+    assert {"missing": "no such", "empty": "FFmpeg", "corrupt": "FFmpeg", "one_frame": "only one frame",
+            "sizes": "different sizes"}[case] in message
+    if case == "sizes":
+        assert "b.png" in message

@@ -1,0 +1,67 @@
+"""The whole pre-processing from a video file, then a short optimisation (smoke preset)."""
+
+import json
+
+import numpy as np
+
+from dynadepth.cli import main
+from dynadepth.prepare.cameras import load_colmap, load_json, trajectory_errors
+
+
+def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_folder, tmp_path, seed):
+    """Intrinsics are given here: 20 frames of a mostly forward-moving camera leave the focal length
+    weakly determined (benchmarks/bench_video.py measures the self-calibrated case on 48 frames)."""
+    ws = tmp_path / "ws"
+    K = room_video_clip.K[0]
+    args = ["run", str(room_video_folder / "video.mp4"), "-o", str(ws), "--preset", "smoke",
+            "--prior", f"folder:{room_video_folder / 'prior'}", "--gt", str(room_video_folder),
+            "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"]
+    assert main(args) == 0
+    cams = load_json(ws / "cameras.json")
+    assert cams.source == "sfm" and cams.registered.mean() >= 0.95, f"seed {seed}"
+    errors = trajectory_errors(cams.world_from_cam, room_video_clip.world_from_cam)
+    assert errors["ate_fraction_of_path"] < 0.02 and errors["rotation_error_deg_max"] < 1.0, f"seed {seed}: {errors}"
+    np.testing.assert_allclose(cams.K[0], K, atol=1e-6)  # given intrinsics stay fixed
+    # After the scale stage the cameras are in the prior's units: s = mean_i median(prior / D_sfm) over the
+    # SfM points, and D_sfm is the true depth times SfM's own scale, so the true path is 1 / c times ours
+    # with c = mean_i median(prior / true depth) over the same points.
+    clip = room_video_clip
+    ratios = []
+    for i, name in enumerate(cams.names):
+        sparse = np.load(ws / "sfm" / "sparse" / f"{name}.npz")
+        u, v = (np.rint(sparse["uv"][:, k]).astype(int) for k in (0, 1))
+        static = ~clip.dynamic_mask[i][v, u]
+        ratios.append(np.median(clip.prior[i][v, u][static] / clip.depth[i][v, u][static]))
+    c = float(np.mean(ratios))
+    assert abs(errors["scale"] * c - 1) < 0.03, f"seed {seed}: prior/true {c:.3f}, alignment {errors['scale']:.3f}"
+    metrics = json.loads((ws / "metrics.json").read_text())
+    assert {"full", "dynamic", "static"} <= set(metrics["final"]) and metrics["final"]["full"]["l1_rel"] > 0
+    assert metrics["cameras"] == "sfm" and metrics["flow"] == "dis"
+    depth = np.load(ws / "depth" / "frame_0003.npz")["depth"]
+    assert depth.shape == (128, 224) and np.all(depth > 0)
+
+    assert main(["export", "cameras", str(ws), "--format", "colmap"]) == 0
+    back = load_colmap(ws / "export" / "colmap", cams.names)
+    np.testing.assert_allclose(back.world_from_cam, cams.world_from_cam, atol=1e-6)
+
+    stages = json.loads((ws / "stages.json").read_text())
+    flow_file = ws / "flow" / "0000_0004.npz"
+    before = flow_file.stat().st_mtime_ns
+    assert main(args) == 0  # everything up to date: nothing recomputed
+    assert json.loads((ws / "stages.json").read_text()) == stages
+    assert main([*args, "--force", "flow", "--until", "flow"]) == 0
+    assert flow_file.stat().st_mtime_ns != before
+    assert "masks" not in json.loads((ws / "stages.json").read_text())  # later stages must recompute
+
+
+
+def test_until_stops_after_a_stage(room_video_folder, tmp_path):
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(ws), "--until", "flow", "--stride", "2"]) == 0
+    assert (ws / "frames" / "frame_0010.png").is_file() and not (ws / "frames" / "frame_0011.png").exists()
+    assert (ws / "flow" / "0000_0001.npz").is_file() and not (ws / "masks").exists()
+
+
+def test_video_input_refuses_ground_truth_only_options(room_video_folder, tmp_path, capsys):
+    assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(tmp_path), "--cameras", "gt"]) == 2
+    assert "Sintel-layout folder" in capsys.readouterr().err

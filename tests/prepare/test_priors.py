@@ -1,0 +1,127 @@
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from dynadepth.io.errors import FormatError
+from dynadepth.prepare.priors import HFDepth, MiDaSDepth, densify, disparity_to_depth, folder_prior, parse_spec
+
+NAMES = ["frame_0001", "frame_0002"]
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".npz", ".png", ".exr"])
+def test_folder_priors_read_every_format(tmp_path, suffix):
+    rng = np.random.default_rng(0)
+    truth = [rng.uniform(1, 9, (12, 16)).astype(np.float32) for _ in NAMES]
+    for name, d in zip(NAMES, truth, strict=True):
+        path = tmp_path / f"{name}{suffix}"
+        if suffix == ".npy":
+            np.save(path, d)
+        elif suffix == ".npz":
+            np.savez(path, depth=d)
+        elif suffix == ".png":
+            cv2.imwrite(str(path), np.rint(d * 1000).astype(np.uint16))
+        else:
+            import OpenEXR
+
+            OpenEXR.File({"type": OpenEXR.scanlineimage}, {"Z": d}).write(str(path))
+    loaded = folder_prior(tmp_path, NAMES, [0, 1], "depth")
+    for (_, got), want in zip(loaded, truth, strict=True):
+        tolerance = 1e-3 if suffix == ".png" else 1e-6
+        np.testing.assert_allclose(got / (1000 if suffix == ".png" else 1), want, atol=tolerance)
+
+
+def test_disparity_becomes_depth_with_a_positive_clamp(tmp_path):
+    disparity = np.array([[2.0, 0.5], [0.0, -1.0]], np.float32)
+    depth = disparity_to_depth(disparity)
+    assert depth[0, 0] == pytest.approx(0.5) and depth[0, 1] == pytest.approx(2.0)
+    assert np.all(np.isfinite(depth)) and np.all(depth > 0) and depth[1, 0] == depth[1, 1]
+    np.save(tmp_path / "frame_0001.npy", disparity)
+    np.save(tmp_path / "frame_0002.npy", disparity)
+    assert folder_prior(tmp_path, NAMES, [0, 1], "disparity")[0][1][0, 1] == pytest.approx(2.0)
+
+
+def test_nan_in_a_prior_names_the_file(tmp_path):
+    for name in NAMES:
+        d = np.ones((4, 4), np.float32)
+        if name == "frame_0002":
+            d[1, 1] = np.nan
+        np.save(tmp_path / f"{name}.npy", d)
+    with pytest.raises(FormatError, match=r"frame_0002\.npy: the prior has 1 NaN"):
+        folder_prior(tmp_path, NAMES, [0, 1], "depth")
+    with pytest.raises(ValueError, match="hf needs an argument"):
+        parse_spec("hf")
+
+
+def test_densified_sparse_depth_follows_the_true_depth(room_video_clip, seed):
+    clip = room_video_clip
+    i = 5
+    rng = np.random.default_rng(0)
+    _h, w = clip.depth.shape[1:]
+    static = np.flatnonzero(~clip.dynamic_mask[i].ravel())
+    pick = rng.choice(static, 400, replace=False)
+    uv = np.stack([pick % w, pick // w], 1).astype(np.float32)
+    dense = densify(np.rint(clip.rgb[i] * 255).astype(np.uint8), uv, clip.depth[i].ravel()[pick],
+                    clip.dynamic_mask[i])
+    rel = np.abs(dense / clip.depth[i] - 1)[~clip.dynamic_mask[i]]
+    assert np.median(rel) < 0.08, f"seed {seed}: median relative error {np.median(rel):.3f}"
+
+
+def _tiny_depth_anything(folder):
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, DPTImageProcessor
+
+    backbone = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+                            image_size=56, patch_size=14, out_features=["stage1", "stage2", "stage3", "stage4"],
+                            reshape_hidden_states=False)
+    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32],
+                                 fusion_hidden_size=16, head_hidden_size=8, patch_size=14)
+    torch.manual_seed(0)
+    model = DepthAnythingForDepthEstimation(config).eval()
+    with torch.no_grad():  # an untrained head outputs ~0; make its disparity clearly positive
+        model.head.conv3.bias.fill_(1.0)
+    model.save_pretrained(folder)
+    DPTImageProcessor(size={"height": 56, "width": 56}, keep_aspect_ratio=True, ensure_multiple_of=14,
+                      image_mean=[0.485, 0.456, 0.406], image_std=[0.229, 0.224, 0.225]).save_pretrained(folder)
+    return model
+
+
+def test_transformers_depth_models_load_from_a_local_folder(tmp_path):
+    model = _tiny_depth_anything(tmp_path / "da")
+    image = np.random.default_rng(0).integers(0, 255, (40, 72, 3)).astype(np.uint8)
+    net = HFDepth(str(tmp_path / "da"))
+    depth = net(image)
+    assert depth.shape == (40, 72) and np.all(depth > 0) and not net.metric
+    with torch.no_grad():
+        raw = model(**net.processor(images=image, return_tensors="pt")).predicted_depth[:, None]
+        raw = torch.nn.functional.interpolate(raw, size=(40, 72), mode="bicubic", align_corners=False)[0, 0]
+    np.testing.assert_allclose(depth, disparity_to_depth(raw.numpy()), rtol=1e-5)
+
+
+def test_a_missing_hf_model_says_what_to_do(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(RuntimeError, match="--prior sfm"):
+        HFDepth(str(tmp_path / "no-such-model"))
+
+
+def test_midas_checkpoints_load_through_the_user_path(tmp_path):
+    from dynadepth.model.midas import MiDaS
+
+    torch.manual_seed(0)
+    model = MiDaS("v21_small").eval()
+    with torch.no_grad():
+        model.scratch.output_conv[4].bias.fill_(0.5)
+    torch.save(model.state_dict(), tmp_path / "midas_v21_small_256.pt")
+    net = MiDaSDepth(str(tmp_path / "midas_v21_small_256.pt"))
+    assert net.model.arch == "v21_small" and net.input_size == 256
+    image = np.random.default_rng(0).integers(0, 255, (48, 80, 3)).astype(np.uint8)
+    depth = net(image)
+    assert depth.shape == (48, 80) and np.all(depth > 0)
+    from dynadepth.model.midas import preprocess
+
+    with torch.no_grad():
+        raw = torch.nn.functional.interpolate(model(preprocess(image, 256))[:, None], size=(48, 80), mode="bicubic",
+                                              align_corners=False)[0, 0].numpy()
+    np.testing.assert_allclose(depth, disparity_to_depth(raw), rtol=1e-5)
+    (tmp_path / "bad.pt").write_bytes(b"junk")
+    with pytest.raises(FormatError, match=r"bad\.pt"):
+        MiDaSDepth(str(tmp_path / "bad.pt"))

@@ -1,0 +1,37 @@
+import numpy as np
+import pytest
+
+from dynadepth.io.images import write_image
+from dynadepth.prepare.cameras import trajectory_errors
+from dynadepth.prepare.sfm import SfMError, run_sfm
+
+
+def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_clip, tmp_path, seed):
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
+    for name, image in zip(names, clip.rgb, strict=True):
+        write_image(tmp_path / "frames" / f"{name}.png", image)
+    true_focal = clip.K[0, 0, 0]
+    cams = run_sfm(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", clip.depth.shape[1:],
+                   focal=0.9 * true_focal)
+    assert cams.registered.all(), f"seed {seed}: registered {cams.registered.sum()} of {clip.frames}"
+    errors = trajectory_errors(cams.world_from_cam, clip.world_from_cam)
+    assert errors["ate_fraction_of_path"] < 0.02, f"seed {seed}: {errors}"
+    assert errors["rotation_error_deg_max"] < 1.0, f"seed {seed}: {errors}"
+    assert abs(cams.K[0, 0, 0] / true_focal - 1) < 0.05
+    sparse = np.load(tmp_path / "sfm" / "sparse" / "frame_0005.npz")
+    uv, depth = sparse["uv"], sparse["depth"]
+    truth = clip.depth[4][np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
+    ratio = depth / truth  # SfM depth is true depth up to the reconstruction's one scale
+    assert len(depth) > 50 and np.median(np.abs(ratio / np.median(ratio) - 1)) < 0.02
+
+
+def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path):
+    rng = np.random.default_rng(0)
+    image = np.kron(rng.random((24, 40, 3)), np.ones((4, 4, 1)))
+    names = [f"frame_{i + 1:04d}" for i in range(8)]
+    for name in names:
+        write_image(tmp_path / "frames" / f"{name}.png", image)
+    with pytest.raises(SfMError) as info:
+        run_sfm(tmp_path / "frames", names, None, tmp_path / "sfm", (96, 160), focal=150.0)
+    assert "camera translates" in str(info.value) and "--cameras FILE" in str(info.value)
