@@ -52,8 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
     run.add_argument("--cameras", help="sfm | gt | FILE (cameras.json, COLMAP model folder, TUM trajectory); "
                      "default gt for Sintel-layout input, else sfm")
-    run.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="pinhole intrinsics in the input's pixels "
-                     "(default: SfM estimates them)")
+    run.add_argument("--intrinsics", metavar="FX,FY,CX,CY[,K1,K2,P1,P2[,K3]]",
+                     help="pinhole intrinsics in the input's pixels, optionally OpenCV distortion coefficients "
+                     "(frames are then undistorted first); default: SfM estimates a pinhole camera")
     run.add_argument("--masks", help="folder of motion masks, white = moving (default: automatic)")
     run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gt "
                      "(default gt for Sintel-layout input, else dis)")

@@ -92,6 +92,9 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
                                                      (("flow", flow), ("prior", prior), ("cameras", cameras))
                                                      if v is not None}), source)
     ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
+    distortion = cam_io.parse_distortion(options.intrinsics)
+    if distortion is not None:
+        options.selection.undistort = (cam_io.parse_intrinsics(options.intrinsics), distortion)
     until = options.until
 
     meta = stage_frames(ws, source, options)

@@ -81,17 +81,30 @@ def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 
 def parse_intrinsics(text: str | None) -> np.ndarray | None:
-    """``fx,fy,cx,cy`` (pixels of the input's own resolution) -> 3x3, or None."""
+    """``fx,fy,cx,cy[,k1,k2,p1,p2[,k3]]`` (pixels of the input's own resolution) -> 3x3, or None."""
+    values = _intrinsics_values(text)
+    return None if values is None else intrinsics_matrix(*values[:4])
+
+
+def parse_distortion(text: str | None) -> np.ndarray | None:
+    """The OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) after fx,fy,cx,cy, or None."""
+    values = _intrinsics_values(text)
+    return None if values is None or len(values) == 4 else np.array(values[4:], float)
+
+
+def _intrinsics_values(text: str | None) -> list[float] | None:
     if not text:
         return None
     try:
-        fx, fy, cx, cy = (float(x) for x in text.split(","))
+        values = [float(x) for x in text.split(",")]
     except ValueError:
-        raise ValueError(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy, "
-                         "e.g. 520.9,521.0,325.1,249.7") from None
-    if fx <= 0 or fy <= 0:
+        values = []
+    if len(values) not in (4, 8, 9):
+        raise ValueError(f"--intrinsics {text!r}: expected fx,fy,cx,cy (e.g. 520.9,521.0,325.1,249.7), optionally "
+                         "followed by the distortion k1,k2,p1,p2[,k3]")
+    if values[0] <= 0 or values[1] <= 0:
         raise ValueError(f"--intrinsics {text!r}: focal lengths must be positive")
-    return intrinsics_matrix(fx, fy, cx, cy)
+    return values
 
 
 def load_json(path: Path) -> Cameras:

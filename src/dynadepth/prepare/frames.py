@@ -37,9 +37,13 @@ class Selection:
     stride: int = 1
     max_size: int = 448
     """Longest side of the working resolution in pixels; smaller inputs are not upscaled."""
+    undistort: tuple[np.ndarray, np.ndarray] | None = None
+    """(K, distortion coefficients) at the input's resolution: frames are undistorted before resizing."""
 
     def settings(self) -> dict:
-        return {"start": self.start, "end": self.end, "stride": self.stride, "max_size": self.max_size}
+        undistort = None if self.undistort is None else [np.asarray(a).tolist() for a in self.undistort]
+        return {"start": self.start, "end": self.end, "stride": self.stride, "max_size": self.max_size,
+                "undistort": undistort}
 
 
 def input_kind(path: Path) -> str:
@@ -185,6 +189,8 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     h, w = working_size(height, width, selection.max_size)
     records = []
     for k, (image, index, t) in enumerate(zip(images, kept, times, strict=True)):
+        if selection.undistort is not None:  # a pinhole image with the same K
+            image = cv2.undistort(image, selection.undistort[0], selection.undistort[1])
         if (h, w) != (height, width):
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         name = f"frame_{k + 1:04d}"

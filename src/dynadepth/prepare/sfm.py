@@ -123,7 +123,6 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     # let moving features that escaped the masks in. Scale them with the image (floors keep them sane).
     side = max(width, height) / 1000.0
     options.mapper.abs_pose_max_error = max(2.0, 12.0 * side)
-    options.mapper.init_max_error = max(1.5, 4.0 * side)
     options.mapper.filter_max_reproj_error = max(1.5, 4.0 * side)
     options.triangulation.merge_max_reproj_error = max(1.5, 4.0 * side)
     options.triangulation.complete_max_reproj_error = max(1.5, 4.0 * side)
@@ -131,14 +130,12 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
         options.ba_refine_principal_point = False
-    model_dir = work / "model"
-    if model_dir.exists():
-        shutil.rmtree(model_dir)
-    model_dir.mkdir(parents=True)
-    recons = pycolmap.incremental_mapping(database, frames_dir, model_dir, options)
-    if not recons:
+    recon = _best_mapping(database, frames_dir, work, options, len(names))
+    if recon is None:
         raise SfMError(f"{work}: COLMAP reconstructed nothing from {len(names)} frames ({SFM_HELP})")
-    recon = max(recons.values(), key=lambda r: r.num_reg_images())
+    model_dir = work / "model"
+    shutil.rmtree(model_dir, ignore_errors=True)
+    model_dir.mkdir(parents=True)
     recon.write_text(str(model_dir))
     cams = cameras_from_reconstruction(recon, names, width, height)
     shutil.rmtree(work / "sparse", ignore_errors=True)
@@ -150,6 +147,53 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
         raise SfMError(f"{work}: COLMAP registered only {count} of {len(names)} frames (fewer than half), too few "
                        f"to trust the poses ({SFM_HELP})")
     return cams
+
+
+def init_pairs(n: int, overlap: int = 10) -> list[tuple[int, int] | None]:
+    """Initial image pairs to try (COLMAP ids, 1-based): COLMAP's own choice, then wide pairs.
+
+    COLMAP's choice on short video can be a narrow pair that converges to a wrong solution (seen on the
+    TUM desk clip: 23% trajectory error, 1.45% from a wide pair), so wide pairs are mapped too and the
+    reconstruction that registers most frames with the smallest reprojection error is kept. The offsets
+    are ones sequential matching with quadratic overlap has matched (<= overlap, or a power of two).
+    """
+    offsets = [k for k in range(1, n) if k <= overlap or (k & (k - 1)) == 0]
+    k = max(k for k in offsets if k <= 16) if offsets else 0
+    pairs: list[tuple[int, int] | None] = [None]
+    if k >= 4:
+        pairs.append((1, 1 + k))
+        mid = (n - k) // 2 + 1
+        if mid > 1:
+            pairs.append((mid, mid + k))
+    return pairs
+
+
+def _best_mapping(database: Path, frames_dir: Path, work: Path, options, n: int):
+    import pycolmap
+
+    best, best_key = None, None
+    for pair in init_pairs(n):
+        out = work / "mapping"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        if pair is not None:
+            options.init_image_id1, options.init_image_id2 = pair
+        try:
+            recons = pycolmap.incremental_mapping(database, frames_dir, out, options)
+        except Exception as exc:  # a forced pair COLMAP cannot initialise from
+            log.debug("sfm: mapping from pair %s failed: %s", pair, exc)
+            continue
+        finally:
+            options.init_image_id1 = options.init_image_id2 = -1
+        if not recons:
+            log.debug("sfm: mapping from pair %s found no model", pair)
+        for recon in recons.values():
+            key = (recon.num_reg_images(), -recon.compute_mean_reprojection_error())
+            log.debug("sfm: init pair %s: %d registered, %.3f px", pair or "auto", key[0], -key[1])
+            if best_key is None or key > best_key:
+                best, best_key = recon, key
+    shutil.rmtree(work / "mapping", ignore_errors=True)
+    return best
 
 
 def estimate_focal(flow_dir: Path, n: int, size: tuple[int, int], masks: np.ndarray | None,
