@@ -145,7 +145,8 @@ def stage_frames(ws: Workspace, source: Path, options: RunOptions) -> dict:
 
 def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, gaps: tuple[int, ...],
                device: str) -> None:
-    with ws.stage("flow", {"estimator": options.flow, "gaps": list(gaps)}, after=("frames",)) as todo:
+    settings = {"estimator": options.flow, "gaps": list(gaps), "version": flow_io.VERSION}
+    with ws.stage("flow", settings, after=("frames",)) as todo:
         if not todo:
             return
         if options.flow == "gt":
@@ -466,7 +467,7 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
     if not todo:
         return json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     inputs, _ = load_workspace_inputs(ws, names, config, options, meta)
-    trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root))
+    trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior))
     checkpoint = ws.path("checkpoints", "last.pt")
     if require_checkpoint and not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
@@ -487,13 +488,20 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
     return metrics
 
 
-def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path) -> torch.nn.Module:
-    """The configured depth model. ``finetune`` here uses :class:`SmallDepthNet` fitted to the prior
-    (cached in ws/checkpoints/prior_network.pt); real pretrained networks plug into the same slot."""
+def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: str = "simulated") -> torch.nn.Module:
+    """The configured depth model. ``finetune`` fine-tunes the prior's own network when the prior is one
+    (hf:MODEL, midas:CHECKPOINT: step 0 reproduces the prior); otherwise (simulated, folder, sfm priors)
+    a :class:`SmallDepthNet` first fitted to the prior stands in for it (cached in
+    ws/checkpoints/prior_network.pt)."""
     if config.depth_model == "residual":
         return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid)
     if config.depth_model != "finetune":
         raise ValueError(f"unknown depth model {config.depth_model!r}; use residual or finetune")
+    kind, arg = priors.parse_spec(prior)
+    if kind in ("hf", "midas"):
+        from dynadepth.model.pretrained import load_network
+
+        return FinetuneDepth(load_network(kind, arg))
     torch.manual_seed(config.seed)
     network = SmallDepthNet(width=config.residual_width)
     cache = ws / "checkpoints" / "prior_network.pt"

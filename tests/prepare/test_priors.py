@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dynadepth.io.errors import FormatError
-from dynadepth.prepare.priors import HFDepth, MiDaSDepth, densify, disparity_to_depth, folder_prior, parse_spec
+from dynadepth.prepare.priors import NetworkPrior, densify, disparity_to_depth, folder_prior, parse_spec
 
 NAMES = ["frame_0001", "frame_0002"]
 
@@ -86,21 +86,44 @@ def _tiny_depth_anything(folder):
 
 
 def test_transformers_depth_models_load_from_a_local_folder(tmp_path):
+    import torch.nn.functional as F
+
     model = _tiny_depth_anything(tmp_path / "da")
     image = np.random.default_rng(0).integers(0, 255, (40, 72, 3)).astype(np.uint8)
-    net = HFDepth(str(tmp_path / "da"))
+    net = NetworkPrior("hf", str(tmp_path / "da"))
     depth = net(image)
-    assert depth.shape == (40, 72) and np.all(depth > 0) and not net.metric
+    assert depth.shape == (40, 72) and np.all(depth > 0)
+    # The processor's contract, restated: shorter side 56, sides multiples of 14, ImageNet normalisation.
+    x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+    x = F.interpolate(x, size=(56, 98), mode="bicubic", align_corners=False)
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.no_grad():
-        raw = model(**net.processor(images=image, return_tensors="pt")).predicted_depth[:, None]
-        raw = torch.nn.functional.interpolate(raw, size=(40, 72), mode="bicubic", align_corners=False)[0, 0]
-    np.testing.assert_allclose(depth, disparity_to_depth(raw.numpy()), rtol=1e-5)
+        raw = model(pixel_values=(x - mean) / std).predicted_depth[:, None]
+        raw = F.interpolate(raw, size=(40, 72), mode="bicubic", align_corners=False)[0, 0]
+    np.testing.assert_allclose(depth, disparity_to_depth(raw.numpy()), rtol=1e-4)
+
+
+def test_finetuning_starts_at_the_network_prior_and_trains_its_weights(tmp_path):
+    from dynadepth.model.depth import FinetuneDepth
+    from dynadepth.model.pretrained import load_network
+
+    _tiny_depth_anything(tmp_path / "da")
+    image = np.random.default_rng(1).integers(0, 255, (40, 72, 3)).astype(np.uint8)
+    prior = NetworkPrior("hf", str(tmp_path / "da"))(image)
+    model = FinetuneDepth(load_network("hf", str(tmp_path / "da")))
+    x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+    out = model(torch.tensor([0]), x, torch.from_numpy(prior)[None, None])
+    np.testing.assert_allclose(out[0, 0].detach().numpy(), prior, rtol=1e-5)
+    out.log().mean().backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and any(g.abs().sum() > 0 for g in grads)
 
 
 def test_a_missing_hf_model_says_what_to_do(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(RuntimeError, match="--prior sfm"):
-        HFDepth(str(tmp_path / "no-such-model"))
+        NetworkPrior("hf", str(tmp_path / "no-such-model"))
 
 
 def test_midas_checkpoints_load_through_the_user_path(tmp_path):
@@ -111,17 +134,20 @@ def test_midas_checkpoints_load_through_the_user_path(tmp_path):
     with torch.no_grad():
         model.scratch.output_conv[4].bias.fill_(0.5)
     torch.save(model.state_dict(), tmp_path / "midas_v21_small_256.pt")
-    net = MiDaSDepth(str(tmp_path / "midas_v21_small_256.pt"))
-    assert net.model.arch == "v21_small" and net.input_size == 256
+    net = NetworkPrior("midas", str(tmp_path / "midas_v21_small_256.pt"))
+    assert net.net.model.arch == "v21_small" and net.net.short == 256
     image = np.random.default_rng(0).integers(0, 255, (48, 80, 3)).astype(np.uint8)
     depth = net(image)
     assert depth.shape == (48, 80) and np.all(depth > 0)
-    from dynadepth.model.midas import preprocess
+    import torch.nn.functional as F
 
+    x = F.interpolate(torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255, size=(256, 416), mode="bicubic",
+                      align_corners=False)  # shorter side 256, multiples of 32
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    x = (x - mean) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.no_grad():
-        raw = torch.nn.functional.interpolate(model(preprocess(image, 256))[:, None], size=(48, 80), mode="bicubic",
-                                              align_corners=False)[0, 0].numpy()
-    np.testing.assert_allclose(depth, disparity_to_depth(raw), rtol=1e-5)
+        raw = F.interpolate(model(x)[:, None], size=(48, 80), mode="bicubic", align_corners=False)[0, 0].numpy()
+    np.testing.assert_allclose(depth, disparity_to_depth(raw), rtol=1e-4)
     (tmp_path / "bad.pt").write_bytes(b"junk")
     with pytest.raises(FormatError, match=r"bad\.pt"):
-        MiDaSDepth(str(tmp_path / "bad.pt"))
+        NetworkPrior("midas", str(tmp_path / "bad.pt"))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -132,15 +131,3 @@ def load_midas(path: Path) -> tuple[MiDaS, int]:
         raise FormatError(path, f"checkpoint does not match MiDaS {model.arch}: missing {missing[:4]}, "
                           f"unexpected {unexpected[:4]}", "is it MiDaS v2 or v2.1-small?")
     return model, model.input_size
-
-
-def preprocess(image: np.ndarray, size: int) -> torch.Tensor:
-    """RGB uint8 (H, W, 3) -> normalised (1, 3, h, w), shorter side ``size``, sides multiples of 32."""
-    import cv2
-
-    H, W = image.shape[:2]
-    scale = size / min(H, W)
-    h, w = (max(32, round(v * scale / 32) * 32) for v in (H, W))
-    x = cv2.resize(image, (w, h), interpolation=cv2.INTER_CUBIC).astype(np.float32) / 255.0
-    x = (x - np.array([0.485, 0.456, 0.406], np.float32)) / np.array([0.229, 0.224, 0.225], np.float32)
-    return torch.from_numpy(x).permute(2, 0, 1)[None]

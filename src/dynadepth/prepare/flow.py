@@ -29,6 +29,9 @@ from dynadepth.io.errors import FormatError
 
 log = logging.getLogger(__name__)
 
+VERSION = 2
+"""Bumped when an estimator's settings change, so that workspaces recompute their flow."""
+
 FB_THRESHOLD = 1.0
 """Forward-backward disagreement (pixels) above which a pixel counts as occluded."""
 

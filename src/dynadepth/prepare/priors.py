@@ -142,63 +142,34 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return (1.0 / np.maximum(disparity, 1e-12)).astype(np.float32)
 
 
-class HFDepth:
-    """A transformers depth-estimation model: a hub id (downloaded once into the HF cache) or a local folder."""
+class NetworkPrior:
+    """A pretrained network (:mod:`dynadepth.model.pretrained`) run frame by frame: uint8 RGB -> depth."""
 
-    def __init__(self, model: str, device: str = "cpu") -> None:
-        from transformers import AutoImageProcessor, AutoModelForDepthEstimation
+    def __init__(self, kind: str, arg: str, device: str = "cpu") -> None:
+        from dynadepth.model.pretrained import load_network
 
-        local = Path(model).is_dir()
         try:
-            self.processor = AutoImageProcessor.from_pretrained(model)
-            self.model = AutoModelForDepthEstimation.from_pretrained(model).eval().to(device)
+            self.net = load_network(kind, arg).eval().to(device)
         except (OSError, ValueError) as exc:
+            if kind != "hf":
+                raise
+            local = Path(arg).is_dir()
             where = "the folder" if local else "the Hugging Face hub (or your HF cache)"
             raise RuntimeError(
-                f"--prior hf:{model}: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
+                f"--prior hf:{arg}: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
                 "Download it once where there is internet (huggingface-cli download "
-                f"{model if not local else 'MODEL'}, or save_pretrained to a folder and give --prior hf:FOLDER), "
+                f"{arg if not local else 'MODEL'}, or save_pretrained to a folder and give --prior hf:FOLDER), "
                 "or use --prior sfm, which needs no network") from exc
-        config = self.model.config
-        self.metric = getattr(config, "depth_estimation_type", "relative") == "metric"
-        self.device = device
-        self.name = model
-
-    @torch.no_grad()
-    def __call__(self, image: np.ndarray) -> np.ndarray:
-        inputs = self.processor(images=image, return_tensors="pt").to(self.device)
-        predicted = self.model(**inputs).predicted_depth
-        if predicted.ndim == 3:
-            predicted = predicted[:, None]
-        out = torch.nn.functional.interpolate(predicted.float(), size=image.shape[:2], mode="bicubic",
-                                              align_corners=False)[0, 0].cpu().numpy()
-        if self.metric:
-            return np.maximum(out, 1e-3).astype(np.float32)
-        return disparity_to_depth(out)
-
-
-class MiDaSDepth:
-    """An original MiDaS checkpoint (v2 ResNeXt-101 or v2.1 small), see :mod:`dynadepth.model.midas`."""
-
-    def __init__(self, checkpoint: str, device: str = "cpu") -> None:
-        from dynadepth.model.midas import load_midas
-
-        self.model, self.input_size = load_midas(Path(checkpoint))
-        self.model = self.model.eval().to(device)
         self.device = device
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        from dynadepth.model.midas import preprocess
-
-        x = preprocess(image, self.input_size).to(self.device)
-        disparity = self.model(x)[:, None]
-        out = torch.nn.functional.interpolate(disparity, size=image.shape[:2], mode="bicubic", align_corners=False)
-        return disparity_to_depth(out[0, 0].cpu().numpy())
+        x = torch.from_numpy(image).permute(2, 0, 1)[None].float().to(self.device) / 255.0
+        return self.net(x)[0, 0].cpu().numpy().astype(np.float32)
 
 
 def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str], out: Path, device: str) -> None:
-    net = HFDepth(arg, device) if spec_kind == "hf" else MiDaSDepth(arg, device)
+    net = NetworkPrior(spec_kind, arg, device)
     todo = [i for i, n in enumerate(names) if not (out / f"{n}.npy").is_file()]
     for i in tqdm(todo, desc=f"prior ({spec_kind})", unit="frame", leave=False, disable=None):
         depth = net(frames[i])

@@ -1,0 +1,208 @@
+"""From a video file to consistent depth: the acceptance numbers of the pre-processing, measured.
+
+    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady] [--workdir DIR] [--json OUT]
+
+- room: a synthetic `room` clip handed over only as video.mp4 (plus --prior folder:DIR/prior, and --gt
+  for scoring): registered frames, camera-centre RMSE after a similarity alignment as a fraction of the
+  path length, rotation errors, the focal length found; final depth L1 rel against the same run with
+  ground-truth cameras and flow.
+- tum: the real TUM fr2/desk frames: registered frames, ATE / path length and rotation errors against
+  the motion-capture ground truth, with the published intrinsics (and distortion) and without any.
+- lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
+  registered frames, how much of each frame the automatic motion mask covers, and the temporal
+  consistency of the static background (evaluate.temporal) for the prior and for the final depth.
+
+Prints JSON, then a Markdown table. Run on one machine in one go; the numbers in the README come from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dynadepth.config import make_config
+from dynadepth.evaluate.temporal import temporal_consistency
+from dynadepth.io.sintel import read_cam
+from dynadepth.pipeline import RunOptions, final_masks, run
+from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
+from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.workspace import Workspace
+from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+TUM_INTRINSICS = "520.9,521.0,325.1,249.7"
+TUM_DISTORTION = "0.2312,-0.7849,-0.0033,-0.0001,0.9172"
+
+
+def _camera_errors(ws: Path, truth: np.ndarray) -> dict:
+    cams = load_json(ws / "cameras.json")
+    errors = trajectory_errors(cams.world_from_cam, truth)
+    return errors | {"registered": int(cams.registered.sum()), "frames": len(cams),
+                     "registered_fraction": float(cams.registered.mean()), "focal": float(cams.K[0, 0, 0])}
+
+
+def _sintel_poses(folder: Path) -> tuple[np.ndarray, float]:
+    poses, focal = [], 0.0
+    for path in sorted((folder / "camdata_left").glob("*.cam")):
+        K, cam_from_world = read_cam(path)
+        full = np.eye(4)
+        full[:3] = cam_from_world
+        poses.append(np.linalg.inv(full))
+        focal = float(K[0, 0])
+    return np.array(poses), focal
+
+
+def bench_room(root: Path, seed: int, preset: str) -> dict:
+    folder = root / f"room_{seed}"
+    if not (folder / "meta.json").is_file():
+        write_sintel_folder(render_clip(make_scene("room", seed=seed)), folder)
+    truth, focal = _sintel_poses(folder)
+    config = make_config(preset)
+    start = time.perf_counter()
+    video = run(folder / "video.mp4", root / f"ws_room_{seed}_video", config, preset,
+                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder)))
+    video_seconds = time.perf_counter() - start
+    reference = run(folder, root / f"ws_room_{seed}_gt", config, preset)
+    cams = _camera_errors(root / f"ws_room_{seed}_video", truth)
+    ratio = video["final"]["full"]["l1_rel"] / reference["final"]["full"]["l1_rel"]
+    return {"cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
+            "video": {r: video["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
+            "prior": {r: video["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
+            "gt_cameras_gt_flow": {r: reference["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
+            "l1_ratio_video_over_gt": ratio, "stage_seconds": Workspace(root / f"ws_room_{seed}_video").seconds(),
+            "seconds": video_seconds,
+            "checks": {"registered >= 95%": cams["registered_fraction"] >= 0.95,
+                       "centre RMSE <= 2% of path": cams["ate_fraction_of_path"] <= 0.02,
+                       "rotation error <= 1 deg": cams["rotation_error_deg_max"] <= 1.0,
+                       "L1 rel <= 1.15 x GT-input run": ratio <= 1.15}}
+
+
+def bench_tum(root: Path) -> dict:
+    folder = DATA / "tum-fr2-desk"
+    out = {}
+    for label, intrinsics in (("given intrinsics + distortion", f"{TUM_INTRINSICS},{TUM_DISTORTION}"),
+                              ("given intrinsics, no distortion", TUM_INTRINSICS), ("self-calibrated", None)):
+        ws = root / f"ws_tum_{len(out)}"
+        start = time.perf_counter()
+        run(folder / "rgb", ws, make_config("fast"), options=RunOptions(intrinsics=intrinsics, prior="sfm",
+                                                                        until="cameras"))
+        seconds = time.perf_counter() - start
+        meta = json.loads((ws / "frames" / "frames.json").read_text())
+        times = [float(Path(r["source_file"]).stem) for r in meta["frames"]]
+        names = [r["name"] for r in meta["frames"]]
+        truth = load_tum(folder / "groundtruth_interp_20frames.txt", names, times, np.eye(3), (480, 640))
+        out[label] = _camera_errors(ws, truth.world_from_cam) | {"seconds": seconds}
+    out["checks"] = {"all 20 registered": all(v["registered"] == 20 for v in out.values()),
+                     "ATE < 3% of path (given intrinsics)": out["given intrinsics + distortion"]
+                     ["ate_fraction_of_path"] < 0.03}
+    return out
+
+
+def bench_lady(root: Path, preset: str) -> dict:
+    ws = root / "ws_lady"
+    start = time.perf_counter()
+    run(DATA / "lady-running", ws, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
+    seconds = time.perf_counter() - start
+    cams = load_json(ws / "cameras.json")
+    names = cams.names
+    masks = final_masks(Workspace(ws), names)
+    prior = np.stack([np.load(ws / "prior" / f"{n}.npy") for n in names])
+    depth = np.stack([np.load(ws / "depth" / f"{n}.npz")["depth"] for n in names])
+    flows = {}
+    for i in range(len(names) - 1):
+        pair = load_flow(ws / "flow", i, i + 1)
+        if pair is not None:
+            flows[(i, i + 1)] = pair
+    before = temporal_consistency(prior, cams.K, cams.world_from_cam, flows, masks)
+    after = temporal_consistency(depth, cams.K, cams.world_from_cam, flows, masks)
+    coverage = masks.mean(axis=(1, 2))
+    return {"seconds": seconds, "stage_seconds": Workspace(ws).seconds(), "registered": int(cams.registered.sum()),
+            "frames": len(names), "mask_fraction": {"min": float(coverage.min()), "median": float(np.median(coverage)),
+                                                    "max": float(coverage.max())},
+            "temporal_prior": before, "temporal_final": after,
+            "temporal_improvement": 1 - after["median"] / before["median"],
+            "checks": {"registered >= 90%": cams.registered.mean() >= 0.9,
+                       "mask present in every frame": bool(coverage.min() > 0.01),
+                       "final more consistent than prior": after["median"] < before["median"]}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--preset", default="fast")
+    parser.add_argument("--skip", nargs="*", default=[], choices=["room", "tum", "lady"])
+    parser.add_argument("--workdir", type=Path)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.workdir or Path(tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        result: dict = {"benchmark": "video", "preset": args.preset}
+        if "room" not in args.skip:
+            result["room"] = {str(s): bench_room(root, s, args.preset) for s in args.seeds}
+        if "tum" not in args.skip:
+            result["tum"] = bench_tum(root)
+        if "lady" not in args.skip:
+            result["lady"] = bench_lady(root, args.preset)
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+    print_tables(result)
+    return 0
+
+
+def print_tables(result: dict) -> None:
+    for seed, r in result.get("room", {}).items():
+        c = r["cameras"]
+        print(f"\n### room from video.mp4, seed {seed}\n")
+        print("| registered | centre RMSE / path | rotation err mean / max | focal (true) | L1 rel prior | video | "
+              "GT cameras + flow | ratio |\n|---|---|---|---|---|---|---|---|")
+        print(f"| {c['registered']}/{c['frames']} | {100 * c['ate_fraction_of_path']:.2f}% | "
+              f"{c['rotation_error_deg_mean']:.2f} / {c['rotation_error_deg_max']:.2f} deg | {c['focal']:.1f} "
+              f"({c['true_focal']:.1f}) | {r['prior']['full']:.3f} | {r['video']['full']:.3f} | "
+              f"{r['gt_cameras_gt_flow']['full']:.3f} | {r['l1_ratio_video_over_gt']:.2f} |")
+        _checks(r["checks"])
+    if "tum" in result:
+        print("\n### TUM fr2/desk (20 real frames)\n")
+        print("| intrinsics | registered | ATE / path | rotation err mean / max | relative rotation err | focal "
+              "| time |\n|---|---|---|---|---|---|---|")
+        for label, t in result["tum"].items():
+            if label == "checks":
+                continue
+            print(f"| {label} | {t['registered']}/20 | {100 * t['ate_fraction_of_path']:.2f}% | "
+                  f"{t['rotation_error_deg_mean']:.2f} / {t['rotation_error_deg_max']:.2f} deg | "
+                  f"{t['relative_rotation_error_deg_mean']:.2f} deg | {t['focal']:.1f} | {t['seconds']:.0f} s |")
+        _checks(result["tum"]["checks"])
+    if "lady" in result:
+        r = result["lady"]
+        print("\n### lady-running (65 real frames), --flow dis --prior sfm\n")
+        stages = ", ".join(f"{k} {v:.0f} s" for k, v in r["stage_seconds"].items())
+        print(f"- {r['registered']}/{r['frames']} registered; total {r['seconds']:.0f} s ({stages})")
+        m = r["mask_fraction"]
+        print(f"- motion mask per frame: {100 * m['min']:.1f}% - {100 * m['max']:.1f}% of the pixels "
+              f"(median {100 * m['median']:.1f}%)")
+        tp, tf = r["temporal_prior"], r["temporal_final"]
+        print(f"- static background, relative disagreement with the next frame (median / clipped mean / share "
+              f"above 5%): prior {tp['median']:.4f} / {tp['mean']:.4f} / {tp['above_5pct']:.3f}, final "
+              f"{tf['median']:.4f} / {tf['mean']:.4f} / {tf['above_5pct']:.3f}: median "
+              f"{100 * r['temporal_improvement']:.0f}% lower")
+        _checks(r["checks"])
+
+
+def _checks(checks: dict) -> None:
+    print()
+    for name, ok in checks.items():
+        print(f"- [{'x' if ok else ' '}] {name}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
