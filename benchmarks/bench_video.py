@@ -77,7 +77,7 @@ def bench_room(root: Path, seed: int, preset: str) -> dict:
             "prior": {r: video["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "gt_cameras_gt_flow": {r: reference["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "l1_ratio_video_over_gt": ratio, "stage_seconds": Workspace(root / f"ws_room_{seed}_video").seconds(),
-            "seconds": video_seconds,
+            "seconds": sum(Workspace(root / f"ws_room_{seed}_video").seconds().values()) or video_seconds,
             "checks": {"registered >= 95%": cams["registered_fraction"] >= 0.95,
                        "centre RMSE <= 2% of path": cams["ate_fraction_of_path"] <= 0.02,
                        "rotation error <= 1 deg": cams["rotation_error_deg_max"] <= 1.0,
@@ -98,7 +98,8 @@ def bench_tum(root: Path) -> dict:
         times = [float(Path(r["source_file"]).stem) for r in meta["frames"]]
         names = [r["name"] for r in meta["frames"]]
         truth = load_tum(folder / "groundtruth_interp_20frames.txt", names, times, np.eye(3), (480, 640))
-        out[label] = _camera_errors(ws, truth.world_from_cam) | {"seconds": seconds}
+        out[label] = _camera_errors(ws, truth.world_from_cam) | {"seconds": sum(Workspace(ws).seconds().values())
+                                                                 or seconds}
     out["checks"] = {"all 20 registered": all(v["registered"] == 20 for v in out.values()),
                      "ATE < 3% of path (given intrinsics)": out["given intrinsics + distortion"]
                      ["ate_fraction_of_path"] < 0.03}
@@ -123,7 +124,9 @@ def bench_lady(root: Path, preset: str) -> dict:
     before = temporal_consistency(prior, cams.K, cams.world_from_cam, flows, masks)
     after = temporal_consistency(depth, cams.K, cams.world_from_cam, flows, masks)
     coverage = masks.mean(axis=(1, 2))
-    return {"seconds": seconds, "stage_seconds": Workspace(ws).seconds(), "registered": int(cams.registered.sum()),
+    stage_seconds = Workspace(ws).seconds()  # as measured when each stage last ran (reruns skip them)
+    return {"seconds": sum(stage_seconds.values()) or seconds, "stage_seconds": stage_seconds,
+            "registered": int(cams.registered.sum()),
             "frames": len(names), "mask_fraction": {"min": float(coverage.min()), "median": float(np.median(coverage)),
                                                     "max": float(coverage.max())},
             "temporal_prior": before, "temporal_final": after,
@@ -152,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             result["tum"] = bench_tum(root)
         if "lady" not in args.skip:
             result["lady"] = bench_lady(root, args.preset)
-    text = json.dumps(result, indent=2)
+    text = json.dumps(result, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
     print(text)
     if args.json:
         args.json.write_text(text + "\n")

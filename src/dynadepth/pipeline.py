@@ -268,7 +268,8 @@ def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, 
         if options.cameras == "sfm":
             cams = _sfm_cameras(ws, names, (h, w), gaps, K_hint, options, prior_after_cameras)
         elif options.cameras == "gt":
-            cams = _sintel_cameras(source, meta, names).resized(h, w)
+            stems = [Path(r["source_file"]).stem for r in meta["frames"]]
+            cams = cam_io.load_sintel_cameras(source, stems, names).resized(h, w)
         else:
             path = Path(options.cameras)
             if not path.exists():
@@ -302,24 +303,6 @@ def _timestamp(record: dict) -> float:
         return float(stem)
     except ValueError:
         return float(record["time"])
-
-
-def _sintel_cameras(source: Path, meta: dict, names: list[str]) -> cam_io.Cameras:
-    from dynadepth.io.sintel import read_cam
-
-    K, poses = [], []
-    for record in meta["frames"]:
-        stem = Path(record["source_file"]).stem
-        path = source / "camdata_left" / f"{stem}.cam"
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no camera file for --cameras gt (use --cameras sfm)")
-        k, cam_from_world = read_cam(path)
-        full = np.eye(4)
-        full[:3] = cam_from_world
-        K.append(k)
-        poses.append(np.linalg.inv(full))
-    H, W = meta["original_size"]
-    return cam_io.Cameras(np.array(K), np.array(poses), list(names), W, H, source="gt")
 
 
 def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],

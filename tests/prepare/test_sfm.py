@@ -26,7 +26,7 @@ def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_cli
     assert len(depth) > 50 and np.median(np.abs(ratio / np.median(ratio) - 1)) < 0.02
 
 
-def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path):
+def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):
     rng = np.random.default_rng(0)
     image = np.kron(rng.random((24, 40, 3)), np.ones((4, 4, 1)))
     names = [f"frame_{i + 1:04d}" for i in range(8)]
@@ -35,3 +35,6 @@ def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path):
     with pytest.raises(SfMError) as info:
         run_sfm(tmp_path / "frames", names, None, tmp_path / "sfm", (96, 160), focal=150.0)
     assert "camera translates" in str(info.value) and "--cameras FILE" in str(info.value)
+    # COLMAP's own log lines go to the workspace, not the terminal.
+    assert ".cc:" not in capfd.readouterr().err
+    assert "feature" in (tmp_path / "sfm" / "colmap.log").read_text().lower()

@@ -7,7 +7,6 @@ only the gap-1 flow files exist.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +17,7 @@ from torch import Tensor
 
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_image, read_mask
-from dynadepth.io.sintel import read_cam, read_dpt, read_flo
+from dynadepth.io.sintel import read_dpt, read_flo
 
 log = logging.getLogger(__name__)
 
@@ -78,13 +77,10 @@ def load_sintel_folder(folder: str | Path, flow: str = "gt", prior: str = "simul
         raise FormatError(folder / "clean", f"frames of different sizes {sorted(shapes)}", "resize them to one size")
     if len(images) < 2:
         raise FormatError(folder / "clean", "only one frame", "a video needs at least 2 frames")
-    cams = [read_cam(folder / "camdata_left" / f"{n}.cam") for n in names]
-    K = np.stack([c[0] for c in cams])
-    poses = []
-    for _, cam_from_world in cams:
-        full = np.eye(4)
-        full[:3] = cam_from_world
-        poses.append(np.linalg.inv(full))
+    from dynadepth.prepare.cameras import load_sintel_cameras
+
+    cams = load_sintel_cameras(folder, names)
+    K, poses = cams.K, cams.world_from_cam
     if prior != "simulated":
         raise ValueError(f"--prior {prior}: only 'simulated' is available for Sintel-layout folders so far")
     prior_maps = np.stack([np.load(folder / "prior" / f"{n}.npy") for n in names])
@@ -93,7 +89,7 @@ def load_sintel_folder(folder: str | Path, flow: str = "gt", prior: str = "simul
     inputs = ClipInputs(
         images=torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0,
         prior=torch.from_numpy(prior_maps).float()[:, None],
-        K=torch.from_numpy(K).float(), world_from_cam=torch.from_numpy(np.stack(poses)).float(), names=names)
+        K=torch.from_numpy(K).float(), world_from_cam=torch.from_numpy(poses).float(), names=names)
     if (folder / "dynamic_mask").is_dir():
         inputs.dynamic_mask = torch.from_numpy(np.stack([read_mask(folder / "dynamic_mask" / f"{n}.png")
                                                          for n in names]))
@@ -106,21 +102,17 @@ def load_sintel_folder(folder: str | Path, flow: str = "gt", prior: str = "simul
 
 
 def _load_gt_flow(folder: Path, inputs: ClipInputs, gaps: tuple[int, ...]) -> None:
-    meta_path = folder / "meta.json"
-    n = inputs.frames
-    if meta_path.is_file():
-        from dynadepth.synthetic import make_scene
+    from dynadepth.prepare.flow import frame_pairs, synthetic_scene
 
-        meta = json.loads(meta_path.read_text())
-        scene = make_scene(meta["scene"], frames=meta["frames"], height=meta["height"], width=meta["width"],
-                           seed=meta["seed"])
-        for k in gaps:
-            for i in range(n - k):
-                flow, visible = scene.flow(i, i + k)
-                inputs.flows[(i, i + k)] = torch.from_numpy(flow).float()
-                inputs.valid[(i, i + k)] = torch.from_numpy(visible)
-        log.info("exact flow for gaps %s from the synthetic scene in %s", gaps, meta_path)
+    scene = synthetic_scene(folder)
+    if scene is not None:
+        for i, j in frame_pairs(inputs.frames, gaps):
+            flow, visible = scene.flow(i, j)
+            inputs.flows[(i, j)] = torch.from_numpy(flow).float()
+            inputs.valid[(i, j)] = torch.from_numpy(visible)
+        log.info("exact flow for gaps %s from the synthetic scene in %s", gaps, folder / "meta.json")
         return
+    n = inputs.frames
     for i in range(n - 1):
         path = folder / "flow" / f"{inputs.names[i]}.flo"
         inputs.flows[(i, i + 1)] = torch.from_numpy(read_flo(path))

@@ -125,6 +125,28 @@ def _rotation_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
 
 
+def load_sintel_cameras(folder: Path, stems: list[str], names: list[str] | None = None) -> Cameras:
+    """A Sintel-layout folder's camdata_left/STEM.cam files (K, cam_from_world) at its own resolution."""
+    from dynadepth.io.sintel import read_cam
+
+    K, poses = [], []
+    for stem in stems:
+        path = folder / "camdata_left" / f"{stem}.cam"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no camera file for --cameras gt (use --cameras sfm)")
+        k, cam_from_world = read_cam(path)
+        full = np.eye(4)
+        full[:3] = cam_from_world
+        K.append(k)
+        poses.append(np.linalg.inv(full))
+    from PIL import Image
+
+    frames = folder / "clean" if (folder / "clean").is_dir() else folder / "final"
+    with Image.open(next(frames.glob("*.png"))) as im:
+        width, height = im.size
+    return Cameras(np.array(K), np.array(poses), list(names or stems), width, height, source="gt")
+
+
 def load_colmap(path: Path, names: list[str]) -> Cameras:
     """A COLMAP sparse model folder (cameras/images .txt or .bin); frames matched by image name stem."""
     import pycolmap

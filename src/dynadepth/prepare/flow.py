@@ -173,24 +173,31 @@ def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarr
     save_npz(pair_path(out, i, j), flow=forward.astype(dtype), valid=valid_ij)
 
 
+def synthetic_scene(source: Path):
+    """The synthetic scene a `dynadepth synth` folder was rendered from (its meta.json), or None."""
+    meta_path = source / "meta.json"
+    if not meta_path.is_file():
+        return None
+    from dynadepth.synthetic import make_scene
+
+    meta = json.loads(meta_path.read_text())
+    return make_scene(meta["scene"], frames=meta["frames"], height=meta["height"], width=meta["width"],
+                      seed=meta["seed"])
+
+
 def ground_truth_flow(source: Path, out: Path, n: int, gaps: tuple[int, ...], size: tuple[int, int]) -> None:
     """Exact flow of a synthetic scene (from meta.json), or a Sintel folder's gap-1 .flo files."""
-    meta_path = source / "meta.json"
-    if meta_path.is_file():
-        from dynadepth.synthetic import make_scene
-
-        meta = json.loads(meta_path.read_text())
-        if (meta["height"], meta["width"]) != tuple(size):
-            raise ValueError(f"--flow gt: {source} is {meta['width']}x{meta['height']} but the working size is "
-                             f"{size[1]}x{size[0]}; raise --max-size to {max(meta['height'], meta['width'])}")
-        scene = make_scene(meta["scene"], frames=meta["frames"], height=meta["height"], width=meta["width"],
-                           seed=meta["seed"])
+    scene = synthetic_scene(source)
+    if scene is not None:
+        if (scene.height, scene.width) != tuple(size):
+            raise ValueError(f"--flow gt: {source} is {scene.width}x{scene.height} but the working size is "
+                             f"{size[1]}x{size[0]}; raise --max-size to {max(scene.height, scene.width)}")
         for i, j in frame_pairs(n, gaps):
             if pair_path(out, i, j).is_file() and pair_path(out, j, i).is_file():
                 continue
             (fw, vf), (bw, vb) = scene.flow(i, j), scene.flow(j, i)
             save_pair(out, i, j, fw, bw, np.float32, vf, vb)
-        log.info("flow: exact ground truth for gaps %s from %s", gaps, meta_path)
+        log.info("flow: exact ground truth for gaps %s from %s", gaps, source / "meta.json")
         return
     from dynadepth.io.images import read_mask
     from dynadepth.io.sintel import read_flo

@@ -6,14 +6,17 @@ with one shared pinhole camera, fixed when ``--intrinsics`` are given, refined o
 COLMAP database and model under WS/sfm/, the sparse depth of each registered frame
 (WS/sfm/sparse/frame_0001.npz: ``uv`` (M, 2) pixel coordinates, ``depth`` (M,)) and returns the
 cameras. Unregistered frames at the ends are flagged for trimming; in the middle their poses are
-interpolated; fewer than half registered is an error that says what to try.
+interpolated; fewer than half registered is an error that says what to try. COLMAP's own log goes to
+WS/sfm/colmap.log.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +31,22 @@ SFM_HELP = ("what to try: make sure the camera translates (SfM cannot recover a 
             "or stands still), give the intrinsics with --intrinsics fx,fy,cx,cy, give moving-object masks "
             "with --masks DIR if large parts of the frame move, use --stride 2 for more baseline between "
             "frames, or bring your own poses with --cameras FILE (COLMAP model, TUM trajectory or cameras.json)")
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path):
+    """Send COLMAP's own (C++) log lines to ``path`` instead of the terminal while the block runs."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "a") as handle:
+        os.dup2(handle.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
 
 
 class SfMError(RuntimeError):
@@ -103,15 +122,18 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = threads
     extraction.sift.max_num_features = 4096
-    pycolmap.extract_features(database, frames_dir, image_names=image_names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    with colmap_log(work / "colmap.log"):
+        pycolmap.extract_features(database, frames_dir, image_names=image_names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = 10
     pairing.quadratic_overlap = True
-    pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                              device=pycolmap.Device.cpu)
+    with colmap_log(work / "colmap.log"):
+        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
+                                  device=pycolmap.Device.cpu)
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = threads
     options.multiple_models = True  # when a first model stops growing, later ones start from other pairs
@@ -179,7 +201,8 @@ def _best_mapping(database: Path, frames_dir: Path, work: Path, options, n: int)
         if pair is not None:
             options.init_image_id1, options.init_image_id2 = pair
         try:
-            recons = pycolmap.incremental_mapping(database, frames_dir, out, options)
+            with colmap_log(work / "colmap.log"):
+                recons = pycolmap.incremental_mapping(database, frames_dir, out, options)
         except Exception as exc:  # a forced pair COLMAP cannot initialise from
             log.debug("sfm: mapping from pair %s failed: %s", pair, exc)
             continue
