@@ -19,7 +19,7 @@ import torch
 
 from dynadepth.config import TrainConfig
 from dynadepth.evaluate import evaluate_sequence
-from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
+from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npy, save_npz
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import write_image, write_png16
 from dynadepth.model import FinetuneDepth, ResidualDepth, SmallDepthNet, fit_to_prior
@@ -165,17 +165,14 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
         out = ws.path("prior")
         size = frames.shape[1:3]
         sources = [r["source_index"] for r in meta["frames"]]
-        if kind == "simulated":
-            folder = source / "prior"
-            if not folder.is_dir():
+        if kind in ("simulated", "folder"):
+            folder = source / "prior" if kind == "simulated" else Path(arg)
+            if kind == "simulated" and not folder.is_dir():
                 raise FileNotFoundError(f"{folder}: no simulated prior here; --prior simulated is for folders written "
                                         "by `dynadepth synth`")
-            for name, (path, depth) in zip(names, priors.folder_prior(folder, names, sources, "depth"), strict=True):
-                save_npz_or_npy(out, name, _fit_size(depth, size, path))
-        elif kind == "folder":
-            loaded = priors.folder_prior(Path(arg), names, sources, options.prior_kind)
+            loaded = priors.folder_prior(folder, names, sources, "depth" if kind == "simulated" else options.prior_kind)
             for name, (path, depth) in zip(names, loaded, strict=True):
-                save_npz_or_npy(out, name, _fit_size(depth, size, path))
+                save_npy(out / f"{name}.npy", _fit_size(depth, size, path).astype(np.float32))
         elif kind == "sfm":
             if not ws.path("sfm", "sparse").is_dir():
                 raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
@@ -193,12 +190,6 @@ def _fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarra
                               f"the frames ({size[1]}x{size[0]})", "give priors computed on the same frames")
         depth = priors.resize_depth(depth, size)
     return depth
-
-
-def save_npz_or_npy(folder: Path, name: str, depth: np.ndarray) -> None:
-    from dynadepth.io.atomic import save_npy
-
-    save_npy(folder / f"{name}.npy", depth.astype(np.float32))
 
 
 def load_prior(ws: Workspace, names: list[str]) -> np.ndarray:
@@ -386,8 +377,8 @@ def _triangulated(ws: Workspace, cams: cam_io.Cameras, moving: np.ndarray | None
 
 
 def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, options: RunOptions,
-                          meta: dict) -> tuple[ClipInputs, int]:
-    """ClipInputs from the workspace, trimmed to the registered range; returns (inputs, first index)."""
+                          meta: dict) -> ClipInputs:
+    """ClipInputs from the workspace, trimmed to the registered range of frames."""
     from dynadepth.io.images import read_image
 
     cam_json = json.loads(ws.path("cameras.json").read_text())
@@ -416,7 +407,7 @@ def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, 
         inputs.dynamic_mask = torch.from_numpy(gt_masks) if gt_masks is not None else None
     if masks is not None:  # L_static trusts the masks the pipeline computed or was given, not --gt's
         inputs.motion_mask = torch.from_numpy(masks[keep])
-    return inputs, first
+    return inputs
 
 
 def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]):
@@ -449,7 +440,7 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
     metrics_path = ws.path("metrics.json")
     if not todo:
         return json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
-    inputs, _ = load_workspace_inputs(ws, names, config, options, meta)
+    inputs = load_workspace_inputs(ws, names, config, options, meta)
     trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior))
     checkpoint = ws.path("checkpoints", "last.pt")
     if require_checkpoint and not checkpoint.is_file():

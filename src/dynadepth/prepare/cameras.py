@@ -72,9 +72,6 @@ class Cameras:
         return Cameras(K, self.world_from_cam.copy(), list(self.names), width, height, self.registered.copy(),
                        self.source, self.scale, dict(self.extra))
 
-    def centres(self) -> np.ndarray:
-        return self.world_from_cam[:, :3, 3]
-
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
