@@ -84,8 +84,8 @@ def bench_room(root: Path, seed: int, preset: str) -> dict:
                        "L1 rel <= 1.15 x GT-input run": ratio <= 1.15}}
 
 
-def bench_tum(root: Path) -> dict:
-    folder = DATA / "tum-fr2-desk"
+def bench_tum(root: Path, data: Path) -> dict:
+    folder = data / "tum-fr2-desk"
     out = {}
     for label, intrinsics in (("given intrinsics + distortion", f"{TUM_INTRINSICS},{TUM_DISTORTION}"),
                               ("given intrinsics, no distortion", TUM_INTRINSICS), ("self-calibrated", None)):
@@ -106,10 +106,10 @@ def bench_tum(root: Path) -> dict:
     return out
 
 
-def bench_lady(root: Path, preset: str) -> dict:
+def bench_lady(root: Path, preset: str, data: Path) -> dict:
     ws = root / "ws_lady"
     start = time.perf_counter()
-    run(DATA / "lady-running", ws, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
+    run(data / "lady-running", ws, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
     seconds = time.perf_counter() - start
     cams = load_json(ws / "cameras.json")
     names = cams.names
@@ -143,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip", nargs="*", default=[], choices=["room", "tum", "lady"])
     parser.add_argument("--workdir", type=Path)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--data", type=Path, default=DATA, help=f"the shared real footage (default {DATA})")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
@@ -152,9 +153,9 @@ def main(argv: list[str] | None = None) -> int:
         if "room" not in args.skip:
             result["room"] = {str(s): bench_room(root, s, args.preset) for s in args.seeds}
         if "tum" not in args.skip:
-            result["tum"] = bench_tum(root)
+            result["tum"] = bench_tum(root, args.data)
         if "lady" not in args.skip:
-            result["lady"] = bench_lady(root, args.preset)
+            result["lady"] = bench_lady(root, args.preset, args.data)
     text = json.dumps(result, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
     print(text)
     if args.json:
