@@ -47,6 +47,15 @@ def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_fol
     back = load_colmap(ws / "export" / "colmap", cams.names)
     np.testing.assert_allclose(back.world_from_cam, cams.world_from_cam, atol=1e-6)
 
+    # Cameras from a file go through the same stage: the exported JSON comes back unchanged.
+    assert main(["export", "cameras", str(ws), "--format", "json", "-o", str(tmp_path / "cams.json")]) == 0
+    assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(tmp_path / "ws2"), "--cameras",
+                 str(tmp_path / "cams.json"), "--prior", f"folder:{room_video_folder / 'prior'}",
+                 "--until", "cameras"]) == 0
+    imported = load_json(tmp_path / "ws2" / "cameras.json")
+    np.testing.assert_allclose(imported.world_from_cam, cams.world_from_cam, atol=1e-9)
+    np.testing.assert_allclose(imported.K, cams.K, atol=1e-9)
+
     stages = json.loads((ws / "stages.json").read_text())
     flow_file = ws / "flow" / "0000_0004.npz"
     before = flow_file.stat().st_mtime_ns
