@@ -334,7 +334,6 @@ def stage_scale(ws: Workspace, names: list[str], meta: dict) -> None:
         from dynadepth.prepare.sfm import read_sparse_depth
 
         cams = cam_io.load_json(ws.path("sfm", "cameras_raw.json"))
-        extra = json.loads(ws.path("sfm", "cameras_raw.json").read_text())
         prior = load_prior(ws, names)
         moving = final_masks(ws, names)
         sparse_dir = ws.path("sfm", "sparse")
@@ -346,7 +345,6 @@ def stage_scale(ws: Workspace, names: list[str], meta: dict) -> None:
             origin = "static pixels triangulated from the flow"
         result = calibrate(prior, sparse, moving) | {"points": origin}
         scaled = cams.scaled(result["scale"])
-        scaled.extra = {k: extra[k] for k in ("trim", "registered_count") if k in extra}
         scaled.save(ws.path("cameras.json"))
         atomic_write_json(ws.path("scale.json"), result)
 
@@ -381,9 +379,8 @@ def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, 
     """ClipInputs from the workspace, trimmed to the registered range of frames."""
     from dynadepth.io.images import read_image
 
-    cam_json = json.loads(ws.path("cameras.json").read_text())
     cams = cam_io.load_json(ws.path("cameras.json"))
-    first, last = cam_json.get("trim", [0, len(names)])
+    first, last = cams.extra.get("trim", [0, len(names)])
     keep = list(range(first, last))
     images = np.stack([read_image(ws.path("frames", f"{names[i]}.png")) for i in keep])
     prior = load_prior(ws, [names[i] for i in keep])

@@ -15,6 +15,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 CLAMP = 1e-3
+"""Disparity below this fraction of the frame's 99th percentile is clamped (sky, far background).
+The numpy path of the folder priors uses the same constant."""
 
 
 def _fit_sides(height: int, width: int, short: int, multiple: int) -> tuple[int, int]:

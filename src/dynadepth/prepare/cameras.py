@@ -109,17 +109,14 @@ def load_json(path: Path) -> Cameras:
         data = json.loads(path.read_text())
         frames = data["frames"]
         K = np.array([f["K"] for f in frames], float)
+        extra = {k: v for k, v in data.items() if k not in ("width", "height", "frames", "source", "scale")}
         return Cameras(K, np.array([f["world_from_cam"] for f in frames], float),
                        [f.get("name", f"frame_{i + 1:04d}") for i, f in enumerate(frames)], int(data["width"]),
                        int(data["height"]), np.array([f.get("registered", True) for f in frames], bool),
-                       data.get("source", str(path)), float(data.get("scale", 1.0)))
+                       data.get("source", str(path)), float(data.get("scale", 1.0)), extra)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise FormatError(path, f"not a dynadepth cameras.json ({exc!r})",
                           "expected {width, height, frames: [{K, world_from_cam}]}") from exc
-
-
-def _rotation_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
-    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
 
 
 def load_sintel_cameras(folder: Path, stems: list[str], names: list[str] | None = None) -> Cameras:
@@ -153,30 +150,35 @@ def load_colmap(path: Path, names: list[str]) -> Cameras:
     except Exception as exc:  # pycolmap raises plain RuntimeError / ValueError on bad models
         raise FormatError(path, f"pycolmap cannot read a COLMAP model here ({exc})",
                           "give the folder holding cameras.txt/images.txt or cameras.bin/images.bin") from exc
-    by_stem = {Path(im.name).stem: im for im in recon.images.values() if im.has_pose}
-    width = height = None
-    K, poses, registered = [], [], []
-    for k, name in enumerate(names):
-        image = by_stem.get(name) or (list(by_stem.values())[k] if len(by_stem) == len(names) else None)
+    cams = from_reconstruction(recon, names, f"colmap:{path}")
+    if not cams.registered.any():
+        raise FormatError(path, "no image of the model matches the frames' names", "name the images like the frames")
+    return cams
+
+
+def from_reconstruction(recon, names: list[str], source: str) -> Cameras:
+    """Cameras of ``names`` from a pycolmap Reconstruction, images matched by name stem (by position when
+    no name matches and the counts agree); unregistered frames are interpolated (fill_unregistered)."""
+    posed = [im for im in recon.images.values() if im.has_pose]
+    by_stem = {Path(im.name).stem: im for im in posed}
+    by_position = sorted(posed, key=lambda im: im.name) if len(posed) == len(names) else None
+    K = np.repeat(np.eye(3)[None], len(names), axis=0)
+    poses = np.repeat(np.eye(4)[None], len(names), axis=0)
+    registered = np.zeros(len(names), bool)
+    width = height = 0
+    for i, name in enumerate(names):
+        image = by_stem.get(name) or (by_position[i] if by_position and not by_stem.keys() & set(names) else None)
         if image is None:
-            K.append(np.eye(3))
-            poses.append(np.eye(4))
-            registered.append(False)
             continue
-        cam = recon.cameras[image.camera_id]
-        width, height = cam.width, cam.height
-        Kc = np.array(cam.calibration_matrix(), float)
-        Kc[0, 2] -= 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5)
-        Kc[1, 2] -= 0.5
+        camera = recon.cameras[image.camera_id]
+        width, height = camera.width, camera.height
+        Kc = np.array(camera.calibration_matrix(), float)
+        Kc[:2, 2] -= 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5)
         cam_from_world = np.eye(4)
         cam_from_world[:3] = np.array(image.cam_from_world().matrix())
-        K.append(Kc)
-        poses.append(np.linalg.inv(cam_from_world))
-        registered.append(True)
-    if width is None:
-        raise FormatError(path, "no image of the model matches the frames' names", "name the images like the frames")
-    cams = Cameras(np.array(K), np.array(poses), list(names), width, height, np.array(registered), f"colmap:{path}")
-    return fill_unregistered(cams)
+        K[i], poses[i], registered[i] = Kc, np.linalg.inv(cam_from_world), True
+    cams = Cameras(K, poses, list(names), width, height, registered, source)
+    return fill_unregistered(cams) if registered.any() else cams
 
 
 def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | None, size: tuple[int, int]) -> Cameras:

@@ -26,12 +26,11 @@ from tqdm import tqdm
 
 from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import FormatError
+from dynadepth.model.pretrained import CLAMP as DISPARITY_CLAMP
 
 log = logging.getLogger(__name__)
 
 DEFAULT_VIDEO_PRIOR = "hf:depth-anything/Depth-Anything-V2-Small-hf"
-DISPARITY_CLAMP = 1e-3
-"""Disparity below this fraction of the frame's 99th percentile is clamped (sky, far background)."""
 
 DEPTH_SUFFIXES = (".npy", ".npz", ".png", ".exr", ".pfm", ".tif", ".tiff")
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.images import write_image
-from dynadepth.prepare.cameras import Cameras, fill_unregistered
+from dynadepth.prepare.cameras import Cameras, from_reconstruction
 
 log = logging.getLogger(__name__)
 
@@ -159,7 +159,7 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     shutil.rmtree(model_dir, ignore_errors=True)
     model_dir.mkdir(parents=True)
     recon.write_text(str(model_dir))
-    cams = cameras_from_reconstruction(recon, names, width, height)
+    cams = cameras_from_reconstruction(recon, names)
     shutil.rmtree(work / "sparse", ignore_errors=True)
     write_sparse_depth(recon, names, work / "sparse")
     count = int(cams.registered.sum())
@@ -270,25 +270,12 @@ def estimate_focal(flow_dir: Path, n: int, size: tuple[int, int], masks: np.ndar
     return focal
 
 
-def cameras_from_reconstruction(recon, names: list[str], width: int, height: int) -> Cameras:
-    by_name = {im.name: im for im in recon.images.values()}
-    K = np.repeat(np.eye(3)[None], len(names), axis=0)
-    poses = np.repeat(np.eye(4)[None], len(names), axis=0)
-    registered = np.zeros(len(names), bool)
-    for i, name in enumerate(names):
-        image = by_name.get(f"{name}.png")
-        if image is None or not image.has_pose:
-            continue
-        Kc = np.array(recon.cameras[image.camera_id].calibration_matrix(), float)
-        Kc[:2, 2] -= 0.5  # COLMAP's pixel centres are at +0.5
-        cam_from_world = np.eye(4)
-        cam_from_world[:3] = np.array(image.cam_from_world().matrix())
-        K[i], poses[i], registered[i] = Kc, np.linalg.inv(cam_from_world), True
-    cams = Cameras(K, poses, list(names), width, height, registered, source="sfm")
-    missing = [names[i] for i in np.flatnonzero(~registered)]
+def cameras_from_reconstruction(recon, names: list[str]) -> Cameras:
+    cams = from_reconstruction(recon, names, source="sfm")
+    missing = [names[i] for i in np.flatnonzero(~cams.registered)]
     if missing:
         log.warning("sfm: %d frames not registered: %s", len(missing), ", ".join(missing[:10]))
-    return fill_unregistered(cams) if registered.any() else cams
+    return cams
 
 
 def write_sparse_depth(recon, names: list[str], folder: Path) -> None:
