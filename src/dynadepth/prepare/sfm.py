@@ -56,47 +56,71 @@ class SfMError(RuntimeError):
 FOCAL_TRIES = (1.0, 0.85, 1.2, 0.7, 1.45)
 """Multiples of the self-calibrated focal length tried in turn until COLMAP registers enough frames."""
 
+FOCAL_DRIFT = 0.2
+"""A refined focal length further than this (relative) from its start is checked by a second mapping."""
+
 
 def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
             K: np.ndarray | None = None, focal: float | None = None, threads: int | None = None,
             enough: float = 0.95) -> Cameras:
     """Reconstruct; without ``K`` try focal lengths around ``focal`` (or COLMAP's guess) until at least
-    ``enough`` of the frames register, keeping the best attempt."""
+    ``enough`` of the frames register, keeping the best attempt.
+
+    On short clips the focal length is weakly constrained, and COLMAP's bundle adjustment can walk off to
+    a wrong focal length with a wrong trajectory (seen on a 20-frame room: 1.5x the true focal, 9%
+    trajectory error, 0.38 px reprojection error). When the refined focal drifts more than FOCAL_DRIFT
+    from its start, the clip is mapped again with the focal held at the start and refined only in a final
+    bundle adjustment, and the attempt with more registered frames, then the smaller reprojection error,
+    is kept (there: 1.02x, 0.5%, 0.16 px).
+    """
     if K is not None:
-        return _run_sfm_once(frames_dir, names, masks, work, size, K, None, threads)
+        return _run_sfm_once(frames_dir, names, masks, work, size, K, None, threads)[0]
     starts = [focal * m for m in FOCAL_TRIES] if focal else [None]
-    best, best_error = None, None
-    for attempt, start in enumerate(starts):
+    best, best_key, best_error = None, None, None
+
+    def attempt(start: float | None, refine: bool):
+        nonlocal best, best_key
+        cams, reproj = _run_sfm_once(frames_dir, names, masks, work, size, None, start, threads, refine)
+        key = (int(cams.registered.sum()), -reproj)
+        log.info("sfm: focal start %s%s: %d of %d registered, %.3f px, focal %.1f",
+                 f"{start:.1f}" if start else "auto", "" if refine else " (held until the final adjustment)",
+                 key[0], len(names), reproj, cams.K[0, 0, 0])
+        if best_key is None or key > best_key:
+            best, best_key = cams, key
+            for name, target in (("model", "best_model"), ("sparse", "best_sparse")):
+                shutil.rmtree(work / target, ignore_errors=True)
+                if (work / name).is_dir():
+                    shutil.copytree(work / name, work / target)
+        return cams
+
+    for start in starts:
         try:
-            cams = _run_sfm_once(frames_dir, names, masks, work, size, None, start, threads)
+            cams = attempt(start, True)
+            if start is not None and abs(cams.K[0, 0, 0] / start - 1) > FOCAL_DRIFT:
+                log.info("sfm: the focal length drifted from %.1f to %.1f px; mapping again with it held",
+                         start, cams.K[0, 0, 0])
+                attempt(start, False)
         except SfMError as exc:
             best_error = best_error or exc
-            log.info("sfm: attempt %d (focal start %s) failed: %s", attempt + 1, f"{start:.1f}" if start else "auto",
-                     str(exc).split(" (")[0])
+            log.info("sfm: focal start %s failed: %s", f"{start:.1f}" if start else "auto", str(exc).split(" (")[0])
             continue
-        if best is None or cams.registered.sum() > best.registered.sum():
-            best = cams
-            shutil.rmtree(work / "best_model", ignore_errors=True)
-            shutil.copytree(work / "model", work / "best_model")
-            if (work / "sparse").is_dir():
-                shutil.rmtree(work / "best_sparse", ignore_errors=True)
-                shutil.copytree(work / "sparse", work / "best_sparse")
-        if cams.registered.mean() >= enough:
+        if best.registered.mean() >= enough:
             break
-        log.info("sfm: attempt %d registered %d of %d frames; trying another focal start", attempt + 1,
-                 int(cams.registered.sum()), len(names))
+        log.info("sfm: best so far registers %d of %d frames; trying another focal start",
+                 int(best.registered.sum()), len(names))
     if best is None:
         raise best_error
-    if (work / "best_model").is_dir():  # the best attempt's model and sparse depth are the ones kept
-        for name, target in (("best_model", "model"), ("best_sparse", "sparse")):
-            if (work / name).is_dir():
-                shutil.rmtree(work / target, ignore_errors=True)
-                shutil.move(work / name, work / target)
+    for name, target in (("best_model", "model"), ("best_sparse", "sparse")):  # keep the best attempt's files
+        if (work / name).is_dir():
+            shutil.rmtree(work / target, ignore_errors=True)
+            shutil.move(work / name, work / target)
     return best
 
 
 def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
-                  K: np.ndarray | None, focal: float | None, threads: int | None) -> Cameras:
+                  K: np.ndarray | None, focal: float | None, threads: int | None,
+                  refine_focal: bool = True) -> tuple[Cameras, float]:
+    """One reconstruction; returns the cameras and the mean reprojection error (px)."""
     import pycolmap
 
     height, width = size
@@ -106,6 +130,7 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
         database.unlink()  # an interrupted run leaves a partial database; features are cheap to redo
     image_names = [f"{n}.png" for n in names]
     threads = threads or max(1, os.cpu_count() or 1)
+    pycolmap.set_random_seed(0)
     reader = pycolmap.ImageReaderOptions()
     if masks is not None:
         mask_dir = work / "colmap_masks"
@@ -131,9 +156,11 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = 10
     pairing.quadratic_overlap = True
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0  # COLMAP's default (-1) seeds from the clock: runs would differ
     with colmap_log(work / "colmap.log"):
         pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                                  device=pycolmap.Device.cpu)
+                                  verification_options=verification, device=pycolmap.Device.cpu)
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = threads
     options.multiple_models = True  # when a first model stops growing, later ones start from other pairs
@@ -148,13 +175,19 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     options.mapper.filter_max_reproj_error = max(1.5, 4.0 * side)
     options.triangulation.merge_max_reproj_error = max(1.5, 4.0 * side)
     options.triangulation.complete_max_reproj_error = max(1.5, 4.0 * side)
-    if K is not None:
+    if K is not None or not refine_focal:
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
         options.ba_refine_principal_point = False
     recon = _best_mapping(database, frames_dir, work, options, len(names))
     if recon is None:
         raise SfMError(f"{work}: COLMAP reconstructed nothing from {len(names)} frames ({SFM_HELP})")
+    if K is None and not refine_focal:  # the focal held during mapping is refined once, at the end
+        adjustment = pycolmap.BundleAdjustmentOptions()
+        adjustment.refine_focal_length = True
+        adjustment.print_summary = False
+        with colmap_log(work / "colmap.log"):
+            pycolmap.bundle_adjustment(recon, adjustment)
     model_dir = work / "model"
     shutil.rmtree(model_dir, ignore_errors=True)
     model_dir.mkdir(parents=True)
@@ -168,7 +201,7 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     if count < len(names) / 2:
         raise SfMError(f"{work}: COLMAP registered only {count} of {len(names)} frames (fewer than half), too few "
                        f"to trust the poses ({SFM_HELP})")
-    return cams
+    return cams, float(recon.compute_mean_reprojection_error())
 
 
 def init_pairs(n: int, overlap: int = 10) -> list[tuple[int, int] | None]:
