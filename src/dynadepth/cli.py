@@ -97,6 +97,32 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--skip", nargs="*", default=[], choices=["accuracy", "cost", "batching"])
     bench.add_argument("--json", type=Path, help="also write the JSON here")
 
+    suite = sub.add_parser("synth-suite", help="render the evaluation suite: six synthetic sequences (Sintel layout)")
+    suite.add_argument("-o", "--output", type=Path, required=True, help="output folder (one sub-folder per sequence)")
+    suite.add_argument("--seed", type=int, default=0, help="suite seed (default 0); any other gives a fresh suite")
+    suite.add_argument("--frames", type=int, default=None, help="frames per sequence (default 32)")
+    suite.add_argument("--size", type=_size, default=None, help="HxW (default 112x192)")
+    suite.add_argument("--scenes", nargs="+", help="a subset of the suite's scenes")
+
+    ev = sub.add_parser("eval", help="the paper's Table 1 protocol: every method on every sequence, tables and JSON")
+    ev.add_argument("data", type=Path, nargs="+", help="Sintel-layout sequence folders (e.g. from synth-suite: "
+                    "give the suite folder's sequences, DIR/*) or an MPI Sintel split (MPI-Sintel/training)")
+    ev.add_argument("-o", "--output", type=Path, required=True, help="where table.md, table.csv, results.json "
+                    "and the runs go")
+    ev.add_argument("--methods", help="comma-separated subset of prior,cvd,analytic,ours-noprior,ours,ours-mask "
+                    "(default all)")
+    ev.add_argument("--flow", default="dis", help="dis | dis-medium | raft | raft-small | raft:FILE | gt (default dis)")
+    ev.add_argument("--cameras", default="gt", choices=["gt", "sfm"], help="default gt (the data's .cam files)")
+    ev.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
+    ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    ev.add_argument("--prior", help="prior SPEC (default: the data's simulated prior when present, else "
+                    "hf:depth-anything/Depth-Anything-V2-Small-hf)")
+    ev.add_argument("--frames", default="clean", choices=["clean", "final"], help="MPI Sintel pass (default clean)")
+    ev.add_argument("--scale", default="calibration", choices=["calibration", "median"],
+                    help="one scale per sequence: the pre-processing calibration (default, the paper) or the "
+                    "median ratio to ground truth")
+    ev.add_argument("--max-size", type=int, default=448, help="longest side of the working resolution (default 448)")
+
     demo = sub.add_parser("demo", help="the demo: render 'room', run the method and baselines, print a table")
     _add_synth_args(demo, default_out="demo_output")
     demo.add_argument("--preset", default="fast", help="training preset (default fast)")
@@ -185,6 +211,35 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_synth_suite(args: argparse.Namespace) -> int:
+    from dynadepth.synthetic.suite import SUITE, SUITE_FRAMES, SUITE_SIZE, write_suite
+
+    scenes = tuple(args.scenes or SUITE)
+    unknown = [s for s in scenes if s not in SUITE]
+    if unknown:
+        raise ValueError(f"--scenes: {', '.join(unknown)} not in the suite ({', '.join(SUITE)})")
+    folders = write_suite(args.output, args.seed, args.frames or SUITE_FRAMES, args.size or SUITE_SIZE, scenes)
+    print(f"wrote {len(folders)} sequences (seed {args.seed}) to {args.output}/: {', '.join(f.name for f in folders)}")
+    print(f"evaluate them with: dynadepth eval {' '.join(str(f) for f in folders)} -o OUT")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
+
+    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else tuple(METHODS)
+    settings = EvalSettings(methods=methods, flow=args.flow, cameras=args.cameras, preset=args.preset,
+                            overrides=args.set, prior=args.prior, frames=args.frames, scale=args.scale,
+                            max_size=args.max_size)
+    results = evaluate_all(args.data, args.output, settings)
+    print((args.output / "table.md").read_text())
+    failed = [(m, s) for m, v in results["methods"].items() for s, r in v["sequences"].items() if "error" in r]
+    for method, seq in failed:
+        print(f"failed: {seq} / {method}: {results['methods'][method]['sequences'][seq]['error']}", file=sys.stderr)
+    print(f"wrote {args.output}/table.md, table.csv, results.json ({results['settings']['seconds']:.0f} s)")
+    return 1 if failed else 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     import json as _json
 
@@ -255,7 +310,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"synth": cmd_synth, "demo": cmd_demo, "run": cmd_run, "export": cmd_export, "bench": cmd_bench}
+COMMANDS = {"synth": cmd_synth, "synth-suite": cmd_synth_suite, "eval": cmd_eval, "demo": cmd_demo,
+            "run": cmd_run, "export": cmd_export, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,9 +29,9 @@ from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
-from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames
+from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import calibrate, triangulate_from_flow
-from dynadepth.prepare.workspace import STAGES, Workspace
+from dynadepth.prepare.workspace import STAGES, Workspace, fingerprint
 from dynadepth.viz.colormap import colorize_depth
 
 log = logging.getLogger(__name__)
@@ -135,8 +135,12 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
 
 def stage_frames(ws: Workspace, source: Path, options: RunOptions) -> dict:
     stat = source.stat()
-    settings = {"input": str(source.resolve()), "size": stat.st_size if source.is_file() else None,
-                "mtime": stat.st_mtime if source.is_file() else None} | options.selection.settings()
+    if source.is_file():
+        identity = {"size": stat.st_size, "mtime": stat.st_mtime}
+    else:  # a folder: its image files' names, sizes and times, so that new or re-rendered frames are noticed
+        identity = {"listing": fingerprint([(p.name, p.stat().st_size, p.stat().st_mtime)
+                                            for p in source_frame_files(source)])}
+    settings = {"input": str(source.resolve())} | identity | options.selection.settings()
     with ws.stage("frames", settings) as todo:
         if todo:
             extract_frames(source, ws.path("frames"), options.selection)

@@ -92,3 +92,61 @@ def test_bad_arguments():
         make_scene("kitchen")
     with pytest.raises(ValueError, match="at least 2 frames"):
         make_scene("room", frames=1)
+
+
+def _image_motion(name, seed, frames=12):
+    """Per frame pair: median |flow| of moving and of static pixels, moving fraction, the camera's path
+    length, and the moving pixels' median world speed over the camera's mean speed."""
+    scene = make_scene(name, frames=frames, height=48, width=80, seed=seed)
+    moving, static, fraction, world = [], [], [], []
+    for i in range(frames - 1):
+        flow, visible = scene.flow(i, i + 1)
+        speed = np.linalg.norm(flow, axis=2)
+        mask = scene.dynamic_mask(i)
+        fraction.append(mask.mean())
+        if (mask & visible).any():
+            moving.append(np.median(speed[mask & visible]))
+            world.append(np.median(np.linalg.norm(scene.scene_flow(i, i + 1)[mask], axis=1)))
+        static.append(np.median(speed[~mask & visible]))
+    centres = np.array([scene.world_from_cam(t)[:3, 3] for t in range(frames)])
+    path = np.linalg.norm(np.diff(centres, axis=0), axis=1).sum()
+    return np.array(moving), np.array(static), np.array(fraction), path, np.median(world) / (path / (frames - 1))
+
+
+def test_the_suite_scenes_differ_in_what_the_issue_asks(seed):
+    """Measured from the exact ground truth, not read off the scene definitions."""
+    walker = _image_motion("walker", seed)
+    traffic = _image_motion("traffic", seed)
+    orbit = _image_motion("orbit", seed)
+    # A large foreground vs small ones.
+    assert walker[2].max() > 0.09 and walker[2].max() > 2 * traffic[2].max(), f"seed {seed}"
+    # Fast objects under a weak camera: moving pixels move several times faster than the background,
+    # and the objects several times faster than the camera.
+    assert np.median(traffic[0]) > 3 * np.median(traffic[1]) and traffic[4] > 3, f"seed {seed}: {traffic}"
+    # Strong camera motion, slow objects: the orbit's camera travels far more than the traffic camera,
+    # and much faster than its objects.
+    assert orbit[3] > 3 * traffic[3] and orbit[4] < 0.5, f"seed {seed}: {orbit}"
+    # Objects along the camera's direction: in 'follow' one moving object travels the way the camera
+    # does, nearly as fast (the lead box), over the whole clip, from the rendered pixels' scene flow.
+    scene = make_scene("follow", frames=12, height=48, width=80, seed=seed)
+    index = scene.truth(0).object_index
+    motion = scene.scene_flow(0, 11)
+    camera = scene.world_from_cam(11)[:3, 3] - scene.world_from_cam(0)[:3, 3]
+    along = []
+    for k in np.flatnonzero(scene.moving_objects):
+        if (index == k).sum() >= 4:
+            v = np.median(motion[index == k], axis=0)
+            along.append((v @ camera / np.linalg.norm(v) / np.linalg.norm(camera),
+                          np.linalg.norm(v) / np.linalg.norm(camera)))
+    assert any(cos > 0.95 and 0.6 < ratio < 1.0 for cos, ratio in along), f"seed {seed}: {along}"
+
+
+def test_the_suite_writes_six_seeded_sequences(tmp_path):
+    from dynadepth.synthetic.suite import SUITE, write_suite
+
+    folders = write_suite(tmp_path, seed=3, frames=4, size=(24, 40))
+    assert [f.name for f in folders] == list(SUITE) and len(SUITE) >= 6
+    metas = [__import__("json").loads((f / "meta.json").read_text()) for f in folders]
+    assert [m["scene"] for m in metas] == list(SUITE)
+    assert len({m["seed"] for m in metas}) == len(SUITE)  # each its own seed, derived from the suite's
+    assert all(len(list((f / "depth").glob("*.dpt"))) == 4 for f in folders)

@@ -58,3 +58,44 @@ def temporal_consistency(depth: np.ndarray, K: np.ndarray, world_from_cam: np.nd
     allv = np.concatenate(values)
     return {"mean": float(np.minimum(allv, 1.0).mean()), "median": float(np.median(allv)),
             "above_5pct": float(np.mean(allv > 0.05)), "count": int(allv.size)}
+
+
+def temporal_error(depth: np.ndarray, gt: np.ndarray, flows: list, regions: dict[str, np.ndarray],
+                   max_depth: float = 80.0) -> dict[str, float | None]:
+    """Against ground truth: how wrongly the depth changes from each frame to the next (README, "Evaluation").
+
+    For frame i, its ground-truth flow v to frame i + 1 and each pixel x visible in both, the depth's
+    change along the flow, log D_{i+1}(x + v) - log D_i(x) (target pixel rounded), is compared with the
+    ground truth's change at the same pixels; the score is the mean absolute difference over every
+    (frame, pixel) of the region. It is scale-free (one scale per sequence cancels), 0 for a depth video
+    that changes exactly as the truth does, and it penalises flicker on moving objects as much as on the
+    static scene: a prior whose scale jitters by 5% from frame to frame scores about 0.05 everywhere.
+
+    Args:
+        depth, gt: (N, H, W) predicted and true depth.
+        flows: N - 1 entries (flow (H, W, 2) from i to i + 1, visible (H, W) bool) or None to skip a frame.
+        regions: name -> (N, H, W) bool; pixels of frame i are counted in the regions they belong to.
+    """
+    sums = {name: 0.0 for name in regions}
+    counts = {name: 0 for name in regions}
+    height, width = depth.shape[1:]
+    ys, xs = np.mgrid[0:height, 0:width]
+    for i, entry in enumerate(flows):
+        if entry is None:
+            continue
+        flow, visible = entry
+        tx = np.rint(xs + flow[..., 0]).astype(int)
+        ty = np.rint(ys + flow[..., 1]).astype(int)
+        inside = visible & (tx >= 0) & (tx < width) & (ty >= 0) & (ty < height)
+        tx, ty = np.clip(tx, 0, width - 1), np.clip(ty, 0, height - 1)
+        d0, d1 = depth[i], depth[i + 1][ty, tx]
+        g0, g1 = gt[i], gt[i + 1][ty, tx]
+        ok = inside & (d0 > 0) & (d1 > 0) & (g0 > 0) & (g1 > 0) & (g0 <= max_depth) & (g1 <= max_depth)
+        ok &= np.isfinite(d0) & np.isfinite(d1) & np.isfinite(g0) & np.isfinite(g1)
+        error = np.zeros(depth.shape[1:])
+        error[ok] = np.abs(np.log(d1[ok] / d0[ok]) - np.log(g1[ok] / g0[ok]))
+        for name, mask in regions.items():
+            use = ok & mask[i]
+            sums[name] += float(error[use].sum())
+            counts[name] += int(use.sum())
+    return {name: (sums[name] / counts[name] if counts[name] else None) for name in regions}

@@ -1,4 +1,6 @@
-"""The named synthetic scenes: ``cube`` (the paper's Sec. 5.1 experiment) and ``room``.
+"""The named synthetic scenes: ``cube`` (the paper's Sec. 5.1 experiment), ``room``, and the evaluation
+suite's ``walker`` (a large foreground), ``traffic`` (small fast objects, weak camera motion), ``orbit``
+(strong camera motion, slow objects) and ``follow`` (objects moving along the camera's direction).
 
 Each builder takes the clip length, image size and a seed. The seed jitters textures, positions,
 speeds and camera wobble within ranges that keep the scene's character (what moves, and how); the
@@ -120,7 +122,112 @@ def build_room(frames: int = 48, height: int = 128, width: int = 224, seed: int 
     return Scene("room", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
 
 
-SCENES: dict[str, Callable[..., Scene]] = {"cube": build_cube, "room": build_room}
+def build_walker(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """A large foreground: a person-sized box walks across close to the camera (a fifth of the frame and
+    more) while the camera strafes the other way; a small ball rolls slowly on the floor behind."""
+    b = _Builder(seed, frames)
+    b.wall("floor", "y", 1.5, frequency=1.0)
+    b.wall("ceiling", "y", -2.4, frequency=0.7)
+    b.wall("back_wall", "z", 8.0 + b.jitter(-0.5, 0.5), frequency=0.8)
+    b.wall("left_wall", "x", -4.0, frequency=0.9)
+    b.wall("right_wall", "x", 4.0, frequency=0.9)
+    camera = Trajectory(position=(-0.4, 0.0, 0.0), velocity=b.per_frame((0.9 + b.jitter(-0.1, 0.1), 0.0, 0.3)),
+                        wobble=(0.02, 0.03, 0.0), wobble_period=b.span / 2.5, wobble_phase=b.jitter(0, 2 * math.pi),
+                        rot_wobble=(0.01, 0.015, 0.003), rot_wobble_period=b.span / 1.8)
+    depth = 2.8 + b.jitter(-0.2, 0.2)
+    b.add("walker", "box", (0.32, 0.85, 0.18),
+          Trajectory(position=(1.2 + b.jitter(-0.1, 0.1), 0.65, depth),
+                     velocity=b.per_frame((-(2.2 + b.jitter(-0.2, 0.2)), 0.0, 0.2)),
+                     wobble=(0.0, 0.03, 0.0), wobble_period=b.span / 5.0, rotation=(0.0, 0.2, 0.0),
+                     angular_velocity=b.per_frame((0.0, -0.4, 0.0))), frequency=2.6)
+    b.add("ball", "sphere", (0.3,),
+          Trajectory(position=(-1.2 + b.jitter(-0.2, 0.2), 1.2, 5.8), velocity=b.per_frame((0.7, 0.0, 0.0)),
+                     angular_velocity=b.per_frame((0.0, 0.0, -2.3))), frequency=3.0)
+    return Scene("walker", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
+
+
+def build_traffic(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """Small, fast objects and weak camera motion: boxes and a ball cross a street quickly in both
+    directions at several depths while the camera creeps forward with a slight hand-held shake."""
+    b = _Builder(seed, frames)
+    b.wall("road", "y", 1.4, frequency=1.2)
+    b.wall("far_buildings", "z", 14.0 + b.jitter(-1.0, 1.0), frequency=0.6)
+    b.wall("left_buildings", "x", -5.5, frequency=0.8)
+    b.wall("right_buildings", "x", 5.5, frequency=0.8)
+    b.wall("sky", "y", -4.0, frequency=0.5)
+    camera = Trajectory(velocity=b.per_frame((0.1, 0.0, 0.4 + b.jitter(-0.1, 0.1))), wobble=(0.04, 0.025, 0.0),
+                        wobble_period=b.span / 3.0, wobble_phase=b.jitter(0, 2 * math.pi),
+                        rot_wobble=(0.008, 0.01, 0.004), rot_wobble_period=b.span / 2.6)
+    lanes = [(6.0, 1.0), (8.0, -1.0), (10.0, 1.0)]
+    for k, (z, direction) in enumerate(lanes):
+        travel = (5.5 + b.jitter(-0.5, 0.5)) * direction
+        b.add(f"car_{k + 1}", "box", (0.4, 0.25, 0.25),
+              Trajectory(position=(-travel / 2 + b.jitter(-0.3, 0.3), 1.15, z + b.jitter(-0.3, 0.3)),
+                         velocity=b.per_frame((travel, 0.0, 0.0)), rotation=(0.0, 0.0, 0.0)), frequency=3.2)
+    hop = 4.5 + b.jitter(-0.4, 0.4)
+    b.add("ball", "sphere", (0.25,),
+          Trajectory(position=(hop / 2, 0.6, 4.8 + b.jitter(-0.2, 0.2)), velocity=b.per_frame((-hop, 0.0, 0.0)),
+                     wobble=(0.0, 0.45, 0.0), wobble_period=b.span / 2.0,
+                     angular_velocity=b.per_frame((0.0, 0.0, 4.0))), frequency=3.4)
+    return Scene("traffic", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
+
+
+def build_orbit(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """Strong camera motion, slow objects: the camera sweeps 2.5 m sideways on an arc, turning to keep
+    the middle of the scene in view, while a box drifts and a sphere rolls slowly."""
+    b = _Builder(seed, frames)
+    b.wall("floor", "y", 1.3, frequency=1.0)
+    b.wall("back_wall", "z", 9.0 + b.jitter(-0.5, 0.5), frequency=0.8)
+    b.wall("left_wall", "x", -5.0, frequency=0.9)
+    b.wall("right_wall", "x", 5.0, frequency=0.9)
+    b.wall("ceiling", "y", -2.6, frequency=0.7)
+    b.add("pillar", "box", (0.3, 1.3, 0.3), Trajectory(position=(0.9, 0.0, 5.5)), frequency=2.0)
+    sweep = 2.5 + b.jitter(-0.2, 0.2)
+    turn = 2 * math.atan(sweep / 2 / 6.0)
+    camera = Trajectory(position=(-sweep / 2, -0.1, 0.3), velocity=b.per_frame((sweep, 0.0, 0.6)),
+                        rotation=(0.0, turn / 2, 0.0), angular_velocity=b.per_frame((0.0, -turn, 0.0)),
+                        wobble=(0.0, 0.03, 0.0), wobble_period=b.span / 2.2, wobble_phase=b.jitter(0, 2 * math.pi),
+                        rot_wobble=(0.01, 0.0, 0.004), rot_wobble_period=b.span / 1.7)
+    b.add("drifting_box", "box", (0.4, 0.4, 0.4),
+          Trajectory(position=(-0.8 + b.jitter(-0.2, 0.2), 0.9, 4.5), velocity=b.per_frame((0.5, 0.0, -0.4)),
+                     rotation=(0.0, 0.5, 0.0), angular_velocity=b.per_frame((0.0, 0.6, 0.0))), frequency=2.8)
+    b.add("rolling_sphere", "sphere", (0.35,),
+          Trajectory(position=(0.2 + b.jitter(-0.2, 0.2), 0.95, 7.0), velocity=b.per_frame((-0.6, 0.0, 0.0)),
+                     angular_velocity=b.per_frame((0.0, 0.0, 1.7))), frequency=3.0)
+    return Scene("orbit", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
+
+
+def build_follow(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """Objects moving along the camera's direction: the camera drives forward down a corridor behind a
+    box moving the same way a little slower (almost no optical flow), a box comes head-on, and another
+    pulls away ahead."""
+    b = _Builder(seed, frames)
+    b.wall("floor", "y", 1.3, frequency=1.1)
+    b.wall("ceiling", "y", -1.9, frequency=0.8)
+    b.wall("left_wall", "x", -2.4, frequency=0.9)
+    b.wall("right_wall", "x", 2.4, frequency=0.9)
+    b.wall("end_wall", "z", 16.0, frequency=0.6)
+    drive = 2.4 + b.jitter(-0.2, 0.2)
+    camera = Trajectory(velocity=b.per_frame((0.0, 0.0, drive)), wobble=(0.06, 0.03, 0.0),
+                        wobble_period=b.span / 2.4, wobble_phase=b.jitter(0, 2 * math.pi),
+                        rot_wobble=(0.01, 0.016, 0.004), rot_wobble_period=b.span / 1.9)
+    b.add("lead_box", "box", (0.35, 0.3, 0.35),
+          Trajectory(position=(0.5 + b.jitter(-0.1, 0.1), 0.9, 3.6 + b.jitter(-0.2, 0.2)),
+                     velocity=b.per_frame((0.0, 0.0, 0.85 * drive))), frequency=3.0)
+    b.add("oncoming_box", "box", (0.3, 0.3, 0.3),
+          Trajectory(position=(-1.2, 0.8, 11.0 + b.jitter(-0.5, 0.5)),
+                     velocity=b.per_frame((0.0, 0.0, -(4.0 + b.jitter(-0.3, 0.3)))),
+                     angular_velocity=b.per_frame((0.0, 0.7, 0.0))), frequency=3.0)
+    b.add("pulling_away", "sphere", (0.3,),
+          Trajectory(position=(1.2, 0.2, 4.5 + b.jitter(-0.3, 0.3)),
+                     velocity=b.per_frame((-0.2, 0.0, 2.0 * drive)), angular_velocity=b.per_frame((2.0, 0.0, 0.0))),
+          frequency=3.2)
+    return Scene("follow", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
+
+
+SCENES: dict[str, Callable[..., Scene]] = {"cube": build_cube, "room": build_room, "walker": build_walker,
+                                           "traffic": build_traffic, "orbit": build_orbit, "follow": build_follow}
+
 
 
 def make_scene(name: str, frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:

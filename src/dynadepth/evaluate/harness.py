@@ -1,0 +1,406 @@
+"""`dynadepth eval`: the paper's Table 1 protocol on any Sintel-layout data (README, "Evaluation").
+
+For every sequence the pre-processing (frames, flow from the flow stage, prior, masks, cameras from the
+data's .cam files, scale calibration) runs once, in OUT/runs/SEQ/prep/; each method then trains in
+its own workspace OUT/runs/SEQ/METHOD/ that starts from hard links to those files. A finished
+(sequence, method) leaves OUT/runs/SEQ/METHOD/result.json and is not run again with the same settings;
+an interrupted one continues from its checkpoint; one that fails is reported in the table and the
+others go on.
+
+Metrics (:mod:`dynadepth.evaluate.metrics`): L1 rel, log RMSE, RMSE, delta < 1.25 over Full, Dynamic and
+Static (the data's motion masks), ground truth beyond 80 m excluded, ONE scale per sequence: by default
+the pre-processing calibration's (the depth is in the prior's units, s = WS/scale.json, so metric depth
+is depth / s), or the median ratio to ground truth (``scale="median"``, the only choice with SfM
+cameras, whose units are arbitrary). Temporal: :func:`dynadepth.evaluate.temporal.temporal_error` along
+the data's ground-truth flow.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dynadepth.evaluate.metrics import REGIONS, evaluate_sequence
+from dynadepth.evaluate.temporal import temporal_error
+from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.prepare.workspace import fingerprint
+
+log = logging.getLogger(__name__)
+
+METHODS: dict[str, dict | None] = {
+    "prior": None,  # the single-frame initial depth, no training
+    "cvd": {"motion": "static"},  # static scene: zero scene flow with the same losses (CVD-style)
+    "analytic": {"motion": "analytic"},  # scene flow from the depths and the input flow (paper Sec. 5.1)
+    "ours-noprior": {"beta": 0.0},  # without L_prior
+    "ours": {},
+    "ours-mask": {"static_mask": True},  # with L_static on the motion masks' static pixels, gamma = 100
+}
+"""The method names of the table (fixed) and the config fields each one changes."""
+
+METRICS = ("l1_rel", "log_rmse", "rmse", "delta1", "temporal")
+LABELS = {"l1_rel": "L1 rel", "log_rmse": "log RMSE", "rmse": "RMSE", "delta1": "δ<1.25", "temporal": "temporal"}
+MASK_FOLDERS = ("dynamic_mask", "motion_mask", "motion_masks", "rigidity")
+"""Where a sequence's motion masks are looked for (white / non-zero = moving)."""
+PREP_FILES = ("frames", "flow", "prior", "masks", "sfm", "cameras.json", "scale.json", "stages.json")
+
+
+@dataclass
+class EvalSettings:
+    methods: tuple[str, ...] = tuple(METHODS)
+    flow: str = "dis"
+    cameras: str = "gt"
+    preset: str = "fast"
+    overrides: list[str] = field(default_factory=list)
+    prior: str | None = None  # default: the data's simulated prior when present, else the pipeline default
+    frames: str = "clean"  # which frames of real Sintel: clean | final
+    scale: str = "calibration"  # calibration | median
+    max_size: int = 448
+
+    def to_dict(self) -> dict:
+        return {"methods": list(self.methods), "flow": self.flow, "cameras": self.cameras, "preset": self.preset,
+                "overrides": list(self.overrides), "prior": self.prior, "frames": self.frames,
+                "scale": self.scale, "max_size": self.max_size}
+
+
+# -- sequences -------------------------------------------------------------------------------------
+
+
+def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[str, Path]:
+    """Sintel-layout sequence folders by name.
+
+    Each path is either one sequence (clean/ or final/ holding images, depth/, camdata_left/, ...) or the
+    root of an MPI Sintel split (clean/SEQ/, final/SEQ/, depth/SEQ/, camdata_left/SEQ/, flow/SEQ/,
+    occlusions/SEQ/ and a mask folder MASKS/SEQ/): a split's sequences are gathered as per-sequence
+    views of symbolic links in OUT/data/SEQ/ and nothing is copied.
+    """
+    found: dict[str, Path] = {}
+    for path in paths:
+        path = Path(path)
+        if not path.is_dir():
+            raise FileNotFoundError(f"{path}: no such folder (give Sintel-layout sequence folders or an MPI Sintel "
+                                    "split such as MPI-Sintel/training)")
+        if frames not in ("clean", "final"):
+            raise ValueError(f"--frames {frames}: use clean or final")
+        images = path / frames if (path / frames).is_dir() else path / ("final" if frames == "clean" else "clean")
+        if images.is_dir() and any(p.suffix.lower() == ".png" for p in images.iterdir()):
+            _add(found, path.name, path)
+            continue
+        if images.is_dir() and any(p.is_dir() for p in images.iterdir()):
+            for seq in sorted(p for p in images.iterdir() if p.is_dir()):
+                _add(found, seq.name, _sintel_view(path, seq.name, images.name, out / "data" / seq.name))
+            continue
+        raise ValueError(f"{path}: neither a Sintel-layout sequence (clean/*.png, depth/, camdata_left/) nor an MPI "
+                         "Sintel split (clean/SEQ/*.png); see README, 'Evaluation'")
+    if not found:
+        raise ValueError("no sequences to evaluate")
+    return found
+
+
+def _add(found: dict[str, Path], name: str, folder: Path) -> None:
+    if name in found:
+        raise ValueError(f"two sequences are named {name!r} ({found[name]} and {folder}); rename one")
+    found[name] = folder
+
+
+def _sintel_view(root: Path, seq: str, images: str, view: Path) -> Path:
+    """OUT/data/SEQ/{clean,depth,camdata_left,flow,occlusions,dynamic_mask} -> the split's SEQ folders."""
+    view.mkdir(parents=True, exist_ok=True)
+    links = {images: root / images / seq}
+    for sub in ("depth", "camdata_left", "flow", "occlusions"):
+        if (root / sub / seq).is_dir():
+            links[sub] = root / sub / seq
+    for sub in MASK_FOLDERS:
+        if (root / sub / seq).is_dir():
+            links["dynamic_mask"] = root / sub / seq
+            break
+    for name in ("depth", "camdata_left"):
+        if name not in links:
+            raise FileNotFoundError(f"{root / name / seq}: missing; evaluation needs ground-truth depth and "
+                                    "cameras (the MPI Sintel depth training data)")
+    for name, target in links.items():
+        link = view / name
+        if link.is_symlink() or link.exists():
+            if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
+                continue
+            link.unlink() if link.is_symlink() else shutil.rmtree(link)
+        link.symlink_to(target.resolve(), target_is_directory=True)
+    return view
+
+
+# -- one (sequence, method) --------------------------------------------------------------------------
+
+
+def _prep_options(folder: Path, settings: EvalSettings):
+    from dynadepth.pipeline import RunOptions
+    from dynadepth.prepare.frames import Selection
+
+    masks = folder / "dynamic_mask"
+    return RunOptions(cameras=settings.cameras, flow=settings.flow, prior=settings.prior, gt=str(folder),
+                      masks=str(masks) if masks.is_dir() else None,
+                      selection=Selection(max_size=settings.max_size))
+
+
+def _link_tree(source: Path, target: Path) -> None:
+    """Hard-link (copy where links are impossible) a workspace's pre-processing files into another."""
+    for name in PREP_FILES:
+        src = source / name
+        if not src.exists():
+            continue
+        dst = target / name
+        if src.is_dir():
+            shutil.copytree(src, dst, copy_function=_link_or_copy, dirs_exist_ok=True)
+        else:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if dst.exists():
+                dst.unlink()
+            _link_or_copy(src, dst)
+
+
+def _link_or_copy(src, dst) -> None:
+    try:
+        if os.path.exists(dst):
+            os.unlink(dst)
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
+    """The sequence's shared pre-processing (every stage before optimize) in RUNS/SEQ/prep/."""
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import run
+
+    prep = runs / seq / "prep"
+    options = _prep_options(folder, settings)
+    options.until = "scale"
+    run(folder, prep, make_config(settings.preset, settings.overrides), preset=settings.preset, options=options)
+    return prep
+
+
+def _prep_fingerprints(ws: Path) -> dict:
+    record = json.loads((ws / "stages.json").read_text()) if (ws / "stages.json").is_file() else {}
+    return {k: v.get("fingerprint") for k, v in record.items() if k != "optimize"}
+
+
+def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
+    """Train (or reuse) one method on one sequence and score it; returns the per-region metrics."""
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import run
+
+    ws = runs / seq / method
+    if METHODS[method] is not None:
+        config = make_config(settings.preset, settings.overrides, **METHODS[method])
+        if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
+            _link_tree(prep, ws)
+        run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))
+    else:
+        ws = prep
+    return score_workspace(ws, folder, settings.scale if settings.cameras == "gt" else "median",
+                           prior_only=METHODS[method] is None)
+
+
+def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_only: bool = False) -> dict:
+    """Metrics of a workspace's depth (or its prior, with ``prior_only``) against the sequence's truth."""
+    from dynadepth.pipeline import load_ground_truth
+    from dynadepth.prepare.cameras import load_json
+
+    meta = json.loads((ws / "frames" / "frames.json").read_text())
+    names = [f"frame_{i + 1:04d}" for i in range(len(meta["frames"]))]
+    cams = load_json(ws / "cameras.json")
+    first, last = cams.extra.get("trim", [0, len(names)])
+    keep = list(range(first, last))
+    size = tuple(meta["size"])
+    if prior_only:
+        depth = np.stack([np.load(ws / "prior" / f"{names[i]}.npy") for i in keep])
+    else:
+        depth = np.stack([np.load(ws / "depth" / f"{names[i]}.npz")["depth"] for i in keep])
+    gt, dynamic = load_ground_truth(folder, meta, keep, size)
+    if scale == "calibration":
+        s = json.loads((ws / "scale.json").read_text())["scale"]
+        factor: float | str = 1.0 / s
+    elif scale == "median":
+        factor = "median"
+    else:
+        raise ValueError(f"--scale {scale}: use calibration or median")
+    result = evaluate_sequence(depth, gt, dynamic, scale=factor)
+    flows = ground_truth_flows(folder, meta, keep, size)
+    regions = {"full": np.ones_like(gt, bool)}
+    if dynamic is not None:
+        regions |= {"dynamic": dynamic, "static": ~dynamic}
+    temporal = temporal_error(depth, gt, flows, regions)
+    out = {}
+    for region in REGIONS:
+        out[region] = {k: result[region][k] for k in ("l1_rel", "log_rmse", "rmse", "delta1", "count")}
+        out[region]["temporal"] = temporal.get(region)
+    out["scale"] = result["scale"]
+    return out
+
+
+def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]) -> list:
+    """Flow i -> i + 1 and visibility of the kept frames at the working size: a synthetic scene's exact
+    flow, or a Sintel folder's flow/*.flo and occlusions/*.png (nearest resize, vectors rescaled);
+    None for frames whose next frame was not selected or that have no flow file."""
+    import cv2
+
+    from dynadepth.io.images import read_mask
+    from dynadepth.io.sintel import read_flo
+    from dynadepth.prepare.flow import synthetic_scene
+
+    sources = [meta["frames"][i]["source_index"] for i in keep]
+    scene = synthetic_scene(folder)
+    files = sorted((folder / "flow").glob("*.flo")) if scene is None else []
+    out = []
+    for a in range(len(keep) - 1):
+        i, j = sources[a], sources[a + 1]
+        if j != i + 1:
+            out.append(None)
+            continue
+        if scene is not None and (scene.height, scene.width) == tuple(size):
+            out.append(scene.flow(i, j))
+            continue
+        if i >= len(files):
+            out.append(None)
+            continue
+        flow = read_flo(files[i])
+        occ_path = folder / "occlusions" / f"{files[i].stem}.png"
+        visible = ~read_mask(occ_path) if occ_path.is_file() else np.ones(flow.shape[:2], bool)
+        if flow.shape[:2] != tuple(size):
+            sy, sx = size[0] / flow.shape[0], size[1] / flow.shape[1]
+            flow = cv2.resize(flow, size[::-1], interpolation=cv2.INTER_NEAREST) * np.array([sx, sy], np.float32)
+            visible = cv2.resize(visible.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        out.append((flow, visible))
+    return out
+
+
+# -- the whole table -------------------------------------------------------------------------------
+
+
+def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings) -> dict:
+    """Run every method on every sequence (resumable), write OUT/table.md, table.csv, results.json."""
+    unknown = [m for m in settings.methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"--methods: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sequences = find_sequences(paths, out, settings.frames)
+    runs = out / "runs"
+    key = fingerprint(settings.to_dict() | {"methods": None})
+    results: dict = {"methods": {m: {"mean": {}, "sequences": {}} for m in settings.methods},
+                     "settings": settings.to_dict() | {"sequences": {k: str(v) for k, v in sequences.items()}}}
+    started = time.perf_counter()
+    for seq, folder in sequences.items():
+        try:
+            prep = prepare(seq, folder, runs, settings)
+            prep_error = None
+        except Exception as exc:
+            log.error("eval: %s: pre-processing failed: %s", seq, exc)
+            log.debug("%s", traceback.format_exc())
+            prep, prep_error = None, f"pre-processing failed: {exc}"
+        seq_key = fingerprint([key, _prep_fingerprints(prep)]) if prep else None
+        for method in settings.methods:
+            entry = results["methods"][method]["sequences"]
+            done = runs / seq / method / "result.json"
+            if done.is_file() and seq_key:
+                cached = json.loads(done.read_text())
+                if cached.get("key") == seq_key:
+                    entry[seq] = cached["metrics"]
+                    log.info("eval: %s / %s: done before", seq, method)
+                    continue
+            if prep_error:
+                entry[seq] = {"error": prep_error}
+                continue
+            log.info("eval: %s / %s", seq, method)
+            t0 = time.perf_counter()
+            try:
+                metrics = run_method(seq, folder, method, prep, runs, settings)
+            except Exception as exc:
+                log.error("eval: %s / %s failed: %s", seq, method, exc)
+                log.debug("%s", traceback.format_exc())
+                entry[seq] = {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
+                continue
+            metrics["seconds"] = time.perf_counter() - t0
+            entry[seq] = metrics
+            atomic_write_json(done, {"key": seq_key, "metrics": metrics})
+        write_tables(results, out)  # the table so far, after every sequence
+    results["settings"]["seconds"] = time.perf_counter() - started
+    write_tables(results, out)
+    return results
+
+
+def mean_over_sequences(sequences: dict) -> dict:
+    """Each metric's mean over the sequences that have it (every sequence weighs the same)."""
+    ok = [m for m in sequences.values() if "error" not in m]
+    mean: dict = {}
+    for region in REGIONS:
+        mean[region] = {}
+        for metric in METRICS:
+            values = [m[region][metric] for m in ok if m.get(region, {}).get(metric) is not None]
+            mean[region][metric] = float(np.mean(values)) if values else None
+    return mean
+
+
+def _fmt(value) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    return f"{value:.4f}" if abs(value) < 10 else f"{value:.3f}"
+
+
+def _row(metrics: dict) -> list[str]:
+    if "error" in metrics:
+        return [f"failed: {metrics['error'][:60]}"] + [""] * (len(REGIONS) * len(METRICS) - 1)
+    return [_fmt(metrics.get(r, {}).get(m)) for r in REGIONS for m in METRICS]
+
+
+def write_tables(results: dict, out: Path) -> None:
+    """OUT/table.md (the mean, then each sequence), OUT/table.csv (one row per sequence|mean and method),
+    OUT/results.json."""
+    settings = results["settings"]
+    methods = results["methods"]
+    for method in methods.values():
+        method["mean"] = mean_over_sequences(method["sequences"])
+        method["scored"] = sum("error" not in m for m in method["sequences"].values())
+    header = ["method"] + [f"{r.capitalize()} {LABELS[m]}" for r in REGIONS for m in METRICS]
+    lines = [f"# Depth accuracy ({len(settings['sequences'])} sequences)", "",
+             f"Input flow: **{settings['flow']}** (estimated by the flow stage); cameras: **{settings['cameras']}**; "
+             f"preset: **{settings['preset']}** {' '.join(settings['overrides'])}; "
+             f"one scale per sequence: **{settings['scale'] if settings['cameras'] == 'gt' else 'median'}**; "
+             "ground truth beyond 80 m excluded; Dynamic/Static from the motion masks. Lower is better except "
+             "δ<1.25. Temporal: mean |change of log depth along the ground-truth flow − true change| (README).", ""]
+
+    def table(rows: list[list[str]]) -> list[str]:
+        return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
+               ["| " + " | ".join(r) + " |" for r in rows] + [""]
+
+    count = {m: v["scored"] for m, v in methods.items()}
+    total = len(settings["sequences"])
+    lines += ["## Mean over sequences", ""]
+    lines += table([[name + ("" if count[name] == total else f" ({count[name]} of {total})"), *_row(v["mean"])]
+                    for name, v in methods.items()])
+    for seq in settings["sequences"]:
+        lines += [f"## {seq}", ""]
+        lines += table([[name, *_row(v["sequences"].get(seq, {"error": "not run"}))] for name, v in methods.items()])
+    atomic_write_bytes(out / "table.md", "\n".join(lines).encode())
+    rows = []
+    for name, v in methods.items():
+        for seq, metrics in [("mean", v["mean"]), *list(v["sequences"].items())]:
+            row = {"sequence": seq, "method": name, "error": metrics.get("error", "")}
+            for r in REGIONS:
+                for m in METRICS:
+                    row[f"{r}_{m}"] = "" if "error" in metrics else metrics.get(r, {}).get(m)
+            rows.append(row)
+    with open(out / "table.csv.tmp", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["sequence", "method"])
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(out / "table.csv.tmp", out / "table.csv")
+    atomic_write_json(out / "results.json", results)

@@ -1,0 +1,123 @@
+"""`dynadepth eval` on tiny sequences: the table's numbers against metrics computed here, independently."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from dynadepth.evaluate import harness
+from dynadepth.evaluate.harness import EvalSettings, evaluate_all, find_sequences
+from dynadepth.io.images import read_mask
+from dynadepth.io.sintel import read_dpt
+
+SMOKE = EvalSettings(methods=("prior", "ours"), flow="dis", preset="smoke")
+
+
+def _truth(folder):
+    gt = np.stack([read_dpt(p) for p in sorted((folder / "depth").glob("*.dpt"))]).astype(np.float64)
+    moving = np.stack([read_mask(p) for p in sorted((folder / "dynamic_mask").glob("*.png"))])
+    return gt, moving
+
+
+def _metrics_by_hand(pred, gt, region):
+    use = region & (gt > 0) & (gt <= 80)
+    d, t = pred[use], gt[use]
+    return {"l1_rel": np.mean(np.abs(d - t) / t), "log_rmse": np.sqrt(np.mean(np.log(d / t) ** 2)),
+            "rmse": np.sqrt(np.mean((d - t) ** 2)), "delta1": np.mean(np.maximum(d / t, t / d) < 1.25)}
+
+
+@pytest.fixture(scope="module")
+def evaluated(room_folder, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    broken = tmp_path_factory.mktemp("broken") / "no_cameras"
+    shutil.copytree(room_folder, broken)
+    shutil.rmtree(broken / "camdata_left")
+    return out, broken, evaluate_all([room_folder, broken], out, SMOKE)
+
+
+def test_table_numbers_are_the_metrics_of_the_written_depth(evaluated, room_folder, seed):
+    out, _, results = evaluated
+    seq = room_folder.name
+    gt, moving = _truth(room_folder)
+    s = json.loads((out / "runs" / seq / "prep" / "scale.json").read_text())["scale"]
+    prior = np.stack([np.load(p) for p in sorted((room_folder / "prior").glob("*.npy"))]).astype(np.float64)
+    ours = np.stack([np.load(p)["depth"] for p in sorted((out / "runs" / seq / "ours" / "depth").glob("*.npz"))])
+    for method, depth in (("prior", prior), ("ours", ours.astype(np.float64))):
+        # The protocol's one scale per sequence: the calibration's (depth is in the prior's units, s).
+        for region, mask in (("full", np.ones_like(moving)), ("dynamic", moving), ("static", ~moving)):
+            expected = _metrics_by_hand(depth / s, gt, mask)
+            got = results["methods"][method]["sequences"][seq][region]
+            for name, value in expected.items():
+                assert got[name] == pytest.approx(value, rel=1e-5), f"seed {seed}: {method} {region} {name}"
+    # The smoke run trains a little, so its depth differs from the prior's: the numbers are not a copy.
+    assert results["methods"]["ours"]["sequences"][seq]["full"]["l1_rel"] != \
+        results["methods"]["prior"]["sequences"][seq]["full"]["l1_rel"]
+
+
+def test_a_failed_sequence_is_reported_and_the_mean_is_over_the_others(evaluated, room_folder):
+    out, broken, results = evaluated
+    seq = room_folder.name
+    for method in ("prior", "ours"):
+        entry = results["methods"][method]
+        assert "camdata_left" in entry["sequences"][broken.name]["error"]
+        assert entry["scored"] == 1
+        for region in ("full", "dynamic", "static"):
+            assert entry["mean"][region] == {k: entry["sequences"][seq][region][k] for k in harness.METRICS}
+    table = (out / "table.md").read_text()
+    assert "failed: pre-processing failed" in table and "(1 of 2)" in table
+    assert f"{results['methods']['ours']['mean']['full']['l1_rel']:.4f}" in table
+    assert "dis" in table.split("##")[0]  # the header names the flow estimator
+    with open(out / "table.csv") as handle:
+        rows = {(r["sequence"], r["method"]): r for r in csv.DictReader(handle)}
+    assert float(rows[(seq, "ours")]["static_rmse"]) == pytest.approx(
+        results["methods"]["ours"]["sequences"][seq]["static"]["rmse"])
+    assert rows[(broken.name, "prior")]["error"]
+    assert json.loads((out / "results.json").read_text())["methods"]["ours"]["mean"] == \
+        results["methods"]["ours"]["mean"]
+
+
+def test_finished_runs_are_not_run_again(evaluated, room_folder, monkeypatch):
+    out, broken, results = evaluated
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished (sequence, method) ran again")
+
+    monkeypatch.setattr(harness, "run_method", refuse)
+    again = evaluate_all([room_folder, broken], out, SMOKE)
+    seq = room_folder.name
+    assert again["methods"]["ours"]["sequences"][seq] == results["methods"]["ours"]["sequences"][seq]
+    # The broken sequence is still reported (its pre-processing fails again, fast), not cached as done.
+    assert "error" in again["methods"]["ours"]["sequences"][broken.name]
+
+
+def test_an_mpi_sintel_split_is_found_and_scored_like_the_same_sequence_in_sintel_layout(evaluated, room_folder,
+                                                                                           tmp_path):
+    _, _, results = evaluated
+    root = tmp_path / "MPI-Sintel" / "training"
+    for sub, target in (("clean", "clean"), ("depth", "depth"), ("camdata_left", "camdata_left"), ("flow", "flow"),
+                        ("occlusions", "occlusions"), ("dynamic_mask", "rigidity")):
+        shutil.copytree(room_folder / sub, root / target / "alley_9")
+    sequences = find_sequences([root], tmp_path / "out")
+    assert list(sequences) == ["alley_9"]
+    view = sequences["alley_9"]
+    assert (view / "dynamic_mask").resolve() == (root / "rigidity" / "alley_9").resolve()
+    settings = EvalSettings(methods=("prior",), flow="dis", preset="smoke", prior=f"folder:{room_folder / 'prior'}")
+    split = evaluate_all([root], tmp_path / "out", settings)
+    # Same frames, cameras, prior and masks; temporal from the split's .flo files instead of the exact
+    # scene: every number agrees with the Sintel-layout run's.
+    mine = split["methods"]["prior"]["sequences"]["alley_9"]
+    theirs = results["methods"]["prior"]["sequences"][room_folder.name]
+    for region in ("full", "dynamic", "static"):
+        for name in harness.METRICS:
+            assert mine[region][name] == pytest.approx(theirs[region][name], rel=1e-4), (region, name)
+
+
+def test_unknown_methods_and_folders_are_refused_with_the_names(tmp_path):
+    with pytest.raises(ValueError, match="ours-typo"):
+        evaluate_all([tmp_path], tmp_path / "out", EvalSettings(methods=("ours-typo",)))
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        find_sequences([tmp_path / "nowhere"], tmp_path / "out")
+    with pytest.raises(ValueError, match="neither a Sintel-layout sequence"):
+        find_sequences([tmp_path], tmp_path / "out")
