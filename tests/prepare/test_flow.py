@@ -32,6 +32,40 @@ def test_forward_backward_check_finds_the_occlusions(room_video_clip, seed):
     assert (~vis_f).any() and not valid[~vis_f].mean() > 0.5
 
 
+def test_long_gap_flow_is_checked_against_and_filled_from_the_chained_gap_1_flows(room_video_clip, tmp_path, seed):
+    import shutil
+
+    from dynadepth.prepare.flow import chain_check
+
+    clip = room_video_clip
+    frames = np.rint(clip.rgb[:10] * 255).astype(np.uint8)
+    compute_flow(frames, tmp_path / "filled", "dis", gaps=(1, 8))
+    shutil.copytree(tmp_path / "filled", tmp_path / "checked")
+    for pair in [(0, 8), (8, 0), (1, 9), (9, 1)]:  # back to the direct flows, then the check alone
+        direct = DISFlow()(frames[pair[0]], frames[pair[1]]), DISFlow()(frames[pair[1]], frames[pair[0]])
+        np.savez(pair_path(tmp_path / "checked", *pair), flow=direct[0].astype(np.float16),
+                 valid=consistency(*direct))
+    chain_check(tmp_path / "checked", 10, (1, 8), fill=False)
+    for i, j in ((0, 8), (1, 9), (8, 0), (9, 1)):
+        truth, visible = clip.flow(i, j)
+        moving, static = clip.dynamic_mask[i] & visible, ~clip.dynamic_mask[i] & visible
+        direct = DISFlow()(frames[i], frames[j])
+        direct_valid = consistency(direct, DISFlow()(frames[j], frames[i]))
+        direct_bad = (np.linalg.norm(direct - truth, axis=-1)[direct_valid & moving] > 3).mean()
+        checked, checked_valid = load_flow(tmp_path / "checked", i, j)
+        filled, filled_valid = load_flow(tmp_path / "filled", i, j)
+        checked_error = np.linalg.norm(checked - truth, axis=-1)
+        filled_error = np.linalg.norm(filled - truth, axis=-1)
+        # The check alone only removes pixels, and of the moving ones it keeps fewer are > 3 px off.
+        assert not (checked_valid & ~direct_valid).any()
+        assert (checked_error[checked_valid & moving] > 3).mean() < direct_bad, f"seed {seed}: {(i, j)}"
+        # Filling from the chain keeps at least as many moving pixels as the check, most of them right,
+        # and the static scene stays reliable.
+        assert filled_valid[moving].mean() >= checked_valid[moving].mean(), f"seed {seed}: {(i, j)}"
+        assert (filled_error[filled_valid & moving] > 3).mean() < 0.15, f"seed {seed}: {(i, j)}"
+        assert (filled_error[filled_valid & static] > 3).mean() < 0.02, f"seed {seed}: {(i, j)}"
+
+
 def test_flow_is_stored_as_float16_for_every_gap_and_direction(tmp_path):
     rng = np.random.default_rng(0)
     base = np.kron(rng.integers(0, 255, (12, 20, 3)), np.ones((4, 4, 1))).astype(np.uint8)
