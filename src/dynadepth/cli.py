@@ -79,12 +79,17 @@ def build_parser() -> argparse.ArgumentParser:
                       help="continue the workspace's checkpoint, and fail if there is none (default: continue if any)")
     mode.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
 
-    export = sub.add_parser("export", help="write a workspace's results in other formats")
-    export.add_argument("what", choices=["cameras"], help="cameras: the workspace's cameras.json")
-    export.add_argument("workspace", type=Path)
-    export.add_argument("--format", required=True, choices=["colmap", "tum", "json"])
-    export.add_argument("-o", "--output", type=Path, help="where (default WS/export/cameras.{txt,json} or "
-                        "WS/export/colmap/)")
+    export = sub.add_parser("export", help="write a workspace's results in other formats (into WS/out/)")
+    export.add_argument("target", nargs="+", metavar="WS", help="the workspace (`export cameras WS` is the same "
+                        "as `export WS` with a camera format)")
+    export.add_argument("--format", required=True, action="append",
+                        choices=["exr", "png16", "ply", "scene-flow", "colmap", "tum", "json"],
+                        help="exr (float32 depth), png16 (16-bit depth + scale.json), ply (coloured world points per "
+                        "frame), scene-flow (npz), colmap | tum | json (cameras); repeat for several")
+    export.add_argument("-o", "--output", type=Path, help="where (default WS/out/, cameras WS/export/...)")
+    export.add_argument("--clean-edges", action="store_true",
+                        help="sharpen depth edges first (moving/static regions opened, edge bands from interiors)")
+    export.add_argument("--stride", type=int, default=1, help="ply: every n-th pixel in each direction (default 1)")
 
     bench = sub.add_parser("bench", help="benchmarks that print JSON and a Markdown table")
     bench.add_argument("what", choices=["method"], help="method: the method's accuracy and speed criteria")
@@ -241,23 +246,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    import json as _json
+    from dynadepth.export import export
 
-    from dynadepth.prepare.cameras import export, load_json
-
-    path = args.workspace / "cameras.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no cameras yet; run `dynadepth run INPUT -o {args.workspace} --until scale`")
-    cams = load_json(path)
-    default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[args.format]
-    out = args.output or args.workspace / "export" / default
-    times = None
-    frames_json = args.workspace / "frames" / "frames.json"
-    if frames_json.is_file():
-        records = _json.loads(frames_json.read_text())["frames"]
-        times = [r["time"] for r in records][: len(cams)]
-    export(cams, args.format, out, times)
-    print(f"wrote {out} ({len(cams)} cameras, {args.format})")
+    target = list(args.target)
+    if len(target) == 2 and target[0] == "cameras":
+        target = target[1:]
+        if any(f not in ("colmap", "tum", "json") for f in args.format):
+            raise ValueError("export cameras: --format colmap, tum or json")
+    if len(target) != 1:
+        raise ValueError(f"export: give one workspace, got {' '.join(args.target)}")
+    for fmt in args.format:
+        out = export(Path(target[0]), fmt, args.output, clean_edges=args.clean_edges, stride=args.stride)
+        print(f"wrote {out} ({fmt})")
     return 0
 
 

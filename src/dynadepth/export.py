@@ -1,0 +1,196 @@
+"""`dynadepth export WS --format ...`: a finished workspace's results in the formats other tools read.
+
+Everything goes to WS/out/ unless ``-o`` says otherwise:
+
+- ``exr``: depth_exr/frame_0001.exr, float32 z-depth in channel ``Z``;
+- ``png16``: depth_png16/frame_0001.png, 16-bit linear depth, and depth_png16/scale.json giving the
+  depth of one step (depth = value x depth_per_unit; 0 = no depth);
+- ``ply``: points/frame_0001.ply, each frame's pixels unprojected with its camera into world
+  coordinates, coloured by the frame (every ``stride``-th pixel);
+- ``scene-flow``: scene_flow.npz, ``scene_flow`` (N - 1, H, W, 3) S_{i->i+1} in world units and
+  ``names``;
+- ``colmap`` / ``tum`` / ``json``: the cameras (as ``dynadepth export cameras``).
+
+Units are the workspace's: the cameras' translation after the scale stage (the prior's units; metres
+when the prior is metric). With ``clean_edges`` depth is first cleaned along depth edges
+(:func:`clean_depth_edges`, paper Sec. 5.4).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from dynadepth.io.atomic import atomic_write_json, save_npz
+from dynadepth.io.formats import write_exr, write_ply
+from dynadepth.io.images import read_image, write_png16
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("exr", "png16", "ply", "scene-flow", "colmap", "tum", "json")
+
+
+@dataclass
+class Results:
+    """A finished workspace's frames, depth, cameras and scene flow (the trimmed, trained range)."""
+
+    names: list[str]
+    images: np.ndarray  # (N, H, W, 3) uint8
+    depth: np.ndarray  # (N, H, W) float32
+    K: np.ndarray  # (N, 3, 3)
+    world_from_cam: np.ndarray  # (N, 4, 4)
+    scene_flow: np.ndarray | None  # (N - 1, H, W, 3) S_{i->i+1}, world units
+
+
+def load_results(ws: str | Path) -> Results:
+    from dynadepth.prepare.cameras import load_json
+
+    ws = Path(ws)
+    depth_dir = ws / "depth"
+    if not depth_dir.is_dir() or not any(depth_dir.glob("*.npz")):
+        raise FileNotFoundError(f"{depth_dir}: no depth yet; finish `dynadepth run INPUT -o {ws}` first")
+    names = sorted(p.stem for p in depth_dir.glob("*.npz"))
+    cams = load_json(ws / "cameras.json")
+    index = {n: i for i, n in enumerate(cams.names)}
+    missing = [n for n in names if n not in index]
+    if missing:
+        raise ValueError(f"{ws / 'cameras.json'}: no camera for {', '.join(missing[:5])}; rerun the workspace")
+    keep = [index[n] for n in names]
+    depth = np.stack([np.load(depth_dir / f"{n}.npz")["depth"] for n in names]).astype(np.float32)
+    images = np.stack([read_image(ws / "frames" / f"{n}.png") for n in names])
+    if images.dtype != np.uint8:
+        images = np.rint(np.clip(images, 0, 1) * 255).astype(np.uint8)
+    flows = [ws / "scene_flow" / f"{n}.npz" for n in names[:-1]]
+    scene_flow = np.stack([np.load(p)["scene_flow"] for p in flows]) if flows and all(p.is_file() for p in flows) \
+        else None
+    return Results(names, images, depth, cams.K[keep], cams.world_from_cam[keep], scene_flow)
+
+
+def world_points(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+    """(H, W, 3) world coordinates of every pixel centre at its z-depth: X = R (D K^-1 x~) + t."""
+    height, width = depth.shape
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ np.linalg.inv(K).T
+    cam = rays * depth[..., None]
+    return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+
+
+def projected_scene_flow(scene_flow: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                         world_from_cam: np.ndarray) -> np.ndarray:
+    """(H, W, 2) image motion of each pixel's scene flow alone (camera held still), in pixels."""
+    X = world_points(depth, K, world_from_cam)
+    cam_from_world = np.linalg.inv(world_from_cam)
+
+    def project(points):
+        cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        uv = cam @ K.T
+        return uv[..., :2] / np.maximum(uv[..., 2:3], 1e-9)
+
+    return project(X + scene_flow) - project(X)
+
+
+def moving_regions(results: Results, threshold_px: float = 0.5) -> np.ndarray:
+    """(N, H, W) bool: pixels whose scene flow projects to more than ``threshold_px`` of image motion
+    (towards the next frame; the last frame takes its predecessor's)."""
+    n = len(results.depth)
+    if results.scene_flow is None:
+        return np.zeros(results.depth.shape, bool)
+    out = np.zeros(results.depth.shape, bool)
+    for i in range(n - 1):
+        motion = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i], results.world_from_cam[i])
+        out[i] = np.linalg.norm(motion, axis=-1) > threshold_px
+    out[n - 1] = out[n - 2] if n > 1 else out[n - 1]
+    return out
+
+
+def clean_depth_edges(depth: np.ndarray, moving: np.ndarray, radius: int = 2,
+                      edge_threshold: float = 0.05) -> np.ndarray:
+    """Sharpen one frame's depth edges (paper Sec. 5.4).
+
+    Moving and static regions are separated (``moving``, from the projected scene flow), each opened
+    (eroded then dilated by ``radius``) so that thin slivers join their surroundings; along the edges
+    between them and along depth discontinuities (neighbouring log depths differing by more than
+    ``edge_threshold``) a band of ``radius`` pixels takes the depth of the nearest interior pixel of its
+    own region. A blurred step becomes a clean step; pixels away from edges keep their values.
+    """
+    structure = np.ones((3, 3), bool)
+    region = ndimage.binary_dilation(ndimage.binary_erosion(moving, structure, radius, border_value=1),
+                                     structure, radius)
+    log_depth = np.log(np.maximum(depth, 1e-9))
+    spread = ndimage.maximum_filter(log_depth, size=3) - ndimage.minimum_filter(log_depth, size=3)
+    edges = spread > edge_threshold
+    boundary = region ^ ndimage.binary_erosion(region, structure, border_value=1)
+    boundary |= ~region ^ ndimage.binary_erosion(~region, structure, border_value=1)
+    band = ndimage.binary_dilation(edges | boundary, structure, radius)
+    out = depth.copy()
+    for mask in (region, ~region):
+        interior = mask & ~band
+        todo = mask & band
+        if not interior.any() or not todo.any():
+            continue
+        _, (iy, ix) = ndimage.distance_transform_edt(~interior, return_indices=True)
+        out[todo] = depth[iy[todo], ix[todo]]
+    return out
+
+
+def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges: bool = False,
+           stride: int = 1) -> Path:
+    """Write one format (module docstring); returns the file or folder written."""
+    ws = Path(ws)
+    if fmt not in FORMATS:
+        raise ValueError(f"--format {fmt}: use one of {', '.join(FORMATS)}")
+    if fmt in ("colmap", "tum", "json"):
+        return _export_cameras(ws, fmt, out)
+    results = load_results(ws)
+    depth = results.depth
+    if clean_edges:
+        moving = moving_regions(results)
+        depth = np.stack([clean_depth_edges(d, m) for d, m in zip(depth, moving, strict=True)])
+    root = Path(out) if out else ws / "out"
+    if fmt == "exr":
+        target = root / "depth_exr"
+        for name, d in zip(results.names, depth, strict=True):
+            write_exr(target / f"{name}.exr", d)
+    elif fmt == "png16":
+        target = root / "depth_png16"
+        unit = float(np.max(depth)) / 65535.0
+        for name, d in zip(results.names, depth, strict=True):
+            write_png16(target / f"{name}.png", np.clip(np.rint(d / unit), 0, 65535).astype(np.uint16))
+        atomic_write_json(target / "scale.json", {"depth_per_unit": unit, "note": "depth = value * depth_per_unit, "
+                                                  "in the workspace's units (cameras.json); 0 = no depth"})
+    elif fmt == "ply":
+        if stride < 1:
+            raise ValueError(f"--stride {stride}: must be at least 1")
+        target = root / "points"
+        for i, name in enumerate(results.names):
+            X = world_points(depth[i], results.K[i], results.world_from_cam[i])[::stride, ::stride]
+            write_ply(target / f"{name}.ply", X.reshape(-1, 3), results.images[i][::stride, ::stride].reshape(-1, 3))
+    else:
+        if results.scene_flow is None:
+            raise FileNotFoundError(f"{ws / 'scene_flow'}: no scene flow in this workspace; rerun its optimize stage")
+        target = root / "scene_flow.npz"
+        save_npz(target, scene_flow=results.scene_flow.astype(np.float32), names=np.array(results.names[:-1]))
+    log.info("export: wrote %s (%s)", target, fmt)
+    return target
+
+
+def _export_cameras(ws: Path, fmt: str, out: str | Path | None) -> Path:
+    from dynadepth.prepare.cameras import export as export_cameras
+    from dynadepth.prepare.cameras import load_json
+
+    path = ws / "cameras.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until scale`")
+    cams = load_json(path)
+    default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[fmt]
+    target = Path(out) if out else ws / "export" / default
+    times = None
+    frames_json = ws / "frames" / "frames.json"
+    if frames_json.is_file():
+        times = [r["time"] for r in json.loads(frames_json.read_text())["frames"]][: len(cams)]
+    return export_cameras(cams, fmt, target, times)
