@@ -91,6 +91,29 @@ def build_parser() -> argparse.ArgumentParser:
                         help="sharpen depth edges first (moving/static regions opened, edge bands from interiors)")
     export.add_argument("--stride", type=int, default=1, help="ply: every n-th pixel in each direction (default 1)")
 
+    apps = sub.add_parser("apps", help="editing effects on a finished workspace: insert, light, segment (WS/out/)")
+    app = apps.add_subparsers(dest="app", required=True)
+    ins = app.add_parser("insert", help="insert a textured 3D object, composited by depth")
+    ins.add_argument("workspace", type=Path)
+    ins.add_argument("--object", default="box", help="box | sphere | a mesh file (obj, ply, stl, glb; via trimesh)")
+    ins.add_argument("--size", default="0.2", help="box half-sizes x,y,z (one: a cube), sphere radius, mesh scale")
+    ins.add_argument("--position", help="x,y,z in world coordinates (cameras.json's frame and units)")
+    ins.add_argument("--trajectory", type=Path, help="JSON/YAML keyframes [{frame, position, rotation}, ...]")
+    ins.add_argument("--color", default="0.9,0.55,0.15", help="r,g,b in [0, 1]")
+    lig = app.add_parser("light", help="insert a point light that shades the scene from the depth")
+    lig.add_argument("workspace", type=Path)
+    lig.add_argument("--position", help="x,y,z in world coordinates")
+    lig.add_argument("--trajectory", type=Path, help="JSON/YAML keyframes [{frame, position, intensity, color}, ...]")
+    lig.add_argument("--color", default="1.0,0.85,0.6", help="r,g,b")
+    lig.add_argument("--intensity", type=float, default=1.0, help="scaled by 1 / distance^2 (world units)")
+    lig.add_argument("--ambient", type=float, default=0.6, help="the frame's own light kept (default 0.6)")
+    lig.add_argument("--shadows", action="store_true", help="ray-march the depth map towards the light")
+    seg = app.add_parser("segment", help="colour pixels by the 3D box / plane proxy their point falls in")
+    seg.add_argument("workspace", type=Path)
+    seg.add_argument("--proxies", type=Path, required=True, help="JSON/YAML proxy file (README, 'Editing effects')")
+    for parser_ in (ins, lig, seg):
+        parser_.add_argument("-o", "--output", type=Path, help="folder (default WS/out/insert|light|segment)")
+
     bench = sub.add_parser("bench", help="benchmarks that print JSON and a Markdown table")
     bench.add_argument("what", choices=["method"], help="method: the method's accuracy and speed criteria")
     bench.add_argument("--seeds", type=int, nargs="+", default=[0], help="scene seeds (default 0)")
@@ -261,6 +284,86 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _vector(text: str, name: str, count: int | None = 3) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--{name} {text}: expected comma-separated numbers") from None
+    if count is not None and len(values) != count:
+        raise ValueError(f"--{name} {text}: expected {count} numbers")
+    return values
+
+
+def _keyframes(args: argparse.Namespace) -> list[dict]:
+    if args.trajectory:
+        if not args.trajectory.is_file():
+            raise FileNotFoundError(f"{args.trajectory}: no such trajectory file (JSON or YAML keyframes)")
+        text = args.trajectory.read_text()
+        if args.trajectory.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+        return data["keyframes"] if isinstance(data, dict) else data
+    if not args.position:
+        raise ValueError("give --position x,y,z or --trajectory FILE")
+    return [{"frame": 0, "position": _vector(args.position, "position")}]
+
+
+def _write_frames(folder: Path, names: list[str], frames, fps: float = 24.0) -> None:
+    from dynadepth.io.images import write_image
+    from dynadepth.io.video import write_video
+
+    for name, frame in zip(names, frames, strict=True):
+        write_image(folder / f"{name}.png", frame)
+    write_video(folder / f"{folder.name}.mp4", frames, fps=fps)
+
+
+def cmd_apps(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from dynadepth.export import load_results
+
+    results = load_results(args.workspace)
+    out = args.output or args.workspace / "out" / args.app
+    if args.app == "insert":
+        from dynadepth.apps.insert import InsertedObject, insert
+
+        size = _vector(args.size, "size", None)
+        kind, mesh = (args.object, None) if args.object in ("box", "sphere") else ("mesh", args.object)
+        if kind == "box" and len(size) == 1:
+            size = size * 3
+        obj = InsertedObject(kind, tuple(size), _keyframes(args), tuple(_vector(args.color, "color")), mesh)
+        rendered = insert(results, obj)
+        _write_frames(out, results.names, rendered["frames"])
+        from dynadepth.io.atomic import save_npz
+
+        save_npz(out / "visibility.npz", coverage=rendered["coverage"], visible=rendered["visible"])
+        print(f"wrote {out}/ ({len(results.names)} frames, insert.mp4); the object is visible on "
+              f"{rendered['visible'].sum() / max(rendered['coverage'].sum(), 1):.0%} of the pixels it covers")
+    elif args.app == "light":
+        from dynadepth.apps.light import PointLight, relight
+
+        light = PointLight(_keyframes(args), tuple(_vector(args.color, "color")), args.intensity)
+        frames = np.stack([relight(results.images[i], results.depth[i], results.K[i], results.world_from_cam[i],
+                                   light, i, args.ambient, args.shadows) for i in range(len(results.names))])
+        _write_frames(out, results.names, frames)
+        print(f"wrote {out}/ ({len(results.names)} frames, light.mp4)")
+    else:
+        from dynadepth.apps.segment import load_proxies, overlay, segment
+        from dynadepth.io.atomic import save_npz
+
+        proxies = load_proxies(args.proxies)
+        labels = segment(results, proxies)
+        frames = np.stack([overlay(results.images[i], labels[i], proxies) for i in range(len(labels))])
+        _write_frames(out, results.names, frames)
+        save_npz(out / "labels.npz", labels=labels, names=np.array([p.name for p in proxies]))
+        shares = ", ".join(f"{p.name} {np.mean(labels == k):.1%}" for k, p in enumerate(proxies))
+        print(f"wrote {out}/ ({len(results.names)} frames, segment.mp4, labels.npz); pixels: {shares}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -311,7 +414,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"synth": cmd_synth, "synth-suite": cmd_synth_suite, "eval": cmd_eval, "demo": cmd_demo,
-            "run": cmd_run, "export": cmd_export, "bench": cmd_bench}
+            "run": cmd_run, "export": cmd_export, "apps": cmd_apps, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

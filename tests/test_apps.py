@@ -1,0 +1,148 @@
+"""Editing effects, checked against closed-form geometry."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dynadepth.apps.insert import InsertedObject, composite, flicker, insert, render, visibility_agreement
+from dynadepth.apps.keyframes import interpolate
+from dynadepth.apps.light import PointLight, relight, shadowed
+from dynadepth.apps.segment import Proxy, load_proxies, segment
+from dynadepth.export import Results, world_points
+
+F = 50.0
+
+
+def _K(height, width):
+    return np.array([[F, 0, (width - 1) / 2], [0, F, (height - 1) / 2], [0, 0, 1.0]])
+
+
+def test_a_known_box_covers_the_pixels_its_front_face_projects_to():
+    height, width = 40, 48
+    K = _K(height, width)
+    box = InsertedObject("box", (0.5, 0.5, 0.5), [{"frame": 0, "position": [0, 0, 4.0]}])
+    z, colour = render(box, 0, K, np.eye(4), (height, width))
+    ys, xs = np.mgrid[0:height, 0:width]
+    # Rays x / z = (u - cx) / f reach the front face z = 3.5 inside |x|, |y| <= 0.5 (the sides are hidden).
+    front = (np.abs(xs - K[0, 2]) / F <= 0.5 / 3.5) & (np.abs(ys - K[1, 2]) / F <= 0.5 / 3.5)
+    assert np.array_equal(np.isfinite(z), front)
+    assert np.allclose(z[front], 3.5)
+    assert colour[front].min() > 0 and colour[~front].max() == 0
+
+
+def test_the_depth_test_hides_the_object_behind_nearer_scene_parts_and_the_trajectory_moves_it():
+    height, width = 40, 48
+    K = _K(height, width)
+    box = InsertedObject("box", (0.5, 0.5, 0.5), [{"frame": 0, "position": [0, 0, 4.0]},
+                                                  {"frame": 2, "position": [1.0, 0, 4.0]}])
+    xs = np.mgrid[0:height, 0:width][1]
+    scene = np.where(xs <= K[0, 2], 3.0, 5.0)  # a person at 3 m on the left, a wall at 5 m
+    z, colour = render(box, 0, K, np.eye(4), (height, width))
+    image = np.full((height, width, 3), 100, np.uint8)
+    out, visible = composite(image, scene, z, colour)
+    assert np.array_equal(visible, np.isfinite(z) & (xs > K[0, 2]))
+    assert np.array_equal(out[~visible], image[~visible])
+    # Halfway between the keyframes the box is at x = 0.5: its footprint's centre moves 0.5 f / 3.5 px.
+    z1, _ = render(box, 1, K, np.eye(4), (height, width))
+    shift = xs[np.isfinite(z1)].mean() - xs[np.isfinite(z)].mean()
+    assert shift == pytest.approx(0.5 * F / 3.5, abs=0.6)
+
+
+def test_visibility_agreement_and_flicker_count_what_they_say():
+    coverage = np.ones((3, 1, 4), bool)
+    reference = np.zeros((3, 1, 4), bool)
+    visible = reference.copy()
+    visible[1, 0, :2] = True  # two pixels pop out in the middle frame only
+    assert visibility_agreement(visible, reference, coverage) == pytest.approx(10 / 12)
+    # Flips 0->1 and 1->0 for those two pixels over the 2 frame pairs x 4 pixels.
+    assert flicker(visible, reference, coverage) == pytest.approx(4 / 8)
+    assert flicker(reference, reference, coverage) == 0.0
+
+
+def _results(depth, height, width):
+    n = len(depth)
+    return Results([f"frame_{i + 1:04d}" for i in range(n)], np.full((n, height, width, 3), 128, np.uint8),
+                   depth.astype(np.float32), np.repeat(_K(height, width)[None], n, 0),
+                   np.repeat(np.eye(4)[None], n, 0), None)
+
+
+def test_box_and_plane_proxies_segment_exactly_the_points_they_hold(tmp_path):
+    height, width = 30, 40
+    depth = np.full((2, height, width), 4.0)
+    depth[:, 10:20, 12:24] = 2.0  # an object at 2 m in front of a wall at 4 m
+    results = _results(depth, height, width)
+    points = world_points(depth[0], results.K[0], np.eye(4))[10:20, 12:24]
+    centre = (points.min((0, 1)) + points.max((0, 1))) / 2
+    spec = {"proxies": [
+        {"name": "object", "kind": "box",
+         "keyframes": [{"frame": 0, "position": centre.tolist(),
+                        "size": (points.max((0, 1)) - points.min((0, 1)) + 0.02).tolist()}]},
+        {"name": "wall", "kind": "plane", "thickness": 0.05,
+         "keyframes": [{"frame": 0, "position": [0, 0, 4.0], "normal": [0, 0, 1]}]}]}
+    (tmp_path / "proxies.json").write_text(json.dumps(spec))
+    proxies = load_proxies(tmp_path / "proxies.json")
+    labels = segment(results, proxies)
+    expected = np.where(depth == 2.0, 0, 1)
+    assert np.array_equal(labels, expected)
+    with pytest.raises(ValueError, match="kind"):
+        Proxy("bad", "cone", [{"frame": 0, "position": [0, 0, 0]}]).contains(points, 0)
+
+
+def test_keyframes_interpolate_and_hold():
+    keys = [{"frame": 2, "position": [0, 0, 0]}, {"frame": 6, "position": [4, 0, 8]}]
+    assert np.allclose(interpolate(keys, "position", 4), [2, 0, 4])
+    assert np.allclose(interpolate(keys, "position", 0), [0, 0, 0]) and np.allclose(interpolate(keys, "position", 9),
+                                                                                   [4, 0, 8])
+    spin = [{"frame": 0, "rotation": [0, 0, 0]}, {"frame": 2, "rotation": [0, 1.0, 0]}]
+    assert np.allclose(interpolate(spin, "rotation", 1), [0, 0.5, 0])
+
+
+def test_a_light_shades_a_plane_by_the_inverse_square_law_and_its_angle():
+    height, width = 20, 30
+    K = _K(height, width)
+    depth = np.full((height, width), 2.0)
+    image = np.full((height, width, 3), 200, np.uint8)
+    light = PointLight([{"frame": 0, "position": [0, 0, 1.0]}], color=(1.0, 1.0, 1.0), intensity=0.2)
+    out = relight(image, depth, K, np.eye(4), light, 0, ambient=0.0)
+    X = world_points(depth, K, np.eye(4))
+    to_light = np.array([0, 0, 1.0]) - X
+    d = np.linalg.norm(to_light, axis=-1)
+    expected = 200 / 255 * 0.2 * (-to_light[..., 2] / d) / d**2  # n = (0, 0, -1) faces the camera and the light
+    assert np.abs(out[..., 0] / 255 - np.clip(expected, 0, 1)).max() <= 1 / 255 + 1e-9
+    assert out[height // 2, width // 2, 0] > out[0, 0, 0]  # brightest where the light is nearest
+
+
+def test_ray_marched_shadows_cover_the_true_shadow_and_nothing_on_the_lit_side():
+    height, width = 64, 160
+    K = _K(height, width)
+    depth = np.full((height, width), 2.0)
+    ys, xs = np.mgrid[0:height, 0:width]
+    plate = (np.abs(xs - K[0, 2]) <= 0.2 * F) & (np.abs(ys - K[1, 2]) <= 0.2 * F)
+    depth[plate] = 1.0  # a plate at 1 m, 0.4 m wide, in front of a wall at 2 m
+    light = np.array([1.0, 0.0, 0.5])
+    X = world_points(depth, K, np.eye(4))
+    shadow = shadowed(X, depth, K, np.eye(4), light, samples=256)
+    # The segment from a wall point to the light crosses z = 1 at s = 2/3: inside the plate there.
+    crossing = X + (2 / 3) * (light - X)
+    true_shadow = ~plate & (np.abs(crossing[..., 0]) <= 0.2) & (np.abs(crossing[..., 1]) <= 0.2)
+    well_inside = ~plate & (np.abs(crossing[..., 0]) <= 0.16) & (np.abs(crossing[..., 1]) <= 0.16)
+    # Where the segment passes well inside the plate the point is found shadowed (at the plate's rim the
+    # march's 2% depth margin and its rounding to pixels decide), and the found shadow is mostly true.
+    assert well_inside.sum() > 50 and shadow[well_inside].all()
+    assert true_shadow[shadow].mean() > 0.5
+    assert not shadow[:, xs[0] > K[0, 2] + 0.25 * F].any()  # the side towards the light is lit
+    assert not shadow[plate].any()
+
+
+def test_insertion_with_ground_truth_depth_agrees_with_itself_and_not_with_a_wrong_depth():
+    height, width = 30, 40
+    depth = np.full((3, height, width), 4.0)
+    depth[:, :, :20] = 2.0  # left half near
+    results = _results(depth, height, width)
+    sphere = InsertedObject("sphere", (0.4,), [{"frame": 0, "position": [0, 0, 3.0]}])
+    truth = insert(results, sphere)
+    wrong = insert(results, sphere, depth=np.full_like(depth, 4.0))
+    assert visibility_agreement(truth["visible"], truth["visible"], truth["coverage"]) == 1.0
+    agreement = visibility_agreement(wrong["visible"], truth["visible"], truth["coverage"])
+    assert 0.3 < agreement < 0.7  # the wrong depth shows the half of the sphere that the near half hides
