@@ -91,6 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="sharpen depth edges first (moving/static regions opened, edge bands from interiors)")
     export.add_argument("--stride", type=int, default=1, help="ply: every n-th pixel in each direction (default 1)")
 
+    viz = sub.add_parser("viz", help="depth videos, x-t slices, re-projection, scene-flow pictures and "
+                         "WS/report.html for a finished workspace")
+    viz.add_argument("workspace", type=Path)
+    viz.add_argument("--row", type=int, help="image row of the x-t slice (default: the middle)")
+    viz.add_argument("--reference", type=int, help="frame (0-based) whose camera the video is re-projected into "
+                     "(default: the middle one)")
+
     apps = sub.add_parser("apps", help="editing effects on a finished workspace: insert, light, segment (WS/out/)")
     app = apps.add_subparsers(dest="app", required=True)
     ins = app.add_parser("insert", help="insert a textured 3D object, composited by depth")
@@ -320,6 +327,16 @@ def _write_frames(folder: Path, names: list[str], frames, fps: float = 24.0) -> 
     write_video(folder / f"{folder.name}.mp4", frames, fps=fps)
 
 
+def cmd_viz(args: argparse.Namespace) -> int:
+    from dynadepth.viz.outputs import write_viz
+    from dynadepth.viz.report import write_report
+
+    outputs = write_viz(args.workspace, row=args.row, reference=args.reference)
+    report = write_report(args.workspace, outputs)
+    print(f"wrote {len(outputs)} outputs to {args.workspace / 'out' / 'viz'}/ and {report} (open it in a browser)")
+    return 0
+
+
 def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -414,7 +431,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"synth": cmd_synth, "synth-suite": cmd_synth_suite, "eval": cmd_eval, "demo": cmd_demo,
-            "run": cmd_run, "export": cmd_export, "apps": cmd_apps, "bench": cmd_bench}
+            "run": cmd_run, "export": cmd_export, "viz": cmd_viz, "apps": cmd_apps, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,154 @@
+"""`dynadepth viz WS`: what a person looks at, written into WS/out/viz/ and linked from WS/report.html.
+
+- ``depth.mp4`` (turbo-coloured depth, one colour range for the whole clip), ``disparity.mp4``
+  (grey, white = near), ``side_by_side.mp4`` (input | prior | ours);
+- ``xt_row_R.png``: for one image row R, the input, the prior and our depth stacked over time
+  (time runs downwards; paper Figs. 1 and 6): flicker shows as zigzags, consistent depth as clean lines;
+- ``reprojected.mp4``: every frame re-projected with our depth into the camera of a reference frame
+  (z-buffered splatting; paper Fig. 1b): a consistent depth makes the static scene stand still;
+- ``scene_flow.mp4`` and ``scene_flow/frame_0001.png``: optical flow | scene flow derived from the
+  prior | our scene flow, the two scene flows projected to the image (camera held still), coloured by
+  direction with saturation by magnitude, white for zero (paper Fig. 7), one magnitude scale for both.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from dynadepth.export import Results, load_results, projected_scene_flow, world_points
+from dynadepth.io.images import write_image
+from dynadepth.io.video import write_video
+from dynadepth.viz.colormap import colorize_depth, colorize_flow
+
+log = logging.getLogger(__name__)
+
+
+def depth_range(depth: np.ndarray) -> tuple[float, float]:
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    return float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
+
+
+def grey_disparity(depth: np.ndarray, near: float, far: float) -> np.ndarray:
+    disparity = 1.0 / np.maximum(depth, 1e-9)
+    level = np.clip((disparity - 1 / far) / max(1 / near - 1 / far, 1e-12), 0, 1)
+    return np.repeat(np.rint(level * 255).astype(np.uint8)[..., None], 3, axis=-1)
+
+
+def xt_slice(frames: np.ndarray, row: int) -> np.ndarray:
+    """(N, W, 3): row ``row`` of every frame, frame 0 at the top."""
+    if not 0 <= row < frames.shape[1]:
+        raise ValueError(f"--row {row}: the frames have rows 0-{frames.shape[1] - 1}")
+    return frames[:, row]
+
+
+def reproject(results: Results, reference: int, depth: np.ndarray | None = None) -> np.ndarray:
+    """(N, H, W, 3) uint8: each frame's pixels moved with its depth into the reference camera (z-buffer);
+    pixels nothing lands on are black."""
+    depth = results.depth if depth is None else depth
+    n, height, width = depth.shape
+    K_ref = results.K[reference]
+    ref_from_world = np.linalg.inv(results.world_from_cam[reference])
+    out = np.zeros((n, height, width, 3), np.uint8)
+    for i in range(n):
+        X = world_points(depth[i], results.K[i], results.world_from_cam[i]).reshape(-1, 3)
+        cam = X @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
+        z = cam[:, 2]
+        uv = cam @ K_ref.T
+        safe = np.where(z > 1e-9, z, 1.0)
+        u, v = np.rint(uv[:, 0] / safe).astype(int), np.rint(uv[:, 1] / safe).astype(int)
+        keep = (z > 1e-9) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        index = v[keep] * width + u[keep]
+        order = np.argsort(-z[keep])  # far first: nearer points overwrite them
+        canvas = np.zeros((height * width, 3), np.uint8)
+        canvas[index[order]] = results.images[i].reshape(-1, 3)[keep][order]
+        out[i] = canvas.reshape(height, width, 3)
+    return out
+
+
+def prior_scene_flow(prior: np.ndarray, flow: np.ndarray, valid: np.ndarray, K_i: np.ndarray, T_i: np.ndarray,
+                     K_j: np.ndarray, T_j: np.ndarray) -> np.ndarray:
+    """(H, W, 3) scene flow i -> i+1 the prior implies with the optical flow: X_j(x + v) - X_i(x)
+    (paper Sec. 5.1's analytic scene flow, from the prior's depths); 0 where the flow is unreliable."""
+    from dynadepth.prepare.flow import sample
+
+    height, width = prior[0].shape
+    X_i = world_points(prior[0], K_i, T_i)
+    X_j = world_points(prior[1], K_j, T_j)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    target = sample(X_j.astype(np.float32), xs + flow[..., 0], ys + flow[..., 1])
+    return np.where(valid[..., None], target - X_i, 0.0)
+
+
+def write_viz(ws: str | Path, row: int | None = None, reference: int | None = None) -> dict[str, Path]:
+    """Write every output of the module docstring; returns name -> path."""
+    from dynadepth.prepare.flow import load_flow
+
+    ws = Path(ws)
+    results = load_results(ws)
+    out = ws / "out" / "viz"
+    n, height, width = results.depth.shape
+    near, far = depth_range(results.depth)
+    prior_files = [ws / "prior" / f"{name}.npy" for name in results.names]
+    prior = np.stack([np.load(p) for p in prior_files]) if all(p.is_file() for p in prior_files) else None
+    ours = np.stack([colorize_depth(d, near, far) for d in results.depth])
+    written: dict[str, Path] = {}
+
+    def video(name: str, frames: np.ndarray) -> None:
+        path = out / f"{name}.mp4"
+        write_video(path, frames)
+        written[name] = path
+
+    video("input", results.images)
+    video("depth", ours)
+    video("disparity", np.stack([grey_disparity(d, near, far) for d in results.depth]))
+    panels = [results.images] + ([np.stack([colorize_depth(p, near, far) for p in prior])] if prior is not None else [])
+    video("side_by_side", np.concatenate([*panels, ours], axis=2))
+    row = height // 2 if row is None else row
+    strips = [xt_slice(results.images, row)]
+    if prior is not None:
+        strips.append(xt_slice(np.stack([colorize_depth(p, near, far) for p in prior]), row))
+    strips.append(xt_slice(ours, row))
+    gap = np.full((n, 4, 3), 255, np.uint8)
+    xt = np.concatenate([np.concatenate([s, gap], axis=1) for s in strips], axis=1)[:, :-4]
+    xt = np.repeat(xt, max(1, 96 // n), axis=0) if n < 96 else xt  # short clips: taller rows to be readable
+    write_image(out / f"xt_row_{row}.png", xt)
+    written["xt"] = out / f"xt_row_{row}.png"
+    reference = n // 2 if reference is None else reference
+    if not 0 <= reference < n:
+        raise ValueError(f"--reference {reference}: frames are 0-{n - 1}")
+    video("reprojected", reproject(results, reference))
+    if results.scene_flow is not None:
+        pictures, magnitudes = [], []
+        for i in range(n - 1):
+            ours_px = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i],
+                                           results.world_from_cam[i])
+            pair = load_flow(ws / "flow", _source_index(ws, results, i), _source_index(ws, results, i + 1))
+            optical = pair[0] if pair is not None else np.zeros((height, width, 2), np.float32)
+            from_prior = np.zeros_like(ours_px)
+            if prior is not None and pair is not None:
+                S = prior_scene_flow(prior[i:i + 2], pair[0], pair[1], results.K[i], results.world_from_cam[i],
+                                     results.K[i + 1], results.world_from_cam[i + 1])
+                from_prior = projected_scene_flow(S, prior[i], results.K[i], results.world_from_cam[i])
+            pictures.append((optical, from_prior, ours_px))
+            magnitudes.append(np.linalg.norm(np.concatenate([from_prior, ours_px]), axis=-1).ravel())
+        scale = float(np.percentile(np.concatenate(magnitudes), 99)) or 1.0
+        frames = []
+        for i, (optical, from_prior, ours_px) in enumerate(pictures):
+            tiles = [colorize_flow(optical), colorize_flow(from_prior, scale), colorize_flow(ours_px, scale)]
+            frame = np.concatenate([np.concatenate([t, np.full((height, 4, 3), 255, np.uint8)], axis=1)
+                                    for t in tiles], axis=1)[:, :-4]
+            write_image(out / "scene_flow" / f"{results.names[i]}.png", frame)
+            frames.append(frame)
+        video("scene_flow", np.stack(frames))
+    log.info("viz: wrote %d outputs to %s", len(written), out)
+    return written
+
+
+def _source_index(ws: Path, results: Results, i: int) -> int:
+    """Index of the i-th result frame among the workspace's frames (results are trimmed to the registered
+    range, flow files use the untrimmed indices)."""
+    all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
+    return all_names.index(results.names[i])
