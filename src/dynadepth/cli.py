@@ -98,6 +98,13 @@ def build_parser() -> argparse.ArgumentParser:
     viz.add_argument("--reference", type=int, help="frame (0-based) whose camera the video is re-projected into "
                      "(default: the middle one)")
 
+    view = sub.add_parser("view", help="write a 4D rerun recording (WS/out/scene.rrd) of cameras, points, depth "
+                          "and scene flow")
+    view.add_argument("workspace", type=Path)
+    view.add_argument("-o", "--output", type=Path, help="where (default WS/out/scene.rrd)")
+    view.add_argument("--stride", type=int, default=2, help="every n-th pixel in the point clouds (default 2)")
+    view.add_argument("--serve", action="store_true", help="then open it in rerun's web viewer")
+
     apps = sub.add_parser("apps", help="editing effects on a finished workspace: insert, light, segment (WS/out/)")
     app = apps.add_subparsers(dest="app", required=True)
     ins = app.add_parser("insert", help="insert a textured 3D object, composited by depth")
@@ -337,6 +344,16 @@ def cmd_viz(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from dynadepth.viz.viewer import serve, write_recording
+
+    path = write_recording(args.workspace, args.output, stride=args.stride)
+    print(f"wrote {path}; open it with: rerun {path}")
+    if args.serve:
+        serve(path)
+    return 0
+
+
 def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -431,7 +448,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"synth": cmd_synth, "synth-suite": cmd_synth_suite, "eval": cmd_eval, "demo": cmd_demo,
-            "run": cmd_run, "export": cmd_export, "viz": cmd_viz, "apps": cmd_apps, "bench": cmd_bench}
+            "run": cmd_run, "export": cmd_export, "viz": cmd_viz, "view": cmd_view, "apps": cmd_apps,
+            "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -130,3 +130,32 @@ def test_the_report_opens_from_disk_and_its_images_and_videos_load(truth_workspa
     assert all(v[1] >= 1 and v[2] == 0 and v[3] > 0 for v in videos), videos  # metadata loaded, no error
     assert images and all(complete and width > 0 for _, complete, width in images), images
     assert svg == 4  # total, flow_2d, disparity, prior (static is zero throughout)
+
+
+def test_the_rerun_recording_holds_the_cameras_points_depth_and_scene_flow(truth_workspace, room_clip):
+    import rerun.chunk as chunk
+
+    from dynadepth.export import world_points
+
+    assert main(["view", str(truth_workspace), "--stride", "4"]) == 0
+    path = truth_workspace / "out" / "scene.rrd"
+    tables = {}
+    for c in chunk.RrdReader(path).stream():
+        batch = c.to_record_batch()
+        names = batch.schema.names
+        frames = batch.column(names.index("frame")).to_pylist() if "frame" in names else [None] * batch.num_rows
+        for name in names:
+            if name == "log_time" or name.startswith("rerun.controls"):
+                continue
+            for f, v in zip(frames, batch.column(names.index(name)).to_pylist(), strict=True):
+                tables.setdefault((c.entity_path, name), {})[f] = v
+    results = load_results(truth_workspace)
+    translations = tables[("/world/camera", "Transform3D:translation")]
+    assert sorted(translations) == list(range(room_clip.frames))
+    assert np.allclose(translations[3], results.world_from_cam[3][:3, 3], atol=1e-5)
+    points = np.array(tables[("/world/points", "Points3D:positions")][2])
+    expected = world_points(results.depth[2], results.K[2], results.world_from_cam[2])[::4, ::4].reshape(-1, 3)
+    assert points.shape == expected.shape and np.allclose(points, expected, atol=1e-4)
+    arrows = tables[("/world/scene_flow", "Arrows3D:vectors")]
+    assert len(arrows) == room_clip.frames - 1 and all(len(a) > 0 for a in arrows.values())  # the movers
+    assert any(k[0] == "/world/camera/image/depth" for k in tables)
