@@ -5,7 +5,7 @@ light of colour c and intensity I at L lights a surface point X with normal n by
 I c max(0, n . (L - X) / |L - X|) / |L - X|^2 (inverse-square falloff), added to the frame's own
 colour as a modulation: out = image (ambient + light). With ``shadows`` the segment from X to the light
 is marched through the depth map: a sample that projects inside the frame behind the depth seen
-there (by more than ``shadow_margin``, relative) is occluded and the point gets no light.
+there (by more than 5%, relative; the march starts 6% of the way out) is occluded and the point gets no light.
 """
 
 from __future__ import annotations
@@ -50,12 +50,12 @@ def shade(points: np.ndarray, normals: np.ndarray, light_position: np.ndarray, l
 
 
 def shadowed(points: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
-             light_position: np.ndarray, samples: int = 64, margin: float = 0.02) -> np.ndarray:
+             light_position: np.ndarray, samples: int = 64, margin: float = 0.05) -> np.ndarray:
     """(H, W) bool: the segment point -> light passes behind the depth map somewhere (ray marching)."""
     height, width = depth.shape
     cam_from_world = np.linalg.inv(world_from_cam)
     occluded = np.zeros(depth.shape, bool)
-    for s in np.linspace(0.03, 0.97, samples):
+    for s in np.linspace(0.06, 0.97, samples):  # not right at the surface, where its own noise would shadow it
         sample = points + s * (light_position - points)
         cam = sample @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
         z = cam[..., 2]
@@ -70,12 +70,16 @@ def shadowed(points: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_ca
 
 
 def relight(image: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, light: PointLight,
-            t: float, ambient: float = 0.6, shadows: bool = False) -> np.ndarray:
-    """One frame lit by the light: uint8 (H, W, 3)."""
+            t: float, ambient: float = 0.6, shadows: bool = False, smooth: float = 1.5) -> np.ndarray:
+    """One frame lit by the light: uint8 (H, W, 3). Normals come from the depth smoothed by a Gaussian of
+    ``smooth`` pixels (per-pixel depth noise would otherwise speckle the shading)."""
+    from scipy.ndimage import gaussian_filter
+
     from dynadepth.export import world_points
 
     X = world_points(depth, K, world_from_cam)
-    n = normals_from_points(X, world_from_cam[:3, 3])
+    smoothed = gaussian_filter(depth.astype(np.float64), smooth, mode="nearest") if smooth > 0 else depth
+    n = normals_from_points(world_points(smoothed, K, world_from_cam), world_from_cam[:3, 3])
     position, rgb = light.at(t)
     lit = shade(X, n, position, rgb)
     if shadows:
