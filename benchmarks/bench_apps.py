@@ -10,8 +10,9 @@ flow, simulated prior) and measures, in the workspace's units (cameras scaled by
   box's pixels) and flicker (share of box pixels whose visibility flips between consecutive frames
   where ground truth's does not), ours vs the prior's (target: ours flickers less);
 - proxy segmentation: one box proxy per moving object, keyframed every 4 frames from the objects'
-  true trajectories (the object's extent plus 5 cm, and along the camera ray plus 15% of the distance
-  each way for the depth's own error), against the true object masks (target: IoU >= 0.9).
+  true trajectories (a sphere's radius or a box's half-diagonal plus 3 cm, and along the camera ray
+  plus 20% of the distance each way for the depth's own error), against the true object masks
+  (target: IoU >= 0.9).
 
 Prints JSON, then a table.
 """
@@ -42,8 +43,8 @@ def _object_boxes(scene, s: float, frames: int, every: int = 4) -> list[Proxy]:
     for k, obj in enumerate(scene.objects):
         if not obj.moving:
             continue
-        extent = np.asarray(obj.size[:3] if obj.kind == "box" else (obj.size[0],) * 3, np.float64)
-        radius = float(np.linalg.norm(extent))  # contains the object whatever its rotation
+        # A sphere's radius, a box's half-diagonal: the proxy holds the object whatever its rotation.
+        radius = float(np.linalg.norm(obj.size[:3])) if obj.kind == "box" else float(obj.size[0])
         keys = []
         for t in [*range(0, frames, every), frames - 1]:
             centre = obj.trajectory.pose(t)[:3, 3]
@@ -55,8 +56,8 @@ def _object_boxes(scene, s: float, frames: int, every: int = 4) -> list[Proxy]:
             x = np.cross([0.0, 1.0, 0.0], z)
             x /= np.linalg.norm(x)
             rotation = Rotation.from_matrix(np.stack([x, np.cross(z, x), z], axis=1)).as_rotvec()
-            across = 2 * (radius + 0.05)
-            along = 2 * (radius + 0.05 + 0.15 * distance)
+            across = 2 * (radius + 0.03)
+            along = 2 * (radius + 0.03 + 0.2 * distance)
             keys.append({"frame": t, "position": (centre * s).tolist(), "rotation": rotation.tolist(),
                          "size": [across * s, across * s, along * s]})
         proxies.append(Proxy(obj.name, "box", keys, extra={"object_index": k}))

@@ -153,3 +153,14 @@ def test_insertion_with_ground_truth_depth_agrees_with_itself_and_not_with_a_wro
     assert visibility_agreement(truth["visible"], truth["visible"], truth["coverage"]) == 1.0
     agreement = visibility_agreement(wrong["visible"], truth["visible"], truth["coverage"])
     assert 0.3 < agreement < 0.7  # the wrong depth shows the half of the sphere that the near half hides
+
+
+def test_overlapping_proxies_give_each_point_to_the_one_that_holds_it_most_deeply():
+    height, width = 10, 10
+    results = _results(np.full((1, height, width), 2.0), height, width)
+    X = world_points(results.depth[0], results.K[0], np.eye(4))
+    big = Proxy("big", "box", [{"frame": 0, "position": [0, 0, 2.0], "size": [10, 10, 1.0]}])
+    small = Proxy("small", "box", [{"frame": 0, "position": [X[5, 5, 0], X[5, 5, 1], 2.0], "size": [0.05, 0.05, 1.0]}])
+    labels = segment(results, [big, small])[0]
+    assert labels[5, 5] == 1 and (labels == 1).sum() == 1  # the small box's one pixel, though 'big' is first
+    assert (labels == 0).sum() == height * width - 1

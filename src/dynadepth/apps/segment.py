@@ -12,7 +12,9 @@ A proxy file (JSON or YAML):
 Boxes: ``position`` is the centre, ``size`` the full edge lengths along the box's own axes, ``rotation``
 a rotation vector (world axes); planes: a ``position`` on the plane and its ``normal``, holding points
 within ``thickness`` of it. Values are keyframed (frames 0-based) and interpolated between. A pixel
-takes the first proxy in the list that holds its point; -1 is none.
+takes the proxy that holds its point most deeply (the smallest of |local coordinate| / half-size for
+boxes, |distance| / thickness for planes), so overlapping proxies split their overlap sensibly; -1
+is none.
 """
 
 from __future__ import annotations
@@ -35,20 +37,24 @@ class Proxy:
     thickness: float = 0.05
     extra: dict = field(default_factory=dict)
 
-    def contains(self, points: np.ndarray, t: float) -> np.ndarray:
-        """(...) bool: which world points (..., 3) the proxy holds at frame t."""
+    def depth_inside(self, points: np.ndarray, t: float) -> np.ndarray:
+        """(...) how far inside each world point (..., 3) is at frame t: <= 1 inside, 0 at the centre."""
         what = f"proxy {self.name!r}"
         if self.kind == "box":
             world_from_box = pose(self.keyframes, t, what)
-            half = interpolate(self.keyframes, "size", t, what=what) / 2
+            half = np.maximum(interpolate(self.keyframes, "size", t, what=what) / 2, 1e-12)
             local = (points - world_from_box[:3, 3]) @ world_from_box[:3, :3]
-            return np.all(np.abs(local) <= half, axis=-1)
+            return np.max(np.abs(local) / half, axis=-1)
         if self.kind == "plane":
             origin = interpolate(self.keyframes, "position", t, what=what)
             normal = interpolate(self.keyframes, "normal", t, what=what)
             normal = normal / max(np.linalg.norm(normal), 1e-12)
-            return np.abs((points - origin) @ normal) <= self.thickness
+            return np.abs((points - origin) @ normal) / max(self.thickness, 1e-12)
         raise ValueError(f"proxy {self.name!r}: kind {self.kind!r}, use box or plane")
+
+    def contains(self, points: np.ndarray, t: float) -> np.ndarray:
+        """(...) bool: which world points (..., 3) the proxy holds at frame t."""
+        return self.depth_inside(points, t) <= 1.0
 
 
 def load_proxies(path: str | Path) -> list[Proxy]:
@@ -77,16 +83,19 @@ def load_proxies(path: str | Path) -> list[Proxy]:
 
 
 def segment(results, proxies: list[Proxy], depth: np.ndarray | None = None) -> np.ndarray:
-    """(N, H, W) int labels: index of the first proxy holding each pixel's 3D point, -1 for none."""
+    """(N, H, W) int labels: index of the proxy holding each pixel's 3D point most deeply, -1 for none."""
     from dynadepth.export import world_points
 
     depth = results.depth if depth is None else depth
     labels = np.full(depth.shape, -1, np.int32)
     for i in range(len(depth)):
         X = world_points(depth[i], results.K[i], results.world_from_cam[i])
+        best = np.full(depth.shape[1:], np.inf)
         for k, proxy in enumerate(proxies):
-            inside = proxy.contains(X, i) & (labels[i] < 0)
-            labels[i][inside] = k
+            score = proxy.depth_inside(X, i)
+            take = (score <= 1.0) & (score < best)
+            labels[i][take] = k
+            best[take] = score[take]
     return labels
 
 
