@@ -310,16 +310,13 @@ def _vector(text: str, name: str, count: int | None = 3) -> list[float]:
 
 def _keyframes(args: argparse.Namespace) -> list[dict]:
     if args.trajectory:
-        if not args.trajectory.is_file():
-            raise FileNotFoundError(f"{args.trajectory}: no such trajectory file (JSON or YAML keyframes)")
-        text = args.trajectory.read_text()
-        if args.trajectory.suffix.lower() in (".yaml", ".yml"):
-            import yaml
+        from dynadepth.apps.keyframes import read_spec
 
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-        return data["keyframes"] if isinstance(data, dict) else data
+        data = read_spec(args.trajectory, "trajectory")
+        keys = data.get("keyframes") if isinstance(data, dict) else data
+        if not isinstance(keys, list) or not keys:
+            raise ValueError(f"{args.trajectory}: expected a list of keyframes or {{\"keyframes\": [...]}}")
+        return keys
     if not args.position:
         raise ValueError("give --position x,y,z or --trajectory FILE")
     return [{"frame": 0, "position": _vector(args.position, "position")}]

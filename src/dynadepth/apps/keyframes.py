@@ -8,8 +8,27 @@ interpolated by spherical linear interpolation.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+
+def read_spec(path: str | Path, what: str):
+    """A JSON or YAML file (by suffix: .yaml / .yml are YAML) parsed, with errors naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such {what} file (JSON or YAML)")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            return yaml.safe_load(text)
+        return json.loads(text)
+    except Exception as exc:  # json and yaml raise their own error types
+        raise ValueError(f"{path}: cannot parse this {what} file ({exc})") from exc
 
 
 def _sorted(keyframes: list[dict], what: str) -> list[dict]:

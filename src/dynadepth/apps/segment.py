@@ -19,13 +19,12 @@ is none.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from dynadepth.apps.keyframes import interpolate, pose
+from dynadepth.apps.keyframes import interpolate, pose, read_spec
 
 
 @dataclass
@@ -59,18 +58,7 @@ class Proxy:
 
 def load_proxies(path: str | Path) -> list[Proxy]:
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such proxy file (JSON or YAML, see `dynadepth apps segment --help`)")
-    text = path.read_text()
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except Exception as exc:  # json and yaml raise their own error types
-        raise ValueError(f"{path}: cannot parse it ({exc})") from exc
+    data = read_spec(path, "proxy")
     if not isinstance(data, dict) or not isinstance(data.get("proxies"), list):
         raise ValueError(f"{path}: expected {{\"proxies\": [...]}} at the top")
     proxies = []
