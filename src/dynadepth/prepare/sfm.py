@@ -56,8 +56,9 @@ class SfMError(RuntimeError):
 FOCAL_TRIES = (1.0, 0.85, 1.2, 0.7, 1.45)
 """Multiples of the self-calibrated focal length tried in turn until COLMAP registers enough frames."""
 
-FOCAL_DRIFT = 0.2
-"""A refined focal length further than this (relative) from its start is checked by a second mapping."""
+FOCAL_DRIFT = 0.1
+"""A refined focal length further than this (relative) from its start is checked by a second mapping
+(the self-calibrated start is within a few percent; a 10% drift is already suspect)."""
 
 
 def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
