@@ -121,11 +121,14 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         raise ValueError(f"--reference {reference}: frames are 0-{n - 1}")
     video("reprojected", reproject(results, reference))
     if results.scene_flow is not None:
+        # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
+        all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
+        index = [all_names.index(name) for name in results.names]
         pictures, magnitudes = [], []
         for i in range(n - 1):
             ours_px = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i],
                                            results.world_from_cam[i])
-            pair = load_flow(ws / "flow", _source_index(ws, results, i), _source_index(ws, results, i + 1))
+            pair = load_flow(ws / "flow", index[i], index[i + 1])
             optical = pair[0] if pair is not None else np.zeros((height, width, 2), np.float32)
             from_prior = np.zeros_like(ours_px)
             if prior is not None and pair is not None:
@@ -145,10 +148,3 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         video("scene_flow", np.stack(frames))
     log.info("viz: wrote %d outputs to %s", len(written), out)
     return written
-
-
-def _source_index(ws: Path, results: Results, i: int) -> int:
-    """Index of the i-th result frame among the workspace's frames (results are trimmed to the registered
-    range, flow files use the untrimmed indices)."""
-    all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
-    return all_names.index(results.names[i])
