@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 from dynadepth.apps.insert import InsertedObject, flicker, insert, visibility_agreement
 from dynadepth.apps.segment import Proxy, segment
 from dynadepth.config import make_config
-from dynadepth.export import load_results
+from dynadepth.export import clean_results, load_results
 from dynadepth.pipeline import run
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         box = InsertedObject("box", (0.3 * s, 0.3 * s, 0.3 * s),
                              [{"frame": 0, "position": (anchor * s).tolist(), "rotation": [0.0, 0.5, 0.0]}])
         ours, gt, from_prior = (insert(results, box, depth) for depth in (results.depth, truth, prior))
+        ours_clean = insert(results, box, clean_results(results).depth)
         insertion = {
             "box_pixels": int(gt["coverage"].sum()),
             "hidden_in_ground_truth": float(1 - gt["visible"][gt["coverage"]].mean()),
@@ -98,9 +99,13 @@ def main(argv: list[str] | None = None) -> int:
             "agreement_prior": visibility_agreement(from_prior["visible"], gt["visible"], gt["coverage"]),
             "flicker_ours": flicker(ours["visible"], gt["visible"], gt["coverage"]),
             "flicker_prior": flicker(from_prior["visible"], gt["visible"], gt["coverage"]),
+            "agreement_ours_clean_edges": visibility_agreement(ours_clean["visible"], gt["visible"], gt["coverage"]),
+            "flicker_ours_clean_edges": flicker(ours_clean["visible"], gt["visible"], gt["coverage"]),
         }
         proxies = _object_boxes(scene, s, args.frames)
-        labels = {"ours": segment(results, proxies), "ground truth": segment(results, proxies, truth)}
+        cleaned = clean_results(results)
+        labels = {"ours": segment(results, proxies), "ours, --clean-edges": segment(cleaned, proxies),
+                  "ground truth": segment(results, proxies, truth)}
         iou = {}
         for which, lab in labels.items():
             iou[which] = {}
@@ -116,16 +121,19 @@ def main(argv: list[str] | None = None) -> int:
               "segmentation_iou": iou, "depth_l1_rel": {k: metrics["final"][k]["l1_rel"] for k in ("full", "dynamic")},
               "checks": {"insertion agreement >= 98%": insertion["agreement_ours"] >= 0.98,
                          "flickers less than the prior": insertion["flicker_ours"] < insertion["flicker_prior"],
-                         "proxy IoU >= 0.9 (all moving objects)": iou["ours"]["all moving objects"] >= 0.9}}
+                         "proxy IoU >= 0.9 (all moving objects)": iou["ours"]["all moving objects"] >= 0.9,
+                         "proxy IoU >= 0.9 with --clean-edges":
+                             iou["ours, --clean-edges"]["all moving objects"] >= 0.9}}
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     print(f"\n| insertion (seed {args.seed}) | ours | prior |\n|---|---|---|")
     print(f"| visibility agrees with GT | {insertion['agreement_ours']:.2%} | {insertion['agreement_prior']:.2%} |")
     print(f"| flicker | {insertion['flicker_ours']:.3%} | {insertion['flicker_prior']:.3%} |")
-    print("\n| proxy | IoU with our depth | IoU with GT depth |\n|---|---|---|")
+    print("\n| proxy | IoU with our depth | with --clean-edges | with GT depth |\n|---|---|---|---|")
     for name in iou["ours"]:
-        print(f"| {name} | {iou['ours'][name]:.3f} | {iou['ground truth'][name]:.3f} |")
+        print(f"| {name} | {iou['ours'][name]:.3f} | {iou['ours, --clean-edges'][name]:.3f} "
+              f"| {iou['ground truth'][name]:.3f} |")
     print()
     for name, ok in result["checks"].items():
         print(f"- [{'x' if ok else ' '}] {name}")

@@ -88,6 +88,23 @@ def test_box_and_plane_proxies_segment_exactly_the_points_they_hold(tmp_path):
     with pytest.raises(ValueError, match="kind"):
         Proxy("bad", "cone", [{"frame": 0, "position": [0, 0, 0]}]).contains(points, 0)
 
+    # A network's depth blurs the object's outline: in-between depths fall in neither proxy (made
+    # looser here, +-0.3 m in depth, as a user draws them around an imperfect depth).
+    from scipy.ndimage import gaussian_filter
+
+    from dynadepth.export import clean_results
+
+    spec["proxies"][0]["keyframes"][0]["size"][2] += 0.6
+    spec["proxies"][1]["thickness"] = 0.6
+    (tmp_path / "loose.json").write_text(json.dumps(spec))
+    loose = load_proxies(tmp_path / "loose.json")
+    blurred = np.stack([1.0 / gaussian_filter(1.0 / d, 1.5) for d in depth])
+    raw = segment(_results(blurred, height, width), loose)
+    cleaned = segment(clean_results(_results(blurred, height, width)), loose)
+    raw_wrong, cleaned_wrong = (raw != expected).sum(), (cleaned != expected).sum()
+    assert raw_wrong > 2 * 2 * (10 + 12)  # about a ring of the outline, in each of the two frames
+    assert cleaned_wrong < 0.25 * raw_wrong, (raw_wrong, cleaned_wrong)
+
 
 def test_keyframes_interpolate_and_hold():
     keys = [{"frame": 2, "position": [0, 0, 0]}, {"frame": 6, "position": [4, 0, 8]}]

@@ -96,6 +96,20 @@ def test_clean_edges_turns_a_blurred_step_into_a_step_and_leaves_the_rest():
     # A depth edge inside the static scene (nothing moving) is sharpened too.
     static = clean_depth_edges(depth, np.zeros_like(moving), radius=3)
     assert set(np.round(np.unique(static), 9)) <= {2.0, 5.0}
+    # Without masks (what the CLI does): the same clean step, at the ramp's middle.
+    alone = clean_depth_edges(depth, radius=3)
+    assert set(np.round(np.unique(alone), 9)) <= {2.0, 5.0}
+    assert abs(np.argmax(alone[0] > 3.5) - 20) <= 1
+    assert np.array_equal(alone[:, far], depth[:, far])
+
+
+def test_clean_edges_leaves_smooth_slanted_surfaces_alone():
+    """A floor seen at a grazing angle changes depth fast but smoothly: it is no edge."""
+    rows = np.arange(60, dtype=np.float64)[:, None]
+    K_fy, horizon, height = 100.0, -12.0, 1.5  # a ground plane: z = fy * h / (v - horizon)
+    depth = np.tile(K_fy * height / (rows - horizon), (1, 30))
+    assert np.abs(np.diff(np.log(depth), axis=0)).max() > 0.075  # up to 8% per pixel near the horizon
+    assert np.array_equal(clean_depth_edges(depth), depth)
 
 
 def test_exporting_an_unfinished_workspace_says_what_to_do(tmp_path, capsys):

@@ -127,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--proxies", type=Path, required=True, help="JSON/YAML proxy file (README, 'Editing effects')")
     for parser_ in (ins, lig, seg):
         parser_.add_argument("-o", "--output", type=Path, help="folder (default WS/out/insert|light|segment)")
+        parser_.add_argument("--clean-edges", action="store_true",
+                             help="sharpen depth edges first (paper Sec. 5.4; as `dynadepth export --clean-edges`)")
 
     bench = sub.add_parser("bench", help="benchmarks that print JSON and a Markdown table")
     bench.add_argument("what", choices=["method"], help="method: the method's accuracy and speed criteria")
@@ -354,9 +356,11 @@ def cmd_view(args: argparse.Namespace) -> int:
 def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from dynadepth.export import load_results
+    from dynadepth.export import clean_results, load_results
 
     results = load_results(args.workspace)
+    if args.clean_edges:
+        results = clean_results(results)
     out = args.output or args.workspace / "out" / args.app
     if args.app == "insert":
         from dynadepth.apps.insert import InsertedObject, insert

@@ -18,6 +18,7 @@ when the prior is metric). With ``clean_edges`` depth is first cleaned along dep
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from dataclasses import dataclass
@@ -94,41 +95,38 @@ def projected_scene_flow(scene_flow: np.ndarray, depth: np.ndarray, K: np.ndarra
     return project(X + scene_flow) - project(X)
 
 
-def moving_regions(results: Results, threshold_px: float = 0.5) -> np.ndarray:
-    """(N, H, W) bool: pixels whose scene flow projects to more than ``threshold_px`` of image motion
-    (towards the next frame; the last frame takes its predecessor's)."""
-    n = len(results.depth)
-    if results.scene_flow is None:
-        return np.zeros(results.depth.shape, bool)
-    out = np.zeros(results.depth.shape, bool)
-    for i in range(n - 1):
-        motion = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i], results.world_from_cam[i])
-        out[i] = np.linalg.norm(motion, axis=-1) > threshold_px
-    out[n - 1] = out[n - 2] if n > 1 else out[n - 1]
-    return out
-
-
-def clean_depth_edges(depth: np.ndarray, moving: np.ndarray, radius: int = 2,
-                      edge_threshold: float = 0.05) -> np.ndarray:
+def clean_depth_edges(depth: np.ndarray, moving: np.ndarray | None = None, radius: int = 1,
+                      edge_threshold: float = 0.2) -> np.ndarray:
     """Sharpen one frame's depth edges (paper Sec. 5.4).
 
-    Moving and static regions are separated (``moving``, from the projected scene flow), each opened
-    (eroded then dilated by ``radius``) so that thin slivers join their surroundings; along the edges
-    between them and along depth discontinuities (neighbouring log depths differing by more than
-    ``edge_threshold``) a band of ``radius`` pixels takes the depth of the nearest interior pixel of its
-    own region. A blurred step becomes a clean step; pixels away from edges keep their values.
+    Depth discontinuities are the pixels whose 3x3 neighbourhood spans more than ``edge_threshold``
+    in log depth (0.2: a 22% jump; smooth surfaces changing by less than ~10% per pixel, such as
+    floors seen at a grazing angle, stay below it); a band of ``radius`` more pixels around them takes
+    the depth of the nearest pixel outside the band, so a blurred step becomes a clean step at its
+    middle and pixels away from edges keep their values. With ``moving`` (H, W) bool, moving and
+    static regions are separated first, each opened (eroded then dilated by ``radius``) so that thin
+    slivers join their surroundings, and band pixels take the depth of the nearest interior pixel of
+    their own region.
+
+    The region split helps only with good masks: on the room benchmark (seed 0), moving regions
+    thresholded from our projected scene flow (IoU 0.77 with the true moving objects) made the cleaned
+    depth worse than no split (L1 rel 0.083 vs 0.080; raw 0.084), true masks better (0.079). So the
+    CLI uses depth discontinuities alone.
     """
     structure = np.ones((3, 3), bool)
-    region = ndimage.binary_dilation(ndimage.binary_erosion(moving, structure, radius, border_value=1),
-                                     structure, radius)
     log_depth = np.log(np.maximum(depth, 1e-9))
     spread = ndimage.maximum_filter(log_depth, size=3) - ndimage.minimum_filter(log_depth, size=3)
-    edges = spread > edge_threshold
-    boundary = region ^ ndimage.binary_erosion(region, structure, border_value=1)
-    boundary |= ~region ^ ndimage.binary_erosion(~region, structure, border_value=1)
-    band = ndimage.binary_dilation(edges | boundary, structure, radius)
+    band = spread > edge_threshold
+    if radius > 0 and band.any():
+        band = ndimage.binary_dilation(band, structure, radius)
+    if moving is None:
+        regions = [np.ones(depth.shape, bool)]
+    else:
+        region = ndimage.binary_dilation(ndimage.binary_erosion(moving, structure, radius, border_value=1),
+                                         structure, radius) if radius > 0 else moving.astype(bool)
+        regions = [region, ~region]
     out = depth.copy()
-    for mask in (region, ~region):
+    for mask in regions:
         interior = mask & ~band
         todo = mask & band
         if not interior.any() or not todo.any():
@@ -136,6 +134,11 @@ def clean_depth_edges(depth: np.ndarray, moving: np.ndarray, radius: int = 2,
         _, (iy, ix) = ndimage.distance_transform_edt(~interior, return_indices=True)
         out[todo] = depth[iy[todo], ix[todo]]
     return out
+
+
+def clean_results(results: Results) -> Results:
+    """``results`` with every frame's depth passed through :func:`clean_depth_edges`."""
+    return dataclasses.replace(results, depth=np.stack([clean_depth_edges(d) for d in results.depth]))
 
 
 def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges: bool = False,
@@ -147,10 +150,9 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
     if fmt in ("colmap", "tum", "json"):
         return _export_cameras(ws, fmt, out)
     results = load_results(ws)
-    depth = results.depth
     if clean_edges:
-        moving = moving_regions(results)
-        depth = np.stack([clean_depth_edges(d, m) for d, m in zip(depth, moving, strict=True)])
+        results = clean_results(results)
+    depth = results.depth
     root = Path(out) if out else ws / "out"
     if fmt == "exr":
         target = root / "depth_exr"
