@@ -52,8 +52,9 @@ class TrainConfig:
     """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
     residual_width: int = 32
     """Channels of the residual depth CNN (and of the small stand-in network of ``finetune``)."""
-    deformation_grid: tuple[int, ...] = (6, 10)
-    """Rows, cols of the residual model's per-frame log-depth deformation grid; 0,0 disables it."""
+    deformation_grid: tuple[int, ...] = (24, 42)
+    """Rows, cols of the residual model's per-frame log-depth deformation grid; 0,0 disables it
+    (was 6,10: too coarse for a prior's distortion of 2-4 cycles across the frame; README, Presets)."""
     prior_fit_steps: int = 300
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
