@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "frame), scene-flow (npz), colmap | tum | json (cameras); repeat for several")
     export.add_argument("-o", "--output", type=Path, help="where (default WS/out/, cameras WS/export/...)")
     export.add_argument("--clean-edges", action="store_true",
-                        help="sharpen depth edges first (moving/static regions opened, edge bands from interiors)")
+                        help="sharpen depth edges first (paper Sec. 5.4: depth-jump bands snapped to one side)")
     export.add_argument("--stride", type=int, default=1, help="ply: every n-th pixel in each direction (default 1)")
 
     viz = sub.add_parser("viz", help="depth videos, x-t slices, re-projection, scene-flow pictures and "
@@ -357,6 +357,7 @@ def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dynadepth.export import clean_results, load_results
+    from dynadepth.io.atomic import save_npz
 
     results = load_results(args.workspace)
     if args.clean_edges:
@@ -372,8 +373,6 @@ def cmd_apps(args: argparse.Namespace) -> int:
         obj = InsertedObject(kind, tuple(size), _keyframes(args), tuple(_vector(args.color, "color")), mesh)
         rendered = insert(results, obj)
         _write_frames(out, results.names, rendered["frames"])
-        from dynadepth.io.atomic import save_npz
-
         save_npz(out / "visibility.npz", coverage=rendered["coverage"], visible=rendered["visible"])
         print(f"wrote {out}/ ({len(results.names)} frames, insert.mp4); the object is visible on "
               f"{rendered['visible'].sum() / max(rendered['coverage'].sum(), 1):.0%} of the pixels it covers")
@@ -387,7 +386,6 @@ def cmd_apps(args: argparse.Namespace) -> int:
         print(f"wrote {out}/ ({len(results.names)} frames, light.mp4)")
     else:
         from dynadepth.apps.segment import load_proxies, overlay, segment
-        from dynadepth.io.atomic import save_npz
 
         proxies = load_proxies(args.proxies)
         labels = segment(results, proxies)

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.apps.keyframes import pose
+from dynadepth.synthetic.scene import Primitive, Trajectory
+from dynadepth.synthetic.texture import SolidTexture
 
 log = logging.getLogger(__name__)
 
@@ -34,19 +36,16 @@ class InsertedObject:
     def __post_init__(self) -> None:
         if self.kind not in ("box", "sphere", "mesh"):
             raise ValueError(f"object kind {self.kind!r}: use box, sphere or a mesh file")
-        self._mesh = None
-        if self.kind == "mesh":
-            self._mesh = _load_mesh(self.mesh_path, self.size[0])
+        self._mesh = _load_mesh(self.mesh_path, self.size[0]) if self.kind == "mesh" else None
+        self._primitive = (None if self.kind == "mesh" else
+                           Primitive("inserted", self.kind, self.size, Trajectory(), SolidTexture(self.texture_seed)))
+        self.texture = SolidTexture(self.texture_seed, frequency=4.0)
 
     def intersect(self, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """In the object's frame: ray parameter s (inf: miss), normals (N, 3), hit points (N, 3)."""
-        if self.kind == "mesh":
+        if self._mesh is not None:
             return _intersect_mesh(self._mesh, origin, directions)
-        from dynadepth.synthetic.scene import Primitive, Trajectory
-        from dynadepth.synthetic.texture import SolidTexture
-
-        primitive = Primitive("inserted", self.kind, self.size, Trajectory(), SolidTexture(self.texture_seed))
-        s, normal = primitive.intersect(origin, directions)
+        s, normal = self._primitive.intersect(origin, directions)
         points = origin + np.where(np.isfinite(s), s, 0.0)[:, None] * directions
         return s, normal, points
 
@@ -97,11 +96,9 @@ def render(obj: InsertedObject, t: float, K: np.ndarray, world_from_cam: np.ndar
     hit = np.isfinite(s)
     normal_world = normal @ world_from_object[:3, :3].T
     lambert = np.clip(normal_world @ -LIGHT, 0, 1)
-    from dynadepth.synthetic.texture import SolidTexture
-
     texture = np.zeros(len(local))
     if hit.any():
-        texture[hit] = SolidTexture(obj.texture_seed, frequency=4.0)(local[hit]).mean(axis=1)
+        texture[hit] = obj.texture(local[hit]).mean(axis=1)
     base = np.asarray(obj.color)[None] * (0.6 + 0.4 * texture[:, None])
     colour = np.clip(base * (0.35 + 0.65 * lambert[:, None]), 0, 1)
     colour[~hit] = 0

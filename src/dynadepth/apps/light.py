@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynadepth.apps.keyframes import interpolate
+from dynadepth.export import world_points
 
 
 @dataclass
@@ -74,8 +75,6 @@ def relight(image: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_cam:
     """One frame lit by the light: uint8 (H, W, 3). Normals come from the depth smoothed by a Gaussian of
     ``smooth`` pixels (per-pixel depth noise would otherwise speckle the shading)."""
     from scipy.ndimage import gaussian_filter
-
-    from dynadepth.export import world_points
 
     X = world_points(depth, K, world_from_cam)
     smoothed = gaussian_filter(depth.astype(np.float64), smooth, mode="nearest") if smooth > 0 else depth

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.apps.keyframes import interpolate, pose, read_spec
+from dynadepth.export import world_points
 
 
 @dataclass
@@ -72,8 +73,6 @@ def load_proxies(path: str | Path) -> list[Proxy]:
 
 def segment(results, proxies: list[Proxy], depth: np.ndarray | None = None) -> np.ndarray:
     """(N, H, W) int labels: index of the proxy holding each pixel's 3D point most deeply, -1 for none."""
-    from dynadepth.export import world_points
-
     depth = results.depth if depth is None else depth
     labels = np.full(depth.shape, -1, np.int32)
     for i in range(len(depth)):

@@ -37,6 +37,13 @@ def grey_disparity(depth: np.ndarray, near: float, far: float) -> np.ndarray:
     return np.repeat(np.rint(level * 255).astype(np.uint8)[..., None], 3, axis=-1)
 
 
+def side_by_side(tiles: list[np.ndarray], gap: int = 4) -> np.ndarray:
+    """Images (H, W_k, 3) side by side, ``gap`` white pixels between them."""
+    white = np.full((*tiles[0].shape[:-2], gap, 3), 255, np.uint8)
+    parts = [part for tile in tiles for part in (tile, white)][:-1]
+    return np.concatenate(parts, axis=-2)
+
+
 def xt_slice(frames: np.ndarray, row: int) -> np.ndarray:
     """(N, W, 3): row ``row`` of every frame, frame 0 at the top."""
     if not 0 <= row < frames.shape[1]:
@@ -94,6 +101,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     prior_files = [ws / "prior" / f"{name}.npy" for name in results.names]
     prior = np.stack([np.load(p) for p in prior_files]) if all(p.is_file() for p in prior_files) else None
     ours = np.stack([colorize_depth(d, near, far) for d in results.depth])
+    prior_coloured = None if prior is None else np.stack([colorize_depth(p, near, far) for p in prior])
     written: dict[str, Path] = {}
 
     def video(name: str, frames: np.ndarray) -> None:
@@ -104,15 +112,10 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     video("input", results.images)
     video("depth", ours)
     video("disparity", np.stack([grey_disparity(d, near, far) for d in results.depth]))
-    panels = [results.images] + ([np.stack([colorize_depth(p, near, far) for p in prior])] if prior is not None else [])
-    video("side_by_side", np.concatenate([*panels, ours], axis=2))
+    panels = [results.images] + ([prior_coloured] if prior is not None else []) + [ours]
+    video("side_by_side", np.concatenate(panels, axis=2))
     row = height // 2 if row is None else row
-    strips = [xt_slice(results.images, row)]
-    if prior is not None:
-        strips.append(xt_slice(np.stack([colorize_depth(p, near, far) for p in prior]), row))
-    strips.append(xt_slice(ours, row))
-    gap = np.full((n, 4, 3), 255, np.uint8)
-    xt = np.concatenate([np.concatenate([s, gap], axis=1) for s in strips], axis=1)[:, :-4]
+    xt = side_by_side([xt_slice(panel, row) for panel in panels])
     xt = np.repeat(xt, max(1, 96 // n), axis=0) if n < 96 else xt  # short clips: taller rows to be readable
     write_image(out / f"xt_row_{row}.png", xt)
     written["xt"] = out / f"xt_row_{row}.png"
@@ -140,9 +143,8 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         scale = float(np.percentile(np.concatenate(magnitudes), 99)) or 1.0
         frames = []
         for i, (optical, from_prior, ours_px) in enumerate(pictures):
-            tiles = [colorize_flow(optical), colorize_flow(from_prior, scale), colorize_flow(ours_px, scale)]
-            frame = np.concatenate([np.concatenate([t, np.full((height, 4, 3), 255, np.uint8)], axis=1)
-                                    for t in tiles], axis=1)[:, :-4]
+            frame = side_by_side([colorize_flow(optical), colorize_flow(from_prior, scale),
+                                  colorize_flow(ours_px, scale)])
             write_image(out / "scene_flow" / f"{results.names[i]}.png", frame)
             frames.append(frame)
         video("scene_flow", np.stack(frames))
