@@ -28,6 +28,11 @@ class TrainConfig:
     """Frame gaps k of the pairs (i, i + k)."""
     window: int = 9
     """Frames per batch window: depth is computed once per frame and every pair inside is scored."""
+    even_windows: bool = True
+    """Draw window starts over [1 - window, frames - 1] and move them inside the clip, so that the first
+    and last frames lie in windows as often as the middle ones (and gap-1 pairs are scored about equally
+    often everywhere, as the paper's pass over all pairs); False: starts uniform over the clip, where the
+    end frames lie in 1/window as many windows as the middle ones."""
     one_pair_per_step: bool = False
     """Score one random pair per step instead of a window (the slow baseline of the batching benchmark)."""
     pixels: int = 0
@@ -93,7 +98,7 @@ PRESETS: dict[str, dict] = {
     # beta = 1000: in our units (L_2D in pixels, L_prior in the normalised scene) beta = 1 leaves
     # L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube (README, "Presets").
     "fast": {"warmup_epochs": 4, "joint_epochs": 12, "pairs_per_epoch": 600, "pixels": 768,
-             "lr_depth": 3e-4, "lr_scale": 3e-3, "bf16": True, "beta": 1000.0},
+             "lr_depth": 6e-4, "lr_scale": 6e-3, "bf16": True, "beta": 1000.0},
     # CI: a few steps on a tiny clip.
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
               "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},

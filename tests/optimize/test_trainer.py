@@ -124,6 +124,35 @@ def test_one_pair_per_step_scores_single_pairs(inputs):
     assert len(trainer.history) == trainer.config.total_steps
 
 
+def _frame_coverage(trainer, draws=4000):
+    """How often each frame lies in a drawn window, as a fraction of the draws."""
+    counts = np.zeros(trainer.inputs.frames)
+    for _ in range(draws):
+        start, _pair = trainer._draw()
+        counts[start:start + trainer.config.window] += 1
+    return counts / draws
+
+
+def test_even_windows_visit_the_clip_ends_as_often_as_its_middle(inputs):
+    n, window = inputs.frames, 5
+    uniform = _frame_coverage(Trainer(inputs, _config(window=window, even_windows=False)))
+    even = _frame_coverage(Trainer(inputs, _config(window=window, even_windows=True)))
+    # uniform starts over [0, n - window]: the first frame lies in 1 of the n - window + 1 windows
+    middle = n // 2
+    assert uniform[0] == pytest.approx(1 / (n - window + 1), abs=0.02)
+    assert uniform[0] < 0.35 * uniform[middle]
+    # even: starts over [1 - window, n - 1] moved inside; every frame is covered window / (n + window - 1)
+    # of the time, the frames next to the ends a little more (the moved windows also cover them)
+    expected = window / (n + window - 1)
+    assert even[0] == pytest.approx(expected, rel=0.15) and even[-1] == pytest.approx(expected, rel=0.15)
+    assert even[middle] == pytest.approx(expected, rel=0.15)
+    assert even.min() > 0.8 * even.max() / 2  # no frame starved
+    # every window is still a full window of consecutive frames
+    trainer = Trainer(inputs, _config(window=window, even_windows=True))
+    starts = {trainer._draw()[0] for _ in range(500)}
+    assert starts == set(range(n - window + 1))
+
+
 def test_finetune_depth_model_trains_the_networks_own_weights(inputs):
     from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 

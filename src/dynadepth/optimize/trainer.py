@@ -274,7 +274,11 @@ class Trainer:
         """A random window start, or with ``one_pair_per_step`` a random pair (i, i + k)."""
         n = self.inputs.frames
         if not self.config.one_pair_per_step:
-            return int(torch.randint(0, max(n - self.config.window, 0) + 1, (1,), generator=self.generator)), None
+            last = max(n - self.config.window, 0)
+            if not self.config.even_windows:
+                return int(torch.randint(0, last + 1, (1,), generator=self.generator)), None
+            start = int(torch.randint(1 - self.config.window, n, (1,), generator=self.generator))
+            return min(max(start, 0), last), None
         pairs = sorted(self.inputs.flows)
         i, j = pairs[int(torch.randint(0, len(pairs), (1,), generator=self.generator))]
         return i, (i, j)
