@@ -163,7 +163,8 @@ def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndar
 def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, names: list[str], meta: dict,
                 after: tuple[str, ...]) -> None:
     kind, arg = priors.parse_spec(options.prior)
-    with ws.stage("prior", {"spec": options.prior, "kind": options.prior_kind}, after=after) as todo:
+    settings = {"spec": options.prior, "kind": options.prior_kind, "version": priors.PRIOR_VERSION}
+    with ws.stage("prior", settings, after=after) as todo:
         if not todo:
             return
         out = ws.path("prior")

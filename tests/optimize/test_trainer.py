@@ -153,6 +153,26 @@ def test_even_windows_visit_the_clip_ends_as_often_as_its_middle(inputs):
     assert starts == set(range(n - window + 1))
 
 
+def test_points_carried_onto_a_camera_plane_are_not_scored(room_folder):
+    inputs = load_sintel_folder(room_folder, gaps=(1, 2, 4))  # its own copy: the test edits it
+    trainer = Trainer(inputs, _config(pixels=0))
+    with torch.no_grad():
+        usual = float(trainer.window_losses(0, train_depth=False, beta=0.0)["disparity"])
+    # frame 0 sees a wall at depth 2 (its prior, so its depth at step 0), and camera 1 stands on that wall:
+    # every point of frame 0 lies on camera 1's plane, where r / z and f / z have no finite value
+    inputs.prior[0] = 2.0
+    pose = inputs.world_from_cam[0].clone()
+    pose[:3, 3] += 2.0 * pose[:3, 2]
+    inputs.world_from_cam[1] = pose
+    with torch.no_grad():
+        guarded = trainer.window_losses(0, train_depth=False, beta=0.0)
+        trainer.near = -np.inf
+        unguarded = trainer.window_losses(0, train_depth=False, beta=0.0)
+    assert all(torch.isfinite(v) for v in guarded.values())
+    assert float(guarded["disparity"]) < 20 * usual
+    assert float(unguarded["disparity"]) > 100 * usual  # what such a pair did to a step before the guard
+
+
 def test_finetune_depth_model_trains_the_networks_own_weights(inputs):
     from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 

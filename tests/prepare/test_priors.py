@@ -67,6 +67,28 @@ def test_densified_sparse_depth_follows_the_true_depth(room_video_clip, seed):
     assert np.median(rel) < 0.08, f"seed {seed}: median relative error {np.median(rel):.3f}"
 
 
+def test_a_badly_triangulated_sparse_point_does_not_spread_near_zero_depth(room_video_clip):
+    clip = room_video_clip
+    i = 5
+    rng = np.random.default_rng(1)
+    _h, w = clip.depth.shape[1:]
+    static = np.flatnonzero(~clip.dynamic_mask[i].ravel())
+    pick = rng.choice(static, 400, replace=False)
+    uv = np.stack([pick % w, pick // w], 1).astype(np.float32)
+    depth = clip.depth[i].ravel()[pick].astype(np.float64)
+    depth[:3] = [3e-8, 1e-3, 1e4]  # SfM points triangulated on (or beyond) the camera plane
+    image = np.rint(clip.rgb[i] * 255).astype(np.uint8)
+    dense = densify(image, uv, depth, clip.dynamic_mask[i])
+    inliers = depth[3:]
+    # the interpolation keeps to the range of the points it uses: none of the three outliers is used
+    assert dense.min() >= 0.99 * inliers.min() and dense.max() <= 1.01 * inliers.max()
+    clean = densify(image, uv[3:], inliers, clip.dynamic_mask[i])
+    assert np.allclose(dense, clean, rtol=1e-4)
+    # without the rejection the near-zero point fills its neighbourhood
+    raw = densify(image, uv, depth, clip.dynamic_mask[i], outlier_ratio=np.inf)
+    assert raw.min() < 0.1 * inliers.min()
+
+
 def _tiny_depth_anything(folder):
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, DPTImageProcessor
 

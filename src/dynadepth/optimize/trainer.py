@@ -49,6 +49,18 @@ def scene_normalizer(inputs: ClipInputs, stride: int = 4) -> SceneNormalizer:
     return SceneNormalizer(tuple(centre.tolist()), max(radius, 1e-6), inputs.frames)
 
 
+NEAR_FRACTION = 0.25
+"""Points carried nearer to a camera than this fraction of the prior's 1st-percentile depth are not scored."""
+
+
+def near_depth(inputs: ClipInputs, stride: int = 4) -> float:
+    """The nearest depth a scored point may have in the target camera: NEAR_FRACTION x the prior's 1st
+    percentile. Nearer (or behind), its disparity and its projection blow up (r / z, f / z): on noisy real
+    flow, a few such points made single steps' L_disp 100-1000x its usual value."""
+    depth = inputs.prior[:, 0, ::stride, ::stride].flatten()
+    return NEAR_FRACTION * float(torch.quantile(depth, 0.01))
+
+
 def resolve_device(name: str) -> torch.device:
     """"auto" -> cuda when available, else cpu; otherwise the named device (a clear error if absent)."""
     if name == "auto":
@@ -73,6 +85,7 @@ class Trainer:
         self.inputs, self.config = inputs.to(self.device), config
         torch.manual_seed(config.seed)
         self.normalizer = scene_normalizer(self.inputs)
+        self.near = near_depth(self.inputs)
         depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
                                                    grid=config.deformation_grid)
         self.depth_model = depth_model.to(self.device)
@@ -160,6 +173,7 @@ class Trainer:
                 # analytic and static motion depend only on the points, not on the frame indices
                 flow3d = self.motion.scene_flow(points[sel_t], anchors[0], anchors[0] + k, target_points)
             projected, z = project(points[sel_t] + flow3d, K_j, pose_j)
+            valid = valid & (z > self.near)  # on (or behind) the camera plane: no finite loss to score
             n_valid = valid.sum()  # the pure losses are means over valid pixels: back to sums for pooling
             sums["flow_2d"] = sums["flow_2d"] + losses.flow_2d(projected, target_uv, valid) * n_valid
             sums["disparity"] = sums["disparity"] + losses.disparity(z, depth_j, radius, valid) * n_valid

@@ -176,12 +176,25 @@ def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str]
     log.info("prior: %d frames with %s:%s", len(todo), spec_kind, arg)
 
 
+SPARSE_OUTLIER_RATIO = 20.0
+"""Sparse SfM depths more than this factor from the frame's median depth are dropped before densifying."""
+
+PRIOR_VERSION = 2
+"""Bumped when a prior's computation changes, so that workspaces recompute their prior stage."""
+
+
 def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.ndarray | None,
-            downscale: int = 2, smooth: float = 1.0, sigma: float = 0.06) -> np.ndarray:
+            downscale: int = 2, smooth: float = 1.0, sigma: float = 0.06,
+            outlier_ratio: float = SPARSE_OUTLIER_RATIO) -> np.ndarray:
     """Edge-aware interpolation of sparse depth: minimise, over log depth z on a (downscaled) pixel grid,
     sum_points (z_p - log d_p)^2 + smooth * sum_neighbours w_pq (z_p - z_q)^2 with w_pq =
     exp(-|I_p - I_q|^2 / sigma^2), so depth follows the image's edges; moving pixels carry no data and are
-    filled from their surroundings."""
+    filled from their surroundings.
+
+    Points whose depth is more than ``outlier_ratio`` times from the median are dropped first: the
+    interpolation never leaves the range of its data, so a single badly triangulated point (on
+    lady-running, one at 3e-8 of the median, 2400 pixels of a frame filled with it) would otherwise
+    spread a near-zero depth whose disparity swamps L_disp."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
@@ -202,6 +215,9 @@ def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.nda
     scale = np.array([w / W, h / H])
     p = np.clip(np.rint((uv + 0.5) * scale - 0.5).astype(int), 0, [w - 1, h - 1])
     keep = depth > 0
+    if keep.any():
+        median = float(np.median(depth[keep]))
+        keep &= (depth >= median / outlier_ratio) & (depth <= median * outlier_ratio)
     if moving is not None:
         rows_, cols_ = (np.clip(np.rint(uv[:, k]).astype(int), 0, top) for k, top in ((1, H - 1), (0, W - 1)))
         keep &= ~moving[rows_, cols_]
