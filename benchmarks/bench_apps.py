@@ -90,8 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         anchor = path[len(path) // 2] + np.array([0.0, 0.0, 1.3])  # behind the sphere's path, mid-clip
         box = InsertedObject("box", (0.3 * s, 0.3 * s, 0.3 * s),
                              [{"frame": 0, "position": (anchor * s).tolist(), "rotation": [0.0, 0.5, 0.0]}])
+        cleaned = clean_results(results)
         ours, gt, from_prior = (insert(results, box, depth) for depth in (results.depth, truth, prior))
-        ours_clean = insert(results, box, clean_results(results).depth)
+        ours_clean = insert(results, box, cleaned.depth)
         insertion = {
             "box_pixels": int(gt["coverage"].sum()),
             "hidden_in_ground_truth": float(1 - gt["visible"][gt["coverage"]].mean()),
@@ -103,7 +104,6 @@ def main(argv: list[str] | None = None) -> int:
             "flicker_ours_clean_edges": flicker(ours_clean["visible"], gt["visible"], gt["coverage"]),
         }
         proxies = _object_boxes(scene, s, args.frames)
-        cleaned = clean_results(results)
         labels = {"ours": segment(results, proxies), "ours, --clean-edges": segment(cleaned, proxies),
                   "ground truth": segment(results, proxies, truth)}
         iou = {}

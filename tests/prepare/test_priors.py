@@ -53,16 +53,21 @@ def test_nan_in_a_prior_names_the_file(tmp_path):
         parse_spec("hf")
 
 
+def _sparse_static_depth(clip, i: int, rng_seed: int, count: int = 400):
+    """Frame i's image (uint8), and ``count`` random static pixels (uv) with their true depth."""
+    rng = np.random.default_rng(rng_seed)
+    _h, w = clip.depth.shape[1:]
+    static = np.flatnonzero(~clip.dynamic_mask[i].ravel())
+    pick = rng.choice(static, count, replace=False)
+    uv = np.stack([pick % w, pick // w], 1).astype(np.float32)
+    return np.rint(clip.rgb[i] * 255).astype(np.uint8), uv, clip.depth[i].ravel()[pick].astype(np.float64)
+
+
 def test_densified_sparse_depth_follows_the_true_depth(room_video_clip, seed):
     clip = room_video_clip
     i = 5
-    rng = np.random.default_rng(0)
-    _h, w = clip.depth.shape[1:]
-    static = np.flatnonzero(~clip.dynamic_mask[i].ravel())
-    pick = rng.choice(static, 400, replace=False)
-    uv = np.stack([pick % w, pick // w], 1).astype(np.float32)
-    dense = densify(np.rint(clip.rgb[i] * 255).astype(np.uint8), uv, clip.depth[i].ravel()[pick],
-                    clip.dynamic_mask[i])
+    image, uv, depth = _sparse_static_depth(clip, i, 0)
+    dense = densify(image, uv, depth, clip.dynamic_mask[i])
     rel = np.abs(dense / clip.depth[i] - 1)[~clip.dynamic_mask[i]]
     assert np.median(rel) < 0.08, f"seed {seed}: median relative error {np.median(rel):.3f}"
 
@@ -70,14 +75,8 @@ def test_densified_sparse_depth_follows_the_true_depth(room_video_clip, seed):
 def test_a_badly_triangulated_sparse_point_does_not_spread_near_zero_depth(room_video_clip):
     clip = room_video_clip
     i = 5
-    rng = np.random.default_rng(1)
-    _h, w = clip.depth.shape[1:]
-    static = np.flatnonzero(~clip.dynamic_mask[i].ravel())
-    pick = rng.choice(static, 400, replace=False)
-    uv = np.stack([pick % w, pick // w], 1).astype(np.float32)
-    depth = clip.depth[i].ravel()[pick].astype(np.float64)
+    image, uv, depth = _sparse_static_depth(clip, i, 1)
     depth[:3] = [3e-8, 1e-3, 1e4]  # SfM points triangulated on (or beyond) the camera plane
-    image = np.rint(clip.rgb[i] * 255).astype(np.uint8)
     dense = densify(image, uv, depth, clip.dynamic_mask[i])
     inliers = depth[3:]
     # the interpolation keeps to the range of the points it uses: none of the three outliers is used

@@ -112,7 +112,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     video("input", results.images)
     video("depth", ours)
     video("disparity", np.stack([grey_disparity(d, near, far) for d in results.depth]))
-    panels = [results.images] + ([prior_coloured] if prior is not None else []) + [ours]
+    panels = [p for p in (results.images, prior_coloured, ours) if p is not None]
     video("side_by_side", np.concatenate(panels, axis=2))
     row = height // 2 if row is None else row
     xt = side_by_side([xt_slice(panel, row) for panel in panels])
