@@ -468,7 +468,9 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     """The configured depth model. ``finetune`` fine-tunes the prior's own network when the prior is one
     (hf:MODEL, midas:CHECKPOINT: step 0 reproduces the prior); otherwise (simulated, folder, sfm priors)
     a :class:`SmallDepthNet` first fitted to the prior stands in for it (cached in
-    ws/checkpoints/prior_network.pt)."""
+    ws/checkpoints/prior_network.pt). Seeded with ``config.seed``, so that a run's result depends on its
+    settings only, not on what drew random numbers before it."""
+    torch.manual_seed(config.seed)
     if config.depth_model == "residual":
         return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid)
     if config.depth_model != "finetune":
@@ -478,7 +480,6 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
         from dynadepth.model.pretrained import load_network
 
         return FinetuneDepth(load_network(kind, arg))
-    torch.manual_seed(config.seed)
     network = SmallDepthNet(width=config.residual_width)
     cache = ws / "checkpoints" / "prior_network.pt"
     if cache.is_file():

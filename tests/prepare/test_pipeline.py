@@ -78,3 +78,26 @@ def test_until_stops_after_a_stage(room_video_folder, tmp_path):
 def test_video_input_refuses_ground_truth_only_options(room_video_folder, tmp_path, capsys):
     assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(tmp_path), "--cameras", "gt"]) == 2
     assert "Sintel-layout folder" in capsys.readouterr().err
+
+
+def test_depth_model_init_depends_on_the_seed_only():
+    """Runs of the same settings give the same result whatever drew random numbers before them (the
+    residual model's hidden layers were built from the global RNG's state, so a run's depth depended on
+    the pre-processing before it); another seed gives another initialisation."""
+    import torch
+
+    from dynadepth.config import make_config
+    from dynadepth.optimize.inputs import ClipInputs
+    from dynadepth.pipeline import build_depth_model
+
+    inputs = ClipInputs(images=torch.rand(3, 3, 16, 24), prior=torch.rand(3, 1, 16, 24) + 1,
+                        K=torch.eye(3).repeat(3, 1, 1), world_from_cam=torch.eye(4).repeat(3, 1, 1),
+                        names=["a", "b", "c"])
+
+    def weights(seed: int, draws: int) -> torch.Tensor:
+        torch.rand(draws)  # whatever ran before
+        model = build_depth_model(inputs, make_config("smoke", seed=seed), None)
+        return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+    assert torch.equal(weights(0, 1), weights(0, 1000))
+    assert not torch.equal(weights(0, 1), weights(1, 1))
