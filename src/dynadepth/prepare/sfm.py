@@ -130,7 +130,10 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     if database.exists():
         database.unlink()  # an interrupted run leaves a partial database; features are cheap to redo
     image_names = [f"{n}.png" for n in names]
-    threads = threads or max(1, os.cpu_count() or 1)
+    # One thread by default: with several, COLMAP's extraction, matching and bundle adjustments run in a
+    # varying order, and the same frames gave focals 185.0-185.9 and poses 0.03 apart from run to run
+    # (the synthetic room, 2 cores); on one thread runs repeat exactly, for 10% more time (35 s vs 32 s).
+    threads = threads or 1
     pycolmap.set_random_seed(0)
     reader = pycolmap.ImageReaderOptions()
     if masks is not None:
