@@ -62,7 +62,7 @@ FOCAL_DRIFT = 0.1
 
 
 def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
-            K: np.ndarray | None = None, focal: float | None = None, threads: int | None = None,
+            K: np.ndarray | None = None, focal: float | None = None, threads: int = 1,
             enough: float = 0.95) -> Cameras:
     """Reconstruct; without ``K`` try focal lengths around ``focal`` (or COLMAP's guess) until at least
     ``enough`` of the frames register, keeping the best attempt.
@@ -73,6 +73,11 @@ def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: 
     from its start, the clip is mapped again with the focal held at the start and refined only in a final
     bundle adjustment, and the attempt with more registered frames, then the smaller reprojection error,
     is kept (there: 1.02x, 0.5%, 0.16 px).
+
+    COLMAP runs on ``threads`` threads, one by default: with several, its extraction, matching and bundle
+    adjustments run in a varying order, and the same frames gave focals 185.0-185.9 and poses 0.03 apart
+    from run to run (the synthetic room, 2 cores); on one thread runs repeat exactly, for 10% more time
+    (35 s vs 32 s).
     """
     if K is not None:
         return _run_sfm_once(frames_dir, names, masks, work, size, K, None, threads)[0]
@@ -119,7 +124,7 @@ def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: 
 
 
 def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
-                  K: np.ndarray | None, focal: float | None, threads: int | None,
+                  K: np.ndarray | None, focal: float | None, threads: int,
                   refine_focal: bool = True) -> tuple[Cameras, float]:
     """One reconstruction; returns the cameras and the mean reprojection error (px)."""
     import pycolmap
@@ -130,10 +135,6 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     if database.exists():
         database.unlink()  # an interrupted run leaves a partial database; features are cheap to redo
     image_names = [f"{n}.png" for n in names]
-    # One thread by default: with several, COLMAP's extraction, matching and bundle adjustments run in a
-    # varying order, and the same frames gave focals 185.0-185.9 and poses 0.03 apart from run to run
-    # (the synthetic room, 2 cores); on one thread runs repeat exactly, for 10% more time (35 s vs 32 s).
-    threads = threads or 1
     pycolmap.set_random_seed(0)
     reader = pycolmap.ImageReaderOptions()
     if masks is not None:
