@@ -10,11 +10,18 @@ DEMO_OUT ?= demo_output
 setup: $(STAMP)
 
 # torch/torchvision are pinned (pyproject.toml); installing them first keeps pip from resolving another build.
+# torch's CUDA build and its libraries take about 6 GiB in .venv: say so up front rather than let pip die
+# half-way with "No space left on device".
+NEED_GIB := 7
 $(STAMP): pyproject.toml
+	@test -x $(BIN)/python || { \
+	  free=$$(df -Pk . | awk 'NR==2 {print int($$4 / 1048576)}'); \
+	  [ "$$free" -ge $(NEED_GIB) ] || { echo "setup needs about $(NEED_GIB) GiB free here for .venv" \
+	    "(torch 2.14.1 and its CUDA libraries); $$(pwd) has $$free GiB: free some space and run make again" >&2; exit 1; }; }
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet torch==2.14.1 torchvision==0.29.1
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-cache-dir torch==2.14.1 torchvision==0.29.1
+	$(BIN)/python -m pip install --quiet --no-cache-dir -e '.[dev]'
 	@touch $(STAMP)
 
 demo: $(STAMP)
