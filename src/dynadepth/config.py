@@ -64,6 +64,9 @@ class TrainConfig:
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
     """bf16 autocast for the scene-flow MLP on CPU (measured 2.5-4.5x faster, same gradients)."""
+    bf16_depth: bool = False
+    """bf16 autocast for the residual depth model on CPU (measured 1.6-1.9x faster for its forward and
+    backward, gradient cosine 1.0000, depth within 0.3% of fp32)."""
     device: str = "auto"
     """Where to train: auto (CUDA when available, else CPU), cpu, cuda, cuda:1, ..."""
     checkpoint_minutes: float = 3.0
@@ -97,8 +100,9 @@ PRESETS: dict[str, dict] = {
     # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP, and
     # beta = 1000: in our units (L_2D in pixels, L_prior in the normalised scene) beta = 1 leaves
     # L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube (README, "Presets").
-    "fast": {"warmup_epochs": 4, "joint_epochs": 12, "pairs_per_epoch": 600, "pixels": 768,
-             "lr_depth": 6e-4, "lr_scale": 6e-3, "bf16": True, "beta": 1000.0},
+    "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pixels": 768,
+             "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05, "bf16": True, "bf16_depth": True,
+             "beta": 1000.0},
     # CI: a few steps on a tiny clip.
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
               "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},

@@ -92,3 +92,25 @@ def test_residual_correction_is_bounded_and_grid_deforms_smoothly():
     assert depth[0, 0] == pytest.approx(2.0, rel=1e-5)  # at the node
     assert depth[-1, -1] == pytest.approx(1.0, rel=1e-5)  # far corner untouched
     assert 1.0 < depth[4, 6] < 2.0  # in between: interpolated
+
+
+def test_residual_depth_under_bf16_autocast():
+    # the `fast` preset's bf16_depth: step 0 still reproduces the prior exactly (the zero correction is
+    # exact in bf16), and a model with a real correction stays within 0.5% of its fp32 depth.
+    torch.manual_seed(0)
+    model = ResidualDepth(frames=3, width=8)
+    images = torch.rand(2, 3, 32, 48)
+    prior = torch.rand(2, 1, 32, 48) * 5 + 1
+    indices = torch.tensor([0, 2])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        depth = model(indices, images, prior)
+    assert depth.dtype == torch.float32
+    torch.testing.assert_close(depth, prior, rtol=0, atol=0)
+    with torch.no_grad():
+        for layer in (model.head, model.refine[2]):
+            layer.weight.normal_(0, 0.02)
+    reference = model(indices, images, prior)
+    assert (reference / prior).log().abs().mean() > 0.02  # a correction that is really there
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        depth = model(indices, images, prior)
+    assert ((depth - reference).abs() / reference).max() < 0.005

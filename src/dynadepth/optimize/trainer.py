@@ -115,6 +115,14 @@ class Trainer:
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def _depth(self, idx: Tensor, images: Tensor, prior: Tensor) -> Tensor:
+        """The depth model on frames ``idx``; the residual model under bf16 autocast when ``bf16_depth``,
+        in training and prediction alike (the final depth is the function that was trained)."""
+        if self.config.bf16_depth and isinstance(self.depth_model, ResidualDepth):
+            with torch.autocast(self.device.type, dtype=torch.bfloat16):
+                return self.depth_model(idx, images, prior).float()
+        return self.depth_model(idx, images, prior)
+
     def _mlp_step(self, points: Tensor, t: Tensor | float) -> Tensor:
         with self._autocast():
             return self.mlp(points, t).float()
@@ -131,7 +139,7 @@ class Trainer:
         gaps = (pair[1] - pair[0],) if pair else cfg.gaps
         idx = torch.tensor(frames)
         with torch.set_grad_enabled(train_depth):
-            depth = self.depth_model(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
+            depth = self._depth(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
         local = {f: n for n, f in enumerate(frames)}
         anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in gaps)]
         radius = self.normalizer.radius
@@ -329,7 +337,7 @@ class Trainer:
     def predict_depth(self) -> np.ndarray:
         """(N, H, W) float32 dense depth of every frame."""
         data = self.inputs
-        out = [self.depth_model(torch.tensor([i]), data.images[i:i + 1], data.prior[i:i + 1])[0, 0]
+        out = [self._depth(torch.tensor([i]), data.images[i:i + 1], data.prior[i:i + 1])[0, 0]
                for i in range(data.frames)]
         return torch.stack(out).float().cpu().numpy()
 
