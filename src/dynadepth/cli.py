@@ -433,7 +433,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         c = result["step_cost"]
         print(f"\nstep: {c['step_s']:.3f} s (depth network {c['depth_network_s']:.3f} s, MLP {c['mlp_s']:.3f} s, "
               f"losses and the rest {c['losses_and_rest_s']:.3f} s); MLP bf16 {c['mlp_bf16_s']:.3f} s vs fp32 "
-              f"{c['mlp_fp32_s']:.3f} s ({c['bf16_speedup']:.1f}x)")
+              f"{c['mlp_fp32_s']:.3f} s ({c['bf16_speedup']:.1f}x); depth network bf16 {c['depth_bf16_s']:.3f} s vs "
+              f"fp32 {c['depth_fp32_s']:.3f} s ({c['depth_bf16_speedup']:.1f}x)")
     if "batching" in result:
         b, t = result["batching"], result["batching"]["time_to_error"]
         print(f"same pairs: windowed {b['windowed']['seconds']:.0f} s (L1 rel {b['windowed']['l1_rel_full']:.4f}), "

@@ -97,9 +97,11 @@ PRESETS: dict[str, dict] = {
     # The paper's schedule and hyperparameters exactly (Sec. 4): dense losses, 5 + 20 epochs.
     "paper": {},
     # What runs well on 2 CPU cores: sampled pixels, fewer pairs, a faster depth learning rate (the
-    # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP, and
-    # beta = 1000: in our units (L_2D in pixels, L_prior in the normalised scene) beta = 1 leaves
-    # L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube (README, "Presets").
+    # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP and
+    # depth model, 24 joint epochs with the rates decaying to 5% (at a constant rate the error stalls at
+    # the optimiser's noise floor), and beta = 1000: in our units (L_2D in pixels, L_prior in the
+    # normalised scene) beta = 1 leaves L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube
+    # (README, "Presets").
     "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pixels": 768,
              "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05, "bf16": True, "bf16_depth": True,
              "beta": 1000.0},

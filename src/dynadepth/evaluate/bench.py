@@ -85,7 +85,7 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
         return sorted(times)[len(times) // 2]
 
     def depth_only():
-        trainer.depth_model(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
+        trainer._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
 
     def frozen_depth_step():
         trainer.window_losses(0, train_depth=False, beta=config.beta)["total"].backward()
@@ -99,16 +99,21 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
     def mlp_only():
         torch.stack(trainer._unroll(points, anchor_t, max(config.gaps))).sum().backward()
 
-    other = Trainer(inputs, dataclasses.replace(config, bf16=not config.bf16))
+    other = Trainer(inputs, dataclasses.replace(config, bf16=not config.bf16, bf16_depth=not config.bf16_depth))
+
+    def depth_other_precision():
+        other._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
 
     def mlp_other_precision():
         torch.stack(other._unroll(points, anchor_t, max(config.gaps))).sum().backward()
 
     step, depth, frozen, mlp = timed(full_step), timed(depth_only), timed(frozen_depth_step), timed(mlp_only)
-    mlp_other = timed(mlp_other_precision)
+    mlp_other, depth_other = timed(mlp_other_precision), timed(depth_other_precision)
     bf16, fp32 = (mlp, mlp_other) if config.bf16 else (mlp_other, mlp)
+    depth_bf16, depth_fp32 = (depth, depth_other) if config.bf16_depth else (depth_other, depth)
     return {"step_s": step, "depth_network_s": depth, "mlp_s": mlp, "losses_and_rest_s": max(frozen - mlp, 0.0),
-            "mlp_bf16_s": bf16, "mlp_fp32_s": fp32, "bf16_speedup": fp32 / bf16}
+            "mlp_bf16_s": bf16, "mlp_fp32_s": fp32, "bf16_speedup": fp32 / bf16,
+            "depth_bf16_s": depth_bf16, "depth_fp32_s": depth_fp32, "depth_bf16_speedup": depth_fp32 / depth_bf16}
 
 
 BATCHING_SCHEDULE = {"warmup_epochs": 1, "joint_epochs": 4}
