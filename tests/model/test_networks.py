@@ -60,12 +60,18 @@ def test_motion_models(mlp):
     torch.testing.assert_close(MLPMotion(mlp).scene_flow(points, 0, 3, target), mlp.unroll(points, 0, 3))
 
 
-def test_residual_depth_starts_at_the_prior_and_learns():
+@pytest.fixture
+def residual():
+    """A fresh residual model over 5 frames, and frames 1 and 3 of a random 16x24 clip with its prior."""
     torch.manual_seed(0)
     model = ResidualDepth(frames=5, width=8)
     images = torch.rand(2, 3, 16, 24)
     prior = torch.rand(2, 1, 16, 24) * 5 + 1
-    indices = torch.tensor([1, 3])
+    return model, images, prior, torch.tensor([1, 3])
+
+
+def test_residual_depth_starts_at_the_prior_and_learns(residual):
+    model, images, prior, indices = residual
     depth = model(indices, images, prior)
     torch.testing.assert_close(depth, prior, rtol=0, atol=0)
     (depth.log().mean()).backward()
@@ -94,14 +100,10 @@ def test_residual_correction_is_bounded_and_grid_deforms_smoothly():
     assert 1.0 < depth[4, 6] < 2.0  # in between: interpolated
 
 
-def test_residual_depth_under_bf16_autocast():
+def test_residual_depth_under_bf16_autocast(residual):
     # the `fast` preset's bf16_depth: step 0 still reproduces the prior exactly (the zero correction is
     # exact in bf16), and a model with a real correction stays within 0.5% of its fp32 depth.
-    torch.manual_seed(0)
-    model = ResidualDepth(frames=3, width=8)
-    images = torch.rand(2, 3, 32, 48)
-    prior = torch.rand(2, 1, 32, 48) * 5 + 1
-    indices = torch.tensor([0, 2])
+    model, images, prior, indices = residual
     with torch.autocast("cpu", dtype=torch.bfloat16):
         depth = model(indices, images, prior)
     assert depth.dtype == torch.float32

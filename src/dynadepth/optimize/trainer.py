@@ -110,21 +110,17 @@ class Trainer:
         self.grid = pixel_grid(height, width, device=self.device).reshape(-1, 2)
 
     # -- one window --------------------------------------------------------------------------------
-    def _autocast(self):
-        if self.config.bf16:
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+    def _autocast(self, enabled: bool):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
     def _depth(self, idx: Tensor, images: Tensor, prior: Tensor) -> Tensor:
         """The depth model on frames ``idx``; the residual model under bf16 autocast when ``bf16_depth``,
         in training and prediction alike (the final depth is the function that was trained)."""
-        if self.config.bf16_depth and isinstance(self.depth_model, ResidualDepth):
-            with torch.autocast(self.device.type, dtype=torch.bfloat16):
-                return self.depth_model(idx, images, prior).float()
-        return self.depth_model(idx, images, prior)
+        with self._autocast(self.config.bf16_depth and isinstance(self.depth_model, ResidualDepth)):
+            return self.depth_model(idx, images, prior).float()
 
     def _mlp_step(self, points: Tensor, t: Tensor | float) -> Tensor:
-        with self._autocast():
+        with self._autocast(self.config.bf16):
             return self.mlp(points, t).float()
 
     def window_losses(self, start: int, train_depth: bool, beta: float,
