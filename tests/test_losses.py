@@ -79,3 +79,21 @@ def test_disparity_never_nan_or_inf():
     value = losses.disparity(z, target, radius=1.0)
     value.backward()
     assert torch.isfinite(value) and torch.isfinite(z.grad).all()
+
+
+def test_log_depth_form_is_zero_at_the_truth_and_free_of_scale(room_clip):
+    """The scale-free L_disp: ~0 at the truth, grows with a perturbation of one frame's depth, and
+    (unlike the disparity form) is unchanged when every depth is scaled by the same factor."""
+    clip, i, j = room_clip, 1, 5
+    scene_flow = torch.from_numpy(clip.scene_flow(i, j))
+    _, z, _, sampled, valid, _ = _terms(clip, i, j, _gt(clip, i), _gt(clip, j), scene_flow)
+    at_truth = (z.log() - sampled.log()).abs()[valid]
+    assert at_truth.median() < 1e-3  # bilinear sampling at depth edges, as above
+    _, z_p, *_ = _terms(clip, i, j, _gt(clip, i) * 1.15, _gt(clip, j), scene_flow)
+    assert losses.log_depth(z_p, sampled, 1.0, valid) > 0.1
+    noisy = sampled * (1 + 0.05 * torch.rand(sampled.shape, generator=torch.Generator().manual_seed(0),
+                                             dtype=sampled.dtype))
+    base = losses.log_depth(z, noisy, 0.7, valid)
+    assert losses.log_depth(3 * z, 3 * noisy, 0.7, valid) == pytest.approx(float(base), rel=1e-9)
+    assert losses.disparity(3 * z, 3 * noisy, 5.0, valid) < 0.5 * losses.disparity(z, noisy, 5.0, valid)
+    assert 0.005 < base < 0.7 * 0.05

@@ -47,6 +47,9 @@ class TrainConfig:
     """Learning rate of the residual model's per-frame log-scales and deformation grids; 0 = lr_depth."""
     alpha: float = 0.1
     """Weight of L_disp."""
+    disparity_form: str = "disparity"
+    """L_disp as the paper writes it (``disparity``: |1/D_{i->j} - 1/D_j|) or scale-free (``log``:
+    |log D_{i->j} - log D_j| times radius / the prior's median depth)."""
     beta: float = 1.0
     """Weight of L_prior (constant velocity); 0 disables it (ablation 'w/o L_prior')."""
     gamma: float = 100.0
@@ -74,6 +77,10 @@ class TrainConfig:
     seed: int = 0
     """Seeds the networks' initialisation and the pair and pixel sampling."""
 
+    def __post_init__(self) -> None:
+        if self.disparity_form not in ("disparity", "log"):
+            raise ValueError(f"disparity_form={self.disparity_form!r}: use disparity (the paper's L_disp) or log")
+
     @property
     def total_steps(self) -> int:
         return self.warmup_steps + self.joint_epochs * self.steps_per_epoch
@@ -100,11 +107,11 @@ PRESETS: dict[str, dict] = {
     # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP and
     # depth model, 24 joint epochs with the rates decaying to 5% (at a constant rate the error stalls at
     # the optimiser's noise floor), and beta = 1000: in our units (L_2D in pixels, L_prior in the
-    # normalised scene) beta = 1 leaves L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube
-    # (README, "Presets").
+    # normalised scene) beta = 1 leaves L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube;
+    # L_disp in its scale-free log form (no pull of moving objects toward the far end) (README, "Presets").
     "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pixels": 768,
              "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05, "bf16": True, "bf16_depth": True,
-             "beta": 1000.0},
+             "beta": 1000.0, "disparity_form": "log"},
     # CI: a few steps on a tiny clip.
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
               "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},

@@ -41,6 +41,18 @@ def disparity(reprojected_depth: Tensor, target_depth: Tensor, radius: float, va
     return _masked_mean((a.clamp_min(min_disparity) - b.clamp_min(min_disparity)).abs(), valid)
 
 
+def log_depth(reprojected_depth: Tensor, target_depth: Tensor, unit: float, valid: Tensor | None = None) -> Tensor:
+    """L_disp in a scale-free form: |log D_{i->j} - log D_j(p_ij)| times ``unit``.
+
+    Unchanged when both depths are scaled by the same factor, so, unlike the disparity difference (which
+    shrinks as 1 / depth), it gives no pull toward the far end to points whose depth along their rays the
+    other terms leave free (moving objects). With ``unit`` = radius / typical depth it matches the
+    disparity form at that depth. Depths are clamped below at 1e-6.
+    """
+    diff = reprojected_depth.clamp_min(1e-6).log() - target_depth.clamp_min(1e-6).log()
+    return _masked_mean(diff.abs() * unit, valid)
+
+
 def constant_velocity(flow_now: Tensor, flow_next: Tensor, radius: float, valid: Tensor | None = None) -> Tensor:
     """L_prior: |S_{i->i+1}(x) - G(X_i + S_{i->i+1}, i+1)|_1 in normalised units.
 

@@ -81,7 +81,11 @@ def _plain_reference(trainer, start):
             valid = data.valid[(i, j)] & inside[0]
             sums["flow_2d"] += float((uv - target).abs().sum(-1)[valid].sum())
             r = trainer.normalizer.radius
-            sums["disparity"] += float((r / z - r / depth_j[0, 0]).abs()[valid].sum())
+            if cfg.disparity_form == "log":  # scale-free form, in units of the disparity at the median depth
+                unit = r / float(data.prior[:, 0, ::4, ::4].median())
+                sums["disparity"] += float((unit * (z.log() - depth_j[0, 0].log()).abs())[valid].sum())
+            else:
+                sums["disparity"] += float((r / z - r / depth_j[0, 0]).abs()[valid].sum())
             counts["flow_2d"] += int(valid.sum())
             counts["disparity"] += int(valid.sum())
             if k == 1:
@@ -91,14 +95,15 @@ def _plain_reference(trainer, start):
     return {t: sums[t] / counts[t] for t in sums}
 
 
-def test_windowed_sampled_loss_agrees_with_the_plain_per_pair_dense_loss(inputs):
-    reference_trainer = Trainer(inputs, _config(pixels=0))
+@pytest.mark.parametrize("form", ["disparity", "log"])
+def test_windowed_sampled_loss_agrees_with_the_plain_per_pair_dense_loss(inputs, form):
+    reference_trainer = Trainer(inputs, _config(pixels=0, disparity_form=form))
     with torch.no_grad():
         reference = _plain_reference(reference_trainer, 2)
         dense = reference_trainer.window_losses(2, train_depth=False, beta=1.0)
     for term, value in reference.items():  # batched dense window == plain loops, exactly
         assert float(dense[term]) == pytest.approx(value, rel=1e-4), term
-    sampled = Trainer(inputs, _config(pixels=400))  # same seed: same networks
+    sampled = Trainer(inputs, _config(pixels=400, disparity_form=form))  # same seed: same networks
     with torch.no_grad():
         draws = [sampled.window_losses(2, train_depth=False, beta=1.0) for _ in range(40)]
     for term, value in reference.items():  # random pixel subsets: unbiased
@@ -113,6 +118,8 @@ def test_unknown_preset_and_bad_override():
     with pytest.raises(ValueError, match="not a valid int"):
         make_config("fast", ["pixels=many"])
     assert make_config("fast", ["gaps=1,2", "bf16=false"]).gaps == (1, 2)
+    with pytest.raises(ValueError, match="disparity_form='inverse': use disparity"):
+        make_config("fast", ["disparity_form=inverse"])
 
 
 def test_one_pair_per_step_scores_single_pairs(inputs):

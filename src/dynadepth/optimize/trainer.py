@@ -86,6 +86,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.normalizer = scene_normalizer(self.inputs)
         self.near = near_depth(self.inputs)
+        self.median_depth = float(self.inputs.prior[:, 0, ::4, ::4].median())
         depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
                                                    grid=config.deformation_grid)
         self.depth_model = depth_model.to(self.device)
@@ -180,7 +181,11 @@ class Trainer:
             valid = valid & (z > self.near)  # on (or behind) the camera plane: no finite loss to score
             n_valid = valid.sum()  # the pure losses are means over valid pixels: back to sums for pooling
             sums["flow_2d"] = sums["flow_2d"] + losses.flow_2d(projected, target_uv, valid) * n_valid
-            sums["disparity"] = sums["disparity"] + losses.disparity(z, depth_j, radius, valid) * n_valid
+            if cfg.disparity_form == "log":
+                l_disp = losses.log_depth(z, depth_j, radius / self.median_depth, valid)
+            else:
+                l_disp = losses.disparity(z, depth_j, radius, valid)
+            sums["disparity"] = sums["disparity"] + l_disp * n_valid
             counts["flow_2d"] = counts["flow_2d"] + n_valid
             counts["disparity"] = counts["disparity"] + n_valid
             if k == 1:
