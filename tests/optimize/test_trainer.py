@@ -1,5 +1,7 @@
 """The trainer: a tiny end-to-end run, resume bit-for-bit, and sampled windows against dense pairs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -19,14 +21,27 @@ def _config(**fields):
     return make_config("smoke", **({"gaps": (1, 2, 4), "window": 5, "pairs_per_epoch": 30} | fields))
 
 
-def test_smoke_run_reduces_the_flow_loss(inputs):
+def _dense_flow_loss(trainer) -> float:
+    """L_2D over every pixel of overlapping windows covering the clip (no sampling noise)."""
+    sampled = trainer.config
+    trainer.config = dataclasses.replace(sampled, pixels=0)
+    starts = range(0, trainer.inputs.frames - sampled.window + 1, 2)
+    with torch.no_grad():
+        value = np.mean([float(trainer.window_losses(s, train_depth=False, beta=0.0)["flow_2d"]) for s in starts])
+    trainer.config = sampled
+    return float(value)
+
+
+def test_smoke_run_reduces_the_flow_loss(inputs, seed):
     trainer = Trainer(inputs, _config(joint_epochs=3, lr_depth=3e-4, lr_scale=3e-3))
+    before = _dense_flow_loss(trainer)
     trainer.train()
     history = trainer.history
     assert len(history) == trainer.config.total_steps
-    first = np.mean([h["flow_2d"] for h in history[:3]])
-    last = np.mean([h["flow_2d"] for h in history[-3:]])
-    assert last < first
+    # judged densely: single steps' sampled losses vary with the window by more than a short run gains
+    after = _dense_flow_loss(trainer)
+    print(f"dense L_2D {before:.3f} -> {after:.3f} px")
+    assert after < 0.9 * before, f"seed {seed}: dense L_2D {before:.3f} -> {after:.3f} px"
     depth = trainer.predict_depth()
     assert depth.shape == (inputs.frames, *inputs.size) and np.all(depth > 0)
     flow3d = trainer.predict_scene_flow(depth)
