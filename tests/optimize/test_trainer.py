@@ -25,11 +25,13 @@ def _dense_flow_loss(trainer) -> float:
     """L_2D over every pixel of overlapping windows covering the clip (no sampling noise)."""
     sampled = trainer.config
     trainer.config = dataclasses.replace(sampled, pixels=0)
-    starts = range(0, trainer.inputs.frames - sampled.window + 1, 2)
-    with torch.no_grad():
-        value = np.mean([float(trainer.window_losses(s, train_depth=False, beta=0.0)["flow_2d"]) for s in starts])
-    trainer.config = sampled
-    return float(value)
+    try:
+        starts = range(0, trainer.inputs.frames - sampled.window + 1, 2)
+        with torch.no_grad():
+            return float(np.mean([float(trainer.window_losses(s, train_depth=False, beta=0.0)["flow_2d"])
+                                  for s in starts]))
+    finally:
+        trainer.config = sampled
 
 
 def test_smoke_run_reduces_the_flow_loss(inputs, seed):

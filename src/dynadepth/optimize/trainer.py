@@ -53,12 +53,16 @@ NEAR_FRACTION = 0.25
 """Points carried nearer to a camera than this fraction of the prior's 1st-percentile depth are not scored."""
 
 
-def near_depth(inputs: ClipInputs, stride: int = 4) -> float:
+def prior_depth_sample(inputs: ClipInputs, stride: int = 4) -> Tensor:
+    """The prior's depth at every ``stride``-th pixel of every frame, flat: for the clip's depth statistics."""
+    return inputs.prior[:, 0, ::stride, ::stride].flatten()
+
+
+def near_depth(inputs: ClipInputs) -> float:
     """The nearest depth a scored point may have in the target camera: NEAR_FRACTION x the prior's 1st
     percentile. Nearer (or behind), its disparity and its projection blow up (r / z, f / z): on noisy real
     flow, a few such points made single steps' L_disp 100-1000x its usual value."""
-    depth = inputs.prior[:, 0, ::stride, ::stride].flatten()
-    return NEAR_FRACTION * float(torch.quantile(depth, 0.01))
+    return NEAR_FRACTION * float(torch.quantile(prior_depth_sample(inputs), 0.01))
 
 
 def resolve_device(name: str) -> torch.device:
@@ -86,7 +90,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.normalizer = scene_normalizer(self.inputs)
         self.near = near_depth(self.inputs)
-        self.median_depth = float(self.inputs.prior[:, 0, ::4, ::4].median())
+        self.median_depth = float(prior_depth_sample(self.inputs).median())  # log L_disp's unit: radius / this
         depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
                                                    grid=config.deformation_grid)
         self.depth_model = depth_model.to(self.device)
