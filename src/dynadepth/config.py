@@ -44,7 +44,7 @@ class TrainConfig:
     final_lr_fraction: float = 1.0
     """Learning rates decay on a cosine over the joint phase to this fraction; 1 = constant (the paper)."""
     lr_scale: float = 0.0
-    """Learning rate of the residual model's per-frame log-scales and deformation grids; 0 = lr_depth."""
+    """Learning rate of the residual model's per-frame log-scales, deformation grids and detail filter; 0 = lr_depth."""
     alpha: float = 0.1
     """Weight of L_disp."""
     disparity_form: str = "disparity"
@@ -63,6 +63,9 @@ class TrainConfig:
     deformation_grid: tuple[int, ...] = (24, 42)
     """Rows, cols of the residual model's per-frame log-depth deformation grid; 0,0 disables it
     (was 6,10: too coarse for a prior's distortion of 2-4 cycles across the frame; README, Presets)."""
+    detail_kernel: int = 5
+    """Side of the residual model's zero-sum filter on the log prior (how much of the prior's pixel-scale
+    detail, e.g. its per-pixel noise, to keep; learned at lr_scale); 0 disables it."""
     prior_fit_steps: int = 300
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
@@ -80,6 +83,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.disparity_form not in ("disparity", "log"):
             raise ValueError(f"disparity_form={self.disparity_form!r}: use disparity (the paper's L_disp) or log")
+        if self.detail_kernel < 0 or (self.detail_kernel and self.detail_kernel % 2 == 0):
+            raise ValueError(f"detail_kernel={self.detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
 
     @property
     def total_steps(self) -> int:

@@ -472,7 +472,8 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     settings only, not on what drew random numbers before it."""
     torch.manual_seed(config.seed)
     if config.depth_model == "residual":
-        return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid)
+        return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid,
+                             detail_kernel=config.detail_kernel)
     if config.depth_model != "finetune":
         raise ValueError(f"unknown depth model {config.depth_model!r}; use residual or finetune")
     kind, arg = priors.parse_spec(prior)

@@ -100,6 +100,34 @@ def test_residual_correction_is_bounded_and_grid_deforms_smoothly():
     assert 1.0 < depth[4, 6] < 2.0  # in between: interpolated
 
 
+def test_residual_detail_filter_keeps_the_depth_range_and_can_remove_pixel_noise():
+    # Ground truth: a smooth depth ramp; the prior carries 5% per-pixel log-depth noise on top.
+    torch.manual_seed(1)
+    height, width = 48, 64
+    v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    clean = (2.0 + 0.03 * u + 0.02 * v).float()[None, None]
+    noise = 0.05 * torch.randn(1, 1, height, width)
+    prior = clean * noise.exp()
+    images = torch.rand(1, 3, height, width)
+    model = ResidualDepth(frames=1, width=8, grid=(0, 0), detail_kernel=5)
+    frame = torch.tensor([0])
+    inner = (slice(None), slice(None), slice(2, -2), slice(2, -2))
+    with torch.no_grad():
+        # Weights that would be a gain of 3 on the log prior (stretching its depth range) if the filter
+        # were not zero-sum: as 3 (identity - box5) it leaves a planar log-depth ramp unchanged inside
+        # the border, while the same weights move a noisy prior's pixels a lot.
+        model.detail.zero_()
+        model.detail[0, 0, 2, 2] = 3.0
+        ramp = (0.2 + 0.01 * u - 0.02 * v).float()[None, None].exp()
+        torch.testing.assert_close(model(frame, images, ramp)[inner], ramp[inner], rtol=1e-4, atol=0)
+        assert (model(frame, images, prior).log() - prior.log())[inner].abs().mean() > 0.1
+        model.detail.zero_()
+        model.detail[0, 0, 2, 2] = -1.0
+        error = model(frame, images, prior).log() - clean.log()
+    assert error[inner].std() < 0.3 * noise[inner].std()
+    assert error[inner].mean().abs() < 0.005
+
+
 def test_residual_depth_under_bf16_autocast(residual):
     # the `fast` preset's bf16_depth: step 0 still reproduces the prior exactly (the zero correction is
     # exact in bf16), and a model with a real correction stays within 0.5% of its fp32 depth.

@@ -137,6 +137,8 @@ def test_unknown_preset_and_bad_override():
     assert make_config("fast", ["gaps=1,2", "bf16=false"]).gaps == (1, 2)
     with pytest.raises(ValueError, match="disparity_form='inverse': use disparity"):
         make_config("fast", ["disparity_form=inverse"])
+    with pytest.raises(ValueError, match="detail_kernel=4: use an odd size"):
+        make_config("fast", ["detail_kernel=4"])
 
 
 def test_one_pair_per_step_scores_single_pairs(inputs):

@@ -31,15 +31,22 @@ class ResidualDepth(nn.Module):
     smooth, per-frame distortion that no function of the frame's content can predict, so a shared
     CNN alone cannot remove it.
 
+    Last, a small zero-sum filter k (shared by all frames) acts on the centred log prior and adds
+    k * log prior to the correction: a linear choice of how much of the prior's pixel-scale detail to
+    keep. Zero-sum, it cannot change a frame's overall scale or flatten its depth range, only its detail;
+    a prior's per-pixel noise is the detail no image feature predicts, and the two-layer path above
+    removes it only slowly (measured: the cube's static error 0.025 -> 0.014 with it; README, Presets).
+
     Args:
         frames: number of frames (one log-scale and one grid each).
         width: channels of the CNN.
         max_log_correction: c, the bound of the per-pixel log-depth correction (log 4 by default).
         grid: (rows, cols) of the per-frame deformation grid; (0, 0) disables it.
+        detail_kernel: side (odd) of the zero-sum filter on the log prior; 0 disables it.
     """
 
     def __init__(self, frames: int, width: int = 32, max_log_correction: float = 1.386,
-                 grid: tuple[int, int] = (6, 10)) -> None:
+                 grid: tuple[int, int] = (6, 10), detail_kernel: int = 5) -> None:
         super().__init__()
         self.max_log_correction = max_log_correction
         self.encoder = nn.Sequential(_block(4, width, 2), _block(width, width, 2), _block(width, 2 * width, 2))
@@ -51,6 +58,9 @@ class ResidualDepth(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
         self.log_scale = nn.Parameter(torch.zeros(frames))
+        if detail_kernel and detail_kernel % 2 == 0:
+            raise ValueError(f"detail_kernel={detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
+        self.detail = nn.Parameter(torch.zeros(1, 1, detail_kernel, detail_kernel)) if detail_kernel else None
         self.deformation = nn.Parameter(torch.zeros(frames, 1, *grid)) if min(grid) > 0 else None
 
     def forward(self, frame_indices: Tensor, images: Tensor, prior: Tensor) -> Tensor:
@@ -67,6 +77,10 @@ class ResidualDepth(nn.Module):
         raw = raw + self.refine(torch.cat([x, raw], dim=1))
         correction = self.max_log_correction * torch.tanh(raw / self.max_log_correction)
         correction = correction + self.log_scale[frame_indices].view(-1, 1, 1, 1)
+        if self.detail is not None:
+            half = self.detail.shape[-1] // 2
+            kernel = self.detail - self.detail.mean()  # zero-sum: detail only, no change of scale or range
+            correction = correction + F.conv2d(F.pad(centred, (half,) * 4, mode="replicate"), kernel)
         if self.deformation is not None:
             correction = correction + F.interpolate(self.deformation[frame_indices], size=prior.shape[-2:],
                                                     mode="bilinear", align_corners=True)

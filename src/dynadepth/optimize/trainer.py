@@ -92,12 +92,12 @@ class Trainer:
         self.near = near_depth(self.inputs)
         self.median_depth = float(prior_depth_sample(self.inputs).median())  # log L_disp's unit: radius / this
         depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
-                                                   grid=config.deformation_grid)
+                                                   grid=config.deformation_grid, detail_kernel=config.detail_kernel)
         self.depth_model = depth_model.to(self.device)
         self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
         self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
                        "static": StaticMotion}[config.motion]()
-        per_frame = ("log_scale", "deformation")
+        per_frame = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in per_frame],
                    "lr": config.lr_depth}]
         if isinstance(self.depth_model, ResidualDepth):
