@@ -66,6 +66,9 @@ class TrainConfig:
     detail_kernel: int = 5
     """Side of the residual model's zero-sum filter on the log prior (how much of the prior's pixel-scale
     detail, e.g. its per-pixel noise, to keep; learned at lr_scale); 0 disables it."""
+    detail_edge_sigma: float = 0.0
+    """> 0: the detail filter is gated off where the log prior bends (depth edges), weight exp(-(L/sigma)^2)
+    with L its Laplacian after a 3x3 mean; 0 = no gate. A ninth-session probe, not yet in a preset."""
     prior_fit_steps: int = 300
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
@@ -85,6 +88,8 @@ class TrainConfig:
             raise ValueError(f"disparity_form={self.disparity_form!r}: use disparity (the paper's L_disp) or log")
         if self.detail_kernel < 0 or (self.detail_kernel and self.detail_kernel % 2 == 0):
             raise ValueError(f"detail_kernel={self.detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
+        if self.detail_edge_sigma < 0:
+            raise ValueError(f"detail_edge_sigma={self.detail_edge_sigma}: a positive value (0.01) or 0 (no gate)")
 
     @property
     def total_steps(self) -> int:

@@ -473,7 +473,8 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     torch.manual_seed(config.seed)
     if config.depth_model == "residual":
         return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid,
-                             detail_kernel=config.detail_kernel)
+                             detail_kernel=config.detail_kernel,
+                             detail_edge_sigma=config.detail_edge_sigma)
     if config.depth_model != "finetune":
         raise ValueError(f"unknown depth model {config.depth_model!r}; use residual or finetune")
     kind, arg = priors.parse_spec(prior)

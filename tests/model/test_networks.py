@@ -128,6 +128,32 @@ def test_residual_detail_filter_keeps_the_depth_range_and_can_remove_pixel_noise
     assert error[inner].mean().abs() < 0.005
 
 
+def test_residual_detail_edge_gate_keeps_depth_edges_and_still_smooths_planes():
+    # A slanted plane with a depth step (log +0.5) at column 32, 2% per-pixel log noise (as the simulated
+    # prior's); the filter set to the 5x5 mean (weights -1 at the centre).
+    torch.manual_seed(2)
+    height, width = 40, 64
+    v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    clean = (0.3 + 0.01 * u + 0.005 * v + 0.5 * (u >= 32)).float()[None, None]
+    noise = 0.02 * torch.randn(1, 1, height, width)
+    prior = (clean + noise).exp()
+    images = torch.rand(1, 3, height, width)
+    outputs = {}
+    for sigma in (0.0, 0.01):
+        model = ResidualDepth(frames=1, width=8, grid=(0, 0), detail_kernel=5, detail_edge_sigma=sigma)
+        with torch.no_grad():
+            model.detail[0, 0, 2, 2] = -1.0
+            outputs[sigma] = model(torch.tensor([0]), images, prior).log() - clean
+    rows = slice(3, -3)
+    edge, plane = slice(30, 34), slice(6, 24)
+    # ungated, the step is smeared over the columns next to it; gated, they keep (about) the prior
+    smeared = outputs[0.0][..., rows, edge].abs().mean()
+    assert smeared > 0.05
+    assert outputs[0.01][..., rows, edge].abs().mean() < 0.3 * smeared
+    # on the plane the gated filter still removes most of the noise
+    assert outputs[0.01][..., rows, plane].std() < 0.6 * noise[..., rows, plane].std()
+
+
 def test_residual_depth_under_bf16_autocast(residual):
     # the `fast` preset's bf16_depth: step 0 still reproduces the prior exactly (the zero correction is
     # exact in bf16), and a model with a real correction stays within 0.5% of its fp32 depth.

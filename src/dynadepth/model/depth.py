@@ -17,6 +17,20 @@ def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), nn.GroupNorm(4, cout), nn.ReLU(True))
 
 
+def _box3(x: Tensor) -> Tensor:
+    return F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, stride=1)
+
+
+def _edge_gate(log_depth: Tensor, sigma: float) -> Tensor:
+    """1 where log depth is locally planar, toward 0 where it bends (depth edges): exp(-(L / sigma)^2), L
+    the discrete Laplacian (3x3 mean minus the value) of the 3x3-smoothed log depth, then a 3x3 minimum
+    so that both sides of an edge are gated. The pixel noise a prior carries bends it too, but far less."""
+    smooth = _box3(log_depth)
+    bend = _box3(smooth) - smooth
+    gate = torch.exp(-(bend * bend) / sigma**2)
+    return -F.max_pool2d(-gate, 3, stride=1, padding=1)
+
+
 class ResidualDepth(nn.Module):
     """D_i = prior_i * exp(c tanh(CNN(I_i, log prior_i) / c) + s_i + up(G_i)).
 
@@ -43,10 +57,12 @@ class ResidualDepth(nn.Module):
         max_log_correction: c, the bound of the per-pixel log-depth correction (log 4 by default).
         grid: (rows, cols) of the per-frame deformation grid; (0, 0) disables it.
         detail_kernel: side (odd) of the zero-sum filter on the log prior; 0 disables it.
+        detail_edge_sigma: > 0 gates the filter off where the prior bends (depth edges): its weight is
+            exp(-(L / sigma)^2), L the Laplacian of the 3x3-smoothed log prior (0 on planes), min over 3x3.
     """
 
     def __init__(self, frames: int, width: int = 32, max_log_correction: float = 1.386,
-                 grid: tuple[int, int] = (6, 10), detail_kernel: int = 5) -> None:
+                 grid: tuple[int, int] = (6, 10), detail_kernel: int = 5, detail_edge_sigma: float = 0.0) -> None:
         super().__init__()
         self.max_log_correction = max_log_correction
         self.encoder = nn.Sequential(_block(4, width, 2), _block(width, width, 2), _block(width, 2 * width, 2))
@@ -61,6 +77,7 @@ class ResidualDepth(nn.Module):
         if detail_kernel and detail_kernel % 2 == 0:
             raise ValueError(f"detail_kernel={detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
         self.detail = nn.Parameter(torch.zeros(1, 1, detail_kernel, detail_kernel)) if detail_kernel else None
+        self.detail_edge_sigma = detail_edge_sigma
         self.deformation = nn.Parameter(torch.zeros(frames, 1, *grid)) if min(grid) > 0 else None
 
     def forward(self, frame_indices: Tensor, images: Tensor, prior: Tensor) -> Tensor:
@@ -80,7 +97,10 @@ class ResidualDepth(nn.Module):
         if self.detail is not None:
             half = self.detail.shape[-1] // 2
             kernel = self.detail - self.detail.mean()  # zero-sum: detail only, no change of scale or range
-            correction = correction + F.conv2d(F.pad(centred, (half,) * 4, mode="replicate"), kernel)
+            detail = F.conv2d(F.pad(centred, (half,) * 4, mode="replicate"), kernel)
+            if self.detail_edge_sigma > 0:
+                detail = detail * _edge_gate(centred, self.detail_edge_sigma)
+            correction = correction + detail
         if self.deformation is not None:
             correction = correction + F.interpolate(self.deformation[frame_indices], size=prior.shape[-2:],
                                                     mode="bilinear", align_corners=True)

@@ -92,7 +92,8 @@ class Trainer:
         self.near = near_depth(self.inputs)
         self.median_depth = float(prior_depth_sample(self.inputs).median())  # log L_disp's unit: radius / this
         depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
-                                                   grid=config.deformation_grid, detail_kernel=config.detail_kernel)
+                                                   grid=config.deformation_grid, detail_kernel=config.detail_kernel,
+                                                   detail_edge_sigma=config.detail_edge_sigma)
         self.depth_model = depth_model.to(self.device)
         self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
         self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
