@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=48)
     parser.add_argument("--workdir", type=Path)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field of the fast preset, as dynadepth run --set")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (folder / "meta.json").is_file():
             write_sintel_folder(clip, folder)
         ws = root / "ws"
-        run(folder, ws, make_config("fast"), preset="fast")
+        run(folder, ws, make_config("fast", args.set), preset="fast")
         results = load_results(ws)
         s = json.loads((ws / "scale.json").read_text())["scale"]
         truth = clip.depth * s
@@ -117,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
             union = lab >= 0
             iou[which]["all moving objects"] = float((union & union_true).sum() / max((union | union_true).sum(), 1))
         metrics = json.loads((ws / "metrics.json").read_text())
-    result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames, "scale": s, "insertion": insertion,
+    result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames,
+              "overrides": args.set, "scale": s, "insertion": insertion,
               "segmentation_iou": iou, "depth_l1_rel": {k: metrics["final"][k]["l1_rel"] for k in ("full", "dynamic")},
               "checks": {"insertion agreement >= 98%": insertion["agreement_ours"] >= 0.98,
                          "flickers less than the prior": insertion["flicker_ours"] < insertion["flicker_prior"],
