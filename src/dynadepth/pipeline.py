@@ -22,9 +22,9 @@ from dynadepth.evaluate import evaluate_sequence
 from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npy, save_npz
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import write_image, write_png16
-from dynadepth.model import FinetuneDepth, ResidualDepth, SmallDepthNet, fit_to_prior
+from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.optimize.inputs import ClipInputs
-from dynadepth.optimize.trainer import Trainer
+from dynadepth.optimize.trainer import Trainer, residual_depth_model
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
@@ -472,9 +472,7 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     settings only, not on what drew random numbers before it."""
     torch.manual_seed(config.seed)
     if config.depth_model == "residual":
-        return ResidualDepth(inputs.frames, width=config.residual_width, grid=config.deformation_grid,
-                             detail_kernel=config.detail_kernel,
-                             detail_edge_sigma=config.detail_edge_sigma)
+        return residual_depth_model(inputs.frames, config)
     if config.depth_model != "finetune":
         raise ValueError(f"unknown depth model {config.depth_model!r}; use residual or finetune")
     kind, arg = priors.parse_spec(prior)

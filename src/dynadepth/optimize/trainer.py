@@ -65,6 +65,12 @@ def near_depth(inputs: ClipInputs) -> float:
     return NEAR_FRACTION * float(torch.quantile(prior_depth_sample(inputs), 0.01))
 
 
+def residual_depth_model(frames: int, config: TrainConfig) -> ResidualDepth:
+    """The ``residual`` depth model as the config sets it up."""
+    return ResidualDepth(frames, width=config.residual_width, grid=config.deformation_grid,
+                         detail_kernel=config.detail_kernel, detail_edge_sigma=config.detail_edge_sigma)
+
+
 def resolve_device(name: str) -> torch.device:
     """"auto" -> cuda when available, else cpu; otherwise the named device (a clear error if absent)."""
     if name == "auto":
@@ -91,18 +97,16 @@ class Trainer:
         self.normalizer = scene_normalizer(self.inputs)
         self.near = near_depth(self.inputs)
         self.median_depth = float(prior_depth_sample(self.inputs).median())  # log L_disp's unit: radius / this
-        depth_model = depth_model or ResidualDepth(inputs.frames, width=config.residual_width,
-                                                   grid=config.deformation_grid, detail_kernel=config.detail_kernel,
-                                                   detail_edge_sigma=config.detail_edge_sigma)
+        depth_model = depth_model or residual_depth_model(inputs.frames, config)
         self.depth_model = depth_model.to(self.device)
         self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
         self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
                        "static": StaticMotion}[config.motion]()
-        per_frame = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
-        groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in per_frame],
+        direct = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
+        groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
                    "lr": config.lr_depth}]
         if isinstance(self.depth_model, ResidualDepth):
-            params = [p for n, p in self.depth_model.named_parameters() if n in per_frame]
+            params = [p for n, p in self.depth_model.named_parameters() if n in direct]
             groups.append({"params": params, "lr": config.lr_scale or config.lr_depth})
         self.depth_optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999))
         self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.lr_mlp, betas=(0.9, 0.999))
