@@ -42,6 +42,27 @@ def test_force_recomputes_that_stage_and_later_ones_and_clears_old_outputs(tmp_p
     assert not (ws.path("flow") / "stale.npz").exists()
 
 
+def test_force_reruns_a_stage_that_reads_the_forced_one_even_when_it_comes_earlier_in_the_list(tmp_path):
+    # --prior sfm runs the prior after the cameras it densifies, though "prior" precedes "cameras" in
+    # STAGES: forcing cameras must rebuild that prior too (it was kept, made from the old cameras).
+    ran = []
+    ws = Workspace(tmp_path)
+    _run(ws, "frames", {}, log=ran)
+    _run(ws, "cameras", {}, after=("frames",), log=ran)
+    _run(ws, "prior", {"spec": "sfm"}, after=("frames", "cameras"), log=ran)
+    (ws.path("prior") / "stale.npy").write_text("x")
+    ws = Workspace(tmp_path, force="cameras")
+    _run(ws, "frames", {}, log=ran)
+    _run(ws, "cameras", {}, after=("frames",), log=ran)
+    _run(ws, "prior", {"spec": "sfm"}, after=("frames", "cameras"), log=ran)
+    assert ran == ["frames", "cameras", "prior", "cameras", "prior"]
+    assert not (ws.path("prior") / "stale.npy").exists()
+    ws = Workspace(tmp_path)  # and afterwards everything is up to date again
+    for name, after in (("frames", ()), ("cameras", ("frames",)), ("prior", ("frames", "cameras"))):
+        _run(ws, name, {"spec": "sfm"} if name == "prior" else {}, after=after, log=ran)
+    assert ran == ["frames", "cameras", "prior", "cameras", "prior"]
+
+
 def test_an_interrupted_stage_continues_and_keeps_what_it_wrote(tmp_path):
     ws = Workspace(tmp_path)
     with pytest.raises(KeyboardInterrupt):

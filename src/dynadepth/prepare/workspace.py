@@ -57,6 +57,7 @@ class Workspace:
             except json.JSONDecodeError:
                 log.warning("%s is unreadable; every stage will be recomputed", self.record_path)
         self.fingerprints: dict[str, str] = {}
+        self.computed: set[str] = set()  # stages (re)computed by this process: what reads them must follow
         if force is not None:  # the forced stage and every later one start over now
             for name in STAGES[self.force_from:]:
                 if name in self.record:
@@ -79,12 +80,17 @@ class Workspace:
         key = fingerprint({"stage": name, "settings": settings, "after": [self.fingerprints[a] for a in after]})
         self.fingerprints[name] = key
         entry = self.record.get(name, {})
-        if self.is_done(name, key):
+        # A stage it reads was recomputed with the same settings (--force, or that stage had been
+        # interrupted): the fingerprint cannot tell, but this stage's outputs were made from the old results.
+        recomputed = [a for a in after if a in self.computed]
+        if self.is_done(name, key) and not recomputed:
             log.info("stage %s: up to date, skipped", name)
             yield False
             return
-        if entry.get("fingerprint") != key:
-            if entry:
+        if entry.get("fingerprint") != key or recomputed:
+            if recomputed and entry:
+                log.info("stage %s: %s recomputed, starting over", name, ", ".join(recomputed))
+            elif entry:
                 log.info("stage %s: settings or inputs changed, starting over", name)
             self.clear(name)
         else:
@@ -93,6 +99,7 @@ class Workspace:
         self._save()
         start = time.perf_counter()
         yield True
+        self.computed.add(name)
         self.record[name] |= {"finished": True, "seconds": round(time.perf_counter() - start, 2)}
         self._save()
         log.info("stage %s: done in %.1f s", name, self.record[name]["seconds"])
