@@ -10,7 +10,8 @@
   the motion-capture ground truth, with the published intrinsics (and distortion) and without any.
 - lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
   registered frames, how much of each frame the automatic motion mask covers, and the temporal
-  consistency of the static background (evaluate.temporal) for the prior and for the final depth.
+  consistency of the static background (evaluate.temporal) for the prior and for the final depth, with
+  the preset and with the README's setting for real footage (REAL_FOOTAGE, on the same pre-processing).
 
 Prints JSON, then a Markdown table. Run on one machine in one go; the numbers in the README come from it.
 """
@@ -20,6 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import shutil
 import sys
 import tempfile
 import time
@@ -106,16 +109,42 @@ def bench_tum(root: Path, data: Path) -> dict:
     return out
 
 
+REAL_FOOTAGE = {"static_mask": True, "lr_depth": 3e-5, "lr_scale": 3e-4}
+"""The README's setting for real footage with the `sfm` prior (`--static-mask --set lr_depth=3e-5 --set
+lr_scale=3e-4`), measured beside the preset on the same pre-processing."""
+
+PREPROCESSING = ("frames", "flow", "masks", "sfm", "prior", "cameras.json", "scale.json", "stages.json")
+
+
+def _share_preprocessing(source: Path, target: Path) -> None:
+    """A second workspace that starts from hard links to ``source``'s pre-processing (nothing copied;
+    stages write atomically, so neither workspace changes the other's files)."""
+    target.mkdir(parents=True, exist_ok=True)
+    for name in PREPROCESSING:
+        src, dst = source / name, target / name
+        if dst.exists() or not src.exists():
+            continue
+        if src.is_dir():
+            shutil.copytree(src, dst, copy_function=os.link)
+        else:
+            shutil.copy2(src, dst)  # small records, copied so that each workspace keeps its own
+
+
 def bench_lady(root: Path, preset: str, data: Path) -> dict:
     ws = root / "ws_lady"
     start = time.perf_counter()
     run(data / "lady-running", ws, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
     seconds = time.perf_counter() - start
+    real = root / "ws_lady_real_footage"
+    _share_preprocessing(ws, real)
+    run(data / "lady-running", real, make_config(preset, **REAL_FOOTAGE), preset,
+        options=RunOptions(flow="dis", prior="sfm"))
     cams = load_json(ws / "cameras.json")
     names = cams.names
     masks = final_masks(Workspace(ws), names)
     prior = np.stack([np.load(ws / "prior" / f"{n}.npy") for n in names])
     depth = np.stack([np.load(ws / "depth" / f"{n}.npz")["depth"] for n in names])
+    depth_real = np.stack([np.load(real / "depth" / f"{n}.npz")["depth"] for n in names])
     flows = {}
     for i in range(len(names) - 1):
         pair = load_flow(ws / "flow", i, i + 1)
@@ -123,6 +152,7 @@ def bench_lady(root: Path, preset: str, data: Path) -> dict:
             flows[(i, i + 1)] = pair
     before = temporal_consistency(prior, cams.K, cams.world_from_cam, flows, masks)
     after = temporal_consistency(depth, cams.K, cams.world_from_cam, flows, masks)
+    after_real = temporal_consistency(depth_real, cams.K, cams.world_from_cam, flows, masks)
     coverage = masks.mean(axis=(1, 2))
     stage_seconds = Workspace(ws).seconds()  # as measured when each stage last ran (reruns skip them)
     return {"seconds": sum(stage_seconds.values()) or seconds, "stage_seconds": stage_seconds,
@@ -131,6 +161,8 @@ def bench_lady(root: Path, preset: str, data: Path) -> dict:
                                                     "max": float(coverage.max())},
             "temporal_prior": before, "temporal_final": after,
             "temporal_improvement": 1 - after["median"] / before["median"],
+            "temporal_final_real_footage_setting": after_real | {
+                "settings": REAL_FOOTAGE, "optimize_seconds": Workspace(real).seconds().get("optimize")},
             "checks": {"registered >= 90%": cams.registered.mean() >= 0.9,
                        "mask present in every frame": bool(coverage.min() > 0.01),
                        "final more consistent than prior": after["median"] < before["median"]}}
@@ -199,6 +231,9 @@ def print_tables(result: dict) -> None:
               f"above 5%): prior {tp['median']:.4f} / {tp['mean']:.4f} / {tp['above_5pct']:.3f}, final "
               f"{tf['median']:.4f} / {tf['mean']:.4f} / {tf['above_5pct']:.3f}: median "
               f"{100 * r['temporal_improvement']:.0f}% lower")
+        tr = r["temporal_final_real_footage_setting"]
+        print(f"- with the real-footage setting ({', '.join(f'{k}={v}' for k, v in REAL_FOOTAGE.items())}): final "
+              f"{tr['median']:.4f} / {tr['mean']:.4f} / {tr['above_5pct']:.3f}")
         _checks(r["checks"])
 
 
