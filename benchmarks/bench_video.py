@@ -21,8 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import shutil
 import sys
 import tempfile
 import time
@@ -36,7 +34,7 @@ from dynadepth.io.sintel import read_cam
 from dynadepth.pipeline import RunOptions, final_masks, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
-from dynadepth.prepare.workspace import Workspace
+from dynadepth.prepare.workspace import Workspace, share_preprocessing
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -113,30 +111,13 @@ REAL_FOOTAGE = {"static_mask": True, "lr_depth": 3e-5, "lr_scale": 3e-4}
 """The README's setting for real footage with the `sfm` prior (`--static-mask --set lr_depth=3e-5 --set
 lr_scale=3e-4`), measured beside the preset on the same pre-processing."""
 
-PREPROCESSING = ("frames", "flow", "masks", "sfm", "prior", "cameras.json", "scale.json", "stages.json")
-
-
-def _share_preprocessing(source: Path, target: Path) -> None:
-    """A second workspace that starts from hard links to ``source``'s pre-processing (nothing copied;
-    stages write atomically, so neither workspace changes the other's files)."""
-    target.mkdir(parents=True, exist_ok=True)
-    for name in PREPROCESSING:
-        src, dst = source / name, target / name
-        if dst.exists() or not src.exists():
-            continue
-        if src.is_dir():
-            shutil.copytree(src, dst, copy_function=os.link)
-        else:
-            shutil.copy2(src, dst)  # small records, copied so that each workspace keeps its own
-
-
 def bench_lady(root: Path, preset: str, data: Path) -> dict:
     ws = root / "ws_lady"
     start = time.perf_counter()
     run(data / "lady-running", ws, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
     seconds = time.perf_counter() - start
     real = root / "ws_lady_real_footage"
-    _share_preprocessing(ws, real)
+    share_preprocessing(ws, real)
     run(data / "lady-running", real, make_config(preset, **REAL_FOOTAGE), preset,
         options=RunOptions(flow="dis", prior="sfm"))
     cams = load_json(ws / "cameras.json")

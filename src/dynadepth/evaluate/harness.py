@@ -33,7 +33,7 @@ import numpy as np
 from dynadepth.evaluate.metrics import REGIONS, evaluate_sequence
 from dynadepth.evaluate.temporal import temporal_error
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
-from dynadepth.prepare.workspace import fingerprint
+from dynadepth.prepare.workspace import fingerprint, share_preprocessing
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +51,6 @@ METRICS = ("l1_rel", "log_rmse", "rmse", "delta1", "temporal")
 LABELS = {"l1_rel": "L1 rel", "log_rmse": "log RMSE", "rmse": "RMSE", "delta1": "δ<1.25", "temporal": "temporal"}
 MASK_FOLDERS = ("dynamic_mask", "motion_mask", "motion_masks", "rigidity")
 """Where a sequence's motion masks are looked for (white / non-zero = moving)."""
-PREP_FILES = ("frames", "flow", "prior", "masks", "sfm", "cameras.json", "scale.json", "stages.json")
-
-
 @dataclass
 class EvalSettings:
     methods: tuple[str, ...] = tuple(METHODS)
@@ -150,31 +147,6 @@ def _prep_options(folder: Path, settings: EvalSettings):
                       selection=Selection(max_size=settings.max_size))
 
 
-def _link_tree(source: Path, target: Path) -> None:
-    """Hard-link (copy where links are impossible) a workspace's pre-processing files into another."""
-    for name in PREP_FILES:
-        src = source / name
-        if not src.exists():
-            continue
-        dst = target / name
-        if src.is_dir():
-            shutil.copytree(src, dst, copy_function=_link_or_copy, dirs_exist_ok=True)
-        else:
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            if dst.exists():
-                dst.unlink()
-            _link_or_copy(src, dst)
-
-
-def _link_or_copy(src, dst) -> None:
-    try:
-        if os.path.exists(dst):
-            os.unlink(dst)
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)
-
-
 def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
     """The sequence's shared pre-processing (every stage before optimize) in RUNS/SEQ/prep/."""
     from dynadepth.config import make_config
@@ -201,7 +173,7 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
     if METHODS[method] is not None:
         config = make_config(settings.preset, settings.overrides, **METHODS[method])
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
-            _link_tree(prep, ws)
+            share_preprocessing(prep, ws)
         run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))
     else:
         ws = prep

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 import time
 from collections.abc import Iterator
@@ -33,6 +34,33 @@ OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras"
                         "metrics.json"]}
 """What each stage writes, relative to the workspace (removed when the stage starts over)."""
 
+
+PREPROCESSING = (*(path for stage in STAGES[:-1] for path in OUTPUTS[stage]), "stages.json")
+"""What every stage before optimize writes, and the stage record: what a second workspace can share."""
+
+
+def share_preprocessing(source: Path, target: Path) -> None:
+    """Start workspace ``target`` from hard links to ``source``'s pre-processing (copies where links are
+    impossible). Stages write atomically, so neither workspace changes the other's files afterwards."""
+    for name in PREPROCESSING:
+        src = source / name
+        if not src.exists():
+            continue
+        dst = target / name
+        if src.is_dir():
+            shutil.copytree(src, dst, copy_function=_link_or_copy, dirs_exist_ok=True)
+        else:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            _link_or_copy(src, dst)
+
+
+def _link_or_copy(src, dst) -> None:
+    try:
+        if os.path.exists(dst):
+            os.unlink(dst)
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 def fingerprint(obj: object) -> str:
     """A short stable hash of a JSON-able description."""
