@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-o", "--output", type=Path, required=True, help="workspace folder")
     run.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
     run.add_argument("--cameras", help="sfm | gt | FILE (cameras.json, COLMAP model folder, TUM trajectory); "
-                     "default gt for Sintel-layout input, else sfm")
+                     "default gt for Sintel-layout input, else sfm; a COLMAP model's lens distortion "
+                     "(SIMPLE_RADIAL, RADIAL, OPENCV) is undistorted from the frames")
     run.add_argument("--intrinsics", metavar="FX,FY,CX,CY[,K1,K2,P1,P2[,K3]]",
                      help="pinhole intrinsics in the input's pixels, optionally OpenCV distortion coefficients "
                      "(frames are then undistorted first); default: SfM estimates a pinhole camera")

@@ -95,6 +95,13 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     distortion = cam_io.parse_distortion(options.intrinsics)
     if distortion is not None:
         options.selection.undistort = (cam_io.parse_intrinsics(options.intrinsics), distortion)
+    elif options.intrinsics is None and options.cameras not in ("sfm", "gt") and Path(options.cameras).is_dir():
+        lens = cam_io.colmap_lens(Path(options.cameras))
+        if lens is not None:
+            log.info("cameras: %s has a %s camera with distortion %s: the frames are undistorted with it",
+                     options.cameras, lens.model, ", ".join(f"{v:.4g}" for v in lens.distortion))
+            options.selection.undistort = (lens.K, lens.distortion)
+            options.selection.undistort_size = lens.size
     until = options.until
 
     meta = stage_frames(ws, source, options)

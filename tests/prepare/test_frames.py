@@ -74,3 +74,59 @@ def test_bad_inputs_are_refused_naming_the_file(tmp_path, case):
             "sizes": "different sizes"}[case] in message
     if case == "sizes":
         assert "b.png" in message
+
+
+# -- undistortion ---------------------------------------------------------------------------------
+# A smooth pattern defined on the pinhole (undistorted) image plane, photographed through a radial lens
+# (OpenCV's / COLMAP's model: x_d = x (1 + k1 r^2) on normalised coordinates). The distorted image is made
+# here by inverting that model numerically, independently of OpenCV.
+
+LENS_K = np.array([[150.0, 0, 99.5], [0, 150.0, 59.5], [0, 0, 1]])  # 200 x 120 images
+LENS_K1 = -0.2  # barrel: 14 px at the corners
+
+
+def _pattern(u, v):
+    return 127 + 100 * np.sin(2 * np.pi * u / 23) * np.cos(2 * np.pi * v / 17)
+
+
+def _distorted_pattern(K=LENS_K, k1=LENS_K1, w=200, h=120):
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    xu, yu = u.copy(), v.copy()  # the undistorted pixel that the lens moves to (u, v), by fixed-point iteration
+    for _ in range(60):
+        x, y = (xu - K[0, 2]) / K[0, 0], (yu - K[1, 2]) / K[1, 1]
+        s = 1 + k1 * (x * x + y * y)
+        xu, yu = xu + u - (K[0, 0] * x * s + K[0, 2]), yu + v - (K[1, 1] * y * s + K[1, 2])
+    image = np.clip(np.rint(_pattern(xu, yu)), 0, 255).astype(np.uint8)
+    return np.repeat(image[..., None], 3, axis=2)
+
+
+def _write_lens_frames(folder, n=2):
+    folder.mkdir()
+    for i in range(n):
+        Image.fromarray(_distorted_pattern()).save(folder / f"frame_{i + 1:04d}.png")
+
+
+def _pinhole_error(image, margin=8):
+    v, u = np.mgrid[0:image.shape[0], 0:image.shape[1]].astype(float)
+    inner = (slice(margin, -margin), slice(margin, -margin))
+    return float(np.abs(image[..., 0].astype(float) - _pattern(u, v))[inner].mean())
+
+
+def test_frames_are_undistorted_with_the_given_lens_and_its_k_rescaled_to_the_input(tmp_path):
+    _write_lens_frames(tmp_path / "in")
+    assert _pinhole_error(_distorted_pattern()) > 20  # the lens matters for this pattern
+    lens = (LENS_K, np.array([LENS_K1, 0, 0, 0]))
+    extract_frames(tmp_path / "in", tmp_path / "ws", Selection(max_size=200, undistort=lens))
+    out, _ = load_frames(tmp_path / "ws")
+    assert _pinhole_error(out[0]) < 2.5
+    # The same lens given for 2x larger images (a COLMAP model made at the full resolution) is rescaled.
+    K2 = LENS_K.copy()
+    K2[:2] *= 2
+    K2[:2, 2] += 0.5
+    extract_frames(tmp_path / "in", tmp_path / "ws2",
+                   Selection(max_size=200, undistort=(K2, lens[1]), undistort_size=(400, 240)))
+    out2, _ = load_frames(tmp_path / "ws2")
+    assert np.abs(out2.astype(int) - out.astype(int)).max() <= 1
+    with pytest.raises(ValueError, match="aspect ratio"):
+        extract_frames(tmp_path / "in", tmp_path / "ws3",
+                       Selection(max_size=200, undistort=(K2, lens[1]), undistort_size=(400, 400)))

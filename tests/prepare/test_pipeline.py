@@ -3,8 +3,11 @@
 import json
 
 import numpy as np
+import pytest
+from PIL import Image
 
 from dynadepth.cli import main
+from dynadepth.io.errors import FormatError
 from dynadepth.prepare.cameras import load_colmap, load_json, trajectory_errors
 
 
@@ -101,3 +104,36 @@ def test_depth_model_init_depends_on_the_seed_only():
 
     assert torch.equal(weights(0, 1), weights(0, 1000))
     assert not torch.equal(weights(0, 1), weights(1, 1))
+
+
+def _colmap_model(folder, model, params, n=2, size=(400, 240)):
+    folder.mkdir()
+    (folder / "cameras.txt").write_text(f"1 {model} {size[0]} {size[1]} {' '.join(map(str, params))}\n")
+    lines = [f"{i + 1} 1 0 0 0 {0.1 * i} 0 0 1 frame_{i + 1:04d}.png\n\n" for i in range(n)]
+    (folder / "images.txt").write_text("".join(lines))
+    (folder / "points3D.txt").write_text("")
+    return folder
+
+
+def test_a_colmap_model_with_distortion_undistorts_the_frames(tmp_path):
+    """COLMAP's default camera is SIMPLE_RADIAL: its k1 must reach the frames, or its pinhole K is wrong
+    there. The model was made at twice the frames' resolution (COLMAP puts pixel centres at +0.5)."""
+    from tests.prepare.test_frames import LENS_K, LENS_K1, _pinhole_error, _write_lens_frames
+
+    from dynadepth.prepare.cameras import colmap_lens
+
+    _write_lens_frames(tmp_path / "in")
+    f, cx, cy = 2 * LENS_K[0, 0], 2 * (LENS_K[0, 2] + 0.5), 2 * (LENS_K[1, 2] + 0.5)
+    model = _colmap_model(tmp_path / "model", "SIMPLE_RADIAL", [f, cx, cy, LENS_K1])
+    lens = colmap_lens(model)
+    np.testing.assert_allclose(lens.distortion, [LENS_K1, 0, 0, 0])
+    np.testing.assert_allclose(lens.K[:2, 2], [cx - 0.5, cy - 0.5])
+    assert lens.size == (400, 240) and lens.model == "SIMPLE_RADIAL"
+    ws = tmp_path / "ws"
+    assert main(["run", str(tmp_path / "in"), "-o", str(ws), "--cameras", str(model), "--until", "frames"]) == 0
+    frame = np.asarray(Image.open(ws / "frames" / "frame_0001.png"))
+    assert _pinhole_error(frame) < 2.5
+    # A pinhole model leaves the frames as they are; a fisheye one is refused with the fix.
+    assert colmap_lens(_colmap_model(tmp_path / "pinhole", "PINHOLE", [f, f, cx, cy])) is None
+    with pytest.raises(FormatError, match="image_undistorter"):
+        colmap_lens(_colmap_model(tmp_path / "fisheye", "OPENCV_FISHEYE", [f, f, cx, cy, 0.1, 0, 0, 0]))

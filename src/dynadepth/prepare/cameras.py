@@ -156,6 +156,60 @@ def load_colmap(path: Path, names: list[str]) -> Cameras:
     return cams
 
 
+COLMAP_TO_OPENCV = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (0,), "RADIAL": (0, 1),
+                    "OPENCV": (0, 1, 2, 3), "FULL_OPENCV": (0, 1, 2, 3, 4, 5, 6, 7)}
+"""Where each COLMAP camera model's extra parameters go among OpenCV's (k1, k2, p1, p2[, k3, k4, k5, k6]):
+both put the distortion on the normalised coordinates the same way (k1 r^2 + k2 r^4 ... then tangential)."""
+
+
+@dataclass
+class Lens:
+    """A camera's pinhole intrinsics and OpenCV distortion coefficients, for images of ``size``."""
+
+    K: np.ndarray
+    distortion: np.ndarray
+    size: tuple[int, int]  # (width, height)
+    model: str
+
+
+def colmap_lens(path: Path) -> Lens | None:
+    """The lens distortion of a COLMAP model's camera, or None for pinhole cameras (or zero distortion).
+
+    COLMAP's own default model is SIMPLE_RADIAL, so a model made with its defaults carries a radial
+    distortion that the frames must be undistorted with before its pinhole K holds. Fisheye and the
+    other non-OpenCV models are refused with the fix.
+    """
+    import pycolmap
+
+    try:
+        recon = pycolmap.Reconstruction(str(path))
+    except Exception:
+        return None  # load_colmap reports the unreadable model when the cameras stage runs
+    lenses = []
+    for camera in recon.cameras.values():
+        model = camera.model_name
+        if model not in COLMAP_TO_OPENCV:
+            raise FormatError(path, f"camera {camera.camera_id} is a {model} camera, which dynadepth cannot undistort",
+                              "undistort the images with `colmap image_undistorter` and give its model and images, "
+                              "or reconstruct with the OPENCV or SIMPLE_RADIAL model")
+        extra = np.asarray(camera.params, float)[list(camera.extra_params_idxs())]
+        coefficients = np.zeros(8 if model == "FULL_OPENCV" else 4)
+        for value, slot in zip(extra, COLMAP_TO_OPENCV[model], strict=True):
+            coefficients[slot] = value
+        K = np.array(camera.calibration_matrix(), float)
+        K[:2, 2] -= 0.5  # COLMAP's pixel-corner convention to ours
+        lenses.append(Lens(K, coefficients, (camera.width, camera.height), model))
+    lenses = [lens for lens in lenses if np.any(lens.distortion != 0)]
+    if not lenses:
+        return None
+    if len(lenses) > 1 and any(not (np.allclose(a.K, lenses[0].K) and np.allclose(a.distortion, lenses[0].distortion))
+                               for a in lenses[1:]):
+        raise FormatError(path, f"{len(lenses)} cameras with different distortion; dynadepth undistorts every frame "
+                          "with one lens", "reconstruct with one shared camera (COLMAP's single-camera option), "
+                          "or undistort the images with `colmap image_undistorter` and give its model and images")
+    return lenses[0]
+
+
 def from_reconstruction(recon, names: list[str], source: str) -> Cameras:
     """Cameras of ``names`` from a pycolmap Reconstruction, images matched by name stem (by position when
     no name matches and the counts agree); unregistered frames are interpolated (fill_unregistered)."""

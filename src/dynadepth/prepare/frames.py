@@ -38,12 +38,32 @@ class Selection:
     max_size: int = 448
     """Longest side of the working resolution in pixels; smaller inputs are not upscaled."""
     undistort: tuple[np.ndarray, np.ndarray] | None = None
-    """(K, distortion coefficients) at the input's resolution: frames are undistorted before resizing."""
+    """(K, OpenCV distortion coefficients): frames are undistorted before resizing, keeping K."""
+    undistort_size: tuple[int, int] | None = None
+    """(width, height) of the images ``undistort``'s K is for; None: the input's own resolution."""
 
     def settings(self) -> dict:
         undistort = None if self.undistort is None else [np.asarray(a).tolist() for a in self.undistort]
-        return {"start": self.start, "end": self.end, "stride": self.stride, "max_size": self.max_size,
-                "undistort": undistort}
+        out = {"start": self.start, "end": self.end, "stride": self.stride, "max_size": self.max_size,
+               "undistort": undistort}
+        return out | ({"undistort_size": list(self.undistort_size)} if self.undistort_size else {})
+
+    def undistortion_for(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """``undistort`` with its K rescaled to images of width x height (pixel-centre convention)."""
+        if self.undistort is None:
+            return None
+        K, coefficients = (np.asarray(a, float) for a in self.undistort)
+        if self.undistort_size and tuple(self.undistort_size) != (width, height):
+            (w0, h0) = self.undistort_size
+            if abs((width / w0) / (height / h0) - 1) > 0.01:
+                raise ValueError(f"the lens to undistort with is for {w0}x{h0} images, the input is {width}x{height}, "
+                                 "a different aspect ratio: give the model made from these frames")
+            K = K.copy()
+            K[0] *= width / w0
+            K[1] *= height / h0
+            K[0, 2] += 0.5 * width / w0 - 0.5
+            K[1, 2] += 0.5 * height / h0 - 0.5
+        return K, coefficients
 
 
 def input_kind(path: Path) -> str:
@@ -188,9 +208,10 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     height, width = images[0].shape[:2]
     h, w = working_size(height, width, selection.max_size)
     records = []
+    undistortion = selection.undistortion_for(width, height)
     for k, (image, index, t) in enumerate(zip(images, kept, times, strict=True)):
-        if selection.undistort is not None:  # a pinhole image with the same K
-            image = cv2.undistort(image, selection.undistort[0], selection.undistort[1])
+        if undistortion is not None:  # a pinhole image with the same K
+            image = cv2.undistort(image, *undistortion)
         if (h, w) != (height, width):
             image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         name = f"frame_{k + 1:04d}"
