@@ -118,9 +118,8 @@ def _colmap_model(folder, model, params, n=2, size=(400, 240)):
 def test_a_colmap_model_with_distortion_undistorts_the_frames(tmp_path):
     """COLMAP's default camera is SIMPLE_RADIAL: its k1 must reach the frames, or its pinhole K is wrong
     there. The model was made at twice the frames' resolution (COLMAP puts pixel centres at +0.5)."""
-    from tests.prepare.test_frames import LENS_K, LENS_K1, _pinhole_error, _write_lens_frames
-
     from dynadepth.prepare.cameras import colmap_lens
+    from tests.prepare.test_frames import LENS_K, LENS_K1, _pinhole_error, _write_lens_frames
 
     _write_lens_frames(tmp_path / "in")
     f, cx, cy = 2 * LENS_K[0, 0], 2 * (LENS_K[0, 2] + 0.5), 2 * (LENS_K[1, 2] + 0.5)
