@@ -136,3 +136,32 @@ def test_a_colmap_model_with_distortion_undistorts_the_frames(tmp_path):
     assert colmap_lens(_colmap_model(tmp_path / "pinhole", "PINHOLE", [f, f, cx, cy])) is None
     with pytest.raises(FormatError, match="image_undistorter"):
         colmap_lens(_colmap_model(tmp_path / "fisheye", "OPENCV_FISHEYE", [f, f, cx, cy, 0.1, 0, 0, 0]))
+
+
+def test_moved_footage_keeps_its_workspace_and_edited_frames_are_noticed(tmp_path):
+    """The frames stage knows its input by content: a copy elsewhere (new path, new file times) is the same
+    input, a frame whose pixels changed is not."""
+    import os
+    import shutil
+
+    rng = np.random.default_rng(0)
+    first = tmp_path / "footage"
+    first.mkdir()
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 255, (32, 48, 3), dtype=np.uint8)).save(first / f"{i:03d}.png")
+    ws = tmp_path / "ws"
+
+    def frames_stage(source):
+        assert main(["run", str(source), "-o", str(ws), "--until", "frames"]) == 0
+        return json.loads((ws / "stages.json").read_text())["frames"], (ws / "frames" / "frames.json").stat().st_mtime_ns
+
+    record, written = frames_stage(first)
+    moved = tmp_path / "elsewhere" / "footage"
+    shutil.copytree(first, moved, copy_function=shutil.copyfile)  # new times
+    os.utime(moved / "000.png", (1e9, 1e9))
+    again, written_again = frames_stage(moved)
+    assert written_again == written and again["fingerprint"] == record["fingerprint"]
+    assert again["notes"]["input"] == str(first.resolve())  # where the skipped stage had found it
+    Image.fromarray(rng.integers(0, 255, (32, 48, 3), dtype=np.uint8)).save(moved / "001.png")
+    edited, written_edited = frames_stage(moved)
+    assert edited["fingerprint"] != record["fingerprint"] and written_edited != written

@@ -62,6 +62,12 @@ def _link_or_copy(src, dst) -> None:
     except OSError:
         shutil.copy2(src, dst)
 
+def file_digest(path: Path) -> str:
+    """A short hash of a file's bytes (BLAKE2b; about 1 GB/s)."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "blake2b").hexdigest()[:16]
+
+
 def fingerprint(obj: object) -> str:
     """A short stable hash of a JSON-able description."""
     text = json.dumps(obj, sort_keys=True, default=str)
@@ -100,10 +106,12 @@ class Workspace:
         return entry.get("fingerprint") == key and entry.get("finished", False)
 
     @contextmanager
-    def stage(self, name: str, settings: dict, after: tuple[str, ...] = ()) -> Iterator[bool]:
+    def stage(self, name: str, settings: dict, after: tuple[str, ...] = (),
+              notes: dict | None = None) -> Iterator[bool]:
         """Run a stage: yields True when it must (re)compute, False when it is up to date.
 
-        ``settings`` are this stage's own parameters; ``after`` names the stages whose results it reads.
+        ``settings`` are this stage's own parameters; ``after`` names the stages whose results it reads;
+        ``notes`` are recorded beside the settings but not fingerprinted (where an input was found).
         """
         key = fingerprint({"stage": name, "settings": settings, "after": [self.fingerprints[a] for a in after]})
         self.fingerprints[name] = key
@@ -123,7 +131,8 @@ class Workspace:
             self.clear(name)
         else:
             log.info("stage %s: continuing an interrupted run", name)
-        self.record[name] = {"fingerprint": key, "finished": False, "settings": settings}
+        self.record[name] = {"fingerprint": key, "finished": False, "settings": settings} | (
+            {"notes": notes} if notes else {})
         self._save()
         start = time.perf_counter()
         yield True
