@@ -11,7 +11,8 @@
 - lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
   registered frames, how much of each frame the automatic motion mask covers, and the temporal
   consistency of the static background (evaluate.temporal) for the prior and for the final depth, with
-  the preset and with the README's setting for real footage (REAL_FOOTAGE, on the same pre-processing).
+  the preset as the CLI runs it with this prior (config.PRIOR_ADJUSTMENTS) and, on the same
+  pre-processing, without that adjustment (the preset's own depth rates) for comparison.
 
 Prints JSON, then a Markdown table. Run on one machine in one go; the numbers in the README come from it.
 """
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.config import make_config
+from dynadepth.config import make_config, prior_adjustment
 from dynadepth.evaluate.temporal import temporal_consistency
 from dynadepth.io.sintel import read_cam
 from dynadepth.pipeline import RunOptions, final_masks, run
@@ -107,25 +108,21 @@ def bench_tum(root: Path, data: Path) -> dict:
     return out
 
 
-REAL_FOOTAGE = {"static_mask": True, "lr_depth": 3e-5, "lr_scale": 3e-4}
-"""The README's setting for real footage with the `sfm` prior (`--static-mask --set lr_depth=3e-5 --set
-lr_scale=3e-4`), measured beside the preset on the same pre-processing."""
-
 def bench_lady(root: Path, preset: str, data: Path) -> dict:
     ws = root / "ws_lady"
     start = time.perf_counter()
-    run(data / "lady-running", ws, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
-    seconds = time.perf_counter() - start
-    real = root / "ws_lady_real_footage"
-    share_preprocessing(ws, real)
-    run(data / "lady-running", real, make_config(preset, **REAL_FOOTAGE), preset,
+    run(data / "lady-running", ws, make_config(preset, prior="sfm"), preset,
         options=RunOptions(flow="dis", prior="sfm"))
+    seconds = time.perf_counter() - start
+    plain = root / "ws_lady_without_adjustment"  # the preset's own rates, for comparison
+    share_preprocessing(ws, plain)
+    run(data / "lady-running", plain, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
     cams = load_json(ws / "cameras.json")
     names = cams.names
     masks = final_masks(Workspace(ws), names)
     prior = np.stack([np.load(ws / "prior" / f"{n}.npy") for n in names])
     depth = np.stack([np.load(ws / "depth" / f"{n}.npz")["depth"] for n in names])
-    depth_real = np.stack([np.load(real / "depth" / f"{n}.npz")["depth"] for n in names])
+    depth_plain = np.stack([np.load(plain / "depth" / f"{n}.npz")["depth"] for n in names])
     flows = {}
     for i in range(len(names) - 1):
         pair = load_flow(ws / "flow", i, i + 1)
@@ -133,7 +130,7 @@ def bench_lady(root: Path, preset: str, data: Path) -> dict:
             flows[(i, i + 1)] = pair
     before = temporal_consistency(prior, cams.K, cams.world_from_cam, flows, masks)
     after = temporal_consistency(depth, cams.K, cams.world_from_cam, flows, masks)
-    after_real = temporal_consistency(depth_real, cams.K, cams.world_from_cam, flows, masks)
+    after_plain = temporal_consistency(depth_plain, cams.K, cams.world_from_cam, flows, masks)
     coverage = masks.mean(axis=(1, 2))
     stage_seconds = Workspace(ws).seconds()  # as measured when each stage last ran (reruns skip them)
     return {"seconds": sum(stage_seconds.values()) or seconds, "stage_seconds": stage_seconds,
@@ -141,12 +138,15 @@ def bench_lady(root: Path, preset: str, data: Path) -> dict:
             "frames": len(names), "mask_fraction": {"min": float(coverage.min()), "median": float(np.median(coverage)),
                                                     "max": float(coverage.max())},
             "temporal_prior": before, "temporal_final": after,
-            "temporal_improvement": 1 - after["median"] / before["median"],
-            "temporal_final_real_footage_setting": after_real | {
-                "settings": REAL_FOOTAGE, "optimize_seconds": Workspace(real).seconds().get("optimize")},
+            "temporal_improvement": {key: 1 - after[key] / before[key] for key in ("median", "mean", "above_5pct")},
+            "adjustment_for_the_sfm_prior": prior_adjustment(preset, "sfm"),
+            "temporal_final_without_the_adjustment": after_plain | {
+                "optimize_seconds": Workspace(plain).seconds().get("optimize")},
             "checks": {"registered >= 90%": cams.registered.mean() >= 0.9,
                        "mask present in every frame": bool(coverage.min() > 0.01),
-                       "final more consistent than prior": after["median"] < before["median"]}}
+                       **{f"final more consistent than prior ({label})": after[key] < before[key]
+                          for key, label in (("median", "median"), ("mean", "clipped mean"),
+                                             ("above_5pct", "share above 5%"))}}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -210,10 +210,11 @@ def print_tables(result: dict) -> None:
         tp, tf = r["temporal_prior"], r["temporal_final"]
         print(f"- static background, relative disagreement with the next frame (median / clipped mean / share "
               f"above 5%): prior {tp['median']:.4f} / {tp['mean']:.4f} / {tp['above_5pct']:.3f}, final "
-              f"{tf['median']:.4f} / {tf['mean']:.4f} / {tf['above_5pct']:.3f}: median "
-              f"{100 * r['temporal_improvement']:.0f}% lower")
-        tr = r["temporal_final_real_footage_setting"]
-        print(f"- with the real-footage setting ({', '.join(f'{k}={v}' for k, v in REAL_FOOTAGE.items())}): final "
+              f"{tf['median']:.4f} / {tf['mean']:.4f} / {tf['above_5pct']:.3f} (change against the prior "
+              + " / ".join(f"{-100 * v:+.0f}%" for v in r["temporal_improvement"].values()) + ")")
+        tr = r["temporal_final_without_the_adjustment"]
+        adjusted = ", ".join(f"{k}={v}" for k, v in r["adjustment_for_the_sfm_prior"].items())
+        print(f"- final without the preset's adjustment for this prior ({adjusted} not applied): "
               f"{tr['median']:.4f} / {tr['mean']:.4f} / {tr['above_5pct']:.3f}")
         _checks(r["checks"])
 

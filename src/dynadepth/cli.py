@@ -223,7 +223,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dynadepth.config import make_config
+    from dynadepth.config import make_config, prior_adjustment
     from dynadepth.pipeline import RunOptions, run
     from dynadepth.prepare.frames import Selection
 
@@ -236,7 +236,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         fields["beta"] = 0.0
     if args.static_mask:
         fields["static_mask"] = True
-    config = make_config(args.preset, args.set, **fields)
+    config = make_config(args.preset, args.set, prior=args.prior, **fields)
+    adjusted = prior_adjustment(args.preset, args.prior)
+    if adjusted:
+        print(f"preset {args.preset} with --prior {args.prior}: " + ", ".join(
+            f"{k}={getattr(config, k)}" for k in adjusted) + " (README, Presets; --set KEY=VALUE overrides)")
     options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
                          prior=args.prior, prior_kind=args.prior_kind, gt=args.gt,
                          selection=Selection(args.start, args.end, args.stride, args.max_size),

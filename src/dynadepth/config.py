@@ -128,11 +128,24 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def make_config(preset: str = "fast", overrides: list[str] | None = None, **fields) -> TrainConfig:
-    """The preset's config, then ``fields``, then ``key=value`` strings (as --set gives them)."""
+PRIOR_ADJUSTMENTS: dict[tuple[str, str], dict] = {
+    # The `sfm` prior is densified from the SfM points, so it starts consistent with the cameras and the
+    # flow; fast's depth rates, 20x the paper's to correct a flickering prior in few steps, then make the
+    # depth follow DIS's noise (lady-running's static background less consistent than the prior; on the
+    # synthetic room with this prior Full L1 rel 0.195 -> 0.663, its moving objects pushed away). The
+    # paper's 1e-6 (MiDaS-like init) is what this is closest to (README, "Presets").
+    ("fast", "sfm"): {"static_mask": True, "lr_depth": 3e-5, "lr_scale": 3e-4},
+}
+"""Fields a preset changes for one kind of prior (--prior SPEC's kind), before ``fields`` and --set."""
+
+
+def make_config(preset: str = "fast", overrides: list[str] | None = None, prior: str | None = None,
+                **fields) -> TrainConfig:
+    """The preset's config, its adjustment for the kind of ``prior`` (PRIOR_ADJUSTMENTS), then
+    ``fields``, then ``key=value`` strings (as --set gives them)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
-    values = dict(PRESETS[preset]) | fields
+    values = dict(PRESETS[preset]) | prior_adjustment(preset, prior) | fields
     types = {f.name: f for f in dataclasses.fields(TrainConfig)}
     for item in overrides or []:
         key, sep, text = item.partition("=")
@@ -140,6 +153,12 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, **fiel
             raise ValueError(f"--set {item!r}: expected key=value with key one of {', '.join(types)}")
         values[key] = _parse(key, text, types[key])
     return TrainConfig(**values)
+
+
+def prior_adjustment(preset: str, prior: str | None) -> dict:
+    """What ``preset`` changes for ``prior`` (a --prior SPEC); {} for most."""
+    kind = (prior or "").partition(":")[0]
+    return dict(PRIOR_ADJUSTMENTS.get((preset, kind), {}))
 
 
 def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
@@ -160,4 +179,4 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
         raise ValueError(f"--set {key}={text}: not a valid {kind}") from None
 
 
-__all__ = ["PRESETS", "TrainConfig", "make_config"]
+__all__ = ["PRESETS", "PRIOR_ADJUSTMENTS", "TrainConfig", "make_config", "prior_adjustment"]

@@ -220,3 +220,14 @@ def test_callback_runs_every_n_steps(inputs):
     seen = []
     trainer.train(callback=lambda t: seen.append(t.step), every=3)
     assert seen == list(range(3, trainer.config.total_steps + 1, 3))
+
+
+def test_the_sfm_prior_gets_the_fast_presets_gentler_depth_rates_unless_overridden():
+    fast = make_config("fast")
+    sfm = make_config("fast", prior="sfm")
+    assert sfm.lr_depth == pytest.approx(fast.lr_depth / 20) and sfm.lr_scale == pytest.approx(fast.lr_scale / 20)
+    assert sfm.static_mask
+    assert not fast.static_mask and make_config("fast", prior="hf:some/model").lr_depth == fast.lr_depth
+    assert make_config("paper", prior="sfm").lr_depth == make_config("paper").lr_depth  # the paper's own rates
+    overridden = make_config("fast", ["lr_depth=1e-4", "static_mask=false"], prior="sfm")
+    assert overridden.lr_depth == 1e-4 and not overridden.static_mask and overridden.lr_scale == sfm.lr_scale

@@ -171,7 +171,7 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
 
     ws = runs / seq / method
     if METHODS[method] is not None:
-        config = make_config(settings.preset, settings.overrides, **METHODS[method])
+        config = make_config(settings.preset, settings.overrides, prior=settings.prior, **METHODS[method])
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
             share_preprocessing(prep, ws)
         run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))
