@@ -153,7 +153,8 @@ def test_moved_footage_keeps_its_workspace_and_edited_frames_are_noticed(tmp_pat
 
     def frames_stage(source):
         assert main(["run", str(source), "-o", str(ws), "--until", "frames"]) == 0
-        return json.loads((ws / "stages.json").read_text())["frames"], (ws / "frames" / "frames.json").stat().st_mtime_ns
+        record = json.loads((ws / "stages.json").read_text())["frames"]
+        return record, (ws / "frames" / "frames.json").stat().st_mtime_ns
 
     record, written = frames_stage(first)
     moved = tmp_path / "elsewhere" / "footage"
