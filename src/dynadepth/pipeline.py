@@ -279,7 +279,8 @@ def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, 
                 raise FileNotFoundError(f"--cameras {path}: no such file or folder (sfm, gt, a cameras.json, a "
                                         "COLMAP model folder or a TUM trajectory)")
             if path.is_dir():
-                cams = cam_io.load_colmap(path, names)
+                stems = [Path(r["source_file"]).stem for r in meta["frames"] if r.get("source_file")]
+                cams = cam_io.load_colmap(path, names, stems if len(stems) == len(names) else None)
             elif path.suffix.lower() == ".json":
                 cams = cam_io.load_json(path)
             else:

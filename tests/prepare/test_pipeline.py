@@ -166,3 +166,36 @@ def test_moved_footage_keeps_its_workspace_and_edited_frames_are_noticed(tmp_pat
     Image.fromarray(rng.integers(0, 255, (32, 48, 3), dtype=np.uint8)).save(moved / "001.png")
     edited, written_edited = frames_stage(moved)
     assert edited["fingerprint"] != record["fingerprint"] and written_edited != written
+
+
+def test_a_colmap_model_of_the_input_folder_matches_frames_by_the_files_names(tmp_path):
+    """A model made by COLMAP from the user's own image folder names its images like the files (00003.png),
+    not like the workspace's frames: with --stride 2 and a frame COLMAP did not register, each frame must
+    still get its own file's pose."""
+    from scipy.spatial.transform import Rotation
+
+    from dynadepth.prepare.cameras import Cameras, export
+
+    rng = np.random.default_rng(1)
+    n = 8
+    folder, priors = tmp_path / "footage", tmp_path / "prior"
+    folder.mkdir()
+    priors.mkdir()
+    for i in range(n):
+        Image.fromarray(rng.integers(0, 255, (32, 48, 3), dtype=np.uint8)).save(folder / f"{i:05d}.png")
+        np.save(priors / f"{i:05d}.npy", np.full((32, 48), 2.0, np.float32))
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.1, (n, 3))).as_matrix()
+    poses[:, :3, 3] = np.arange(n)[:, None] * np.array([0.1, 0.0, 0.02])
+    K = np.array([[40.0, 0, 23.5], [0, 40.0, 15.5], [0, 0, 1]])
+    stems = [f"{i:05d}" for i in range(n)]
+    keep = [i for i in range(n) if i != 4]  # COLMAP did not register 00004
+    model = export(Cameras(np.repeat(K[None], len(keep), 0), poses[keep], [stems[i] for i in keep], 48, 32),
+                   "colmap", tmp_path / "model")
+    ws = tmp_path / "ws"
+    assert main(["run", str(folder), "-o", str(ws), "--cameras", str(model), "--stride", "2",
+                 "--prior", f"folder:{priors}", "--until", "cameras"]) == 0
+    cams = load_json(ws / "cameras.json")
+    assert len(cams) == 4 and not cams.registered[2]  # frames 00000, 00002, 00004 (interpolated), 00006
+    for k, i in ((0, 0), (1, 2), (3, 6)):
+        np.testing.assert_allclose(cams.world_from_cam[k], poses[i], atol=1e-6)

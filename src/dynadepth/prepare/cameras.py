@@ -141,8 +141,10 @@ def load_sintel_cameras(folder: Path, stems: list[str], names: list[str] | None 
     return Cameras(np.array(K), np.array(poses), list(names or stems), width, height, source="gt")
 
 
-def load_colmap(path: Path, names: list[str]) -> Cameras:
-    """A COLMAP sparse model folder (cameras/images .txt or .bin); frames matched by image name stem."""
+def load_colmap(path: Path, names: list[str], source_stems: list[str] | None = None) -> Cameras:
+    """A COLMAP sparse model folder (cameras/images .txt or .bin); frames matched by image name stem, to
+    the workspace's frame names or to the input files' own (``source_stems``: a model made from the same
+    image folder, whatever --start/--stride selected and whichever images COLMAP registered)."""
     import pycolmap
 
     try:
@@ -150,7 +152,7 @@ def load_colmap(path: Path, names: list[str]) -> Cameras:
     except Exception as exc:  # pycolmap raises plain RuntimeError / ValueError on bad models
         raise FormatError(path, f"pycolmap cannot read a COLMAP model here ({exc})",
                           "give the folder holding cameras.txt/images.txt or cameras.bin/images.bin") from exc
-    cams = from_reconstruction(recon, names, f"colmap:{path}")
+    cams = from_reconstruction(recon, names, f"colmap:{path}", source_stems)
     if not cams.registered.any():
         raise FormatError(path, "no image of the model matches the frames' names", "name the images like the frames")
     return cams
@@ -210,18 +212,24 @@ def colmap_lens(path: Path) -> Lens | None:
     return lenses[0]
 
 
-def from_reconstruction(recon, names: list[str], source: str) -> Cameras:
-    """Cameras of ``names`` from a pycolmap Reconstruction, images matched by name stem (by position when
-    no name matches and the counts agree); unregistered frames are interpolated (fill_unregistered)."""
+def from_reconstruction(recon, names: list[str], source: str, source_stems: list[str] | None = None) -> Cameras:
+    """Cameras of ``names`` from a pycolmap Reconstruction, images matched by name stem (to ``names``, or
+    else to ``source_stems``; by position when no name matches and the counts agree); unregistered frames
+    are interpolated (fill_unregistered)."""
     posed = [im for im in recon.images.values() if im.has_pose]
     by_stem = {Path(im.name).stem: im for im in posed}
+    if source_stems is not None and not by_stem.keys() & set(names) and by_stem.keys() & set(source_stems):
+        names_for_matching = list(source_stems)
+    else:
+        names_for_matching = list(names)
     by_position = sorted(posed, key=lambda im: im.name) if len(posed) == len(names) else None
     K = np.repeat(np.eye(3)[None], len(names), axis=0)
     poses = np.repeat(np.eye(4)[None], len(names), axis=0)
     registered = np.zeros(len(names), bool)
     width = height = 0
-    for i, name in enumerate(names):
-        image = by_stem.get(name) or (by_position[i] if by_position and not by_stem.keys() & set(names) else None)
+    for i, name in enumerate(names_for_matching):
+        image = by_stem.get(name) or (by_position[i] if by_position and not by_stem.keys() & set(names_for_matching)
+                                      else None)
         if image is None:
             continue
         camera = recon.cameras[image.camera_id]
