@@ -31,7 +31,7 @@ from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import calibrate, triangulate_from_flow
-from dynadepth.prepare.workspace import STAGES, Workspace, file_digest, fingerprint
+from dynadepth.prepare.workspace import STAGES, Workspace, content_digest, file_digest, fingerprint
 from dynadepth.viz.colormap import colorize_depth
 
 log = logging.getLogger(__name__)
@@ -171,6 +171,9 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
                 after: tuple[str, ...]) -> None:
     kind, arg = priors.parse_spec(options.prior)
     settings = {"spec": options.prior, "kind": options.prior_kind, "version": priors.PRIOR_VERSION}
+    folder = source / "prior" if kind == "simulated" else Path(arg) if kind == "folder" else None
+    if folder is not None and folder.is_dir():  # recomputed priors in the same folder are noticed
+        settings["content"] = content_digest(folder)
     with ws.stage("prior", settings, after=after) as todo:
         if not todo:
             return
@@ -223,6 +226,8 @@ def stage_masks(ws: Workspace, options: RunOptions, meta: dict, names: list[str]
     after = ("frames", "flow") + ((prior_stage,) if prior_stage and not options.masks else ())
     settings = {"masks": str(Path(options.masks).resolve()) if options.masks else "auto",
                 "intrinsics": options.intrinsics}
+    if options.masks and Path(options.masks).is_dir():
+        settings["content"] = content_digest(Path(options.masks))
     with ws.stage("masks", settings, after=after) as todo:
         if not todo:
             return
@@ -263,6 +268,8 @@ def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, 
                   gaps: tuple[int, ...], K_hint: np.ndarray | None, prior_after_cameras: bool) -> None:
     after = ("frames", "masks") + (() if prior_after_cameras or options.cameras != "sfm" else ("prior",))
     settings = {"cameras": options.cameras, "intrinsics": options.intrinsics}
+    if options.cameras not in ("sfm", "gt") and Path(options.cameras).exists():
+        settings["content"] = content_digest(Path(options.cameras))
     with ws.stage("cameras", settings, after=after) as todo:
         if not todo:
             return

@@ -199,3 +199,35 @@ def test_a_colmap_model_of_the_input_folder_matches_frames_by_the_files_names(tm
     assert len(cams) == 4 and not cams.registered[2]  # frames 00000, 00002, 00004 (interpolated), 00006
     for k, i in ((0, 0), (1, 2), (3, 6)):
         np.testing.assert_allclose(cams.world_from_cam[k], poses[i], atol=1e-6)
+
+
+def test_priors_and_masks_recomputed_into_the_same_folder_are_noticed(tmp_path):
+    """--prior folder:DIR and --masks DIR are known by their files' contents too: rewritten with the same
+    values (new times) they are up to date, with new values the stage reruns and uses them."""
+    rng = np.random.default_rng(2)
+    footage, prior, masks = (tmp_path / name for name in ("footage", "prior", "masks"))
+    for folder in (footage, prior, masks):
+        folder.mkdir()
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 255, (32, 48, 3), dtype=np.uint8)).save(footage / f"{i:03d}.png")
+        np.save(prior / f"{i:03d}.npy", np.full((32, 48), 2.0, np.float32))
+        Image.fromarray(np.zeros((32, 48), np.uint8)).save(masks / f"{i:03d}.png")
+    ws = tmp_path / "ws"
+
+    def run_until_masks():
+        assert main(["run", str(footage), "-o", str(ws), "--prior", f"folder:{prior}", "--masks", str(masks),
+                     "--until", "masks"]) == 0
+        record = json.loads((ws / "stages.json").read_text())
+        return record["prior"]["fingerprint"], record["masks"]["fingerprint"]
+
+    first = run_until_masks()
+    np.save(prior / "001.npy", np.full((32, 48), 2.0, np.float32))  # same values, new file time
+    assert run_until_masks() == first
+    np.save(prior / "001.npy", np.full((32, 48), 3.0, np.float32))
+    moving = np.zeros((32, 48), np.uint8)
+    moving[8:16, 8:24] = 255
+    Image.fromarray(moving).save(masks / "002.png")
+    second = run_until_masks()
+    assert second[0] != first[0] and second[1] != first[1]
+    assert np.allclose(np.load(ws / "prior" / "frame_0002.npy"), 3.0)
+    assert np.asarray(Image.open(ws / "masks" / "frame_0003.png")).astype(bool).sum() == 8 * 16

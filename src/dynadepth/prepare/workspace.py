@@ -68,6 +68,15 @@ def file_digest(path: Path) -> str:
         return hashlib.file_digest(f, "blake2b").hexdigest()[:16]
 
 
+def content_digest(path: Path) -> str:
+    """A short hash of a file's bytes, or of a folder's files (names relative to it, and bytes)."""
+    path = Path(path)
+    if path.is_file():
+        return file_digest(path)
+    files = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+    return fingerprint([(str(p.relative_to(path)), file_digest(p)) for p in files])
+
+
 def fingerprint(obj: object) -> str:
     """A short stable hash of a JSON-able description."""
     text = json.dumps(obj, sort_keys=True, default=str)
