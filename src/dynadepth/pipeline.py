@@ -31,7 +31,7 @@ from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import calibrate, triangulate_from_flow
-from dynadepth.prepare.workspace import STAGES, Workspace, content_digest, file_digest, fingerprint
+from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
 from dynadepth.viz.colormap import colorize_depth
 
 log = logging.getLogger(__name__)
@@ -143,11 +143,8 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
 def stage_frames(ws: Workspace, source: Path, options: RunOptions) -> dict:
     # The input is known by its bytes, not its path or file times: footage copied or moved elsewhere (which
     # gives new times) keeps its workspace, and new, edited or re-rendered frames are noticed.
-    if source.is_file():
-        identity = {"content": file_digest(source)}
-    else:  # a folder: its image files' names and contents
-        identity = {"listing": fingerprint([(p.name, file_digest(p)) for p in source_frame_files(source)])}
-    settings = identity | options.selection.settings()
+    files = None if source.is_file() else source_frame_files(source)  # a folder: its image files
+    settings = {"content": content_digest(source, files)} | options.selection.settings()
     with ws.stage("frames", settings, notes={"input": str(source.resolve())}) as todo:
         if todo:
             extract_frames(source, ws.path("frames"), options.selection)

@@ -222,14 +222,16 @@ def from_reconstruction(recon, names: list[str], source: str, source_stems: list
         names_for_matching = list(source_stems)
     else:
         names_for_matching = list(names)
-    by_position = sorted(posed, key=lambda im: im.name) if len(posed) == len(names) else None
+    if by_stem.keys() & set(names_for_matching) or len(posed) != len(names):
+        by_position = None
+    else:  # no name matches: the model's images in name order, one per frame
+        by_position = sorted(posed, key=lambda im: im.name)
     K = np.repeat(np.eye(3)[None], len(names), axis=0)
     poses = np.repeat(np.eye(4)[None], len(names), axis=0)
     registered = np.zeros(len(names), bool)
     width = height = 0
     for i, name in enumerate(names_for_matching):
-        image = by_stem.get(name) or (by_position[i] if by_position and not by_stem.keys() & set(names_for_matching)
-                                      else None)
+        image = by_position[i] if by_position else by_stem.get(name)
         if image is None:
             continue
         camera = recon.cameras[image.camera_id]

@@ -62,18 +62,21 @@ def _link_or_copy(src, dst) -> None:
     except OSError:
         shutil.copy2(src, dst)
 
+
 def file_digest(path: Path) -> str:
     """A short hash of a file's bytes (BLAKE2b: 0.7 s per 500 MB on 2 cores)."""
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "blake2b").hexdigest()[:16]
 
 
-def content_digest(path: Path) -> str:
-    """A short hash of a file's bytes, or of a folder's files (names relative to it, and bytes)."""
+def content_digest(path: Path, files: list[Path] | None = None) -> str:
+    """A short hash of a file's bytes, or of a folder's files (``files``, default all but hidden ones):
+    their names relative to it and their bytes."""
     path = Path(path)
     if path.is_file():
         return file_digest(path)
-    files = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
+    if files is None:
+        files = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
     return fingerprint([(str(p.relative_to(path)), file_digest(p)) for p in files])
 
 
