@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--intrinsics", metavar="FX,FY,CX,CY[,K1,K2,P1,P2[,K3]]",
                      help="pinhole intrinsics in the input's pixels, optionally OpenCV distortion coefficients "
                      "(frames are then undistorted first); default: SfM estimates a pinhole camera")
+    run.add_argument("--no-camera-refinement", dest="refine_cameras", action="store_false",
+                     help="keep COLMAP's poses as they are (default: refined by a bundle adjustment with the "
+                     "flow's dense tracks on static pixels)")
     run.add_argument("--masks", help="folder of motion masks, white = moving (default: automatic)")
     run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gt "
                      "(default gt for Sintel-layout input, else dis)")
@@ -244,7 +247,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
                          prior=args.prior, prior_kind=args.prior_kind, gt=args.gt,
                          selection=Selection(args.start, args.end, args.stride, args.max_size),
-                         until=args.until, force=args.force)
+                         refine_cameras=args.refine_cameras, until=args.until, force=args.force)
     metrics = run(args.input, args.output, config, preset=args.preset, resume=not args.fresh,
                   require_checkpoint=args.resume, options=options)
     if args.until and args.until != "optimize":

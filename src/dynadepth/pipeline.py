@@ -37,6 +37,7 @@ from dynadepth.viz.colormap import colorize_depth
 log = logging.getLogger(__name__)
 
 MASK_GAPS = (1, 2, 4, 8)
+REFINE_VERSION = "flow tracks 1"  # the cameras stage's refinement, in its settings: a change reruns it
 """Flow gaps the motion masks and the focal self-calibration read (computed whatever the training gaps)."""
 
 
@@ -52,6 +53,7 @@ class RunOptions:
     prior_kind: str = "depth"
     gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
     selection: Selection = field(default_factory=Selection)
+    refine_cameras: bool = True  # bundle-adjust SfM poses with the flow's dense tracks (prepare/refine.py)
     until: str | None = None
     force: str | None = None
 
@@ -265,6 +267,8 @@ def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, 
                   gaps: tuple[int, ...], K_hint: np.ndarray | None, prior_after_cameras: bool) -> None:
     after = ("frames", "masks") + (() if prior_after_cameras or options.cameras != "sfm" else ("prior",))
     settings = {"cameras": options.cameras, "intrinsics": options.intrinsics}
+    if options.cameras == "sfm":
+        settings["refine"] = REFINE_VERSION if options.refine_cameras else None
     if options.cameras not in ("sfm", "gt") and Path(options.cameras).exists():
         settings["content"] = content_digest(Path(options.cameras))
     with ws.stage("cameras", settings, after=after) as todo:
@@ -316,7 +320,7 @@ def _timestamp(record: dict) -> float:
 def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
                  K_hint: np.ndarray | None, options: RunOptions, prior_after_cameras: bool) -> cam_io.Cameras:
     """Two passes when the masks are automatic: SfM with the first masks, masks refined with those poses,
-    SfM again with the refined masks."""
+    SfM again with the refined masks; then the poses refined with the flow's tracks (prepare/refine.py)."""
     from dynadepth.prepare.sfm import run_sfm
 
     masks = mask_io.read_masks(ws.path("masks"), names)
@@ -325,8 +329,21 @@ def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: t
         K_guess = _self_calibrated(ws, names, size, gaps, masks)
         focal = None if K_guess is None else float(K_guess[0, 0])
     cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, focal=focal)
-    if options.masks:
-        return cams
+    if not options.masks:
+        masks = _refine_masks(ws, names, size, gaps, masks, cams, prior_after_cameras)
+        log.info("sfm: second pass with the refined masks and the first pass's focal length")
+        cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint,
+                       focal=None if K_hint is not None else float(cams.K[0, 0, 0]))
+    if options.refine_cameras:
+        from dynadepth.prepare.refine import refine_cameras
+
+        cams = refine_cameras(ws.path("sfm"), names, ws.path("flow"), masks, gaps, K_hint is None, cams)
+    return cams
+
+
+def _refine_masks(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
+                  masks: np.ndarray, cams: cam_io.Cameras, prior_after_cameras: bool) -> np.ndarray:
+    """The automatic masks sharpened with the first SfM pass's poses (written to WS/sfm/masks)."""
     prior = None if prior_after_cameras else load_prior(ws, names)
     poses = list(zip(cams.K, cams.world_from_cam, strict=True))
     refined = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps, prior=prior, K=cams.K[0], cameras=poses)
@@ -339,9 +356,7 @@ def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: t
         log.info("masks refined with the first poses: %.1f%% moving (was %.1f%%)", 100 * refined.mean(),
                  100 * masks.mean())
     mask_io.write_masks(ws.path("sfm", "masks"), names, refined)
-    log.info("sfm: second pass with the refined masks and the first pass's focal length")
-    return run_sfm(ws.path("frames"), names, refined, ws.path("sfm"), size, K=K_hint,
-                   focal=None if K_hint is not None else float(cams.K[0, 0, 0]))
+    return refined
 
 
 def stage_scale(ws: Workspace, names: list[str], meta: dict) -> None:

@@ -316,7 +316,8 @@ def cameras_from_reconstruction(recon, names: list[str]) -> Cameras:
     return cams
 
 
-def write_sparse_depth(recon, names: list[str], folder: Path) -> None:
+def write_sparse_depth(recon, names: list[str], folder: Path, keep: set[int] | None = None) -> None:
+    """Each registered frame's depth at its observed 3D points (only the point ids in ``keep`` when given)."""
     by_name = {im.name: im for im in recon.images.values()}
     for name in names:
         image = by_name.get(f"{name}.png")
@@ -325,7 +326,7 @@ def write_sparse_depth(recon, names: list[str], folder: Path) -> None:
         T = np.array(image.cam_from_world().matrix())
         uv, depth = [], []
         for p in image.points2D:
-            if p.has_point3D():
+            if p.has_point3D() and (keep is None or p.point3D_id in keep):
                 X = recon.points3D[p.point3D_id].xyz
                 z = T[2, :3] @ X + T[2, 3]
                 if z > 0:

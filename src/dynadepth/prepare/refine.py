@@ -1,0 +1,237 @@
+"""Camera refinement with dense flow tracks: a bundle adjustment of the SfM poses on the static pixels' flow.
+
+COLMAP reconstructs a clip from a few hundred SIFT tracks (about 550 points for the synthetic room's 48
+frames at 128x224), and the poses it finds are accurate overall but jittery from frame to frame: there the
+camera's step between neighbouring frames was 12.7% off in length (median; 6.7 degrees in direction) and
+4.6% at 4 frames apart. The depth optimisation reads every frame pair's relative pose, so that jitter
+becomes per-pair depth disagreement. The flow stage already gives dense correspondences: this module
+turns them into tracks (grid points of each frame, followed by its forward-backward-consistent flow to
+the frames 1-8 away, on pixels the motion masks call static), triangulates them with the SfM poses, adds
+them to COLMAP's own SIFT tracks and runs COLMAP's bundle adjustment (Ceres, Cauchy loss, gauge fixed by
+two cameras) over the registered frames. On the room the step errors fall to 7.0% and 2.3%
+(docs/experiments.md).
+
+A refinement that makes COLMAP's own SIFT points reproject clearly worse (more than
+``SIFT_ERROR_GROWTH`` times their error before, plus 0.1 px) is discarded, keeping the SfM cameras.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dynadepth.prepare.cameras import Cameras, from_reconstruction
+from dynadepth.prepare.flow import load_flow
+
+log = logging.getLogger(__name__)
+
+POINTS_PER_FRAME = 500  # grid points started in each frame (the grid's spacing follows the frame size)
+MAX_REPROJECTION = 2.0  # px: tracks whose triangulation with the SfM poses reprojects worse are dropped
+LOSS_SCALE = 1.0  # px: the Cauchy loss's scale
+MAX_ITERATIONS = 300
+SIFT_ERROR_GROWTH = 1.5
+
+
+def grid_spacing(size: tuple[int, int], points: int = POINTS_PER_FRAME) -> int:
+    h, w = size
+    return max(2, round(float(np.sqrt(h * w / points))))
+
+
+def flow_tracks(flow_dir: Path, n: int, size: tuple[int, int], gaps: tuple[int, ...], masks: np.ndarray | None,
+                usable: np.ndarray, spacing: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks of grid points: ``frames`` (T, M) int, -1 where a track has no observation, and ``xy``
+    (T, M, 2) pixel coordinates (pixel centres at integers). Column 0 is the grid point in its own
+    frame; the others its flow targets in the frames ``gaps`` away (both directions) where the flow
+    passed its forward-backward check and both ends are static. Frames not ``usable`` take no part.
+    """
+    h, w = size
+    ys, xs = np.mgrid[spacing // 2:h:spacing, spacing // 2:w:spacing]
+    ys, xs = ys.ravel(), xs.ravel()
+    grid = np.stack([xs, ys], axis=1).astype(np.float32)
+    others = [s * k for k in gaps for s in (1, -1)]
+    all_frames, all_xy = [], []
+    for r in range(n):
+        if not usable[r]:
+            continue
+        start_ok = np.ones(len(xs), bool) if masks is None else ~masks[r][ys, xs]
+        frames = np.full((len(xs), 1 + len(others)), -1, np.int64)
+        xy = np.zeros((len(xs), 1 + len(others), 2), np.float32)
+        frames[:, 0], xy[:, 0] = r, grid
+        for col, offset in enumerate(others, 1):
+            j = r + offset
+            pair = load_flow(flow_dir, r, j) if 0 <= j < n and usable[j] else None
+            if pair is None:
+                continue
+            flow, valid = pair
+            target = grid + flow[ys, xs]
+            ok = valid[ys, xs] & start_ok
+            if masks is not None:
+                tx = np.clip(np.round(target[:, 0]).astype(int), 0, w - 1)
+                ty = np.clip(np.round(target[:, 1]).astype(int), 0, h - 1)
+                ok &= ~masks[j][ty, tx]
+            frames[ok, col], xy[ok, col] = j, target[ok]
+        keep = (frames[:, 1:] >= 0).sum(axis=1) >= 2  # three views at least
+        all_frames.append(frames[keep])
+        all_xy.append(xy[keep])
+    if not all_frames:
+        return np.zeros((0, 1 + len(others)), np.int64), np.zeros((0, 1 + len(others), 2), np.float32)
+    return np.concatenate(all_frames), np.concatenate(all_xy)
+
+
+def triangulate(frames: np.ndarray, xy: np.ndarray, projections: np.ndarray) -> np.ndarray:
+    """(T, 3) points from the linear (DLT) triangulation of every track; missing views give zero rows."""
+    P = projections[np.maximum(frames, 0)]  # (T, M, 3, 4)
+    present = (frames >= 0)[..., None]
+    rows_x = xy[..., 0:1] * P[:, :, 2] - P[:, :, 0]
+    rows_y = xy[..., 1:2] * P[:, :, 2] - P[:, :, 1]
+    A = np.concatenate([rows_x * present, rows_y * present], axis=1)  # (T, 2M, 4)
+    _, _, vt = np.linalg.svd(A)
+    X = vt[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return X[:, :3] / X[:, 3:4]
+
+
+def reprojection_errors(X: np.ndarray, frames: np.ndarray, xy: np.ndarray, K: np.ndarray,
+                        cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation: pixel error (T, M) and depth (T, M) of each point in each view (NaN where missing)."""
+    T = cam_from_world[np.maximum(frames, 0)]
+    c = np.einsum("tmij,tj->tmi", T[..., :3, :3], X) + T[..., :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * c[..., 0] / c[..., 2] + K[0, 2]
+        v = K[1, 1] * c[..., 1] / c[..., 2] + K[1, 2]
+    error = np.hypot(u - xy[..., 0], v - xy[..., 1])
+    missing = frames < 0
+    return np.where(missing, np.nan, error), np.where(missing, np.nan, c[..., 2])
+
+
+def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: np.ndarray | None,
+                     gaps: tuple[int, ...], refine_focal: bool) -> tuple[object, set[int]] | None:
+    """Bundle-adjust the COLMAP model in ``model_dir`` with flow tracks added to its SIFT tracks.
+
+    Returns (the refined pycolmap Reconstruction, the ids of its points that are COLMAP's SIFT
+    points), or None when there was nothing to refine or the refinement was discarded.
+    """
+    import pycolmap
+
+    start = time.perf_counter()
+    recon = pycolmap.Reconstruction(str(model_dir))
+    if recon.num_cameras() != 1:
+        log.info("cameras: flow refinement skipped (the model has %d cameras)", recon.num_cameras())
+        return None
+    by_name = {Path(im.name).stem: im for im in recon.images.values() if im.has_pose}
+    usable = np.array([name in by_name for name in names])
+    if usable.sum() < 3:
+        return None
+    camera = next(iter(recon.cameras.values()))
+    size = (camera.height, camera.width)
+    K = np.array(camera.calibration_matrix(), float)
+    K[:2, 2] -= 0.5  # COLMAP's pixel centres are at +0.5
+    cam_from_world = np.repeat(np.eye(4)[None], len(names), axis=0)
+    for i, name in enumerate(names):
+        if usable[i]:
+            cam_from_world[i, :3] = np.array(by_name[name].cam_from_world().matrix())
+    frames, xy = flow_tracks(flow_dir, len(names), size, gaps, masks, usable, grid_spacing(size))
+    if len(frames) == 0:
+        log.info("cameras: flow refinement skipped (no static flow tracks)")
+        return None
+    X = triangulate(frames, xy, np.einsum("ij,njk->nik", K, cam_from_world[:, :3]))
+    error, depth = reprojection_errors(X, frames, xy, K, cam_from_world)
+    good = np.all(np.isfinite(X), axis=1) & (np.nanmax(error, axis=1) <= MAX_REPROJECTION) & \
+        (np.nanmin(depth, axis=1) > 0)
+    frames, xy, X = frames[good], xy[good], X[good]
+
+    sift_error_before = recon.compute_mean_reprojection_error()
+    refined = pycolmap.Reconstruction()
+    refined.add_camera_with_trivial_rig(camera)
+    keypoints: list[list[np.ndarray]] = [[] for _ in names]
+    tracks = []  # (xyz, [(frame, keypoint index)], is_sift)
+    index = {name: i for i, name in enumerate(names)}
+    for point in recon.points3D.values():
+        elements = []
+        for element in point.track.elements:
+            image = recon.image(element.image_id)
+            i = index[Path(image.name).stem]
+            keypoints[i].append(np.asarray(image.points2D[element.point2D_idx].xy, float))
+            elements.append((i, len(keypoints[i]) - 1))
+        tracks.append((np.asarray(point.xyz, float), elements, True))
+    for t in range(len(frames)):
+        elements = []
+        for m in np.flatnonzero(frames[t] >= 0):
+            i = int(frames[t, m])
+            keypoints[i].append(xy[t, m].astype(float) + 0.5)
+            elements.append((i, len(keypoints[i]) - 1))
+        tracks.append((X[t], elements, False))
+    image_ids = {}
+    for i, name in enumerate(names):
+        if not usable[i]:
+            continue
+        image = pycolmap.Image(name=by_name[name].name, keypoints=np.array(keypoints[i], float).reshape(-1, 2),
+                               camera_id=camera.camera_id, image_id=len(image_ids) + 1)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[i, :3, :3]), cam_from_world[i, :3, 3])
+        refined.add_image_with_trivial_frame(image, pose)
+        image_ids[i] = image.image_id
+    sift_ids = set()
+    for xyz, elements, is_sift in tracks:
+        track = pycolmap.Track()
+        for i, k in elements:
+            track.add_element(image_ids[i], k)
+        point_id = refined.add_point3D(xyz, track)
+        if is_sift:
+            sift_ids.add(point_id)
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = LOSS_SCALE
+    options.ceres.solver_options.max_num_iterations = MAX_ITERATIONS
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in image_ids.values():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    if not refine_focal:
+        config.set_constant_cam_intrinsics(camera.camera_id)
+    summary = pycolmap.create_default_bundle_adjuster(options, config, refined).solve()
+    refined.update_point_3d_errors()
+    sift_errors = np.array([refined.points3D[p].error for p in sift_ids])
+    sift_error_after = float(np.mean(sift_errors)) if len(sift_errors) else 0.0
+    flow_errors = np.array([p.error for pid, p in refined.points3D.items() if pid not in sift_ids])
+    focal = float(next(iter(refined.cameras.values())).params[0])
+    log.info("cameras: flow refinement with %d tracks (%.1f views each) and %d SIFT points in %.1f s (%s): "
+             "SIFT points %.3f -> %.3f px, flow tracks median %.3f px, focal %.1f -> %.1f", len(frames),
+             float((frames >= 0).sum(axis=1).mean()), len(sift_ids), time.perf_counter() - start,
+             summary.termination_type.name.lower(), sift_error_before, sift_error_after,
+             float(np.median(flow_errors)) if len(flow_errors) else float("nan"), float(camera.params[0]), focal)
+    if not np.isfinite(sift_error_after) or sift_error_after > SIFT_ERROR_GROWTH * sift_error_before + 0.1:
+        log.warning("cameras: the flow refinement made COLMAP's points reproject worse (%.3f -> %.3f px); "
+                    "keeping the SfM cameras", sift_error_before, sift_error_after)
+        return None
+    return refined, sift_ids
+
+
+def refine_cameras(work: Path, names: list[str], flow_dir: Path, masks: np.ndarray | None, gaps: tuple[int, ...],
+                   refine_focal: bool, cams: Cameras) -> Cameras:
+    """Refine the SfM model in ``work/model`` (see :func:`refine_with_flow`); writes the refined model to
+    ``work/model`` (the SfM one moves to ``work/model_sfm``) and the SIFT points' sparse depth to
+    ``work/sparse``, and returns the refined cameras, or ``cams`` unchanged when nothing was refined."""
+    from dynadepth.prepare.sfm import write_sparse_depth
+
+    result = refine_with_flow(work / "model", names, flow_dir, masks, gaps, refine_focal)
+    if result is None:
+        return cams
+    refined, sift_ids = result
+    shutil.rmtree(work / "model_sfm", ignore_errors=True)
+    shutil.move(work / "model", work / "model_sfm")
+    (work / "model").mkdir()
+    refined.write_text(str(work / "model"))
+    shutil.rmtree(work / "sparse", ignore_errors=True)
+    write_sparse_depth(refined, names, work / "sparse", keep=sift_ids)
+    out = from_reconstruction(refined, names, source=cams.source)
+    out.registered = cams.registered.copy()
+    return out
