@@ -188,5 +188,10 @@ def test_the_pipeline_refines_sfm_poses_unless_told_not_to(room_video_clip, room
         cams = load_json(tmp_path / label / "cameras.json")
         errors[label] = np.median(_step_errors(cams.world_from_cam, clip.world_from_cam))
     assert (tmp_path / "refined" / "sfm" / "model_sfm").is_dir()  # COLMAP's own model is kept beside
+    import pycolmap
+
+    written = pycolmap.Reconstruction(str(tmp_path / "refined" / "sfm" / "model"))
+    assert written.num_points3D() > 1000
+    assert max(p.error for p in written.points3D.values()) < 10  # no track left running off to infinity
     assert not (tmp_path / "colmap" / "sfm" / "model_sfm").exists()
     assert errors["refined"] < errors["colmap"], f"seed {seed}: {errors}"

@@ -202,6 +202,10 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     sift_errors = np.array([refined.points3D[p].error for p in sift_ids])
     sift_error_after = float(np.mean(sift_errors)) if len(sift_errors) else 0.0
     flow_errors = np.array([p.error for pid, p in refined.points3D.items() if pid not in sift_ids])
+    # Flow tracks the adjustment could not fit (a few run off towards infinity) leave the written model.
+    for pid in [pid for pid, p in refined.points3D.items()
+                if pid not in sift_ids and not (np.isfinite(p.error) and p.error <= MAX_REPROJECTION)]:
+        refined.delete_point3D(pid)
     focal = float(next(iter(refined.cameras.values())).params[0])
     log.info("cameras: flow refinement with %d tracks (%.1f views each) and %d SIFT points in %.1f s (%s): "
              "SIFT points %.3f -> %.3f px, flow tracks median %.3f px, focal %.1f -> %.1f", len(frames),
