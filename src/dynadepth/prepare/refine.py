@@ -17,6 +17,7 @@ A refinement that makes COLMAP's own SIFT points reproject clearly worse (more t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
 import time
@@ -26,6 +27,7 @@ import numpy as np
 
 from dynadepth.prepare.cameras import Cameras, from_reconstruction
 from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.sfm import colmap_log, write_sparse_depth
 
 log = logging.getLogger(__name__)
 
@@ -109,8 +111,10 @@ def reprojection_errors(X: np.ndarray, frames: np.ndarray, xy: np.ndarray, K: np
 
 
 def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: np.ndarray | None,
-                     gaps: tuple[int, ...], refine_focal: bool) -> tuple[object, set[int]] | None:
-    """Bundle-adjust the COLMAP model in ``model_dir`` with flow tracks added to its SIFT tracks.
+                     gaps: tuple[int, ...], refine_focal: bool,
+                     log_path: Path | None = None) -> tuple[object, set[int]] | None:
+    """Bundle-adjust the COLMAP model in ``model_dir`` with flow tracks added to its SIFT tracks
+    (COLMAP's own log lines go to ``log_path`` when given).
 
     Returns (the refined pycolmap Reconstruction, the ids of its points that are COLMAP's SIFT
     points), or None when there was nothing to refine or the refinement was discarded.
@@ -197,7 +201,8 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     if not refine_focal:
         config.set_constant_cam_intrinsics(camera.camera_id)
-    summary = pycolmap.create_default_bundle_adjuster(options, config, refined).solve()
+    with colmap_log(log_path) if log_path is not None else contextlib.nullcontext():
+        summary = pycolmap.create_default_bundle_adjuster(options, config, refined).solve()
     refined.update_point_3d_errors()
     sift_errors = np.array([refined.points3D[p].error for p in sift_ids])
     sift_error_after = float(np.mean(sift_errors)) if len(sift_errors) else 0.0
@@ -224,9 +229,7 @@ def refine_cameras(work: Path, names: list[str], flow_dir: Path, masks: np.ndarr
     """Refine the SfM model in ``work/model`` (see :func:`refine_with_flow`); writes the refined model to
     ``work/model`` (the SfM one moves to ``work/model_sfm``) and the SIFT points' sparse depth to
     ``work/sparse``, and returns the refined cameras, or ``cams`` unchanged when nothing was refined."""
-    from dynadepth.prepare.sfm import write_sparse_depth
-
-    result = refine_with_flow(work / "model", names, flow_dir, masks, gaps, refine_focal)
+    result = refine_with_flow(work / "model", names, flow_dir, masks, gaps, refine_focal, work / "colmap.log")
     if result is None:
         return cams
     refined, sift_ids = result
