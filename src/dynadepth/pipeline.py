@@ -37,7 +37,7 @@ from dynadepth.viz.colormap import colorize_depth
 log = logging.getLogger(__name__)
 
 MASK_GAPS = (1, 2, 4, 8)
-REFINE_VERSION = "flow tracks 1"  # the cameras stage's refinement, in its settings: a change reruns it
+REFINE_VERSION = "flow tracks 2"  # the cameras stage's refinement, in its settings: a change reruns it
 """Flow gaps the motion masks and the focal self-calibration read (computed whatever the training gaps)."""
 
 
@@ -170,6 +170,8 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
                 after: tuple[str, ...]) -> None:
     kind, arg = priors.parse_spec(options.prior)
     settings = {"spec": options.prior, "kind": options.prior_kind, "version": priors.PRIOR_VERSION}
+    if kind == "sfm":  # SfM's points, and the pose refinement's widely triangulated flow-track points
+        settings["points"] = "sift + flow tracks >= 2 deg" if options.refine_cameras else "sift"
     folder = source / "prior" if kind == "simulated" else Path(arg) if kind == "folder" else None
     if folder is not None and folder.is_dir():  # recomputed priors in the same folder are noticed
         settings["content"] = content_digest(folder)
@@ -190,7 +192,8 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
         elif kind == "sfm":
             if not ws.path("sfm", "sparse").is_dir():
                 raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
-            priors.sfm_prior(frames, names, ws.path("sfm", "sparse"), final_masks(ws, names), out)
+            points = "sparse_tracks" if ws.path("sfm", "sparse_tracks").is_dir() else "sparse"
+            priors.sfm_prior(frames, names, ws.path("sfm", points), final_masks(ws, names), out)
         else:
             device = "cuda" if torch.cuda.is_available() else "cpu"
             priors.network_prior(kind, arg, frames, names, out, device)

@@ -9,7 +9,7 @@ import pytest
 
 from dynadepth.prepare.cameras import from_reconstruction
 from dynadepth.prepare.flow import save_pair
-from dynadepth.prepare.refine import flow_tracks, refine_with_flow, triangulate
+from dynadepth.prepare.refine import flow_tracks, refine_with_flow, triangulate, triangulation_angles
 
 GAPS = (1, 2, 4)
 
@@ -194,4 +194,36 @@ def test_the_pipeline_refines_sfm_poses_unless_told_not_to(room_video_clip, room
     assert written.num_points3D() > 1000
     assert max(p.error for p in written.points3D.values()) < 10  # no track left running off to infinity
     assert not (tmp_path / "colmap" / "sfm" / "model_sfm").exists()
+    # The `sfm` prior's points: COLMAP's and the widely triangulated flow tracks', at the true depth up to
+    # the reconstruction's one scale (the flow-track points as accurate as COLMAP's own).
+    spreads, counts = {}, {}
+    for folder in ("sparse", "sparse_tracks"):
+        ratios = []
+        for i in range(0, clip.frames, 4):
+            data = np.load(tmp_path / "refined" / "sfm" / folder / f"frame_{i + 1:04d}.npz")
+            u, v = (np.rint(data["uv"][:, k]).astype(int) for k in (0, 1))
+            static = ~clip.dynamic_mask[i][v, u]
+            ratios.append(data["depth"][static] / clip.depth[i][v, u][static])
+        ratios = np.concatenate(ratios)
+        spreads[folder] = np.median(np.abs(ratios / np.median(ratios) - 1))
+        counts[folder] = len(ratios)
+    assert counts["sparse_tracks"] > 3 * counts["sparse"], f"seed {seed}: {counts}"
+    assert spreads["sparse_tracks"] < 0.03, f"seed {seed}: {spreads}"  # measured 1.8% (COLMAP 1.5%), seed 5
     assert errors["refined"] < errors["colmap"], f"seed {seed}: {errors}"
+
+
+def test_triangulation_angle_is_the_widest_angle_between_the_rays():
+    import pycolmap
+
+    recon = pycolmap.Reconstruction()
+    recon.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_PINHOLE", width=100, height=100, camera_id=1,
+                                                      params=[100.0, 50.0, 50.0]))
+    for i, x in enumerate((0.0, 0.4, 1.0)):  # camera centres on the x axis, looking along +z
+        image = pycolmap.Image(name=f"{i}.png", keypoints=np.array([[50.0, 50.0]]), camera_id=1, image_id=i + 1)
+        recon.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), [-x, 0.0, 0.0]))
+    track = pycolmap.Track()
+    for i in range(3):
+        track.add_element(i + 1, 0)
+    point = recon.add_point3D(np.array([0.5, 0.0, 4.0]), track)
+    # the outer two cameras, 0.5 either side of the point at depth 4: 2 atan(0.5 / 4)
+    assert triangulation_angles(recon)[point] == pytest.approx(np.degrees(2 * np.arctan(0.5 / 4)), rel=1e-9)

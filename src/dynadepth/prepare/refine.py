@@ -36,6 +36,7 @@ MAX_REPROJECTION = 2.0  # px: tracks whose triangulation with the SfM poses repr
 LOSS_SCALE = 1.0  # px: the Cauchy loss's scale
 MAX_ITERATIONS = 300
 SIFT_ERROR_GROWTH = 1.5
+PRIOR_MIN_ANGLE = 2.0  # degrees: flow-track points triangulated at least this wide join the `sfm` prior's points
 
 
 def grid_spacing(size: tuple[int, int], points: int = POINTS_PER_FRAME) -> int:
@@ -224,11 +225,24 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     return refined, sift_ids
 
 
+def triangulation_angles(recon) -> dict[int, float]:
+    """Each 3D point's widest angle (degrees) between the rays of the cameras that see it."""
+    centres = {im.image_id: np.asarray(im.projection_center()) for im in recon.images.values()}
+    angles = {}
+    for pid, point in recon.points3D.items():
+        rays = np.array([np.asarray(point.xyz) - centres[e.image_id] for e in point.track.elements])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        angles[pid] = float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+    return angles
+
+
 def refine_cameras(work: Path, names: list[str], flow_dir: Path, masks: np.ndarray | None, gaps: tuple[int, ...],
                    refine_focal: bool, cams: Cameras) -> Cameras:
     """Refine the SfM model in ``work/model`` (see :func:`refine_with_flow`); writes the refined model to
-    ``work/model`` (the SfM one moves to ``work/model_sfm``) and the SIFT points' sparse depth to
-    ``work/sparse``, and returns the refined cameras, or ``cams`` unchanged when nothing was refined."""
+    ``work/model`` (the SfM one moves to ``work/model_sfm``), the SIFT points' sparse depth to
+    ``work/sparse`` (the scale stage's) and, with the flow-track points triangulated at least
+    ``PRIOR_MIN_ANGLE`` wide, to ``work/sparse_tracks`` (the ``sfm`` prior's); returns the refined
+    cameras, or ``cams`` unchanged when nothing was refined."""
     result = refine_with_flow(work / "model", names, flow_dir, masks, gaps, refine_focal, work / "colmap.log")
     if result is None:
         return cams
@@ -239,6 +253,11 @@ def refine_cameras(work: Path, names: list[str], flow_dir: Path, masks: np.ndarr
     refined.write_text(str(work / "model"))
     shutil.rmtree(work / "sparse", ignore_errors=True)
     write_sparse_depth(refined, names, work / "sparse", keep=sift_ids)
+    wide = {pid for pid, angle in triangulation_angles(refined).items() if angle >= PRIOR_MIN_ANGLE}
+    shutil.rmtree(work / "sparse_tracks", ignore_errors=True)
+    write_sparse_depth(refined, names, work / "sparse_tracks", keep=sift_ids | wide)
+    log.info("cameras: %d of %d flow-track points triangulated at least %.0f degrees wide join the SfM points "
+             "for --prior sfm", len(wide - sift_ids), refined.num_points3D() - len(sift_ids), PRIOR_MIN_ANGLE)
     out = from_reconstruction(refined, names, source=cams.source)
     out.registered = cams.registered.copy()
     return out
