@@ -37,8 +37,10 @@ from dynadepth.viz.colormap import colorize_depth
 log = logging.getLogger(__name__)
 
 MASK_GAPS = (1, 2, 4, 8)
-REFINE_VERSION = "flow tracks 2"  # the cameras stage's refinement, in its settings: a change reruns it
 """Flow gaps the motion masks and the focal self-calibration read (computed whatever the training gaps)."""
+
+REFINE_VERSION = "flow tracks 2"
+"""The cameras stage's pose refinement, recorded in its settings: a change reruns the stage."""
 
 
 @dataclass
