@@ -172,8 +172,6 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
                 after: tuple[str, ...]) -> None:
     kind, arg = priors.parse_spec(options.prior)
     settings = {"spec": options.prior, "kind": options.prior_kind, "version": priors.PRIOR_VERSION}
-    if kind == "sfm":  # SfM's points, and the pose refinement's widely triangulated flow-track points
-        settings["points"] = "sift + flow tracks >= 2 deg" if options.refine_cameras else "sift"
     folder = source / "prior" if kind == "simulated" else Path(arg) if kind == "folder" else None
     if folder is not None and folder.is_dir():  # recomputed priors in the same folder are noticed
         settings["content"] = content_digest(folder)
@@ -194,6 +192,7 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
         elif kind == "sfm":
             if not ws.path("sfm", "sparse").is_dir():
                 raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
+            # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)
             points = "sparse_tracks" if ws.path("sfm", "sparse_tracks").is_dir() else "sparse"
             priors.sfm_prior(frames, names, ws.path("sfm", points), final_masks(ws, names), out)
         else:

@@ -8,8 +8,9 @@ becomes per-pair depth disagreement. The flow stage already gives dense correspo
 turns them into tracks (grid points of each frame, followed by its forward-backward-consistent flow to
 the frames 1-8 away, on pixels the motion masks call static), triangulates them with the SfM poses, adds
 them to COLMAP's own SIFT tracks and runs COLMAP's bundle adjustment (Ceres, Cauchy loss, gauge fixed by
-two cameras) over the registered frames. On the room the step errors fall to 7.0% and 2.3%
-(docs/experiments.md).
+two cameras) over the registered frames. On the room the step errors fall to 7.1% and 2.2%
+(docs/experiments.md). The flow-track points triangulated at least ``PRIOR_MIN_ANGLE`` wide also
+join COLMAP's in the ``sfm`` prior's sparse depth.
 
 A refinement that makes COLMAP's own SIFT points reproject clearly worse (more than
 ``SIFT_ERROR_GROWTH`` times their error before, plus 0.1 px) is discarded, keeping the SfM cameras.
