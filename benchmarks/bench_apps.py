@@ -12,7 +12,14 @@ flow, simulated prior) and measures, in the workspace's units (cameras scaled by
 - proxy segmentation: one box proxy per moving object, keyframed every 4 frames from the objects'
   true trajectories (a sphere's radius or a box's half-diagonal plus 3 cm, and along the camera ray
   plus 20% of the distance each way for the depth's own error), against the true object masks
-  (target: IoU >= 0.9).
+  (target: IoU >= 0.9). This asks each object's absolute distance of the depth;
+- proxy segmentation as the paper's users make it (Sec. 5.4: boxes placed around the objects as the
+  reconstruction shows them, on a few keyframes): one box per moving object fitted by
+  ``dynadepth apps segment --keyframe-masks`` (apps.segment.fit_box_proxies, its default margins) on
+  each depth being scored, from the true object masks of every 6th frame (9 of 48 keyframes) and
+  interpolated between them; scored over all frames, and over the frames between keyframes alone
+  (target: IoU >= 0.9). This asks the depth to keep each object coherent over time, whatever its
+  distance. The same boxes fitted on the true depth show what the fitting itself loses.
 
 Prints JSON, then a table.
 """
@@ -30,11 +37,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from dynadepth.apps.insert import InsertedObject, flicker, insert, visibility_agreement
-from dynadepth.apps.segment import Proxy, segment
+from dynadepth.apps.segment import Proxy, fit_box_proxies, segment
 from dynadepth.config import make_config
 from dynadepth.export import clean_results, load_results
 from dynadepth.pipeline import run
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+
+KEYFRAME_EVERY = 6  # the paper's 3D segmentation needed keyframes on 8 of 121 frames; this is 9 of 48
 
 
 def _object_boxes(scene, s: float, frames: int, every: int = 4) -> list[Proxy]:
@@ -118,15 +127,39 @@ def main(argv: list[str] | None = None) -> int:
             union_true = np.isin(clip.object_index, [p.extra["object_index"] for p in proxies])
             union = lab >= 0
             iou[which]["all moving objects"] = float((union & union_true).sum() / max((union | union_true).sum(), 1))
+        moving = [p.extra["object_index"] for p in proxies]
+        keys = [*range(0, args.frames, KEYFRAME_EVERY), args.frames - 1]
+        between = np.array([t not in keys for t in range(args.frames)])
+        union_true = np.isin(clip.object_index, moving)
+        fitted = {}
+        for which, depth in {"ours": results.depth, "ours, --clean-edges": cleaned.depth, "prior": prior,
+                             "ground truth": truth}.items():
+            masks = {p.name: {t: clip.object_index[t] == p.extra["object_index"] for t in keys} for p in proxies}
+            lab = segment(results, fit_box_proxies(results, masks, depth), depth)
+            inside = lab >= 0
+            fitted[which] = {
+                "all frames": float((inside & union_true).sum() / max((inside | union_true).sum(), 1)),
+                "between keyframes": float((inside & union_true)[between].sum()
+                                           / max((inside | union_true)[between].sum(), 1)),
+                "precision": float((inside & union_true).sum() / max(inside.sum(), 1)),
+                "recall": float((inside & union_true).sum() / max(union_true.sum(), 1)),
+                **{p.name: float(((lab == k) & (clip.object_index == p.extra["object_index"])).sum()
+                                 / max(((lab == k) | (clip.object_index == p.extra["object_index"])).sum(), 1))
+                   for k, p in enumerate(proxies)}}
         metrics = json.loads((ws / "metrics.json").read_text())
     result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames,
               "overrides": args.set, "scale": s, "insertion": insertion,
-              "segmentation_iou": iou, "depth_l1_rel": {k: metrics["final"][k]["l1_rel"] for k in ("full", "dynamic")},
+              "segmentation_iou": iou, "fitted_proxies_keyframe_every": KEYFRAME_EVERY,
+              "segmentation_iou_fitted_proxies": fitted,
+              "depth_l1_rel": {k: metrics["final"][k]["l1_rel"] for k in ("full", "dynamic")},
               "checks": {"insertion agreement >= 98%": insertion["agreement_ours"] >= 0.98,
                          "flickers less than the prior": insertion["flicker_ours"] < insertion["flicker_prior"],
                          "proxy IoU >= 0.9 (all moving objects)": iou["ours"]["all moving objects"] >= 0.9,
                          "proxy IoU >= 0.9 with --clean-edges":
-                             iou["ours, --clean-edges"]["all moving objects"] >= 0.9}}
+                             iou["ours, --clean-edges"]["all moving objects"] >= 0.9,
+                         "fitted proxies: IoU >= 0.9": fitted["ours"]["all frames"] >= 0.9,
+                         "fitted proxies: IoU >= 0.9 with --clean-edges":
+                             fitted["ours, --clean-edges"]["all frames"] >= 0.9}}
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
@@ -137,6 +170,12 @@ def main(argv: list[str] | None = None) -> int:
     for name in iou["ours"]:
         print(f"| {name} | {iou['ours'][name]:.3f} | {iou['ours, --clean-edges'][name]:.3f} "
               f"| {iou['ground truth'][name]:.3f} |")
+    print(f"\n| boxes fitted on every {KEYFRAME_EVERY}th frame's mask, IoU | all frames | between keyframes "
+          "| precision | recall | per object |\n|---|---|---|---|---|---|")
+    for which, row in fitted.items():
+        per = " / ".join(f"{row[p.name]:.2f}" for p in proxies)
+        print(f"| {which} | {row['all frames']:.3f} | {row['between keyframes']:.3f} | {row['precision']:.3f} "
+              f"| {row['recall']:.3f} | {per} |")
     print()
     for name, ok in result["checks"].items():
         print(f"- [{'x' if ok else ' '}] {name}")

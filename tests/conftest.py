@@ -42,3 +42,32 @@ def cube_clip(seed):
 def room_folder(room_clip, tmp_path_factory):
     """The room clip written in Sintel layout."""
     return write_sintel_folder(room_clip, tmp_path_factory.mktemp("room"), previews=True)
+
+
+@pytest.fixture(scope="module")
+def truth_workspace(room_clip, tmp_path_factory):
+    """A finished workspace whose 'our' depth and scene flow are the clip's exact ones."""
+    import json
+
+    import numpy as np
+
+    from dynadepth.io.atomic import save_npy, save_npz
+    from dynadepth.io.images import write_image
+    from dynadepth.prepare.cameras import Cameras
+    from dynadepth.prepare.flow import save_pair
+
+    clip, ws = room_clip, tmp_path_factory.mktemp("ws")
+    names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
+    for i, name in enumerate(names):
+        write_image(ws / "frames" / f"{name}.png", clip.rgb[i])
+        save_npz(ws / "depth" / f"{name}.npz", depth=clip.depth[i].astype(np.float32))
+        save_npy(ws / "prior" / f"{name}.npy", clip.prior[i].astype(np.float32))
+        if i + 1 < clip.frames:
+            save_npz(ws / "scene_flow" / f"{name}.npz", scene_flow=clip.scene_flow(i, i + 1).astype(np.float32))
+            (fw, vf), (bw, vb) = clip.flow(i, i + 1), clip.flow(i + 1, i)
+            save_pair(ws / "flow", i, i + 1, fw, bw, np.float32, vf, vb)
+    Cameras(clip.K, clip.world_from_cam, names, clip.depth.shape[2], clip.depth.shape[1]).save(ws / "cameras.json")
+    (ws / "loss_curves.json").write_text(json.dumps(
+        [{"step": s, "phase": "warmup" if s < 5 else "joint", "flow_2d": 2.0 / s, "disparity": 0.5 / s,
+          "prior": 0.01 / s, "static": 0.0, "total": 2.5 / s} for s in range(1, 11)]))
+    return ws

@@ -4,12 +4,13 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from dynadepth.apps.insert import InsertedObject, composite, flicker, insert, render, visibility_agreement
 from dynadepth.apps.keyframes import interpolate
 from dynadepth.apps.light import PointLight, relight, shadowed
 from dynadepth.apps.segment import Proxy, load_proxies, segment
-from dynadepth.export import Results, world_points
+from dynadepth.export import Results, load_results, world_points
 
 F = 50.0
 
@@ -181,3 +182,119 @@ def test_overlapping_proxies_give_each_point_to_the_one_that_holds_it_most_deepl
     labels = segment(results, [big, small])[0]
     assert labels[5, 5] == 1 and (labels == 1).sum() == 1  # the small box's one pixel, though 'big' is first
     assert (labels == 0).sum() == height * width - 1
+
+
+def test_a_box_fitted_to_a_spheres_visible_surface_holds_the_whole_sphere():
+    from dynadepth.apps.segment import fit_box
+
+    rng = np.random.default_rng(0)
+    centre, radius = np.array([0.4, -0.2, 3.0]), 0.5
+    # The hemisphere a camera at the origin sees (normals towards it), the only points one view gives.
+    normals = rng.normal(size=(4000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    seen = normals @ (centre / np.linalg.norm(centre)) < 0
+    surface = centre + radius * normals[seen]
+    box = fit_box(surface, np.zeros(3), np.array([1.0, 0, 0]), margin=0.1, depth_margin=0.05)
+    proxy = Proxy("sphere", "box", [{"frame": 0, **box}])
+    inside = rng.uniform(-1, 1, size=(20000, 3))
+    inside = centre + radius * inside[np.linalg.norm(inside, axis=1) <= 1]
+    assert proxy.contains(inside, 0).all()  # the hidden back half too: the box is as deep as it is wide
+    size = np.array(box["size"])
+    # Across: the silhouette (2r) grown by 10% per side; along: as deep as it is narrow, and 5% of the
+    # distance (to the seen points' median) beyond both ends.
+    assert size[:2] == pytest.approx([2 * radius * 1.2] * 2, rel=0.01)
+    assert size[2] == pytest.approx(min(size[:2]) + 2 * 0.05 * np.linalg.norm(np.median(surface, axis=0)), rel=1e-6)
+    # Not much more than the sphere: a point 0.1 r beyond a face is out.
+    axes = Rotation.from_rotvec(box["rotation"]).as_matrix()
+    for axis, half in zip(axes.T, size / 2, strict=True):
+        for sign in (-1, 1):
+            assert not proxy.contains(np.asarray(box["position"]) + sign * (half + 0.1 * radius) * axis, 0)
+    assert axes[:, 2] @ (centre / np.linalg.norm(centre)) > 0.999  # its depth axis along the camera ray
+
+
+def _moving_square(n, height, width, flicker_scale=1.0):
+    """A 12 x 12 px square at 2 m crossing a wall at 5 m, 1 px per frame; its depth scaled on odd frames."""
+    depth = np.full((n, height, width), 5.0)
+    masks = np.zeros((n, height, width), bool)
+    for i in range(n):
+        masks[i, 10:22, 5 + i:17 + i] = True
+        depth[i][masks[i]] = 2.0 * (flicker_scale if i % 2 else 1.0)
+    return depth, masks
+
+
+def test_boxes_fitted_on_keyframes_carry_the_segmentation_between_them_when_the_depth_is_consistent():
+    from dynadepth.apps.segment import fit_box_proxies
+
+    n, height, width = 9, 32, 40
+    depth, masks = _moving_square(n, height, width)
+    results = _results(depth, height, width)
+    keys = (0, 4, 8)
+    proxies = fit_box_proxies(results, {"square": {t: masks[t] for t in keys}})
+    labels = segment(results, proxies)
+    between = [1, 2, 3, 5, 6, 7]
+    iou = (labels[between] == 0)[masks[between]].sum() / ((labels[between] == 0) | masks[between]).sum()
+    assert iou > 0.97, iou  # a straight path is interpolated between keyframes; the wall is far behind
+    # A depth that puts the square 40% farther on every other frame (a flickering single-frame prior):
+    # the keyframes' boxes no longer hold it there.
+    flickering, _ = _moving_square(n, height, width, flicker_scale=1.4)
+    results = _results(flickering, height, width)
+    labels = segment(results, fit_box_proxies(results, {"square": {t: masks[t] for t in keys}}))
+    odd = [1, 3, 5, 7]
+    assert (labels[odd] == 0)[masks[odd]].mean() < 0.05
+    with pytest.raises(ValueError, match="no keyframe mask"):
+        fit_box_proxies(results, {"square": {0: np.zeros((height, width), bool)}})
+
+
+def test_keyframe_masks_are_read_by_frame_name_or_index_and_bad_names_are_refused(tmp_path):
+    import cv2
+
+    from dynadepth.apps.segment import read_keyframe_masks
+    from dynadepth.io.errors import FormatError
+
+    names = [f"frame_{i + 1:04d}" for i in range(6)]
+    mask = np.zeros((16, 20), np.uint8)
+    mask[4:8, 5:10] = 255
+    (tmp_path / "masks" / "dog").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "masks" / "dog" / "frame_0003.png"), mask)
+    cv2.imwrite(str(tmp_path / "masks" / "dog" / "5.png"), cv2.resize(mask, (40, 32), interpolation=cv2.INTER_NEAREST))
+    read = read_keyframe_masks(tmp_path / "masks", names, (16, 20))
+    assert sorted(read["dog"]) == [2, 5]
+    assert np.array_equal(read["dog"][2], mask > 0) and np.array_equal(read["dog"][5], mask > 0)  # resized back
+    cv2.imwrite(str(tmp_path / "masks" / "dog" / "frame_0099.png"), mask)
+    with pytest.raises(FormatError, match=r"frame_0099\.png: names no frame"):
+        read_keyframe_masks(tmp_path / "masks", names, (16, 20))
+    with pytest.raises(FileNotFoundError, match="no such folder"):
+        read_keyframe_masks(tmp_path / "nothing", names, (16, 20))
+
+
+def test_segment_from_keyframe_masks_through_the_cli_follows_the_moving_objects(truth_workspace, room_clip, seed):
+    import cv2
+
+    from dynadepth.cli import main
+
+    clip, ws = room_clip, truth_workspace
+    names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
+    keys = [0, 4, 8, clip.frames - 1]
+    # The moving objects in view on every keyframe (at 48 x 80 one may be off-screen or a few pixels).
+    moving = [k for k, o in enumerate(clip.scene.objects)
+              if o.moving and all((clip.object_index[t] == k).sum() >= 30 for t in keys)]
+    assert moving, f"seed {seed}: no moving object in view"
+    masks = ws / "keyframe_masks"
+    for k in moving:
+        (masks / f"object_{k}").mkdir(parents=True)
+        for t in keys:
+            mask = (clip.object_index[t] == k).astype(np.uint8) * 255
+            cv2.imwrite(str(masks / f"object_{k}" / f"{names[t]}.png"), mask)
+    out = ws / "out" / "segment_fitted"
+    assert main(["apps", "segment", str(ws), "--keyframe-masks", str(masks), "-o", str(out)]) == 0
+    labels = np.load(out / "labels.npz")["labels"]
+    truth = np.isin(clip.object_index, moving)
+    between = [t for t in range(clip.frames) if t not in keys]
+    inside = labels[between] >= 0
+    iou = (inside & truth[between]).sum() / (inside | truth[between]).sum()
+    assert iou > 0.9, f"seed {seed}: IoU {iou:.3f} between keyframes with the exact depth"
+    # The fitted proxies are written for editing, and reading them back gives the same segmentation.
+    proxies = load_proxies(out / "proxies.yaml")
+    assert [p.name for p in proxies] == [f"object_{k}" for k in moving]
+    assert all([key["frame"] for key in p.keyframes] == keys for p in proxies)
+    assert np.array_equal(segment(load_results(ws), proxies), labels)

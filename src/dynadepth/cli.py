@@ -128,7 +128,17 @@ def build_parser() -> argparse.ArgumentParser:
     lig.add_argument("--shadows", action="store_true", help="ray-march the depth map towards the light")
     seg = app.add_parser("segment", help="colour pixels by the 3D box / plane proxy their point falls in")
     seg.add_argument("workspace", type=Path)
-    seg.add_argument("--proxies", type=Path, required=True, help="JSON/YAML proxy file (README, 'Editing effects')")
+    which = seg.add_mutually_exclusive_group(required=True)
+    which.add_argument("--proxies", type=Path, help="JSON/YAML proxy file (README, 'Editing effects')")
+    which.add_argument("--keyframe-masks", type=Path, metavar="DIR",
+                       help="fit a box proxy per object from rough masks on a few keyframes: DIR/<object>/<frame>.png "
+                       "(white = the object); the fitted proxies are written to the output folder's proxies.yaml")
+    seg.add_argument("--margin", type=float, default=0.05,
+                     help="with --keyframe-masks: grow each box across by this share of its extent per side "
+                     "(default 0.05)")
+    seg.add_argument("--depth-margin", type=float, default=0.1,
+                     help="with --keyframe-masks: extend each box along the ray by this share of its distance "
+                     "at both ends (default 0.1)")
     for parser_ in (ins, lig, seg):
         parser_.add_argument("-o", "--output", type=Path, help="folder (default WS/out/insert|light|segment)")
         parser_.add_argument("--clean-edges", action="store_true",
@@ -365,7 +375,7 @@ def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dynadepth.export import clean_results, load_results
-    from dynadepth.io.atomic import save_npz
+    from dynadepth.io.atomic import atomic_write_bytes, save_npz
 
     results = load_results(args.workspace)
     if args.clean_edges:
@@ -393,9 +403,28 @@ def cmd_apps(args: argparse.Namespace) -> int:
         _write_frames(out, results.names, frames)
         print(f"wrote {out}/ ({len(results.names)} frames, light.mp4)")
     else:
-        from dynadepth.apps.segment import load_proxies, overlay, segment
+        from dynadepth.apps.segment import (
+            fit_box_proxies,
+            load_proxies,
+            overlay,
+            proxies_to_spec,
+            read_keyframe_masks,
+            segment,
+        )
 
-        proxies = load_proxies(args.proxies)
+        if args.proxies is not None:
+            proxies = load_proxies(args.proxies)
+        else:
+            import yaml
+
+            masks = read_keyframe_masks(args.keyframe_masks, results.names, results.depth.shape[1:])
+            proxies = fit_box_proxies(results, masks, margin=args.margin, depth_margin=args.depth_margin)
+            out.mkdir(parents=True, exist_ok=True)
+            spec = yaml.safe_dump(proxies_to_spec(proxies), sort_keys=False)
+            atomic_write_bytes(out / "proxies.yaml", spec.encode())
+            keys = ", ".join(f"{p.name} {len(p.keyframes)}" for p in proxies)
+            print(f"fitted {len(proxies)} box proxies (keyframes: {keys}) -> {out / 'proxies.yaml'} "
+                  "(edit it and re-run with --proxies)")
         labels = segment(results, proxies)
         frames = np.stack([overlay(results.images[i], labels[i], proxies) for i in range(len(labels))])
         _write_frames(out, results.names, frames)

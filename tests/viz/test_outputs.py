@@ -1,6 +1,5 @@
 """`dynadepth viz` and the HTML report, on a workspace made of a synthetic clip's exact ground truth."""
 
-import json
 import shutil
 import time
 
@@ -9,31 +8,8 @@ import pytest
 
 from dynadepth.cli import main
 from dynadepth.export import load_results, projected_scene_flow
-from dynadepth.io.atomic import save_npy, save_npz
-from dynadepth.io.images import read_image, write_image
-from dynadepth.prepare.cameras import Cameras
-from dynadepth.prepare.flow import save_pair
+from dynadepth.io.images import read_image
 from dynadepth.viz.outputs import prior_scene_flow, reproject, xt_slice
-
-
-@pytest.fixture(scope="module")
-def truth_workspace(room_clip, tmp_path_factory):
-    """A finished workspace whose 'our' depth and scene flow are the clip's exact ones."""
-    clip, ws = room_clip, tmp_path_factory.mktemp("ws")
-    names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
-    for i, name in enumerate(names):
-        write_image(ws / "frames" / f"{name}.png", clip.rgb[i])
-        save_npz(ws / "depth" / f"{name}.npz", depth=clip.depth[i].astype(np.float32))
-        save_npy(ws / "prior" / f"{name}.npy", clip.prior[i].astype(np.float32))
-        if i + 1 < clip.frames:
-            save_npz(ws / "scene_flow" / f"{name}.npz", scene_flow=clip.scene_flow(i, i + 1).astype(np.float32))
-            (fw, vf), (bw, vb) = clip.flow(i, i + 1), clip.flow(i + 1, i)
-            save_pair(ws / "flow", i, i + 1, fw, bw, np.float32, vf, vb)
-    Cameras(clip.K, clip.world_from_cam, names, clip.depth.shape[2], clip.depth.shape[1]).save(ws / "cameras.json")
-    (ws / "loss_curves.json").write_text(json.dumps(
-        [{"step": s, "phase": "warmup" if s < 5 else "joint", "flow_2d": 2.0 / s, "disparity": 0.5 / s,
-          "prior": 0.01 / s, "static": 0.0, "total": 2.5 / s} for s in range(1, 11)]))
-    return ws
 
 
 def test_xt_slice_is_one_row_over_time():
