@@ -73,6 +73,10 @@ def _object_boxes(scene, s: float, frames: int, every: int = 4) -> list[Proxy]:
     return proxies
 
 
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0)
@@ -117,35 +121,27 @@ def main(argv: list[str] | None = None) -> int:
         proxies = _object_boxes(scene, s, args.frames)
         labels = {"ours": segment(results, proxies), "ours, --clean-edges": segment(cleaned, proxies),
                   "ground truth": segment(results, proxies, truth)}
-        iou = {}
-        for which, lab in labels.items():
-            iou[which] = {}
-            for k, proxy in enumerate(proxies):
-                true_mask = clip.object_index == proxy.extra["object_index"]
-                mask = lab == k
-                iou[which][proxy.name] = float((mask & true_mask).sum() / max((mask | true_mask).sum(), 1))
-            union_true = np.isin(clip.object_index, [p.extra["object_index"] for p in proxies])
-            union = lab >= 0
-            iou[which]["all moving objects"] = float((union & union_true).sum() / max((union | union_true).sum(), 1))
         moving = [p.extra["object_index"] for p in proxies]
+        union_true = np.isin(clip.object_index, moving)
+
+        def per_object(lab):
+            return {p.name: _iou(lab == k, clip.object_index == p.extra["object_index"]) for k, p in enumerate(proxies)}
+
+        iou = {which: {**per_object(lab), "all moving objects": _iou(lab >= 0, union_true)}
+               for which, lab in labels.items()}
         keys = [*range(0, args.frames, KEYFRAME_EVERY), args.frames - 1]
         between = np.array([t not in keys for t in range(args.frames)])
-        union_true = np.isin(clip.object_index, moving)
+        masks = {p.name: {t: clip.object_index[t] == p.extra["object_index"] for t in keys} for p in proxies}
         fitted = {}
         for which, depth in {"ours": results.depth, "ours, --clean-edges": cleaned.depth, "prior": prior,
                              "ground truth": truth}.items():
-            masks = {p.name: {t: clip.object_index[t] == p.extra["object_index"] for t in keys} for p in proxies}
             lab = segment(results, fit_box_proxies(results, masks, depth), depth)
             inside = lab >= 0
-            fitted[which] = {
-                "all frames": float((inside & union_true).sum() / max((inside | union_true).sum(), 1)),
-                "between keyframes": float((inside & union_true)[between].sum()
-                                           / max((inside | union_true)[between].sum(), 1)),
-                "precision": float((inside & union_true).sum() / max(inside.sum(), 1)),
-                "recall": float((inside & union_true).sum() / max(union_true.sum(), 1)),
-                **{p.name: float(((lab == k) & (clip.object_index == p.extra["object_index"])).sum()
-                                 / max(((lab == k) | (clip.object_index == p.extra["object_index"])).sum(), 1))
-                   for k, p in enumerate(proxies)}}
+            fitted[which] = {"all frames": _iou(inside, union_true),
+                             "between keyframes": _iou(inside[between], union_true[between]),
+                             "precision": float((inside & union_true).sum() / max(inside.sum(), 1)),
+                             "recall": float((inside & union_true).sum() / max(union_true.sum(), 1)),
+                             **per_object(lab)}
         metrics = json.loads((ws / "metrics.json").read_text())
     result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames,
               "overrides": args.set, "scale": s, "insertion": insertion,

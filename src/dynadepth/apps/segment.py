@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 from dynadepth.apps.keyframes import interpolate, pose, read_spec
 from dynadepth.export import world_points
 from dynadepth.io.errors import FormatError
+from dynadepth.io.images import MASK_SUFFIXES, read_user_mask
 
 
 @dataclass
@@ -180,17 +181,14 @@ def read_keyframe_masks(folder: str | Path, names: list[str],
     for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
         frames: dict[int, np.ndarray] = {}
         for path in sorted(sub.iterdir()):
-            if path.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
+            if path.suffix.lower() not in MASK_SUFFIXES:
                 continue
             t = index.get(path.stem, int(path.stem) if path.stem.isdigit() else None)
             if t is None or not 0 <= t < len(names):
                 raise FormatError(path, f"names no frame of the workspace (its frames: {names[0]} ... {names[-1]}, "
                                   f"or 0-{len(names) - 1})", "name each mask like its frame, e.g. "
                                   f"{names[0]}.png, or by the frame's 0-based index")
-            image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if image is None:
-                raise FormatError(path, "cannot decode the mask image", "masks are 8-bit images, white = the object")
-            frames[t] = cv2.resize(image, size[::-1], interpolation=cv2.INTER_NEAREST) > 127
+            frames[t] = read_user_mask(path, size, "white = the object")
         if frames:
             out[sub.name] = frames
     if not out:
@@ -204,7 +202,7 @@ def proxies_to_spec(proxies: list[Proxy]) -> dict:
     spec = []
     for p in proxies:
         entry = {"name": p.name, "kind": p.kind, "color": [int(c) for c in p.color],
-                 "keyframes": [{k: v for k, v in key.items()} for key in p.keyframes]}
+                 "keyframes": [dict(key) for key in p.keyframes]}
         if p.kind == "plane":
             entry["thickness"] = p.thickness
         spec.append(entry)

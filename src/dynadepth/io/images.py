@@ -52,6 +52,19 @@ def read_mask(path: str | Path) -> np.ndarray:
         return np.asarray(im.convert("L")) > 127
 
 
+MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+"""Image files a user's mask folder may hold."""
+
+
+def read_user_mask(path: str | Path, size: tuple[int, int], meaning: str) -> np.ndarray:
+    """A user's 8-bit mask image as (H, W) bool at ``size`` (nearest-neighbour): True above half range;
+    ``meaning`` (e.g. "white = moving") completes the error's hint."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise FormatError(path, "cannot decode the mask image", f"masks are 8-bit images, {meaning}")
+    return cv2.resize(image, size[::-1], interpolation=cv2.INTER_NEAREST) > 127
+
+
 def write_png16(path: str | Path, image: np.ndarray) -> None:
     """Write an (H, W) uint16 array as a 16-bit grayscale PNG."""
     image = np.asarray(image)

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from dynadepth.io.errors import FormatError
-from dynadepth.io.images import write_image
+from dynadepth.io.images import MASK_SUFFIXES, read_user_mask, write_image
 from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
@@ -28,7 +28,7 @@ def read_user_masks(folder: Path, names: list[str], source_indices: list[int], s
     """Masks from a user folder, one image per frame: by frame name, else by position in sorted order."""
     if not folder.is_dir():
         raise FileNotFoundError(f"--masks {folder}: no such folder (one mask image per frame, white = moving)")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif"))
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MASK_SUFFIXES)
     by_stem = {p.stem: p for p in files}
     chosen = []
     for k, name in enumerate(names):
@@ -39,13 +39,7 @@ def read_user_masks(folder: Path, names: list[str], source_indices: list[int], s
         else:
             raise FormatError(folder, f"no mask for frame {name} ({len(files)} mask files)",
                               "give one mask per input frame, named like the frames or in the same order")
-    masks = []
-    for path in chosen:
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise FormatError(path, "cannot decode the mask image", "masks are 8-bit images, white = moving")
-        masks.append(cv2.resize(image, size[::-1], interpolation=cv2.INTER_NEAREST) > 127)
-    return np.stack(masks)
+    return np.stack([read_user_mask(path, size, "white = moving") for path in chosen])
 
 
 def _partners(i: int, n: int, gaps: tuple[int, ...], folder: Path) -> list[int]:
