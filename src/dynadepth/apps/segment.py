@@ -37,13 +37,16 @@ from dynadepth.export import world_points
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import MASK_SUFFIXES, read_user_mask
 
+PALETTE = [(255, 80, 40), (40, 200, 90), (60, 120, 255), (240, 200, 40), (200, 60, 220), (40, 210, 220)]
+"""Overlay colours of fitted proxies, in turn; the first is also the default of a proxy without one."""
+
 
 @dataclass
 class Proxy:
     name: str
     kind: str
     keyframes: list[dict]
-    color: tuple[int, int, int] = (255, 80, 40)
+    color: tuple[int, int, int] = PALETTE[0]
     thickness: float = 0.05
     extra: dict = field(default_factory=dict)
 
@@ -77,7 +80,7 @@ def load_proxies(path: str | Path) -> list[Proxy]:
         if "kind" not in entry or "keyframes" not in entry:
             raise ValueError(f"{path}: proxy {k} needs 'kind' (box or plane) and 'keyframes'")
         proxies.append(Proxy(entry.get("name", f"proxy_{k}"), entry["kind"], entry["keyframes"],
-                             tuple(entry.get("color", (255, 80, 40))), float(entry.get("thickness", 0.05))))
+                             tuple(entry.get("color", Proxy.color)), float(entry.get("thickness", Proxy.thickness))))
     return proxies
 
 
@@ -145,7 +148,6 @@ def fit_box_proxies(results, masks: dict[str, dict[int, np.ndarray]], depth: np.
     ``min_pixels`` pixels of valid depth is skipped.
     """
     depth = results.depth if depth is None else depth
-    palette = [(255, 80, 40), (40, 200, 90), (60, 120, 255), (240, 200, 40), (200, 60, 220), (40, 210, 220)]
     proxies = []
     for n, (name, by_frame) in enumerate(masks.items()):
         keys = []
@@ -164,7 +166,7 @@ def fit_box_proxies(results, masks: dict[str, dict[int, np.ndarray]], depth: np.
             keys.append({"frame": int(t), **fit_box(points, pose_t[:3, 3], pose_t[:3, 0], margin, depth_margin, pad)})
         if not keys:
             raise ValueError(f"object {name!r}: no keyframe mask with at least {min_pixels} pixels of valid depth")
-        proxies.append(Proxy(name, "box", keys, palette[n % len(palette)]))
+        proxies.append(Proxy(name, "box", keys, PALETTE[n % len(PALETTE)]))
     return proxies
 
 
