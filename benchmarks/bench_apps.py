@@ -1,8 +1,9 @@
 """The editing effects on a synthetic room workspace, against the same effects with ground-truth depth.
 
-    python benchmarks/bench_apps.py [--seed 0] [--workdir DIR] [--json OUT]
+    python benchmarks/bench_apps.py [--seed 0] [--size 128 224] [--workdir DIR] [--json OUT] [--set K=V]
 
-Renders `room` (48 frames, 128x224), runs `dynadepth run` (fast preset; the folder's GT cameras and
+Renders `room` (48 frames, 128x224 or ``--size H W``; 256 448 is the CLI's default working width and
+takes about 3x as long), runs `dynadepth run` (fast preset; the folder's GT cameras and
 flow, simulated prior) and measures, in the workspace's units (cameras scaled by the calibration s):
 
 - insertion: a textured box placed behind the path of the crossing sphere; its visibility composited
@@ -81,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=48)
+    parser.add_argument("--size", type=int, nargs=2, default=(128, 224), metavar=("HEIGHT", "WIDTH"),
+                        help="the clip's resolution (default 128 224; the CLI's default working size is 448 wide)")
     parser.add_argument("--workdir", type=Path)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -89,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
-        scene = make_scene("room", frames=args.frames, height=128, width=224, seed=args.seed)
+        scene = make_scene("room", frames=args.frames, height=args.size[0], width=args.size[1], seed=args.seed)
         folder = root / "room"
         clip = render_clip(scene)
         if not (folder / "meta.json").is_file():
@@ -143,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                              "recall": float((inside & union_true).sum() / max(union_true.sum(), 1)),
                              **per_object(lab)}
         metrics = json.loads((ws / "metrics.json").read_text())
-    result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames,
+    result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames, "size": list(args.size),
               "overrides": args.set, "scale": s, "insertion": insertion,
               "segmentation_iou": iou, "fitted_proxies_keyframe_every": KEYFRAME_EVERY,
               "segmentation_iou_fitted_proxies": fitted,
