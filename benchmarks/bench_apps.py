@@ -94,14 +94,15 @@ def main(argv: list[str] | None = None) -> int:
         root = args.workdir or Path(tmp)
         scene = make_scene("room", frames=args.frames, height=args.size[0], width=args.size[1], seed=args.seed)
         folder = root / "room"
-        if (folder / "meta.json").is_file():
+        rendered = (folder / "meta.json").is_file()
+        if rendered:
             meta = json.loads((folder / "meta.json").read_text())
             found = [meta.get(k) for k in ("seed", "frames", "height", "width")]
             if found != [args.seed, args.frames, *args.size]:
                 parser.error(f"{folder} holds the room at seed, frames, height, width = {found}, not "
                              f"{[args.seed, args.frames, *args.size]}: use another --workdir or delete it")
         clip = render_clip(scene)
-        if not (folder / "meta.json").is_file():
+        if not rendered:
             write_sintel_folder(clip, folder)
         ws = root / "ws"
         run(folder, ws, make_config("fast", args.set), preset="fast")
