@@ -160,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
               "depth_l1_rel": {k: metrics["final"][k]["l1_rel"] for k in ("full", "dynamic")},
               "checks": {"insertion agreement >= 98%": insertion["agreement_ours"] >= 0.98,
                          "flickers less than the prior": insertion["flicker_ours"] < insertion["flicker_prior"],
+                         "insertion agreement >= 98% with --clean-edges":
+                             insertion["agreement_ours_clean_edges"] >= 0.98,
+                         "flickers less than the prior with --clean-edges":
+                             insertion["flicker_ours_clean_edges"] < insertion["flicker_prior"],
                          "proxy IoU >= 0.9 (all moving objects)": iou["ours"]["all moving objects"] >= 0.9,
                          "proxy IoU >= 0.9 with --clean-edges":
                              iou["ours, --clean-edges"]["all moving objects"] >= 0.9,

@@ -105,6 +105,11 @@ def test_box_and_plane_proxies_segment_exactly_the_points_they_hold(tmp_path):
     raw_wrong, cleaned_wrong = (raw != expected).sum(), (cleaned != expected).sum()
     assert raw_wrong > 2 * 2 * (10 + 12)  # about a ring of the outline, in each of the two frames
     assert cleaned_wrong < 0.25 * raw_wrong, (raw_wrong, cleaned_wrong)
+    # With the object a colour of its own in the frames, the clean-up puts the step on the outline.
+    coloured = _results(blurred, height, width)
+    coloured.images[:, 10:20, 12:24] = (200, 60, 40)
+    guided_wrong = (segment(clean_results(coloured), loose) != expected).sum()
+    assert guided_wrong <= 0.05 * raw_wrong, (raw_wrong, guided_wrong)
 
 
 def test_keyframes_interpolate_and_hold():

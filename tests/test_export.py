@@ -103,6 +103,29 @@ def test_clean_edges_turns_a_blurred_step_into_a_step_and_leaves_the_rest():
     assert np.array_equal(alone[:, far], depth[:, far])
 
 
+def test_clean_edges_guided_by_the_frame_puts_the_step_on_the_colour_edge():
+    """A network's blur is not centred on the outline: the frame's colours say where the object ends."""
+    width = 40
+    x = np.arange(width, dtype=np.float64)
+    # The object (2 m) covers x < 20; its depth bleeds 5 px out and 2 in (a ramp over 18-25).
+    depth = np.tile(np.interp(x, [17.5, 25.5], [2.0, 5.0]), (10, 1))
+    rng = np.random.default_rng(0)
+    image = np.where((x < 20)[None, :, None], [0.8, 0.3, 0.2], [0.2, 0.4, 0.7]) + rng.normal(0, 0.02, (10, width, 3))
+    image = np.rint(np.clip(image, 0, 1) * 255).astype(np.uint8)
+    guided = clean_depth_edges(depth, radius=3, image=image)
+    assert set(np.round(np.unique(guided), 9)) <= {2.0, 5.0}
+    assert np.array_equal(guided == 2.0, np.tile(x < 20, (10, 1)))  # exactly the object's pixels
+    middle = clean_depth_edges(depth, radius=3)  # without the frame: the ramp's middle, 1-2 px off
+    assert np.argmax(middle[0] > 3.5) in (21, 22)
+    far = (x < 10) | (x > 30)
+    assert np.array_equal(guided[:, far], depth[:, far])
+    # A frame of one colour leaves distance alone to decide: the same step as without it.
+    flat = clean_depth_edges(depth, radius=3, image=np.full((10, width), 0.5))
+    assert np.argmax(flat[0] > 3.5) == np.argmax(middle[0] > 3.5)
+    with pytest.raises(ValueError, match="40x9 for a depth map of 40x10"):
+        clean_depth_edges(depth, image=image[:9])
+
+
 def test_clean_edges_leaves_smooth_slanted_surfaces_alone():
     """A floor seen at a grazing angle changes depth fast but smoothly: it is no edge."""
     rows = np.arange(60, dtype=np.float64)[:, None]

@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "frame), scene-flow (npz), colmap | tum | json (cameras); repeat for several")
     export.add_argument("-o", "--output", type=Path, help="where (default WS/out/, cameras WS/export/...)")
     export.add_argument("--clean-edges", action="store_true",
-                        help="sharpen depth edges first (paper Sec. 5.4: depth-jump bands snapped to one side)")
+                        help="sharpen depth edges first (paper Sec. 5.4: each pixel of a depth-jump band takes "
+                             "the depth of the nearby pixel off the band most like it in colour)")
     export.add_argument("--stride", type=int, default=1, help="ply: every n-th pixel in each direction (default 1)")
 
     viz = sub.add_parser("viz", help="depth videos, x-t slices, re-projection, scene-flow pictures and "

@@ -96,22 +96,28 @@ def projected_scene_flow(scene_flow: np.ndarray, depth: np.ndarray, K: np.ndarra
 
 
 def clean_depth_edges(depth: np.ndarray, moving: np.ndarray | None = None, radius: int = 1,
-                      edge_threshold: float = 0.2) -> np.ndarray:
+                      edge_threshold: float = 0.2, image: np.ndarray | None = None,
+                      colour_sigma: float = 0.1, distance_sigma: float = 2.0) -> np.ndarray:
     """Sharpen one frame's depth edges (paper Sec. 5.4).
 
     Depth discontinuities are the pixels whose 3x3 neighbourhood spans more than ``edge_threshold``
     in log depth (0.2: a 22% jump; smooth surfaces changing by less than ~10% per pixel, such as
     floors seen at a grazing angle, stay below it); a band of ``radius`` more pixels around them takes
-    the depth of the nearest pixel outside the band, so a blurred step becomes a clean step at its
-    middle and pixels away from edges keep their values. With ``moving`` (H, W) bool, moving and
-    static regions are separated first, each opened (eroded then dilated by ``radius``) so that thin
-    slivers join their surroundings, and band pixels take the depth of the nearest interior pixel of
-    their own region.
+    the depth of a pixel outside the band, so a blurred step becomes a clean step and pixels away from
+    edges keep their values. Without ``image`` each band pixel takes the nearest outside pixel's depth
+    (the step falls at the blurred edge's middle). With ``image`` (H, W, 3) or (H, W), uint8 or float
+    in [0, 1], the frame itself, each band pixel takes the depth of the outside pixel that looks most
+    like it (least |colour difference|^2 / colour_sigma^2 + distance^2 / distance_sigma^2, RGB in
+    [0, 1]) within a window reaching across the band (up to 10 pixels), so the step falls where the
+    colours change, at the object's true outline, wherever inside the blur that lies; band pixels with
+    no outside pixel that near take the nearest one's. With ``moving`` (H, W) bool, moving and static regions are
+    separated first, each opened (eroded then dilated by ``radius``) so that thin slivers join their
+    surroundings, and band pixels take the depth of an interior pixel of their own region.
 
     The region split helps only with good masks: on the room benchmark (seed 0), moving regions
     thresholded from our projected scene flow (IoU 0.77 with the true moving objects) made the cleaned
     depth worse than no split (L1 rel 0.083 vs 0.080; raw 0.084), true masks better (0.079). So the
-    CLI uses depth discontinuities alone.
+    CLI uses depth discontinuities and the frame's colours (README, "export").
     """
     structure = np.ones((3, 3), bool)
     log_depth = np.log(np.maximum(depth, 1e-9))
@@ -125,20 +131,66 @@ def clean_depth_edges(depth: np.ndarray, moving: np.ndarray | None = None, radiu
         region = ndimage.binary_dilation(ndimage.binary_erosion(moving, structure, radius, border_value=1),
                                          structure, radius) if radius > 0 else moving.astype(bool)
         regions = [region, ~region]
+    colour = None if image is None else _unit_colour(image, depth.shape)
     out = depth.copy()
     for mask in regions:
         interior = mask & ~band
         todo = mask & band
         if not interior.any() or not todo.any():
             continue
+        if colour is not None:
+            found, value = _most_alike(depth, colour, interior, todo, colour_sigma, distance_sigma)
+            out[todo] = np.where(found, value, out[todo])
+            todo[todo] = ~found
+            if not todo.any():
+                continue
         _, (iy, ix) = ndimage.distance_transform_edt(~interior, return_indices=True)
         out[todo] = depth[iy[todo], ix[todo]]
     return out
 
 
+def _unit_colour(image: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``image`` as float32 (H, W, C) in [0, 1]; refuses one of another size than the depth."""
+    colour = np.asarray(image)
+    colour = colour[..., None] if colour.ndim == 2 else colour
+    if colour.shape[:2] != tuple(shape):
+        raise ValueError(f"image of {colour.shape[1]}x{colour.shape[0]} for a depth map of {shape[1]}x{shape[0]}: "
+                         "pass the frame the depth belongs to")
+    if np.issubdtype(colour.dtype, np.integer):
+        return colour.astype(np.float32) / float(np.iinfo(colour.dtype).max)
+    return colour.astype(np.float32)
+
+
+def _most_alike(depth: np.ndarray, colour: np.ndarray, interior: np.ndarray, todo: np.ndarray, colour_sigma: float,
+                distance_sigma: float, widest: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """For each ``todo`` pixel, the depth of the ``interior`` pixel of least colour^2 / colour_sigma^2 +
+    distance^2 / distance_sigma^2 within a square window that reaches across the widest band: twice
+    the largest distance from a band pixel to the interior, plus one (at most ``widest``).
+    Returns (found, depth), each for the ``todo`` pixels in row-major order."""
+    near = ndimage.distance_transform_edt(~interior)[todo]
+    half = int(min(2 * np.ceil(near.max()) + 1, widest))
+    ys, xs = np.nonzero(todo)
+    inside = np.pad(interior, half, constant_values=False)
+    colours = np.pad(colour, ((half, half), (half, half), (0, 0)), mode="edge")
+    depths = np.pad(depth, half, mode="edge")
+    own = colour[ys, xs]
+    best = np.full(len(ys), np.inf, np.float32)
+    value = depth[ys, xs].copy()
+    for dy in range(-half, half + 1):
+        for dx in range(-half, half + 1):
+            qy, qx = ys + half + dy, xs + half + dx
+            cost = (((own - colours[qy, qx]) ** 2).sum(-1) / colour_sigma ** 2
+                    + (dy * dy + dx * dx) / distance_sigma ** 2)
+            better = inside[qy, qx] & (cost < best)
+            best[better] = cost[better]
+            value[better] = depths[qy[better], qx[better]]
+    return np.isfinite(best), value
+
+
 def clean_results(results: Results) -> Results:
-    """``results`` with every frame's depth passed through :func:`clean_depth_edges`."""
-    return dataclasses.replace(results, depth=np.stack([clean_depth_edges(d) for d in results.depth]))
+    """``results`` with every frame's depth passed through :func:`clean_depth_edges`, guided by its frame."""
+    pairs = zip(results.depth, results.images, strict=True)
+    return dataclasses.replace(results, depth=np.stack([clean_depth_edges(d, image=image) for d, image in pairs]))
 
 
 def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges: bool = False,
