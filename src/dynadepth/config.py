@@ -68,7 +68,7 @@ class TrainConfig:
     detail, e.g. its per-pixel noise, to keep; learned at lr_scale); 0 disables it."""
     detail_edge_sigma: float = 0.0
     """> 0: the detail filter is gated off where the log prior bends (depth edges), weight exp(-(L/sigma)^2)
-    with L its Laplacian after a 3x3 mean; 0 = no gate. A ninth-session probe, not yet in a preset."""
+    with L its Laplacian after a 3x3 mean; 0 = no gate (fast: 0.02, README, Presets)."""
     prior_fit_steps: int = 300
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     bf16: bool = False
@@ -118,10 +118,11 @@ PRESETS: dict[str, dict] = {
     # depth model, 24 joint epochs with the rates decaying to 5% (at a constant rate the error stalls at
     # the optimiser's noise floor), and beta = 1000: in our units (L_2D in pixels, L_prior in the
     # normalised scene) beta = 1 leaves L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube;
-    # L_disp in its scale-free log form (no pull of moving objects toward the far end) (README, "Presets").
+    # L_disp in its scale-free log form (no pull of moving objects toward the far end), and the detail
+    # filter gated off at the prior's depth edges (sharper outlines, same planes) (README, "Presets").
     "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pixels": 768,
              "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05, "bf16": True, "bf16_depth": True,
-             "beta": 1000.0, "disparity_form": "log"},
+             "beta": 1000.0, "disparity_form": "log", "detail_edge_sigma": 0.02},
     # CI: a few steps on a tiny clip.
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
               "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},
