@@ -110,9 +110,9 @@ def clean_depth_edges(depth: np.ndarray, moving: np.ndarray | None = None, radiu
     like it (least |colour difference|^2 / colour_sigma^2 + distance^2 / distance_sigma^2, RGB in
     [0, 1]) within a window reaching across the band (up to 10 pixels), so the step falls where the
     colours change, at the object's true outline, wherever inside the blur that lies; band pixels with
-    no outside pixel that near take the nearest one's. With ``moving`` (H, W) bool, moving and static regions are
-    separated first, each opened (eroded then dilated by ``radius``) so that thin slivers join their
-    surroundings, and band pixels take the depth of an interior pixel of their own region.
+    no outside pixel that near take the nearest one's. With ``moving`` (H, W) bool, moving and static
+    regions are separated first, each opened (eroded then dilated by ``radius``) so that thin slivers
+    join their surroundings, and band pixels take the depth of an interior pixel of their own region.
 
     The region split helps only with good masks: on the room benchmark (seed 0), moving regions
     thresholded from our projected scene flow (IoU 0.77 with the true moving objects) made the cleaned
@@ -138,13 +138,11 @@ def clean_depth_edges(depth: np.ndarray, moving: np.ndarray | None = None, radiu
         todo = mask & band
         if not interior.any() or not todo.any():
             continue
+        distance, (iy, ix) = ndimage.distance_transform_edt(~interior, return_indices=True)
         if colour is not None:
-            found, value = _most_alike(depth, colour, interior, todo, colour_sigma, distance_sigma)
+            found, value = _most_alike(depth, colour, interior, todo, distance[todo], colour_sigma, distance_sigma)
             out[todo] = np.where(found, value, out[todo])
             todo[todo] = ~found
-            if not todo.any():
-                continue
-        _, (iy, ix) = ndimage.distance_transform_edt(~interior, return_indices=True)
         out[todo] = depth[iy[todo], ix[todo]]
     return out
 
@@ -161,13 +159,12 @@ def _unit_colour(image: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return colour.astype(np.float32)
 
 
-def _most_alike(depth: np.ndarray, colour: np.ndarray, interior: np.ndarray, todo: np.ndarray, colour_sigma: float,
-                distance_sigma: float, widest: int = 10) -> tuple[np.ndarray, np.ndarray]:
+def _most_alike(depth: np.ndarray, colour: np.ndarray, interior: np.ndarray, todo: np.ndarray, near: np.ndarray,
+                colour_sigma: float, distance_sigma: float, widest: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """For each ``todo`` pixel, the depth of the ``interior`` pixel of least colour^2 / colour_sigma^2 +
     distance^2 / distance_sigma^2 within a square window that reaches across the widest band: twice
-    the largest distance from a band pixel to the interior, plus one (at most ``widest``).
-    Returns (found, depth), each for the ``todo`` pixels in row-major order."""
-    near = ndimage.distance_transform_edt(~interior)[todo]
+    the largest distance ``near`` (per ``todo`` pixel) from a band pixel to the interior, plus one (at
+    most ``widest``). Returns (found, depth), each for the ``todo`` pixels in row-major order."""
     half = int(min(2 * np.ceil(near.max()) + 1, widest))
     ys, xs = np.nonzero(todo)
     inside = np.pad(interior, half, constant_values=False)
