@@ -231,3 +231,30 @@ def test_the_sfm_prior_gets_the_fast_presets_gentler_depth_rates_unless_overridd
     assert make_config("paper", prior="sfm").lr_depth == make_config("paper").lr_depth  # the paper's own rates
     overridden = make_config("fast", ["lr_depth=1e-4", "static_mask=false"], prior="sfm")
     assert overridden.lr_depth == 1e-4 and not overridden.static_mask and overridden.lr_scale == sfm.lr_scale
+
+
+def test_the_unrolling_stops_each_anchor_at_its_longest_pair(inputs):
+    from dynadepth.optimize.trainer import unroll_lengths
+
+    window = list(range(3, 12))  # 9 frames, the fast preset's gaps
+    local = {f: n for n, f in enumerate(window)}
+    lengths = unroll_lengths(window[:-1], local, (1, 2, 4, 6, 8))
+    assert lengths == [8, 6, 6, 4, 4, 2, 2, 2]  # frame 3 reaches 11; frame 10 only 11, but L_prior needs 2 steps
+    trainer = Trainer(inputs, _config(bf16=False))
+    trainer.mlp.double()
+    points = torch.randn(len(lengths), 20, 3, dtype=torch.float64, requires_grad=True)
+    anchor_t = torch.tensor(window[:-1], dtype=torch.float64)[:, None]
+    pruned = trainer._unroll(points, anchor_t, lengths)
+    full = trainer._unroll(points, anchor_t, [8] * len(lengths))
+    assert [s.shape[0] for s in pruned] == [8, 8, 5, 5, 3, 3, 1, 1]  # 34 anchor-steps, not 64
+    for step, (mine, whole) in enumerate(zip(pruned, full, strict=True)):
+        torch.testing.assert_close(mine, whole[:len(mine)], rtol=0, atol=0, msg=f"step {step + 1}")
+    # The same losses, so the same gradients: what is not carried was never scored.
+    weight = trainer.mlp.net[0].weight
+    mine = torch.autograd.grad(sum(s.square().sum() for s in pruned), [points, weight])
+    whole = torch.autograd.grad(sum(s[:len(m)].square().sum() for s, m in zip(full, pruned, strict=True)),
+                                [points, weight])
+    for a, b in zip(mine, whole, strict=True):
+        torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="must not increase"):
+        trainer._unroll(points, anchor_t, [2, 4, 2, 2, 2, 2, 2, 2])

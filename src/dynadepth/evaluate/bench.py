@@ -14,11 +14,12 @@ import time
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from dynadepth.config import TrainConfig, make_config
 from dynadepth.evaluate.metrics import evaluate_sequence
 from dynadepth.optimize.inputs import load_sintel_folder
-from dynadepth.optimize.trainer import Trainer
+from dynadepth.optimize.trainer import Trainer, unroll_lengths
 from dynadepth.pipeline import run
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
@@ -95,9 +96,14 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
 
     points = torch.randn(len(frames) - 1, config.pixels or inputs.size[0] * inputs.size[1], 3)
     anchor_t = torch.arange(len(frames) - 1, dtype=torch.float32)[:, None]
+    window = [int(f) for f in frames]
+    lengths = unroll_lengths(window[:-1], {f: n for n, f in enumerate(window)}, config.gaps)  # as in a window
+
+    def unrolled(model: Trainer) -> Tensor:
+        return sum(s.sum() for s in model._unroll(points, anchor_t, lengths))
 
     def mlp_only():
-        torch.stack(trainer._unroll(points, anchor_t, max(config.gaps))).sum().backward()
+        unrolled(trainer).backward()
 
     other = Trainer(inputs, dataclasses.replace(config, bf16=not config.bf16, bf16_depth=not config.bf16_depth))
 
@@ -105,7 +111,7 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
         other._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
 
     def mlp_other_precision():
-        torch.stack(other._unroll(points, anchor_t, max(config.gaps))).sum().backward()
+        unrolled(other).backward()
 
     step, depth, frozen, mlp = timed(full_step), timed(depth_only), timed(frozen_depth_step), timed(mlp_only)
     mlp_other, depth_other = timed(mlp_other_precision), timed(depth_other_precision)

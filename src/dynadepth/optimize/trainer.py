@@ -9,6 +9,7 @@ first two steps. Losses use ``pixels`` random pixels per anchor (0 = dense); out
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import math
 import sys
@@ -78,6 +79,12 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
     return torch.device(name)
+
+
+def unroll_lengths(anchors: list[int], local: dict[int, int], gaps: tuple[int, ...]) -> list[int]:
+    """Steps of the scene-flow MLP each anchor frame needs in a window (``local``: its frames): its
+    longest gap whose target lies in the window, and at least 2 (L_prior reads the second step)."""
+    return [max([k for k in gaps if a + k in local] + [2]) for a in anchors]
 
 
 def _sample_map(image: Tensor, uv: Tensor) -> tuple[Tensor, Tensor]:
@@ -161,8 +168,7 @@ class Trainer:
         depth_a = depth[rows, 0].flatten(1).gather(1, pix)  # (A, P)
         points = unproject_points(uv, depth_a, data.K[anchors], data.world_from_cam[anchors])  # (A, P, 3)
         anchor_t = torch.tensor(anchors, dtype=points.dtype, device=self.device)[:, None]  # (A, 1)
-        longest = max(max(k for k in gaps if a + k in local) for a in anchors) if anchors else 0
-        steps = self._unroll(points, anchor_t, max(longest, 2)) if cfg.motion == "mlp" else []
+        steps = self._unroll(points, anchor_t, unroll_lengths(anchors, local, gaps)) if cfg.motion == "mlp" else []
 
         sums = {t: points.new_zeros(()) for t in TERMS}
         counts = {t: points.new_zeros(()) for t in TERMS}
@@ -225,12 +231,21 @@ class Trainer:
             sums["static"] = sums["static"] + ((now.abs().sum(-1) / radius) * mask).sum()
             counts["static"] = counts["static"] + mask.sum()
 
-    def _unroll(self, points: Tensor, anchor_t: Tensor, steps: int) -> list[Tensor]:
-        """[S_{a->a+1}, S_{a->a+2}, ...] (each (A, P, 3)) for all anchors at once, from one unrolling."""
+    def _unroll(self, points: Tensor, anchor_t: Tensor, lengths: list[int]) -> list[Tensor]:
+        """[S_{a->a+1}, S_{a->a+2}, ...] for all anchors at once, from one unrolling, anchor n carried
+        ``lengths[n]`` steps (non-increasing along the anchors, as :func:`unroll_lengths` gives them).
+
+        Step s is (A_s, P, 3) for the first A_s anchors, those whose length exceeds s: in a window of 9
+        frames the last anchors' pairs are short, and not carrying them further halves the MLP's work
+        (34 anchor-steps instead of 64 for gaps 1-8) without changing any scored scene flow.
+        """
+        if any(b > a for a, b in itertools.pairwise(lengths)):
+            raise ValueError(f"unroll lengths must not increase along the anchors: {lengths}")
         current, out = points, []
-        for s in range(steps):
-            current = current + self._mlp_step(current, anchor_t + s)
-            out.append(current - points)
+        for s in range(max(lengths, default=0)):
+            active = sum(n > s for n in lengths)
+            current = current[:active] + self._mlp_step(current[:active], anchor_t[:active] + s)
+            out.append(current - points[:active])
         return out
 
     def _analytic_next(self, anchors, sel, local, depth, target_uv):
