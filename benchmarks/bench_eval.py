@@ -1,6 +1,6 @@
 """The evaluation harness on the default suite: the table, its acceptance checks and its wall time.
 
-    python benchmarks/bench_eval.py [--seed 1] [--workdir DIR] [--json OUT] [--preset fast] [--flow dis]
+    python benchmarks/bench_eval.py [--seed 1] [--jobs 2] [--workdir DIR] [--json OUT] [--preset fast] [--flow dis]
 
 Renders `dynadepth synth-suite --seed S` (six sequences, 32 frames, 112x192), runs `dynadepth eval`
 with every method (input flow from the flow stage, DIS by default; cameras from the .cam files) and
@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--flow", default="dis")
+    parser.add_argument("--jobs", type=int, default=2, help="runs trained at once (default 2: on 2 cores, two "
+                        "one-thread runs side by side; 1 runs them one after the other)")
     parser.add_argument("--workdir", type=Path, help="keep the suite and the runs here (default: a temp folder)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
@@ -59,10 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         folders = write_suite(root / "suite", seed=args.seed)
         render = time.perf_counter() - start
-        results = evaluate_all(folders, root / "eval", EvalSettings(flow=args.flow, preset=args.preset))
+        results = evaluate_all(folders, root / "eval", EvalSettings(flow=args.flow, preset=args.preset),
+                               jobs=args.jobs)
         seconds = time.perf_counter() - start
         table = (root / "eval" / "table.md").read_text()
-    result = {"benchmark": "eval", "seed": args.seed, "seconds": seconds, "render_seconds": render,
+    result = {"benchmark": "eval", "seed": args.seed, "jobs": args.jobs, "seconds": seconds, "render_seconds": render,
               "results": results, "checks": checks(results, seconds)}
     print(json.dumps(result, indent=2))
     if args.json:

@@ -181,6 +181,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="one scale per sequence: the pre-processing calibration (default, the paper) or the "
                     "median ratio to ground truth")
     ev.add_argument("--max-size", type=int, default=448, help="longest side of the working resolution (default 448)")
+    ev.add_argument("--jobs", type=int, default=1, help="(sequence, method) runs trained at once, each in its own "
+                    "process (default 1; on a CPU, 2 one-thread runs side by side finish sooner than one "
+                    "after the other)")
+    ev.add_argument("--threads", type=int, help="torch threads per run (default: all cores with --jobs 1, "
+                    "else cores / jobs)")
 
     demo = sub.add_parser("demo", help="the demo: render 'room', run the method and baselines, print a table")
     _add_synth_args(demo, default_out="demo_output")
@@ -294,7 +299,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     settings = EvalSettings(methods=methods, flow=args.flow, cameras=args.cameras, preset=args.preset,
                             overrides=args.set, prior=args.prior, frames=args.frames, scale=args.scale,
                             max_size=args.max_size)
-    results = evaluate_all(args.data, args.output, settings)
+    results = evaluate_all(args.data, args.output, settings, jobs=args.jobs, threads=args.threads)
     print((args.output / "table.md").read_text())
     failed = [(m, s) for m, v in results["methods"].items() for s, r in v["sequences"].items() if "error" in r]
     for method, seq in failed:

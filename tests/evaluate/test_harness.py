@@ -121,3 +121,31 @@ def test_unknown_methods_and_folders_are_refused_with_the_names(tmp_path):
         find_sequences([tmp_path / "nowhere"], tmp_path / "out")
     with pytest.raises(ValueError, match="neither a Sintel-layout sequence"):
         find_sequences([tmp_path], tmp_path / "out")
+
+
+def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder, tmp_path):
+    # Two sequences (the room and a renamed copy) and two trained methods: four runs, finishing in an
+    # order of their own on two worker processes. With the same thread count every run must give the
+    # same numbers as in the sequential loop, land in its own (sequence, method) cell, and the table
+    # and CSV keep the sequences' order.
+    twin = tmp_path / "data" / "twin"
+    shutil.copytree(room_folder, twin)
+    settings = EvalSettings(methods=("prior", "cvd", "ours"), flow="dis", preset="smoke")
+    one = evaluate_all([room_folder, twin], tmp_path / "one", settings, jobs=1, threads=1)
+    two = evaluate_all([room_folder, twin], tmp_path / "two", settings, jobs=2, threads=1)
+    for method in settings.methods:
+        for seq in (room_folder.name, "twin"):
+            mine, theirs = two["methods"][method]["sequences"][seq], one["methods"][method]["sequences"][seq]
+            for region in ("full", "dynamic", "static"):
+                assert {k: mine[region][k] for k in harness.METRICS} == \
+                    {k: theirs[region][k] for k in harness.METRICS}, (method, seq, region)
+            assert (tmp_path / "two" / "runs" / seq / method / "result.json").is_file()
+    # The methods differ, so a result put in the wrong cell would show.
+    cells = {two["methods"][m]["sequences"]["twin"]["full"]["l1_rel"] for m in settings.methods}
+    assert len(cells) == 3
+    assert list(two["methods"]["ours"]["sequences"]) == [room_folder.name, "twin"]
+    with open(tmp_path / "two" / "table.csv") as handle:
+        order = [r["sequence"] for r in csv.DictReader(handle) if r["method"] == "cvd"]
+    assert order == ["mean", room_folder.name, "twin"]
+    with pytest.raises(ValueError, match="--jobs 0"):
+        evaluate_all([room_folder], tmp_path / "three", settings, jobs=0)

@@ -17,6 +17,7 @@ the data's ground-truth flow.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -257,11 +258,22 @@ def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[in
 # -- the whole table -------------------------------------------------------------------------------
 
 
-def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings) -> dict:
-    """Run every method on every sequence (resumable), write OUT/table.md, table.csv, results.json."""
+def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int = 1,
+                 threads: int | None = None) -> dict:
+    """Run every method on every sequence (resumable), write OUT/table.md, table.csv, results.json.
+
+    ``jobs`` > 1 trains that many (sequence, method) runs at once in worker processes (the
+    pre-processing of every sequence runs first, here), each with ``threads`` torch threads (default:
+    its share of the CPU cores). On a CPU the small tensors of one run use two threads poorly, so two
+    one-thread runs side by side finish sooner than the same two runs one after the other (README,
+    Evaluation). A run's figures depend on its thread count, at the level of the training's own noise;
+    with the same count they are the same whichever way the runs are scheduled.
+    """
     unknown = [m for m in settings.methods if m not in METHODS]
     if unknown:
         raise ValueError(f"--methods: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
+    if jobs < 1 or (threads is not None and threads < 1):
+        raise ValueError(f"--jobs {jobs} --threads {threads}: give 1 or more")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sequences = find_sequences(paths, out, settings.frames)
@@ -270,6 +282,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings) -> dict:
     results: dict = {"methods": {m: {"mean": {}, "sequences": {}} for m in settings.methods},
                      "settings": settings.to_dict() | {"sequences": {k: str(v) for k, v in sequences.items()}}}
     started = time.perf_counter()
+    todo: list[tuple[str, str, Path, str]] = []  # (seq, method, prep, result key) still to run
     for seq, folder in sequences.items():
         try:
             prep = prepare(seq, folder, runs, settings)
@@ -291,22 +304,98 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings) -> dict:
             if prep_error:
                 entry[seq] = {"error": prep_error}
                 continue
-            log.info("eval: %s / %s", seq, method)
-            t0 = time.perf_counter()
-            try:
-                metrics = run_method(seq, folder, method, prep, runs, settings)
-            except Exception as exc:
-                log.error("eval: %s / %s failed: %s", seq, method, exc)
-                log.debug("%s", traceback.format_exc())
-                entry[seq] = {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
-                continue
-            metrics["seconds"] = time.perf_counter() - t0
-            entry[seq] = metrics
-            atomic_write_json(done, {"key": seq_key, "metrics": metrics})
-        write_tables(results, out)  # the table so far, after every sequence
+            todo.append((seq, method, prep, seq_key))
+        if jobs == 1:  # one after the other, the table written after every sequence
+            with _torch_threads(threads):
+                for task in todo:
+                    _record(results, runs, task, _timed_method(task[0], sequences[task[0]], task[1], task[2],
+                                                               runs, settings))
+            todo.clear()
+            write_tables(results, out)
+    if todo:
+        _run_parallel(todo, sequences, runs, settings, jobs, threads, results, out)
     results["settings"]["seconds"] = time.perf_counter() - started
     write_tables(results, out)
     return results
+
+
+def _timed_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
+    """run_method with its wall time, or {"error": ...}: a failure is reported, never raised."""
+    log.info("eval: %s / %s", seq, method)
+    t0 = time.perf_counter()
+    try:
+        metrics = run_method(seq, folder, method, prep, runs, settings)
+    except Exception as exc:
+        log.error("eval: %s / %s failed: %s", seq, method, exc)
+        log.debug("%s", traceback.format_exc())
+        return {"error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
+    metrics["seconds"] = time.perf_counter() - t0
+    return metrics
+
+
+def _record(results: dict, runs: Path, task: tuple, metrics: dict) -> None:
+    seq, method, _, seq_key = task
+    results["methods"][method]["sequences"][seq] = metrics
+    if "error" not in metrics:
+        atomic_write_json(runs / seq / method / "result.json", {"key": seq_key, "metrics": metrics})
+
+
+COST = {"prior": 0, "cvd": 1, "analytic": 1, "ours-noprior": 2, "ours": 2, "ours-mask": 2}
+"""Relative cost of a method's run: the pool starts the longest first, so that none is left alone at the end."""
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None):
+    """torch's intra-op thread count set to ``threads`` for a while (None: left as it is)."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _worker_init(threads: int, level: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    logging.basicConfig(level=level, format="%(levelname)s %(processName)s %(name)s: %(message)s")
+
+
+def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, settings: EvalSettings, jobs: int,
+                  threads: int | None, results: dict, out: Path) -> None:
+    """The runs of ``todo`` on a pool of ``jobs`` processes; each result is kept as soon as it is in."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = threads or max(1, cores // jobs)
+    log.info("eval: %d runs on %d processes, %d torch thread(s) each", len(todo), jobs, threads)
+    order = sorted(todo, key=lambda task: -COST.get(task[1], 2))
+    context = multiprocessing.get_context("spawn")  # never fork a process that has started torch's threads
+    pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init,
+                               initargs=(threads, logging.getLogger().getEffectiveLevel()))
+    try:
+        pending = {}
+        for task in order:
+            seq, method, prep, _ = task
+            pending[pool.submit(_timed_method, seq, sequences[seq], method, prep, runs, settings)] = task
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                task = pending.pop(future)
+                try:
+                    metrics = future.result()
+                except Exception as exc:  # the worker itself died (out of memory, killed)
+                    metrics = {"error": f"worker failed: {exc}"}
+                    log.error("eval: %s / %s: %s", task[0], task[1], metrics["error"])
+                _record(results, runs, task, metrics)
+                write_tables(results, out)
+    finally:  # interrupted: drop what has not started; what finished is on disk, a rerun continues
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def mean_over_sequences(sequences: dict) -> dict:
@@ -339,6 +428,7 @@ def write_tables(results: dict, out: Path) -> None:
     settings = results["settings"]
     methods = results["methods"]
     for method in methods.values():
+        method["sequences"] = {s: method["sequences"][s] for s in settings["sequences"] if s in method["sequences"]}
         method["mean"] = mean_over_sequences(method["sequences"])
         method["scored"] = sum("error" not in m for m in method["sequences"].values())
     header = ["method"] + [f"{r.capitalize()} {LABELS[m]}" for r in REGIONS for m in METRICS]
