@@ -227,3 +227,23 @@ def test_triangulation_angle_is_the_widest_angle_between_the_rays():
     point = recon.add_point3D(np.array([0.5, 0.0, 4.0]), track)
     # the outer two cameras, 0.5 either side of the point at depth 4: 2 atan(0.5 / 4)
     assert triangulation_angles(recon)[point] == pytest.approx(np.degrees(2 * np.arctan(0.5 / 4)), rel=1e-9)
+
+
+def test_a_sift_point_lost_by_the_adjustment_is_dropped_not_fatal():
+    # Ceres now and then sends one two-view point off to an absurd error (seen: 6.7e153 px, one of 541,
+    # with the poses fine); the mean over the points would then discard a good refinement.
+    from dynadepth.prepare.refine import SIFT_RUNAWAY, judge_sift_points
+
+    errors = np.full(541, 0.2)
+    errors[17] = 6.7e153
+    lost, kept, mean = judge_sift_points(0.218, errors)
+    assert kept and list(np.flatnonzero(lost)) == [17] and mean == pytest.approx(0.2)
+    errors[18], errors[19] = np.nan, SIFT_RUNAWAY + 0.5  # three lost of 541: within 1%
+    assert judge_sift_points(0.218, errors)[1]
+    errors[20:23] = 50.0  # six: more than 1%
+    lost, kept, _ = judge_sift_points(0.218, errors)
+    assert not kept and lost.sum() == 6
+    assert judge_sift_points(0.218, np.r_[np.full(19, 0.2), 1e9])[1]  # one of 20 lost: a single point may go
+    # Nothing lost, but the points as a whole reproject worse: discarded (1.5 x 0.218 + 0.1 = 0.427).
+    assert judge_sift_points(0.218, np.full(541, 0.42))[1]
+    assert not judge_sift_points(0.218, np.full(541, 0.44))[1]

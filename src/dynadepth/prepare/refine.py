@@ -14,6 +14,10 @@ join COLMAP's in the ``sfm`` prior's sparse depth.
 
 A refinement that makes COLMAP's own SIFT points reproject clearly worse (more than
 ``SIFT_ERROR_GROWTH`` times their error before, plus 0.1 px) is discarded, keeping the SfM cameras.
+A SIFT point the adjustment lost (ran off to a reprojection error above ``SIFT_RUNAWAY`` px: Ceres
+does this now and then with a two-view point, on one run in three of the same problem at one seed, its
+threads' order deciding) leaves the model and the comparison; more than ``SIFT_RUNAWAY_SHARE`` of them
+(and more than one) discards the refinement too.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ MAX_REPROJECTION = 2.0  # px: tracks whose triangulation with the SfM poses repr
 LOSS_SCALE = 1.0  # px: the Cauchy loss's scale
 MAX_ITERATIONS = 300
 SIFT_ERROR_GROWTH = 1.5
+SIFT_RUNAWAY = 4.0  # px: COLMAP's own mapper drops points reprojecting worse than this
+SIFT_RUNAWAY_SHARE = 0.01
 PRIOR_MIN_ANGLE = 2.0  # degrees: flow-track points triangulated at least this wide join the `sfm` prior's points
 
 
@@ -206,8 +212,12 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     with colmap_log(log_path) if log_path is not None else contextlib.nullcontext():
         summary = pycolmap.create_default_bundle_adjuster(options, config, refined).solve()
     refined.update_point_3d_errors()
-    sift_errors = np.array([refined.points3D[p].error for p in sift_ids])
-    sift_error_after = float(np.mean(sift_errors)) if len(sift_errors) else 0.0
+    ordered = sorted(sift_ids)
+    lost, accepted, sift_error_after = judge_sift_points(
+        sift_error_before, np.array([refined.points3D[p].error for p in ordered]))
+    for pid in np.array(ordered)[lost]:
+        refined.delete_point3D(int(pid))
+        sift_ids.discard(int(pid))
     flow_errors = np.array([p.error for pid, p in refined.points3D.items() if pid not in sift_ids])
     # Flow tracks the adjustment could not fit (a few run off towards infinity) leave the written model.
     for pid in [pid for pid, p in refined.points3D.items()
@@ -219,11 +229,28 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
              float((frames >= 0).sum(axis=1).mean()), len(sift_ids), time.perf_counter() - start,
              summary.termination_type.name.lower(), sift_error_before, sift_error_after,
              float(np.median(flow_errors)) if len(flow_errors) else float("nan"), float(camera.params[0]), focal)
-    if not np.isfinite(sift_error_after) or sift_error_after > SIFT_ERROR_GROWTH * sift_error_before + 0.1:
-        log.warning("cameras: the flow refinement made COLMAP's points reproject worse (%.3f -> %.3f px); "
-                    "keeping the SfM cameras", sift_error_before, sift_error_after)
+    if lost.any():
+        log.info("cameras: %d of %d SIFT points ran off in the adjustment (reprojection error over %.0f px) "
+                 "and leave the model", int(lost.sum()), len(lost), SIFT_RUNAWAY)
+    if not accepted:
+        log.warning("cameras: the flow refinement made COLMAP's points reproject worse (%.3f -> %.3f px, %d of %d "
+                    "lost); keeping the SfM cameras", sift_error_before, sift_error_after, int(lost.sum()), len(lost))
         return None
     return refined, sift_ids
+
+
+def judge_sift_points(error_before: float, errors_after: np.ndarray) -> tuple[np.ndarray, bool, float]:
+    """COLMAP's SIFT points after the adjustment, against their mean reprojection error before.
+
+    Returns (the points lost: error above ``SIFT_RUNAWAY`` px or not finite, whether the refinement is
+    kept, the mean error of the others). Kept when at most ``SIFT_RUNAWAY_SHARE`` of them (or one) were lost and
+    the others' mean is at most ``SIFT_ERROR_GROWTH`` times the error before, plus 0.1 px.
+    """
+    errors_after = np.asarray(errors_after, float)
+    lost = ~(np.isfinite(errors_after) & (errors_after <= SIFT_RUNAWAY))
+    mean = float(np.mean(errors_after[~lost])) if (~lost).any() else (0.0 if len(lost) == 0 else float("inf"))
+    accepted = lost.sum() <= max(1.0, SIFT_RUNAWAY_SHARE * len(lost)) and mean <= SIFT_ERROR_GROWTH * error_before + 0.1
+    return lost, bool(accepted), mean
 
 
 def triangulation_angles(recon) -> dict[int, float]:
