@@ -169,6 +169,11 @@ def test_refinement_keeps_given_intrinsics(room_video_clip, flow_dir, tmp_path):
     names = _jittered_model(clip, tmp_path / "model", np.random.default_rng(2), focal_factor=1.02)
     refined, _ = refine_with_flow(tmp_path / "model", names, flow_dir, clip.dynamic_mask, GAPS, refine_focal=False)
     assert next(iter(refined.cameras.values())).params[0] == pytest.approx(1.02 * clip.K[0, 0, 0], rel=1e-12)
+    # Run again, the same poses to the last bit (Ceres on one thread; on several they differed at 1e-8).
+    again, _ = refine_with_flow(tmp_path / "model", names, flow_dir, clip.dynamic_mask, GAPS, refine_focal=False)
+    for image in refined.images.values():
+        twin = again.image(image.image_id)
+        assert np.array_equal(np.array(image.cam_from_world().matrix()), np.array(twin.cam_from_world().matrix()))
 
 
 def test_the_pipeline_refines_sfm_poses_unless_told_not_to(room_video_clip, room_video_folder, tmp_path, seed):

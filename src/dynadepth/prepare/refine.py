@@ -15,8 +15,8 @@ join COLMAP's in the ``sfm`` prior's sparse depth.
 A refinement that makes COLMAP's own SIFT points reproject clearly worse (more than
 ``SIFT_ERROR_GROWTH`` times their error before, plus 0.1 px) is discarded, keeping the SfM cameras.
 A SIFT point the adjustment lost (ran off to a reprojection error above ``SIFT_RUNAWAY`` px: Ceres
-does this now and then with a two-view point, on one run in three of the same problem at one seed, its
-threads' order deciding) leaves the model and the comparison; more than ``SIFT_RUNAWAY_SHARE`` of them
+now and then does this with a two-view point; seen once, before the adjustment ran on one thread, on
+one run in three of the same problem) leaves the model and the comparison; more than ``SIFT_RUNAWAY_SHARE`` of them
 (and more than one) discards the refinement too.
 """
 
@@ -203,6 +203,10 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = LOSS_SCALE
     options.ceres.solver_options.max_num_iterations = MAX_ITERATIONS
+    # One thread, as COLMAP in the sfm stage: with several, Ceres sums in a varying order and the same
+    # model gave poses 1e-8 apart from run to run, and once (test seed 362959) one run in three a point
+    # sent off to infinity; on one thread runs repeat exactly, and were no slower (room: 11 s vs 13-14 s).
+    options.ceres.solver_options.num_threads = 1
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in image_ids.values():
         config.add_image(image_id)
