@@ -507,7 +507,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted; files already written are complete (atomic writes)", file=sys.stderr)
+        print("interrupted; files already written are complete (atomic writes), and a stopped optimisation left a "
+              "checkpoint: run the same command again to continue", file=sys.stderr)
         return 130
 
 

@@ -149,3 +149,17 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
     assert order == ["mean", room_folder.name, "twin"]
     with pytest.raises(ValueError, match="--jobs 0"):
         evaluate_all([room_folder], tmp_path / "three", settings, jobs=0)
+
+
+def test_a_worker_asked_to_stop_starts_no_further_run(tmp_path):
+    # After the eval's SIGTERM (a Ctrl-C in the main process) a worker's queued runs return at once: a
+    # run that started would have reported the missing folder as an error.
+    from dynadepth.optimize import trainer as trainer_module
+
+    args = ("seq", tmp_path / "missing", "ours", tmp_path / "prep", tmp_path / "runs", EvalSettings())
+    assert "error" in harness._worker_task(*args)
+    trainer_module.request_stop()
+    try:
+        assert harness._worker_task(*args) == {"interrupted": True}
+    finally:
+        trainer_module._STOP.clear()

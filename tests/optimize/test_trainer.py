@@ -69,6 +69,39 @@ def test_resume_after_a_kill_continues_to_the_same_result(inputs, tmp_path):
     assert [h["total"] for h in straight.history] == [h["total"] for h in resumed.history]
 
 
+@pytest.mark.parametrize("how", ["ctrl-c", "request"])
+def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs, tmp_path, how):
+    import signal
+
+    from dynadepth.optimize import trainer as trainer_module
+
+    config = _config()
+    straight = Trainer(inputs, config)
+    straight.train()
+
+    def interrupt(trainer):  # runs after step 3, mid-loop, as a user's Ctrl-C or the eval's SIGTERM would
+        if how == "ctrl-c":
+            signal.raise_signal(signal.SIGINT)
+        else:
+            trainer_module.request_stop()
+
+    stopped = Trainer(inputs, config)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="stopped at step 3 of"):
+            stopped.train(checkpoint=tmp_path / "last.pt", callback=interrupt, every=3)
+    finally:
+        trainer_module._STOP.clear()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handler is back
+    resumed = Trainer(inputs, config)
+    resumed.load(tmp_path / "last.pt")
+    assert resumed.step == 3
+    resumed.train()
+    for a, b in zip(straight.depth_model.state_dict().values(), resumed.depth_model.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+    assert [h["total"] for h in straight.history] == [h["total"] for h in resumed.history]
+
+
 def test_checkpoint_of_another_config_is_refused(inputs, tmp_path):
     trainer = Trainer(inputs, _config())
     trainer.save(tmp_path / "last.pt")

@@ -24,6 +24,7 @@ import logging
 import math
 import os
 import shutil
+import signal
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -361,8 +362,26 @@ def _torch_threads(threads: int | None):
 def _worker_init(threads: int, level: int) -> None:
     import torch
 
+    from dynadepth.optimize.trainer import request_stop
+
     torch.set_num_threads(threads)
+    # Ctrl-C reaches the whole process group; the main process alone decides, and asks each worker to
+    # stop with SIGTERM, which stops its training at a step boundary with a checkpoint.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, request_stop)
     logging.basicConfig(level=level, format="%(levelname)s %(processName)s %(name)s: %(message)s")
+
+
+def _worker_task(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
+    """One run in a worker; {"interrupted": True} when a stop was requested (then no later run starts)."""
+    from dynadepth.optimize.trainer import stop_requested
+
+    if stop_requested():
+        return {"interrupted": True}
+    try:
+        return _timed_method(seq, folder, method, prep, runs, settings)
+    except KeyboardInterrupt:
+        return {"interrupted": True}
 
 
 def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, settings: EvalSettings, jobs: int,
@@ -378,24 +397,50 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
     context = multiprocessing.get_context("spawn")  # never fork a process that has started torch's threads
     pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init,
                                initargs=(threads, logging.getLogger().getEffectiveLevel()))
+    pending: dict = {}
+    interrupted = False
+
+    def collect() -> None:
+        finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+        for future in finished:
+            task = pending.pop(future)
+            if future.cancelled():
+                continue
+            try:
+                metrics = future.result()
+            except Exception as exc:  # the worker itself died (out of memory, killed)
+                metrics = {"error": f"worker failed: {exc}"}
+                log.error("eval: %s / %s: %s", task[0], task[1], metrics["error"])
+            if metrics.get("interrupted"):
+                continue  # its checkpoint is on disk: a rerun continues it
+            _record(results, runs, task, metrics)
+            write_tables(results, out)
+
     try:
-        pending = {}
         for task in order:
             seq, method, prep, _ = task
-            pending[pool.submit(_timed_method, seq, sequences[seq], method, prep, runs, settings)] = task
+            pending[pool.submit(_worker_task, seq, sequences[seq], method, prep, runs, settings)] = task
         while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in finished:
-                task = pending.pop(future)
-                try:
-                    metrics = future.result()
-                except Exception as exc:  # the worker itself died (out of memory, killed)
-                    metrics = {"error": f"worker failed: {exc}"}
-                    log.error("eval: %s / %s: %s", task[0], task[1], metrics["error"])
-                _record(results, runs, task, metrics)
-                write_tables(results, out)
-    finally:  # interrupted: drop what has not started; what finished is on disk, a rerun continues
+            collect()
+    except KeyboardInterrupt:  # a first Ctrl-C: the running runs stop at a checkpoint, nothing new starts
+        interrupted = True
+        log.warning("eval: interrupted; the running runs stop at their next step with a checkpoint (Ctrl-C "
+                    "again to stop at once); the same command continues from there")
+        for future in pending:
+            future.cancel()
+        for process in list(getattr(pool, "_processes", {}).values()):  # the pool keeps its workers here
+            process.terminate()  # SIGTERM: request_stop in the worker
+        try:
+            while pending:
+                collect()
+        except KeyboardInterrupt:  # a second: at once
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.kill()
+            raise
+    finally:
         pool.shutdown(wait=True, cancel_futures=True)
+    if interrupted:
+        raise KeyboardInterrupt
 
 
 def mean_over_sequences(sequences: dict) -> dict:

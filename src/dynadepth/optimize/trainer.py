@@ -2,8 +2,12 @@
 
 One step = one window of consecutive frames: depth is computed once for every frame of the window and
 every pair (i, i + k) inside it is scored from it (design idea 3). For each anchor frame i the MLP is
-unrolled once to the largest gap and S_{i->i+k} is read off at every k on the way; L_prior uses its
-first two steps. Losses use ``pixels`` random pixels per anchor (0 = dense); outputs are dense.
+unrolled once, as far as its longest pair in the window, and S_{i->i+k} is read off at every k on the
+way; L_prior uses its first two steps. Losses use ``pixels`` random pixels per anchor (0 = dense); outputs are dense.
+
+A first Ctrl-C during training stops it at the next step boundary with a checkpoint (so that a rerun
+continues bit-for-bit, losing nothing); a second stops at once. :func:`request_stop` does the same from
+elsewhere (the evaluation's worker processes call it on SIGTERM).
 """
 
 from __future__ import annotations
@@ -12,7 +16,9 @@ import contextlib
 import itertools
 import logging
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -79,6 +85,42 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
     return torch.device(name)
+
+
+_STOP = threading.Event()
+
+
+def request_stop(*_signal_args) -> None:
+    """Ask the running (or next) training in this process to stop at a step boundary, checkpointed.
+    Usable as a signal handler."""
+    _STOP.set()
+
+
+def stop_requested() -> bool:
+    return _STOP.is_set()
+
+
+@contextlib.contextmanager
+def _stop_on_first_interrupt():
+    """While training in the main thread with Python's own SIGINT handling: a first Ctrl-C requests a
+    stop (:func:`request_stop`), a second raises KeyboardInterrupt at once. Elsewhere (a worker thread, a
+    process that ignores SIGINT) the signals are left as they are."""
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+
+    def first(signum, frame):
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        log.warning("interrupted: stopping after this step with a checkpoint (Ctrl-C again to stop at once)")
+        _STOP.set()
+
+    _STOP.clear()
+    signal.signal(signal.SIGINT, first)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def unroll_lengths(anchors: list[int], local: dict[int, int], gaps: tuple[int, ...]) -> list[int]:
@@ -275,13 +317,27 @@ class Trainer:
     def train(self, checkpoint: Path | None = None, stop_after: int | None = None,
               callback: Callable[[Trainer], None] | None = None, every: int = 25) -> None:
         """Run to the end of the schedule (or ``stop_after`` more steps), checkpointing on the way;
-        ``callback(trainer)`` runs every ``every`` steps (e.g. to evaluate against ground truth)."""
+        ``callback(trainer)`` runs every ``every`` steps (e.g. to evaluate against ground truth).
+
+        Raises KeyboardInterrupt at a step boundary, after writing the checkpoint, when a stop was
+        requested (a first Ctrl-C, or :func:`request_stop`)."""
+        with _stop_on_first_interrupt():
+            self._train(checkpoint, stop_after, callback, every)
+
+    def _train(self, checkpoint, stop_after, callback, every) -> None:
         cfg = self.config
         total = cfg.total_steps
         last_save = time.monotonic()
         bar = tqdm(total=total, initial=self.step, desc=f"optimize ({cfg.motion})", disable=not sys.stderr.isatty())
         end = total if stop_after is None else min(total, self.step + stop_after)
         while self.step < end:
+            if _STOP.is_set():
+                bar.close()
+                if checkpoint is not None:
+                    self.save(checkpoint)
+                    log.warning("optimize: stopped at step %d of %d; checkpoint %s (run again to continue)",
+                                self.step, total, checkpoint)
+                raise KeyboardInterrupt(f"stopped at step {self.step} of {total}")
             warmup = self.step < cfg.warmup_steps
             factor = lr_factor(self.step, cfg.warmup_steps, total, cfg.final_lr_fraction)
             for optimizer in (self.mlp_optimizer, self.depth_optimizer):
