@@ -69,7 +69,7 @@ def test_resume_after_a_kill_continues_to_the_same_result(inputs, tmp_path):
     assert [h["total"] for h in straight.history] == [h["total"] for h in resumed.history]
 
 
-@pytest.mark.parametrize("how", ["ctrl-c", "request"])
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm", "request"])
 def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs, tmp_path, how):
     import signal
 
@@ -82,6 +82,9 @@ def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs
     def interrupt(trainer):  # runs after step 3, mid-loop, as a user's Ctrl-C or the eval's SIGTERM would
         if how == "ctrl-c":
             signal.raise_signal(signal.SIGINT)
+        elif how == "sigterm":  # a job scheduler's; never sent while its default (kill the process) stands
+            assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None)
+            signal.raise_signal(signal.SIGTERM)
         else:
             trainer_module.request_stop()
 
@@ -91,7 +94,8 @@ def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs
             stopped.train(checkpoint=tmp_path / "last.pt", callback=interrupt, every=3)
     finally:
         trainer_module._STOP.clear()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handler is back
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handlers are back
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     resumed = Trainer(inputs, config)
     resumed.load(tmp_path / "last.pt")
     assert resumed.step == 3

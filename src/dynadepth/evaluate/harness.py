@@ -25,6 +25,7 @@ import math
 import os
 import shutil
 import signal
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -416,6 +417,9 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
             _record(results, runs, task, metrics)
             write_tables(results, out)
 
+    main_thread = threading.current_thread() is threading.main_thread()
+    if main_thread:  # a scheduler's SIGTERM: as a Ctrl-C (the workers would otherwise run on, orphaned)
+        before_term = signal.signal(signal.SIGTERM, _interrupt)
     try:
         for task in order:
             seq, method, prep, _ = task
@@ -439,8 +443,14 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
             raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        if main_thread:
+            signal.signal(signal.SIGTERM, before_term)
     if interrupted:
         raise KeyboardInterrupt
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def mean_over_sequences(sequences: dict) -> dict:

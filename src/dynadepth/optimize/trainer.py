@@ -102,9 +102,10 @@ def stop_requested() -> bool:
 
 @contextlib.contextmanager
 def _stop_on_first_interrupt():
-    """While training in the main thread with Python's own SIGINT handling: a first Ctrl-C requests a
-    stop (:func:`request_stop`), a second raises KeyboardInterrupt at once. Elsewhere (a worker thread, a
-    process that ignores SIGINT) the signals are left as they are."""
+    """While training in the main thread with Python's own SIGINT handling: a first Ctrl-C (or a
+    SIGTERM, as a job scheduler sends) requests a stop (:func:`request_stop`), a second Ctrl-C raises
+    KeyboardInterrupt at once. Elsewhere (a worker thread, a process that ignores SIGINT, such as the
+    evaluation's workers) the signals are left as they are."""
     if threading.current_thread() is not threading.main_thread() or \
             signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield
@@ -112,15 +113,21 @@ def _stop_on_first_interrupt():
 
     def first(signum, frame):
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        log.warning("interrupted: stopping after this step with a checkpoint (Ctrl-C again to stop at once)")
+        log.warning("%s: stopping after this step with a checkpoint (Ctrl-C again to stop at once)",
+                    signal.Signals(signum).name)
         _STOP.set()
 
     _STOP.clear()
+    before_term = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGINT, first)
+    if before_term is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, first)
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        if before_term is signal.SIG_DFL:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def unroll_lengths(anchors: list[int], local: dict[int, int], gaps: tuple[int, ...]) -> list[int]:
