@@ -57,9 +57,14 @@ def test_resume_after_a_kill_continues_to_the_same_result(inputs, tmp_path):
 
     interrupted = Trainer(inputs, config)
     interrupted.train(checkpoint=tmp_path / "last.pt", stop_after=4)  # "killed" after 4 steps
-    resumed = Trainer(inputs, config)
-    resumed.load(tmp_path / "last.pt")
-    assert resumed.step == 4
+    _assert_resumes_to(straight, tmp_path / "last.pt", step=4)
+
+
+def _assert_resumes_to(straight, checkpoint, step):
+    """A trainer loaded from ``checkpoint`` is at ``step`` and trains on to ``straight``'s result, bit for bit."""
+    resumed = Trainer(straight.inputs, straight.config)
+    resumed.load(checkpoint)
+    assert resumed.step == step
     resumed.train()
     for a, b in zip(straight.depth_model.state_dict().values(), resumed.depth_model.state_dict().values(),
                     strict=True):
@@ -96,14 +101,7 @@ def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs
         trainer_module._STOP.clear()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handlers are back
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-    resumed = Trainer(inputs, config)
-    resumed.load(tmp_path / "last.pt")
-    assert resumed.step == 3
-    resumed.train()
-    for a, b in zip(straight.depth_model.state_dict().values(), resumed.depth_model.state_dict().values(),
-                    strict=True):
-        assert torch.equal(a, b)
-    assert [h["total"] for h in straight.history] == [h["total"] for h in resumed.history]
+    _assert_resumes_to(straight, tmp_path / "last.pt", step=3)
 
 
 def test_checkpoint_of_another_config_is_refused(inputs, tmp_path):
