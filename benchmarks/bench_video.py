@@ -1,11 +1,14 @@
 """From a video file to consistent depth: the acceptance numbers of the pre-processing, measured.
 
-    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady] [--workdir DIR] [--json OUT]
+    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady] [--flow dis|raft|...] [--workdir DIR]
+                                     [--json OUT]
 
 - room: a synthetic `room` clip handed over only as video.mp4 (plus --prior folder:DIR/prior, and --gt
   for scoring): registered frames, camera-centre RMSE after a similarity alignment as a fraction of the
   path length, rotation errors, the focal length found; final depth L1 rel against the same run with
-  ground-truth cameras and flow.
+  ground-truth cameras and flow. ``--flow`` picks the room run's flow estimator (default dis, the CPU
+  default; e.g. ``raft`` or ``raft:FILE`` where RAFT's pretrained weights can be had); a non-default
+  estimator gets its own workspace, ``ws_room_SEED_video_FLOW``.
 - tum: the real TUM fr2/desk frames: registered frames, ATE / path length and rotation errors against
   the motion-capture ground truth, with the published intrinsics (and distortion) and without any.
 - lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
@@ -61,25 +64,27 @@ def _sintel_poses(folder: Path) -> tuple[np.ndarray, float]:
     return np.array(poses), focal
 
 
-def bench_room(root: Path, seed: int, preset: str) -> dict:
+def bench_room(root: Path, seed: int, preset: str, flow: str = "dis") -> dict:
     folder = root / f"room_{seed}"
     if not (folder / "meta.json").is_file():
         write_sintel_folder(render_clip(make_scene("room", seed=seed)), folder)
     truth, focal = _sintel_poses(folder)
     config = make_config(preset)
     start = time.perf_counter()
-    video = run(folder / "video.mp4", root / f"ws_room_{seed}_video", config, preset,
-                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder)))
+    suffix = "" if flow == "dis" else "_" + "".join(c if c.isalnum() or c in "-." else "_" for c in flow)
+    ws = root / f"ws_room_{seed}_video{suffix}"
+    video = run(folder / "video.mp4", ws, config, preset,
+                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow))
     video_seconds = time.perf_counter() - start
     reference = run(folder, root / f"ws_room_{seed}_gt", config, preset)
-    cams = _camera_errors(root / f"ws_room_{seed}_video", truth)
+    cams = _camera_errors(ws, truth)
     ratio = video["final"]["full"]["l1_rel"] / reference["final"]["full"]["l1_rel"]
-    return {"cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
+    return {"flow": flow, "cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
             "video": {r: video["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "prior": {r: video["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "gt_cameras_gt_flow": {r: reference["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
-            "l1_ratio_video_over_gt": ratio, "stage_seconds": Workspace(root / f"ws_room_{seed}_video").seconds(),
-            "seconds": sum(Workspace(root / f"ws_room_{seed}_video").seconds().values()) or video_seconds,
+            "l1_ratio_video_over_gt": ratio, "stage_seconds": Workspace(ws).seconds(),
+            "seconds": sum(Workspace(ws).seconds().values()) or video_seconds,
             "checks": {"registered >= 95%": cams["registered_fraction"] >= 0.95,
                        "centre RMSE <= 2% of path": cams["ate_fraction_of_path"] <= 0.02,
                        "rotation error <= 1 deg": cams["rotation_error_deg_max"] <= 1.0,
@@ -154,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--skip", nargs="*", default=[], choices=["room", "tum", "lady"])
+    parser.add_argument("--flow", default="dis", help="the room run's flow estimator: dis (default) | dis-medium | "
+                        "raft | raft-small | raft:FILE | raft-small:FILE (as dynadepth run --flow)")
     parser.add_argument("--workdir", type=Path)
     parser.add_argument("--json", type=Path)
     parser.add_argument("--data", type=Path, default=DATA, help=f"the shared real footage (default {DATA})")
@@ -164,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         root.mkdir(parents=True, exist_ok=True)
         result: dict = {"benchmark": "video", "preset": args.preset}
         if "room" not in args.skip:
-            result["room"] = {str(s): bench_room(root, s, args.preset) for s in args.seeds}
+            result["room"] = {str(s): bench_room(root, s, args.preset, args.flow) for s in args.seeds}
         if "tum" not in args.skip:
             result["tum"] = bench_tum(root, args.data)
         if "lady" not in args.skip:
@@ -180,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
 def print_tables(result: dict) -> None:
     for seed, r in result.get("room", {}).items():
         c = r["cameras"]
-        print(f"\n### room from video.mp4, seed {seed}\n")
+        print(f"\n### room from video.mp4, seed {seed}, --flow {r.get('flow', 'dis')}\n")
         print("| registered | centre RMSE / path | rotation err mean / max | focal (true) | L1 rel prior | video | "
               "GT cameras + flow | ratio |\n|---|---|---|---|---|---|---|---|")
         print(f"| {c['registered']}/{c['frames']} | {100 * c['ate_fraction_of_path']:.2f}% | "
