@@ -79,12 +79,13 @@ def bench_room(root: Path, seed: int, preset: str, flow: str = "dis") -> dict:
     reference = run(folder, root / f"ws_room_{seed}_gt", config, preset)
     cams = _camera_errors(ws, truth)
     ratio = video["final"]["full"]["l1_rel"] / reference["final"]["full"]["l1_rel"]
+    stage_seconds = Workspace(ws).seconds()
     return {"flow": flow, "cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
             "video": {r: video["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "prior": {r: video["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "gt_cameras_gt_flow": {r: reference["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
-            "l1_ratio_video_over_gt": ratio, "stage_seconds": Workspace(ws).seconds(),
-            "seconds": sum(Workspace(ws).seconds().values()) or video_seconds,
+            "l1_ratio_video_over_gt": ratio, "stage_seconds": stage_seconds,
+            "seconds": sum(stage_seconds.values()) or video_seconds,
             "checks": {"registered >= 95%": cams["registered_fraction"] >= 0.95,
                        "centre RMSE <= 2% of path": cams["ate_fraction_of_path"] <= 0.02,
                        "rotation error <= 1 deg": cams["rotation_error_deg_max"] <= 1.0,

@@ -296,7 +296,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
         seq_key = fingerprint([key, _prep_fingerprints(prep)]) if prep else None
         for method in settings.methods:
             entry = results["methods"][method]["sequences"]
-            done = runs / seq / method / "result.json"
+            done = _result_path(runs, seq, method)
             if done.is_file() and seq_key:
                 cached = json.loads(done.read_text())
                 if cached.get("key") == seq_key:
@@ -335,11 +335,16 @@ def _timed_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, s
     return metrics
 
 
+def _result_path(runs: Path, seq: str, method: str) -> Path:
+    """Where a finished (sequence, method) run's metrics and settings key are kept."""
+    return runs / seq / method / "result.json"
+
+
 def _record(results: dict, runs: Path, task: tuple, metrics: dict) -> None:
     seq, method, _, seq_key = task
     results["methods"][method]["sequences"][seq] = metrics
     if "error" not in metrics:
-        atomic_write_json(runs / seq / method / "result.json", {"key": seq_key, "metrics": metrics})
+        atomic_write_json(_result_path(runs, seq, method), {"key": seq_key, "metrics": metrics})
 
 
 COST = {"prior": 0, "cvd": 1, "analytic": 1, "ours-noprior": 2, "ours": 2, "ours-mask": 2}
