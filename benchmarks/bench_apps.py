@@ -42,6 +42,7 @@ from dynadepth.apps.segment import Proxy, fit_box_proxies, segment
 from dynadepth.config import make_config
 from dynadepth.export import clean_results, load_results
 from dynadepth.pipeline import run
+from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 KEYFRAME_EVERY = 6  # the paper's 3D segmentation needed keyframes on 8 of 121 frames; this is 9 of 48
@@ -153,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
                              "recall": float((inside & union_true).sum() / max(union_true.sum(), 1)),
                              **per_object(lab)}
         metrics = json.loads((ws / "metrics.json").read_text())
-    result = {"benchmark": "apps", "seed": args.seed, "frames": args.frames, "size": list(args.size),
+    result = {"benchmark": "apps", "machine": machine_info(), "seed": args.seed, "frames": args.frames,
+              "size": list(args.size),
               "overrides": args.set, "scale": s, "insertion": insertion,
               "segmentation_iou": iou, "fitted_proxies_keyframe_every": KEYFRAME_EVERY,
               "segmentation_iou_fitted_proxies": fitted,

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from dynadepth.evaluate.harness import EvalSettings, evaluate_all
+from dynadepth.runtime import machine_info
 from dynadepth.synthetic.suite import write_suite
 
 
@@ -65,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
                                jobs=args.jobs)
         seconds = time.perf_counter() - start
         table = (root / "eval" / "table.md").read_text()
-    result = {"benchmark": "eval", "seed": args.seed, "jobs": args.jobs, "seconds": seconds, "render_seconds": render,
+    result = {"benchmark": "eval", "machine": machine_info(), "seed": args.seed, "jobs": args.jobs, "seconds": seconds,
+              "render_seconds": render,
               "results": results, "checks": checks(results, seconds)}
     print(json.dumps(result, indent=2))
     if args.json:

@@ -10,14 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
-import torch
-
+from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 TARGET_SECONDS = 60.0
@@ -50,7 +48,7 @@ def main() -> None:
         "benchmark": "synth_render", "scene": args.scene, "frames": args.frames, "size": [height, width],
         "repeats": args.repeats, "median": median, "runs": runs, "target_s": TARGET_SECONDS,
         "meets_target": median["render_s"] < TARGET_SECONDS,
-        "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "machine": machine_info(),
     }
     print(json.dumps(result, indent=2))
     print("\n| scene | frames | size | median render (s) | median write (s) | target (s) | ok |")

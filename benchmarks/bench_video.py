@@ -39,6 +39,7 @@ from dynadepth.pipeline import RunOptions, final_masks, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
+from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -170,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        result: dict = {"benchmark": "video", "preset": args.preset}
+        result: dict = {"benchmark": "video", "machine": machine_info(), "preset": args.preset}
         if "room" not in args.skip:
             result["room"] = {str(s): bench_room(root, s, args.preset, args.flow) for s in args.seeds}
         if "tum" not in args.skip:

@@ -20,6 +20,29 @@ def _fresh_seed() -> int:
     return random.SystemRandom().randrange(1, 1_000_000)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _precision_cache(tmp_path_factory):
+    """The per-machine precision cache of every test run lives in the run's temp folder, not the user's."""
+    from dynadepth.runtime import CACHE_ENV
+
+    before = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if before is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = before
+
+
+@pytest.fixture(autouse=True)
+def _threads_back():
+    """--threads, or a run's measured choice of one thread, set for one test does not slow the others."""
+    yield
+    from dynadepth.runtime import set_threads
+
+    set_threads(None)
+
+
 @pytest.fixture(scope="session")
 def seed() -> int:
     value = _fresh_seed()

@@ -155,6 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--workdir", type=Path, help="keep scenes and workspaces here (default: a temp folder)")
     bench.add_argument("--skip", nargs="*", default=[], choices=["accuracy", "cost", "batching"])
     bench.add_argument("--json", type=Path, help="also write the JSON here")
+    bench.add_argument("--paper-epochs", type=int, nargs=2, default=[1, 1], metavar=("WARMUP", "JOINT"),
+                       help="epochs of the paper's schedule (one pair per step, every pixel) in the batching "
+                       "comparison (default 1 1; the paper's 5 20 take days on a CPU)")
+    bench.add_argument("--paper-pairs", type=int,
+                       help="pairs per epoch of the paper's schedule (default: the preset's)")
 
     suite = sub.add_parser("synth-suite", help="render the evaluation suite: six synthetic sequences (Sintel layout)")
     suite.add_argument("-o", "--output", type=Path, required=True, help="output folder (one sub-folder per sequence)")
@@ -190,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the demo: render 'room', run the method and baselines, print a table")
     _add_synth_args(demo, default_out="demo_output")
     demo.add_argument("--preset", default="fast", help="training preset (default fast)")
+    for command in (run, bench, demo):
+        command.add_argument("--threads", type=int, help="threads for torch, OpenCV and COLMAP (default: torch and "
+                             "OpenCV use every core this process may run on, training measures whether one thread "
+                             "is faster, COLMAP one thread so that its runs repeat exactly)")
     return parser
 
 
@@ -445,11 +454,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     from dynadepth.config import make_config
     from dynadepth.evaluate import bench
+    from dynadepth.runtime import describe_machine, machine_info
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
-        result: dict = {"benchmark": "method", "preset": args.preset, "frames": args.frames, "size": list(args.size),
-                        "overrides": args.set, "seeds": {}}
+        result: dict = {"benchmark": "method", "machine": machine_info(), "preset": args.preset,
+                        "frames": args.frames, "size": list(args.size), "overrides": args.set, "seeds": {}}
         if "accuracy" not in args.skip:
             for seed in args.seeds:
                 accuracy = bench.accuracy(root, seed, args.preset, args.frames, args.size, args.set)
@@ -458,7 +468,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if "cost" not in args.skip:
             result["step_cost"] = bench.step_cost(room, make_config(args.preset, args.set))
         if "batching" not in args.skip:
-            result["batching"] = bench.batching(room, args.preset, args.set)
+            paper = {"warmup_epochs": args.paper_epochs[0], "joint_epochs": args.paper_epochs[1]}
+            if args.paper_pairs:
+                paper["pairs_per_epoch"] = args.paper_pairs
+            result["batching"] = bench.batching(room, args.preset, args.set, paper)
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
@@ -472,21 +485,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print()
         for name, ok in entry["checks"].items():
             print(f"- [{'x' if ok else ' '}] {name}")
+    print(f"\nmachine: {describe_machine(result['machine'])}")
     if "step_cost" in result:
         c = result["step_cost"]
-        print(f"\nstep: {c['step_s']:.3f} s (depth network {c['depth_network_s']:.3f} s, MLP {c['mlp_s']:.3f} s, "
+        p = c["precision"]
+        print(f"precision chosen: MLP {'bf16' if p['mlp_bf16'] else 'fp32'}, depth network "
+              f"{'bf16' if p['depth_bf16'] else 'fp32'}, {p['threads']} thread(s) ({p['source']})")
+        print(f"step: {c['step_s']:.3f} s (depth network {c['depth_network_s']:.3f} s, MLP {c['mlp_s']:.3f} s, "
               f"losses and the rest {c['losses_and_rest_s']:.3f} s); MLP bf16 {c['mlp_bf16_s']:.3f} s vs fp32 "
               f"{c['mlp_fp32_s']:.3f} s ({c['bf16_speedup']:.1f}x); depth network bf16 {c['depth_bf16_s']:.3f} s vs "
               f"fp32 {c['depth_fp32_s']:.3f} s ({c['depth_bf16_speedup']:.1f}x)")
     if "batching" in result:
         b, t = result["batching"], result["batching"]["time_to_error"]
-        print(f"same pairs: windowed {b['windowed']['seconds']:.0f} s (L1 rel {b['windowed']['l1_rel_full']:.4f}), "
-              f"one pair per step {b['one_pair_per_step']['seconds']:.0f} s "
-              f"(L1 rel {b['one_pair_per_step']['l1_rel_full']:.4f}): {b['cost_per_pair_ratio']:.1f}x cost per pair")
-        reached = "never" if t["windowed_seconds"] is None else f"{t['windowed_seconds']:.0f} s"
-        speedup = "n/a" if t["speedup"] is None else f"{t['speedup']:.2f}x"
-        print(f"time to L1 rel {t['target_l1_rel']:.4f}: one pair per step {t['one_pair_seconds']:.0f} s, "
-              f"windowed {reached}: speed-up {speedup}")
+        reached = "never" if t["ours_seconds"] is None else f"{t['ours_seconds']:.0f} s"
+        speedup = "n/a" if b["speedup"] is None else f"{b['speedup']:.1f}x"
+        print(f"the paper's schedule ({b['paper_schedule']}): {t['paper_seconds']:.0f} s, "
+              f"{b['paper']['optimizer_steps']} steps, L1 rel {t['target_l1_rel']:.4f}; ours reaches it in {reached} "
+              f"(its full schedule: L1 rel "
+              f"{b['ours']['l1_rel_full']:.4f} in {b['ours']['seconds']:.0f} s): speed-up {speedup}")
     return 0
 
 
@@ -501,6 +517,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.command in ("run", "bench", "demo"):
+            from dynadepth.runtime import describe_machine, set_threads
+
+            set_threads(args.threads)
+            log.info("machine: %s", describe_machine())
         return COMMANDS[args.command](args)
     except (ValueError, FileNotFoundError, OSError, RuntimeError) as exc:
         log.debug("failed", exc_info=True)

@@ -8,6 +8,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from dynadepth.runtime import parse_precision
+
 
 @dataclass
 class TrainConfig:
@@ -71,11 +73,13 @@ class TrainConfig:
     with L its Laplacian after a 3x3 mean; 0 = no gate (fast: 0.02, README, Presets)."""
     prior_fit_steps: int = 300
     """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
-    bf16: bool = False
-    """bf16 autocast for the scene-flow MLP on CPU (measured 2.5-4.5x faster, same gradients)."""
-    bf16_depth: bool = False
-    """bf16 autocast for the residual depth model on CPU (measured 1.6-1.9x faster for its forward and
-    backward, gradient cosine 1.0000, depth within 0.3% of fp32)."""
+    bf16: str = "auto"
+    """bf16 autocast for the scene-flow MLP: auto (measured per machine at start-up and cached:
+    dynadepth.runtime; on CUDA, when the GPU supports bf16), true, false. bf16 is 2.5-4.5x faster on CPUs
+    with AMX / AVX512-BF16 and 16-18x slower on AVX2-only CPUs; the gradients agree (cosine >= 0.999)."""
+    bf16_depth: str = "auto"
+    """bf16 autocast for the residual depth model: auto, true, false, as ``bf16`` (1.6-1.9x faster on AMX
+    CPUs, depth within 0.3% of fp32)."""
     device: str = "auto"
     """Where to train: auto (CUDA when available, else CPU), cpu, cuda, cuda:1, ..."""
     checkpoint_minutes: float = 3.0
@@ -84,6 +88,8 @@ class TrainConfig:
     """Seeds the networks' initialisation and the pair and pixel sampling."""
 
     def __post_init__(self) -> None:
+        self.bf16 = parse_precision(self.bf16, "bf16")
+        self.bf16_depth = parse_precision(self.bf16_depth, "bf16_depth")
         if self.disparity_form not in ("disparity", "log"):
             raise ValueError(f"disparity_form={self.disparity_form!r}: use disparity (the paper's L_disp) or log")
         if self.detail_kernel < 0 or (self.detail_kernel and self.detail_kernel % 2 == 0):
@@ -114,18 +120,18 @@ PRESETS: dict[str, dict] = {
     # The paper's schedule and hyperparameters exactly (Sec. 4): dense losses, 5 + 20 epochs.
     "paper": {},
     # What runs well on 2 CPU cores: sampled pixels, fewer pairs, a faster depth learning rate (the
-    # residual CNN and per-frame scales start at the prior, not at pretrained weights), bf16 MLP and
-    # depth model, 24 joint epochs with the rates decaying to 5% (at a constant rate the error stalls at
+    # residual CNN and per-frame scales start at the prior, not at pretrained weights), 24 joint epochs
+    # with the rates decaying to 5% (at a constant rate the error stalls at
     # the optimiser's noise floor), and beta = 1000: in our units (L_2D in pixels, L_prior in the
     # normalised scene) beta = 1 leaves L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube;
     # L_disp in its scale-free log form (no pull of moving objects toward the far end), and the detail
     # filter gated off at the prior's depth edges (sharper outlines, same planes) (README, "Presets").
     "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pixels": 768,
-             "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05, "bf16": True, "bf16_depth": True,
+             "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05,
              "beta": 1000.0, "disparity_form": "log", "detail_edge_sigma": 0.02},
-    # CI: a few steps on a tiny clip.
+    # CI: a few steps on a tiny clip, in fp32 (nothing measured at start-up).
     "smoke": {"warmup_epochs": 1, "joint_epochs": 1, "pairs_per_epoch": 48, "pixels": 128,
-              "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30},
+              "lr_depth": 1e-4, "residual_width": 8, "prior_fit_steps": 30, "bf16": "false", "bf16_depth": "false"},
 }
 
 

@@ -32,6 +32,7 @@ from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import calibrate, triangulate_from_flow
 from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
+from dynadepth.runtime import colmap_threads, machine_info
 from dynadepth.viz.colormap import colorize_depth
 
 log = logging.getLogger(__name__)
@@ -332,12 +333,13 @@ def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: t
     if K_hint is None:
         K_guess = _self_calibrated(ws, names, size, gaps, masks)
         focal = None if K_guess is None else float(K_guess[0, 0])
-    cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, focal=focal)
+    cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, focal=focal,
+                   threads=colmap_threads())
     if not options.masks:
         masks = _refine_masks(ws, names, size, gaps, masks, cams, prior_after_cameras)
         log.info("sfm: second pass with the refined masks and the first pass's focal length")
         cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint,
-                       focal=None if K_hint is not None else float(cams.K[0, 0, 0]))
+                       focal=None if K_hint is not None else float(cams.K[0, 0, 0]), threads=colmap_threads())
     if options.refine_cameras:
         from dynadepth.prepare.refine import refine_cameras
 
@@ -475,6 +477,8 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
         return json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     inputs = load_workspace_inputs(ws, names, config, options, meta)
     trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior))
+    runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
+    atomic_write_json(ws.path("runtime.json"), runtime)
     checkpoint = ws.path("checkpoints", "last.pt")
     if require_checkpoint and not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
@@ -490,7 +494,7 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
         metrics = evaluate(inputs, depth)
         metrics |= {"seconds": time.perf_counter() - start, "stage_seconds": ws.seconds(), "preset": preset,
                     "config": config.to_dict(), "flow": options.flow, "cameras": options.cameras,
-                    "prior": options.prior}
+                    "prior": options.prior} | runtime
         atomic_write_json(metrics_path, metrics)
     return metrics
 

@@ -22,8 +22,11 @@ def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_fol
     args = ["run", str(room_video_folder / "video.mp4"), "-o", str(ws), "--preset", "smoke",
             "--prior", f"folder:{room_video_folder / 'prior'}", "--gt", str(room_video_folder),
             "--intrinsics", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}",
-            "--masks", str(room_video_folder / "dynamic_mask")]
+            "--masks", str(room_video_folder / "dynamic_mask"), "--threads", "1"]
     assert main(args) == 0
+    runtime = json.loads((ws / "runtime.json").read_text())  # --threads 1 reached torch; smoke forces fp32
+    assert runtime["machine"]["torch_threads"] == 1 and runtime["precision"]["threads"] == 1
+    assert runtime["precision"]["source"] == "forced" and not runtime["precision"]["mlp_bf16"]
     cams = load_json(ws / "cameras.json")
     assert cams.source == "sfm" and cams.registered.mean() >= 0.95, f"seed {seed}"
     errors = trajectory_errors(cams.world_from_cam, room_video_clip.world_from_cam)
@@ -43,7 +46,7 @@ def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_fol
     assert abs(errors["scale"] * c - 1) < 0.03, f"seed {seed}: prior/true {c:.3f}, alignment {errors['scale']:.3f}"
     metrics = json.loads((ws / "metrics.json").read_text())
     assert {"full", "dynamic", "static"} <= set(metrics["final"]) and metrics["final"]["full"]["l1_rel"] > 0
-    assert metrics["cameras"] == "sfm" and metrics["flow"] == "dis"
+    assert metrics["cameras"] == "sfm" and metrics["flow"] == "dis" and metrics["precision"] == runtime["precision"]
     depth = np.load(ws / "depth" / "frame_0003.npz")["depth"]
     assert depth.shape == (128, 224) and np.all(depth > 0)
 

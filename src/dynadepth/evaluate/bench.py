@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import torch
-from torch import Tensor
 
 from dynadepth.config import TrainConfig, make_config
 from dynadepth.evaluate.metrics import evaluate_sequence
@@ -71,7 +70,8 @@ def checks(result: dict) -> dict[str, bool]:
 
 
 def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
-    """Seconds per joint training step and its parts (medians over ``repeats``)."""
+    """Seconds per joint training step and its parts (medians over ``repeats``), in the precision the run
+    chooses (``precision``), and the MLP's and depth network's parts in fp32 and in bf16 (forced)."""
     inputs = load_sintel_folder(folder, gaps=config.gaps)
     trainer = Trainer(inputs, config)
     frames = torch.arange(min(config.window, inputs.frames))
@@ -85,53 +85,51 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
             times.append(time.perf_counter() - start)
         return sorted(times)[len(times) // 2]
 
-    def depth_only():
-        trainer._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
-
-    def frozen_depth_step():
-        trainer.window_losses(0, train_depth=False, beta=config.beta)["total"].backward()
-
-    def full_step():
-        trainer.window_losses(0, train_depth=True, beta=config.beta)["total"].backward()
-
     points = torch.randn(len(frames) - 1, config.pixels or inputs.size[0] * inputs.size[1], 3)
     anchor_t = torch.arange(len(frames) - 1, dtype=torch.float32)[:, None]
     window = [int(f) for f in frames]
     lengths = unroll_lengths(window[:-1], {f: n for n, f in enumerate(window)}, config.gaps)  # as in a window
 
-    def unrolled(model: Trainer) -> Tensor:
-        return sum(s.sum() for s in model._unroll(points, anchor_t, lengths))
+    def parts(model: Trainer) -> tuple[float, float]:
+        def depth_only():
+            model._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
 
-    def mlp_only():
-        unrolled(trainer).backward()
+        def mlp_only():
+            sum(s.sum() for s in model._unroll(points, anchor_t, lengths)).backward()
 
-    other = Trainer(inputs, dataclasses.replace(config, bf16=not config.bf16, bf16_depth=not config.bf16_depth))
+        return timed(depth_only), timed(mlp_only)
 
-    def depth_other_precision():
-        other._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
+    def full_step():
+        trainer.window_losses(0, train_depth=True, beta=config.beta)["total"].backward()
 
-    def mlp_other_precision():
-        unrolled(other).backward()
+    def frozen_depth_step():
+        trainer.window_losses(0, train_depth=False, beta=config.beta)["total"].backward()
 
-    step, depth, frozen, mlp = timed(full_step), timed(depth_only), timed(frozen_depth_step), timed(mlp_only)
-    mlp_other, depth_other = timed(mlp_other_precision), timed(depth_other_precision)
-    bf16, fp32 = (mlp, mlp_other) if config.bf16 else (mlp_other, mlp)
-    depth_bf16, depth_fp32 = (depth, depth_other) if config.bf16_depth else (depth_other, depth)
-    return {"step_s": step, "depth_network_s": depth, "mlp_s": mlp, "losses_and_rest_s": max(frozen - mlp, 0.0),
-            "mlp_bf16_s": bf16, "mlp_fp32_s": fp32, "bf16_speedup": fp32 / bf16,
-            "depth_bf16_s": depth_bf16, "depth_fp32_s": depth_fp32, "depth_bf16_speedup": depth_fp32 / depth_bf16}
+    step, frozen = timed(full_step), timed(frozen_depth_step)
+    depth, mlp = parts(trainer)
+    out = {"step_s": step, "depth_network_s": depth, "mlp_s": mlp, "losses_and_rest_s": max(frozen - mlp, 0.0),
+           "precision": trainer.precision.to_dict()}
+    for name in ("fp32", "bf16"):
+        forced = "true" if name == "bf16" else "false"
+        other_depth, other_mlp = parts(Trainer(inputs, dataclasses.replace(config, bf16=forced, bf16_depth=forced)))
+        out[f"mlp_{name}_s"], out[f"depth_{name}_s"] = other_mlp, other_depth
+    out["bf16_speedup"] = out["mlp_fp32_s"] / out["mlp_bf16_s"]
+    out["depth_bf16_speedup"] = out["depth_fp32_s"] / out["depth_bf16_s"]
+    return out
 
 
-BATCHING_SCHEDULE = {"warmup_epochs": 1, "joint_epochs": 4}
+PAPER_SCHEDULE = {"one_pair_per_step": True, "pixels": 0, "warmup_epochs": 1, "joint_epochs": 1}
+"""The paper's schedule as the paper runs it: one pair per step, every pixel. Its 5 + 20 epochs of 2000 pairs
+take days on 2 CPU cores, so the benchmark runs it for as many epochs as it is given (default 1 + 1)."""
 
 
-def batching(folder: Path, preset: str, overrides: list[str]) -> dict:
-    """Windowed batching vs one pair per step.
+def batching(folder: Path, preset: str, overrides: list[str], paper: dict | None = None) -> dict:
+    """Our schedule against the paper's at equal final error.
 
-    1. Both score the same number of pairs (the preset with the shortened BATCHING_SCHEDULE): the
-       cost per pair.
-    2. Time to equal error: the one-pair arm's final L1 rel is the target; the windowed arm runs the
-       preset's full schedule, evaluated every 25 steps (evaluation time excluded), until it reaches it.
+    The paper's arm (PAPER_SCHEDULE, ``paper`` overriding its epochs or pairs; the preset's other settings)
+    runs to its end: its final L1 rel is the target. Ours runs the preset's full schedule, evaluated every
+    25 steps (evaluation time excluded), timed until it first reaches that target: ``speedup`` is the
+    paper arm's seconds over ours.
     """
     inputs = load_sintel_folder(folder, gaps=make_config(preset, overrides).gaps)
     dynamic = inputs.dynamic_mask.numpy()
@@ -139,17 +137,14 @@ def batching(folder: Path, preset: str, overrides: list[str]) -> dict:
     def l1(trainer: Trainer) -> float:
         return evaluate_sequence(trainer.predict_depth(), inputs.gt_depth, dynamic)["full"]["l1_rel"]
 
-    out: dict = {"schedule": BATCHING_SCHEDULE}
-    for name, fields in (("windowed", BATCHING_SCHEDULE),
-                         ("one_pair_per_step", BATCHING_SCHEDULE | {"one_pair_per_step": True})):
-        trainer = Trainer(inputs, make_config(preset, overrides, **fields))
-        start = time.perf_counter()
-        trainer.train()
-        out[name] = {"seconds": time.perf_counter() - start, "l1_rel_full": l1(trainer),
-                     "optimizer_steps": trainer.step}
-    out["cost_per_pair_ratio"] = out["one_pair_per_step"]["seconds"] / out["windowed"]["seconds"]
+    fields = PAPER_SCHEDULE | (paper or {})
+    baseline = Trainer(inputs, make_config(preset, overrides, **fields))
+    start = time.perf_counter()
+    baseline.train()
+    paper_seconds, target = time.perf_counter() - start, l1(baseline)
+    out: dict = {"paper_schedule": fields | {"pairs_per_epoch": baseline.config.pairs_per_epoch},
+                 "paper": {"seconds": paper_seconds, "l1_rel_full": target, "optimizer_steps": baseline.step}}
 
-    target = out["one_pair_per_step"]["l1_rel_full"]
     trainer = Trainer(inputs, make_config(preset, overrides))
     clock = {"train": 0.0, "last": time.perf_counter(), "reached": None, "curve": []}
 
@@ -163,8 +158,9 @@ def batching(folder: Path, preset: str, overrides: list[str]) -> dict:
 
     trainer.train(callback=probe)
     reached = clock["reached"]
-    out["time_to_error"] = {
-        "target_l1_rel": target, "one_pair_seconds": out["one_pair_per_step"]["seconds"],
-        "windowed_seconds": reached, "speedup": None if reached is None else out["one_pair_per_step"]["seconds"]
-        / reached, "windowed_curve": clock["curve"]}
+    out["ours"] = {"seconds": clock["train"], "l1_rel_full": clock["curve"][-1][2] if clock["curve"] else l1(trainer),
+                   "optimizer_steps": trainer.step}
+    out["time_to_error"] = {"target_l1_rel": target, "paper_seconds": paper_seconds, "ours_seconds": reached,
+                            "curve": clock["curve"]}
+    out["speedup"] = None if reached is None else paper_seconds / reached
     return out

@@ -35,6 +35,7 @@ from dynadepth.io.atomic import atomic_path
 from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
+from dynadepth.runtime import Precision, choose_precision
 
 log = logging.getLogger(__name__)
 
@@ -174,19 +175,58 @@ class Trainer:
         self.history: list[dict] = []
         height, width = inputs.size
         self.grid = pixel_grid(height, width, device=self.device).reshape(-1, 2)
+        self.precision = self._choose_precision()
+        self._frozen_depth: Tensor | None = None  # every frame's depth while the warm-up holds it fixed
+
+    def _choose_precision(self) -> Precision:
+        """bf16 or fp32 for the MLP and the residual depth model (config ``bf16``, ``bf16_depth``: auto
+        measures both at this run's batch shape, :mod:`dynadepth.runtime`), and the CPU threads."""
+        cfg, data = self.config, self.inputs
+        window, (height, width) = min(cfg.window, data.frames), data.size
+        anchors, pixels = max(window - 1, 1), cfg.pixels or self.grid.shape[0]
+        probe = torch.Generator(device="cpu").manual_seed(12345)  # never the run's own random streams
+        points = torch.randn(anchors, pixels, 3, generator=probe).to(self.device) * (0.3 * self.normalizer.radius)
+        points = points + points.new_tensor(self.normalizer.centre)
+        times = torch.arange(anchors, dtype=points.dtype, device=self.device)[:, None]
+
+        def mlp(bf16: bool, fraction: float) -> None:
+            n = max(1, round(pixels * fraction))
+            with self._autocast(bf16):
+                out = self.mlp(points[:, :n], times).float()
+            out.sum().backward()
+
+        def depth(bf16: bool, fraction: float) -> None:  # a fraction of the window's frames, then of one's rows
+            frames = max(1, math.floor(window * fraction))
+            rows = height if frames > 1 else min(height, max(8, 8 * math.ceil(height * window * fraction / 8)))
+            idx = torch.arange(frames)
+            with self._autocast(bf16):
+                out = self.depth_model(idx, data.images[idx, :, :rows], data.prior[idx, :, :rows]).float()
+            out.mean().backward()
+
+        workloads: dict = {}
+        requested = {}
+        if cfg.motion == "mlp":
+            workloads["mlp"], requested["mlp"] = mlp, cfg.bf16
+        if isinstance(self.depth_model, ResidualDepth):
+            workloads["depth"], requested["depth"] = depth, cfg.bf16_depth
+        shape = f"mlp {anchors}x{pixels} | depth {type(self.depth_model).__name__} {window}x{height}x{width}"
+        choice = choose_precision(requested, workloads, self.device, shape)
+        self.mlp.zero_grad(set_to_none=True)
+        self.depth_model.zero_grad(set_to_none=True)
+        return choice
 
     # -- one window --------------------------------------------------------------------------------
     def _autocast(self, enabled: bool):
         return torch.autocast(self.device.type, dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
     def _depth(self, idx: Tensor, images: Tensor, prior: Tensor) -> Tensor:
-        """The depth model on frames ``idx``; the residual model under bf16 autocast when ``bf16_depth``,
-        in training and prediction alike (the final depth is the function that was trained)."""
-        with self._autocast(self.config.bf16_depth and isinstance(self.depth_model, ResidualDepth)):
+        """The depth model on frames ``idx``; the residual model under bf16 autocast when the precision
+        chosen for it is bf16, in training and prediction alike (the final depth is the function trained)."""
+        with self._autocast(self.precision.depth_bf16):
             return self.depth_model(idx, images, prior).float()
 
     def _mlp_step(self, points: Tensor, t: Tensor | float) -> Tensor:
-        with self._autocast(self.config.bf16):
+        with self._autocast(self.precision.mlp_bf16):
             return self.mlp(points, t).float()
 
     def window_losses(self, start: int, train_depth: bool, beta: float,
@@ -200,8 +240,11 @@ class Trainer:
         frames = list(pair) if pair else list(range(start, min(start + cfg.window, data.frames)))
         gaps = (pair[1] - pair[0],) if pair else cfg.gaps
         idx = torch.tensor(frames)
-        with torch.set_grad_enabled(train_depth):
-            depth = self._depth(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
+        if not train_depth and self._frozen_depth is not None:
+            depth = self._frozen_depth[idx.to(self._frozen_depth.device)]
+        else:
+            with torch.set_grad_enabled(train_depth):
+                depth = self._depth(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
         local = {f: n for n, f in enumerate(frames)}
         anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in gaps)]
         radius = self.normalizer.radius
@@ -334,7 +377,8 @@ class Trainer:
     def _train(self, checkpoint, stop_after, callback, every) -> None:
         cfg = self.config
         total = cfg.total_steps
-        last_save = time.monotonic()
+        last_save = began = time.monotonic()
+        first_step = self.step
         bar = tqdm(total=total, initial=self.step, desc=f"optimize ({cfg.motion})", disable=not sys.stderr.isatty())
         end = total if stop_after is None else min(total, self.step + stop_after)
         while self.step < end:
@@ -346,6 +390,13 @@ class Trainer:
                                 self.step, total, checkpoint)
                 raise KeyboardInterrupt(f"stopped at step {self.step} of {total}")
             warmup = self.step < cfg.warmup_steps
+            if warmup and self._frozen_depth is None:  # the depth model does not change until the joint phase
+                data = self.inputs
+                with torch.no_grad():
+                    self._frozen_depth = torch.cat([self._depth(chunk, data.images[chunk], data.prior[chunk])
+                                                    for chunk in torch.arange(data.frames).split(cfg.window)])
+            elif not warmup:
+                self._frozen_depth = None
             factor = lr_factor(self.step, cfg.warmup_steps, total, cfg.final_lr_fraction)
             for optimizer in (self.mlp_optimizer, self.depth_optimizer):
                 for group in optimizer.param_groups:
@@ -369,14 +420,16 @@ class Trainer:
             bar.update(1)
             bar.set_postfix({k[:4]: f"{record[k]:.3g}" for k in TERMS})
             if bar.disable and (self.step % max(total // 10, 1) == 0 or self.step == end):
-                log.info("step %d/%d (%s): %s", self.step, total, record["phase"],
-                         ", ".join(f"{k} {record[k]:.4g}" for k in TERMS))
+                per_step = (time.monotonic() - began) / max(self.step - first_step, 1)
+                log.info("step %d/%d (%s, %.2f s/step, about %.0f s to go): %s", self.step, total, record["phase"],
+                         per_step, per_step * (end - self.step), ", ".join(f"{k} {record[k]:.4g}" for k in TERMS))
             if callback is not None and self.step % every == 0:
                 callback(self)
             if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
                 self.save(checkpoint)
                 last_save = time.monotonic()
         bar.close()
+        self._frozen_depth = None
         if checkpoint is not None:
             self.save(checkpoint)
 

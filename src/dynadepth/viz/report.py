@@ -54,6 +54,17 @@ def loss_svg(history: list[dict], width: int = 640, height: int = 260) -> str:
     return "".join(parts)
 
 
+def _runtime_section(runtime: dict) -> str:
+    """Where the training ran and in which precision (WS/runtime.json), or nothing for an older workspace."""
+    if not runtime:
+        return ""
+    from dynadepth.runtime import Precision, describe_machine
+
+    precision = Precision(**runtime["precision"]).describe()
+    return (f"<h2>Machine and precision</h2><p>{html.escape(describe_machine(runtime['machine']))}</p>"
+            f"<p>{html.escape(precision)}</p>")
+
+
 def _metrics_table(metrics: dict) -> str:
     rows = []
     for stage in ("init", "final"):
@@ -87,6 +98,7 @@ def write_report(ws: str | Path, outputs: dict[str, Path]) -> Path:
     metrics = json.loads((ws / "metrics.json").read_text()) if (ws / "metrics.json").is_file() else {}
     stages = json.loads((ws / "stages.json").read_text()) if (ws / "stages.json").is_file() else {}
     settings = {name: entry.get("settings") for name, entry in stages.items()}
+    runtime = json.loads((ws / "runtime.json").read_text()) if (ws / "runtime.json").is_file() else {}
     seconds = {name: entry.get("seconds") for name, entry in stages.items() if entry.get("seconds") is not None}
     xt = outputs.get("xt")
     body = [
@@ -107,6 +119,7 @@ def write_report(ws: str | Path, outputs: dict[str, Path]) -> Path:
         "<h2>Metrics</h2>", _metrics_table(metrics),
         "<h2>Run settings</h2>",
         f"<pre>{html.escape(json.dumps({'stages': settings, 'stage_seconds': seconds}, indent=2, default=str))}</pre>",
+        _runtime_section(runtime),
     ]
     page = ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>dynadepth report</title><style>"
             "body{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}video,img{max-width:100%}"
