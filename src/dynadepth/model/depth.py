@@ -34,9 +34,10 @@ def _edge_gate(log_depth: Tensor, sigma: float) -> Tensor:
 class ResidualDepth(nn.Module):
     """D_i = prior_i * exp(c tanh(CNN(I_i, log prior_i) / c) + s_i + up(G_i)).
 
-    The CNN runs at half resolution (most of its correction is smooth; the prior carries the sharp
-    edges), its output is upsampled bilinearly, and a two-layer full-resolution path adds per-pixel
-    detail (the prior's pixel noise and blurred edges). The correction is bounded to +-``max_log_correction`` so that
+    The CNN's encoder goes down to 1/8 resolution and its decoder works at 1/4 (most of its correction
+    is smooth; the prior carries the sharp edges; a decoder at 1/2 cost 2.3x the depth model's time for
+    no better depth, docs/experiments.md), its output is upsampled bilinearly, and a two-layer
+    full-resolution path adds per-pixel detail (the prior's pixel noise and blurred edges). The correction is bounded to +-``max_log_correction`` so that
     no pixel can run off to a depth the prior never hinted at (moving objects pushed to infinity, where
     the scene-flow MLP could explain anything, are the failure this prevents).
 
@@ -68,7 +69,7 @@ class ResidualDepth(nn.Module):
         self.encoder = nn.Sequential(_block(4, width, 2), _block(width, width, 2), _block(width, 2 * width, 2))
         self.decoder = nn.Sequential(_block(2 * width + width, width), _block(width, width))
         self.head = nn.Conv2d(width, 1, 3, padding=1)
-        # a light full-resolution path: per-pixel detail (noise, edges) the half-resolution CNN cannot reach
+        # a light full-resolution path: per-pixel detail (noise, edges) the quarter-resolution decoder cannot reach
         self.refine = nn.Sequential(nn.Conv2d(5, 8, 3, padding=1), nn.ReLU(True), nn.Conv2d(8, 1, 3, padding=1))
         for layer in (self.head, self.refine[2]):
             nn.init.zeros_(layer.weight)
@@ -86,8 +87,8 @@ class ResidualDepth(nn.Module):
         log_prior = prior.clamp_min(1e-6).log()
         centred = log_prior - log_prior.mean(dim=(2, 3), keepdim=True)
         x = torch.cat([images, centred], dim=1)
-        skip = self.encoder[0](x)  # 1/2 resolution
-        deep = self.encoder[2](self.encoder[1](skip))  # 1/8
+        skip = self.encoder[1](self.encoder[0](x))  # 1/4 resolution
+        deep = self.encoder[2](skip)  # 1/8
         up = F.interpolate(deep, size=skip.shape[-2:], mode="bilinear", align_corners=False)
         raw = self.head(self.decoder(torch.cat([up, skip], dim=1)))
         raw = F.interpolate(raw, size=prior.shape[-2:], mode="bilinear", align_corners=False)
