@@ -1,0 +1,58 @@
+"""The CUDA path against the CPU: one window's losses and gradients, and a short run (skipped without a GPU;
+benchmarks/gpu_check.sh runs them on one)."""
+
+import pytest
+import torch
+
+from dynadepth.config import make_config
+from dynadepth.evaluate.metrics import evaluate_sequence
+from dynadepth.optimize.inputs import load_sintel_folder
+from dynadepth.optimize.trainer import Trainer
+
+pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")]
+
+
+@pytest.fixture(scope="module")
+def inputs(room_folder):
+    return load_sintel_folder(room_folder, gaps=(1, 2, 4))
+
+
+def _config(device: str, **fields):
+    return make_config("smoke", **({"gaps": (1, 2, 4), "window": 5, "pairs_per_epoch": 30, "device": device,
+                                    "lr_depth": 3e-4, "lr_scale": 3e-3} | fields))
+
+
+@pytest.fixture
+def strict_fp32():
+    """TF32 off for the comparison (dynadepth turns it on for CUDA runs): fp32 against fp32."""
+    before = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
+
+
+def test_one_windows_losses_and_gradients_agree_on_cpu_and_cuda(inputs, strict_fp32):
+    results = {}
+    for device in ("cpu", "cuda"):
+        trainer = Trainer(inputs, _config(device))
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False  # after the choice
+        values = trainer.window_losses(2, train_depth=True, beta=trainer.config.beta)
+        values["total"].backward()
+        grads = torch.cat([p.grad.flatten().cpu() for m in (trainer.mlp, trainer.depth_model)
+                           for p in m.parameters() if p.grad is not None])
+        results[device] = ({k: float(v) for k, v in values.items()}, grads)
+    (cpu_losses, cpu_grads), (gpu_losses, gpu_grads) = results["cpu"], results["cuda"]
+    for term, value in cpu_losses.items():
+        assert gpu_losses[term] == pytest.approx(value, rel=1e-3, abs=1e-6), term
+    cosine = torch.nn.functional.cosine_similarity(cpu_grads, gpu_grads, dim=0)
+    assert cosine >= 0.9999, f"gradient cosine CPU vs CUDA {cosine:.6f}"
+
+
+def test_a_short_run_agrees_on_cpu_and_cuda(inputs):
+    l1 = {}
+    for device in ("cpu", "cuda"):
+        trainer = Trainer(inputs, _config(device, joint_epochs=3, bf16="auto", bf16_depth="auto"))
+        trainer.train()
+        l1[device] = evaluate_sequence(trainer.predict_depth(), inputs.gt_depth,
+                                       inputs.dynamic_mask.numpy())["full"]["l1_rel"]
+    assert abs(l1["cuda"] - l1["cpu"]) <= 0.05 * l1["cpu"], l1
