@@ -104,11 +104,17 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
     p = np.stack([xs.ravel(), ys.ravel()], axis=1)
     q = p + flow.reshape(-1, 2).astype(np.float64)
     if pose is None:
-        idx = np.flatnonzero(valid.ravel())
-        if len(idx) < 50:
+        candidates = np.flatnonzero(valid.ravel())
+        if len(candidates) < 50:
             return np.zeros((h, w))
-        idx = rng.choice(idx, size=min(len(idx), 4000), replace=False)
-        E, inliers = cv2.findEssentialMat(p[idx], q[idx], K, cv2.RANSAC, 0.999, max(0.5, 0.003 * max(h, w)))
+        for _ in range(3):  # OpenCV's five-point solver can fail on a degenerate minimal sample: draw again
+            idx = rng.choice(candidates, size=min(len(candidates), 4000), replace=False)
+            try:
+                E, inliers = cv2.findEssentialMat(p[idx], q[idx], K, cv2.RANSAC, 0.999, max(0.5, 0.003 * max(h, w)))
+                break
+            except cv2.error as exc:
+                log.debug("essential matrix: %s; another sample", exc)
+                E = None
         if E is None or E.shape != (3, 3):
             return np.zeros((h, w))
         _, R, t, _ = cv2.recoverPose(E, p[idx], q[idx], K, mask=inliers)
