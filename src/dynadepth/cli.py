@@ -225,14 +225,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Render 'room', optimise it with the method and two baselines, print the comparison table."""
     from dynadepth.config import make_config
     from dynadepth.pipeline import run
+    from dynadepth.prepare.workspace import share_preprocessing
 
     scene_dir = Path(args.output) / "scene"
     clip = _render(argparse.Namespace(**vars(args) | {"output": scene_dir}), "room", previews=True)
     print(f"rendered 'room': {clip.frames} frames, {args.size[0]}x{args.size[1]}, seed {args.seed}, "
           f"{clip.render_seconds:.1f} s -> {scene_dir}/", flush=True)
-    rows = {}
+    rows, first = {}, None
     for label, motion in (("ours (mlp)", "mlp"), ("analytic scene flow", "analytic"), ("static (CVD-style)", "static")):
         workspace = Path(args.output) / f"ws_{motion}"
+        if first is not None and not (workspace / "stages.json").is_file():
+            share_preprocessing(first, workspace)  # the same frames, exact flow, prior and scale: linked, not redone
+        first = first or workspace
         print(f"optimising with {label} -> {workspace}/ ...", flush=True)
         metrics = run(scene_dir, workspace, make_config(args.preset, motion=motion), preset=args.preset)
         rows.setdefault("prior (simulated)", metrics["init"])

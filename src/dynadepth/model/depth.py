@@ -37,9 +37,10 @@ class ResidualDepth(nn.Module):
     The CNN's encoder goes down to 1/8 resolution and its decoder works at 1/4 (most of its correction
     is smooth; the prior carries the sharp edges; a decoder at 1/2 cost 2.3x the depth model's time for
     no better depth, docs/experiments.md), its output is upsampled bilinearly, and a two-layer
-    full-resolution path adds per-pixel detail (the prior's pixel noise and blurred edges). The correction is bounded to +-``max_log_correction`` so that
-    no pixel can run off to a depth the prior never hinted at (moving objects pushed to infinity, where
-    the scene-flow MLP could explain anything, are the failure this prevents).
+    full-resolution path adds per-pixel detail (the prior's pixel noise and blurred edges). The
+    correction is bounded to +-``max_log_correction`` so that no pixel can run off to a depth the prior
+    never hinted at (moving objects pushed to infinity, where the scene-flow MLP could explain anything, are
+    the failure this prevents).
 
     Per frame it also learns a log-scale s_i and a coarse grid G_i of log-depth offsets, bilinearly
     upsampled (as Robust CVD's per-frame deformation): a single-frame network's errors include a
