@@ -115,6 +115,17 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
+    def identity(self) -> dict:
+        """The fields that decide the result: to_dict() without RUNTIME_FIELDS (where and how a run
+        executes). The optimize stage's fingerprint and the checkpoint check use it, so a run moved to
+        another device, saved more often or run in another precision continues instead of starting over."""
+        return {k: v for k, v in self.to_dict().items() if k not in RUNTIME_FIELDS}
+
+
+RUNTIME_FIELDS = ("device", "checkpoint_minutes", "bf16", "bf16_depth")
+"""TrainConfig fields that say where and how a run executes, not what it computes (precision changes the
+result only at the level of rounding: tests/test_runtime.py)."""
+
 
 PRESETS: dict[str, dict] = {
     # The paper's schedule and hyperparameters exactly (Sec. 4): dense losses, 5 + 20 epochs.
@@ -186,4 +197,4 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
         raise ValueError(f"--set {key}={text}: not a valid {kind}") from None
 
 
-__all__ = ["PRESETS", "PRIOR_ADJUSTMENTS", "TrainConfig", "make_config", "prior_adjustment"]
+__all__ = ["PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "TrainConfig", "make_config", "prior_adjustment"]

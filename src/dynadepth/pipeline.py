@@ -136,7 +136,7 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     stage_scale(ws, names, meta)
     if until == "scale":
         return {}
-    with ws.stage("optimize", {"config": config.to_dict(), "gt": options.gt},
+    with ws.stage("optimize", {"config": config.identity(), "gt": options.gt},
                   after=("frames", "flow", "prior", "masks", "scale")) as todo:
         metrics = optimize(ws, source, options, config, preset, names, meta, require_checkpoint, start, todo)
     return metrics

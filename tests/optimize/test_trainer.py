@@ -293,3 +293,25 @@ def test_the_unrolling_stops_each_anchor_at_its_longest_pair(inputs):
         torch.testing.assert_close(a, b)
     with pytest.raises(ValueError, match="must not increase"):
         trainer._unroll(points, anchor_t, [2, 4, 2, 2, 2, 2, 2, 2])
+
+
+def test_a_checkpoint_continues_under_other_run_settings(inputs, tmp_path, caplog):
+    import logging
+
+    config = _config()
+    straight = Trainer(inputs, config)
+    straight.train()
+    interrupted = Trainer(inputs, config)
+    interrupted.train(checkpoint=tmp_path / "last.pt", stop_after=4)
+    # saved more often, on "another" device name for the CPU: where and how, not what, so it continues
+    elsewhere = Trainer(inputs, dataclasses.replace(config, checkpoint_minutes=0.5, device="cpu:0"))
+    with caplog.at_level(logging.INFO, logger="dynadepth.optimize.trainer"):
+        elsewhere.load(tmp_path / "last.pt")
+    assert "checkpoint_minutes 3.0 -> 0.5" in caplog.text and "device auto -> cpu:0" in caplog.text
+    assert elsewhere.step == 4
+    elsewhere.train()
+    for a, b in zip(straight.depth_model.state_dict().values(), elsewhere.depth_model.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match=r"another config \(alpha differ\)"):
+        Trainer(inputs, _config(alpha=0.5)).load(tmp_path / "last.pt")

@@ -234,3 +234,18 @@ def test_priors_and_masks_recomputed_into_the_same_folder_are_noticed(tmp_path):
     assert second[0] != first[0] and second[1] != first[1]
     assert np.allclose(np.load(ws / "prior" / "frame_0002.npy"), 3.0)
     assert np.asarray(Image.open(ws / "masks" / "frame_0003.png")).astype(bool).sum() == 8 * 16
+
+
+def test_run_settings_do_not_rerun_a_finished_optimisation(room_folder, tmp_path):
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke"]) == 0
+    finished = json.loads((ws / "stages.json").read_text())["optimize"]
+    depth = np.load(ws / "depth" / "frame_0003.npz")["depth"]
+    # how often it saves, and where it runs, are not what it computes: the stage is up to date
+    assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--set", "checkpoint_minutes=1",
+                 "--set", "device=cpu"]) == 0
+    assert json.loads((ws / "stages.json").read_text())["optimize"] == finished
+    np.testing.assert_array_equal(np.load(ws / "depth" / "frame_0003.npz")["depth"], depth)
+    # what it computes is: another alpha trains again
+    assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--set", "alpha=0.5"]) == 0
+    assert json.loads((ws / "stages.json").read_text())["optimize"] != finished

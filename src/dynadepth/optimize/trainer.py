@@ -29,7 +29,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from dynadepth import losses
-from dynadepth.config import TrainConfig
+from dynadepth.config import RUNTIME_FIELDS, TrainConfig
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
 from dynadepth.io.atomic import atomic_path
 from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
@@ -182,7 +182,8 @@ class Trainer:
         """bf16 or fp32 for the MLP and the residual depth model (config ``bf16``, ``bf16_depth``: auto
         measures both at this run's batch shape, :mod:`dynadepth.runtime`), and the CPU threads."""
         cfg, data = self.config, self.inputs
-        window, (height, width) = min(cfg.window, data.frames), data.size
+        window = 2 if cfg.one_pair_per_step else min(cfg.window, data.frames)
+        height, width = data.size
         anchors, pixels = max(window - 1, 1), cfg.pixels or self.grid.shape[0]
         probe = torch.Generator(device="cpu").manual_seed(12345)  # never the run's own random streams
         points = torch.randn(anchors, pixels, 3, generator=probe).to(self.device) * (0.3 * self.normalizer.radius)
@@ -461,9 +462,16 @@ class Trainer:
 
     def load(self, path: Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        if state["config"] != self.config.to_dict():
-            raise ValueError(f"{path}: checkpoint was made with another config; rerun without --resume "
-                             "or delete the checkpoint")
+        saved = state["config"]
+        if {k: v for k, v in saved.items() if k not in RUNTIME_FIELDS} != self.config.identity():
+            changed = sorted(k for k, v in self.config.identity().items() if saved.get(k) != v)
+            raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
+                             "rerun without --resume or delete the checkpoint")
+        moved = {k: (saved.get(k), getattr(self.config, k)) for k in RUNTIME_FIELDS if saved.get(k) != getattr(
+            self.config, k)}
+        if moved:
+            log.info("continuing %s with other run settings: %s", path,
+                     ", ".join(f"{k} {a} -> {b}" for k, (a, b) in moved.items()))
         self.step = state["step"]
         self.depth_model.load_state_dict(state["depth_model"])
         self.mlp.load_state_dict(state["mlp"])
