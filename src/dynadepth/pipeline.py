@@ -447,9 +447,7 @@ def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, 
 
 def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]):
     """GT depth (and motion masks when present) of the kept frames, resized (nearest) to the working size."""
-    import cv2
-
-    from dynadepth.io.images import read_mask
+    from dynadepth.io.images import read_mask, resize_nearest
     from dynadepth.io.sintel import read_dpt
 
     files = sorted((folder / "depth").glob("*.dpt"))
@@ -462,11 +460,11 @@ def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int
             raise FormatError(folder / "depth", f"{len(files)} depth files, frame {index} asked for",
                               "the ground truth must cover every input frame")
         d = read_dpt(files[index])
-        depth.append(cv2.resize(d, size[::-1], interpolation=cv2.INTER_NEAREST) if d.shape != size else d)
+        depth.append(resize_nearest(d, size))
         mask_path = folder / "dynamic_mask" / f"{files[index].stem}.png"
         if mask_path.is_file():
             m = read_mask(mask_path)
-            masks.append(cv2.resize(m.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST) > 0)
+            masks.append(resize_nearest(m, size))
     return np.stack(depth), (np.stack(masks) if len(masks) == len(keep) else None)
 
 

@@ -46,3 +46,18 @@ def test_video_corrupt(tmp_path):
     (tmp_path / "v.mp4").write_bytes(b"\x00" * 100)
     with pytest.raises(FormatError, match=r"v\.mp4"):
         read_video(tmp_path / "v.mp4")
+
+
+def test_nearest_resize_is_pixel_centre_aligned():
+    from dynadepth.io.images import resize_nearest
+
+    # each pixel holds its own row index; output row i's centre lies at source row (i + 0.5) * ratio - 0.5
+    rows = np.repeat(np.arange(1024, dtype=np.float32)[:, None], 16, axis=1)
+    out = resize_nearest(rows, (448, 16))
+    centres = (np.arange(448) + 0.5) * 1024 / 448 - 0.5
+    picked = out[:, 0]
+    assert np.all(np.abs(picked - centres) <= 0.5 + 1e-6), np.abs(picked - centres).max()
+    assert picked.mean() - centres.mean() == pytest.approx(0.0, abs=0.1)  # no half-pixel shift up-left
+    mask = np.zeros((8, 8), bool)
+    mask[1::2] = True
+    assert resize_nearest(mask, (4, 4)).dtype == bool and resize_nearest(mask, (4, 4)).all()  # rows 1, 3, 5, 7

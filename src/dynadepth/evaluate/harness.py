@@ -225,9 +225,7 @@ def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[in
     """Flow i -> i + 1 and visibility of the kept frames at the working size: a synthetic scene's exact
     flow, or a Sintel folder's flow/*.flo and occlusions/*.png (nearest resize, vectors rescaled);
     None for frames whose next frame was not selected or that have no flow file."""
-    import cv2
-
-    from dynadepth.io.images import read_mask
+    from dynadepth.io.images import read_mask, resize_nearest
     from dynadepth.io.sintel import read_flo
     from dynadepth.prepare.flow import synthetic_scene
 
@@ -251,8 +249,8 @@ def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[in
         visible = ~read_mask(occ_path) if occ_path.is_file() else np.ones(flow.shape[:2], bool)
         if flow.shape[:2] != tuple(size):
             sy, sx = size[0] / flow.shape[0], size[1] / flow.shape[1]
-            flow = cv2.resize(flow, size[::-1], interpolation=cv2.INTER_NEAREST) * np.array([sx, sy], np.float32)
-            visible = cv2.resize(visible.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST) > 0
+            flow = resize_nearest(flow, size) * np.array([sx, sy], np.float32)
+            visible = resize_nearest(visible, size)
         out.append((flow, visible))
     return out
 

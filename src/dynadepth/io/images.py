@@ -56,13 +56,25 @@ MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 """Image files a user's mask folder may hold."""
 
 
+def resize_nearest(array: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W[, C]) array resized to ``size`` (H', W') by the nearest source pixel, pixel centres aligned
+    (the frames' own resize is centre-aligned too): 8 -> 4 rows picks rows 1, 3, 5, 7. For depth, masks and
+    flow that must not be blended. OpenCV's INTER_NEAREST is corner-aligned (rows 0, 2, 4, 6: half a
+    source pixel up-left); INTER_NEAREST_EXACT is not. Booleans come back boolean."""
+    if array.shape[:2] == tuple(size):
+        return array
+    if array.dtype == bool:
+        return cv2.resize(array.astype(np.uint8), size[::-1], interpolation=cv2.INTER_NEAREST_EXACT) > 0
+    return cv2.resize(array, size[::-1], interpolation=cv2.INTER_NEAREST_EXACT)
+
+
 def read_user_mask(path: str | Path, size: tuple[int, int], meaning: str) -> np.ndarray:
     """A user's 8-bit mask image as (H, W) bool at ``size`` (nearest-neighbour): True above half range;
     ``meaning`` (e.g. "white = moving") completes the error's hint."""
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise FormatError(path, "cannot decode the mask image", f"masks are 8-bit images, {meaning}")
-    return cv2.resize(image, size[::-1], interpolation=cv2.INTER_NEAREST) > 127
+    return resize_nearest(image, size) > 127
 
 
 def write_png16(path: str | Path, image: np.ndarray) -> None:
