@@ -47,10 +47,21 @@ def test_unrolling_k_steps_equals_k_single_steps(mlp):
         mlp.unroll(points, 4, 2)
 
 
-def test_time_is_normalised_to_the_clip(mlp):
+def test_time_is_normalised_to_the_clip_without_wrapping(mlp):
+    from dynadepth.model.encoding import positional_encoding
+
     n = mlp.normalizer
-    like = torch.zeros(1)
-    assert n.time(0, like).item() == -1.0 and n.time(9, like).item() == 1.0
+    like = torch.zeros(1, dtype=torch.float64)
+    first, last = n.time(0, like), n.time(n.frames - 1, like)
+    assert first.item() == pytest.approx(-0.8) and last.item() == pytest.approx(0.8)
+    # the encoding has period 2: the first and last frames must not encode alike (over [-1, 1] they did, to 1e-14)
+    codes = positional_encoding(torch.stack([first, last])[:, None], 16)  # (2 times, 1 channel)
+    assert (codes[0] - codes[1]).abs().max() > 0.5
+    # and every frame encodes unlike every other
+    times = torch.stack([n.time(t, like) for t in range(n.frames)])
+    codes = positional_encoding(times[:, None], 16)
+    gaps = torch.cdist(codes, codes) + torch.eye(n.frames, dtype=codes.dtype) * 1e9
+    assert gaps.min() > 0.1
 
 
 def test_motion_models(mlp):

@@ -10,11 +10,17 @@ from torch import Tensor, nn
 from dynadepth.model.encoding import positional_encoding
 
 
+TIME_MARGIN = 0.8
+"""Normalised time spans [-TIME_MARGIN, TIME_MARGIN]: well inside the encoding's period of 2."""
+
+
 @dataclass(frozen=True)
 class SceneNormalizer:
     """Maps world points and frame indices to the values of order 1 the encoding expects.
 
-    X_n = (X - centre) / radius, t_n = 2 t / (frames - 1) - 1 (in [-1, 1] over the clip).
+    X_n = (X - centre) / radius, t_n = TIME_MARGIN (2 t / (frames - 1) - 1), in [-0.8, 0.8] over the clip:
+    the encoding has period 2, so over [-1, 1] the last frame would encode exactly as the first and
+    near-end times would be tied to near-start ones (space keeps its points inside +-0.8 likewise).
     """
 
     centre: tuple[float, float, float]
@@ -26,7 +32,7 @@ class SceneNormalizer:
 
     def time(self, t: Tensor | float, like: Tensor) -> Tensor:
         t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
-        return 2.0 * t / max(self.frames - 1, 1) - 1.0
+        return TIME_MARGIN * (2.0 * t / max(self.frames - 1, 1) - 1.0)
 
     def to_dict(self) -> dict:
         return {"centre": list(self.centre), "radius": self.radius, "frames": self.frames}
