@@ -9,7 +9,6 @@ from torch import Tensor, nn
 
 from dynadepth.model.encoding import positional_encoding
 
-
 TIME_MARGIN = 0.8
 """Normalised time spans [-TIME_MARGIN, TIME_MARGIN]: well inside the encoding's period of 2."""
 
