@@ -4,7 +4,7 @@ from PIL import Image
 
 from dynadepth.io.errors import FormatError
 from dynadepth.io.video import write_video
-from dynadepth.prepare.frames import Selection, extract_frames, load_frames, working_size
+from dynadepth.prepare.frames import SIZE_SLACK, Selection, extract_frames, load_frames, working_size
 
 
 def _frames(n=6, h=60, w=100, seed=0):
@@ -14,11 +14,21 @@ def _frames(n=6, h=60, w=100, seed=0):
     return np.stack([np.roll(big, k, axis=1) for k in range(n)])
 
 
-def test_working_size_keeps_aspect_and_multiples_of_8():
-    assert working_size(480, 854, 448) == (248, 448)  # 448 x 251.8, rounded to 8
-    assert working_size(128, 224, 448) == (128, 224)  # never upscaled
-    h, w = working_size(1080, 1920, 640)
-    assert h % 8 == 0 and w % 8 == 0 and abs(w / h - 1920 / 1080) < 0.03
+@pytest.mark.parametrize(("size", "max_size"), [((480, 854), 448), ((1080, 1920), 448), ((1920, 1080), 448),
+                                                ((480, 640), 448), ((1080, 1920), 640), ((720, 1280), 384),
+                                                ((3024, 4032), 448), ((436, 1024), 448)])
+def test_working_size_keeps_pixels_square(size, max_size):
+    height, width = size
+    h, w = working_size(height, width, max_size)
+    assert int((1 - SIZE_SLACK) * max_size) <= max(h, w) <= max_size and (h > w) == (height > width)
+    # one scale for both axes: fx / fy of the resized camera stays 1 (SfM's SIMPLE_PINHOLE assumes it)
+    assert abs((h / height) / (w / width) - 1) < 1e-3, (h, w)
+
+
+def test_working_size_never_upscales_and_is_exact_for_common_ratios():
+    assert working_size(128, 224, 448) == (128, 224)
+    assert working_size(1080, 1920, 448) == (252, 448)
+    assert working_size(480, 854, 448) == (252, 448)  # 251.8 rows: 0.08% off square, within tolerance
 
 
 def test_video_frames_are_selected_and_resized(tmp_path):

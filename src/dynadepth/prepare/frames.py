@@ -24,8 +24,10 @@ from dynadepth.io.images import read_image, write_image
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-MULTIPLE = 8
-"""Working sides are multiples of this (RAFT and the depth networks' strides accept them)."""
+SIZE_SLACK = 0.05
+SQUARE_TOLERANCE = 1e-3
+"""Working pixels count as square when the two scales agree to this (0.13 px at the edge of 256 rows)."""
+"""The working size's longest side may be this much below --max-size, to find sides whose two scales agree."""
 
 
 @dataclass
@@ -86,11 +88,27 @@ def sintel_frames_dir(path: Path) -> Path | None:
 
 
 def working_size(height: int, width: int, max_size: int) -> tuple[int, int]:
-    """Keep the aspect ratio, longest side at most ``max_size``, both sides multiples of 8."""
-    scale = min(1.0, max_size / max(height, width))
-    h = max(MULTIPLE, round(height * scale / MULTIPLE) * MULTIPLE)
-    w = max(MULTIPLE, round(width * scale / MULTIPLE) * MULTIPLE)
-    return h, w
+    """Square pixels: one scale for both sides, longest side at most ``max_size`` (never upscaled).
+
+    The largest size whose vertical and horizontal scales agree within SQUARE_TOLERANCE (exactly for 16:9,
+    4:3 and 3:2: 1920x1080 -> 448x252; 854x480 -> 448x252 to 0.08%), else, within SIZE_SLACK below
+    ``max_size``, the one whose scales agree best. Sides need not be multiples of anything: the networks resize
+    internally and RAFT pads. Self-calibrated SfM and the focal self-calibration assume square pixels;
+    rounding each side to a multiple of 8 on its own made them 1-2% non-square (854x480 -> 448x248).
+    """
+    if max(height, width) <= max_size:
+        return height, width
+    long, short = max(height, width), min(height, width)
+    best = None
+    for side in range(max_size, max(1, int((1 - SIZE_SLACK) * max_size)) - 1, -1):
+        other = max(1, round(short * side / long))
+        mismatch = abs(other / short - side / long) / (side / long)
+        if best is None or mismatch < best[0] - 1e-12:
+            best = (mismatch, side, other)
+        if mismatch <= SQUARE_TOLERANCE:
+            break
+    _, side, other = best
+    return (other, side) if width >= height else (side, other)
 
 
 def _image_to_rgb8(path: Path) -> np.ndarray:
@@ -218,8 +236,8 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
         write_image(out / f"{name}.png", image)
         records.append({"index": k, "name": name, "source_index": index, "time": t,
                         "source_file": str(files[k]) if files else None})
-    meta = {"source": str(path), "kind": kind, "original_size": [height, width], "size": [h, w], "fps": fps,
-            "frames": records}
+    meta = {"source": str(path), "kind": kind, "original_size": [height, width], "size": [h, w],
+            "scale": [h / height, w / width], "fps": fps, "frames": records}
     atomic_write_json(out / "frames.json", meta)
     log.info("frames: %d of %s (%s, %dx%d -> %dx%d)", len(records), path, kind, width, height, w, h)
     return meta
