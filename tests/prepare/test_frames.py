@@ -140,3 +140,22 @@ def test_frames_are_undistorted_with_the_given_lens_and_its_k_rescaled_to_the_in
     with pytest.raises(ValueError, match="aspect ratio"):
         extract_frames(tmp_path / "in", tmp_path / "ws3",
                        Selection(max_size=200, undistort=(K2, lens[1]), undistort_size=(400, 400)))
+
+
+def test_jpeg_exif_orientation_is_applied(tmp_path):
+    from PIL import Image
+
+    # a landscape sensor image whose EXIF says "rotate 90 degrees clockwise to view" (orientation 6)
+    pixels = np.zeros((40, 64, 3), np.uint8)
+    pixels[:, :8] = 255  # a white band at the sensor's left edge: the top of the upright picture
+    folder = tmp_path / "phone"
+    folder.mkdir()
+    for k in range(3):
+        image = Image.fromarray(pixels)
+        exif = image.getexif()
+        exif[0x0112] = 6
+        image.save(folder / f"img_{k}.jpg", exif=exif, quality=95)
+    extract_frames(folder, tmp_path / "ws", Selection(max_size=448))
+    out, _ = load_frames(tmp_path / "ws")
+    assert out.shape == (3, 64, 40, 3)  # portrait, as the phone showed it
+    assert out[0, :6].mean() > 200 and out[0, 20:].mean() < 30  # the band is on top

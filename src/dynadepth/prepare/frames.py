@@ -9,13 +9,14 @@ alpha is dropped (with a warning), variable frame rate is reported and the times
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import av
 import cv2
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageOps
 
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError
@@ -114,8 +115,9 @@ def working_size(height: int, width: int, max_size: int) -> tuple[int, int]:
 def _image_to_rgb8(path: Path) -> np.ndarray:
     """Any still image as (H, W, 3) uint8: gray -> RGB, 16-bit scaled, alpha dropped."""
     try:
-        with Image.open(path) as im:
-            im.load()
+        with Image.open(path) as opened:
+            opened.load()
+            im = ImageOps.exif_transpose(opened)  # a phone's JPEG stores its orientation in EXIF
             mode = im.mode
             if mode in ("I;16", "I;16B", "I;16L", "I"):
                 data = np.asarray(im, dtype=np.float64)
@@ -141,7 +143,11 @@ def _array_to_rgb8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image[..., :3])
 
 
-def _decode_video(path: Path, selection: Selection) -> tuple[list[np.ndarray], list[int], list[float], float]:
+def _decode_video(path: Path, selection: Selection,
+                  to_working: Callable[[np.ndarray, str], np.ndarray]) -> tuple[list[np.ndarray], list[int],
+                                                                               list[float], float]:
+    """The selected frames, each turned upright and brought to the working size by ``to_working`` as it is
+    decoded: memory holds working-size frames only (30 s of 4K at full size would be about 22 GB)."""
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, UnicodeDecodeError) as exc:
@@ -160,11 +166,11 @@ def _decode_video(path: Path, selection: Selection) -> tuple[list[np.ndarray], l
                 if index < selection.start or (index - selection.start) % selection.stride:
                     continue
                 image = frame.to_ndarray(format="rgb24")
-                rotation = int(getattr(frame, "rotation", 0) or 0) % 360
+                rotation = int(frame.rotation or 0) % 360  # the display matrix (PyAV >= 14.1)
                 if rotation:
                     # The display matrix's angle is counter-clockwise; np.rot90 turns counter-clockwise.
                     image = np.ascontiguousarray(np.rot90(image, k=rotation // 90))
-                frames.append(image)
+                frames.append(to_working(image, f"frame {index}"))
                 kept.append(index)
                 times.append(float(frame.time) if frame.time is not None else index / max(fps, 1e-9))
         except av.error.FFmpegError as exc:
@@ -199,14 +205,31 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     kind = input_kind(path)
     if selection.stride < 1 or selection.start < 0:
         raise ValueError(f"--stride must be >= 1 and --start >= 0, got {selection.stride} and {selection.start}")
+    first: dict = {}
+
+    def to_working(image: np.ndarray, where: str) -> np.ndarray:
+        """Undistort and resize one frame to the working size (fixed by the first frame)."""
+        if not first:
+            height, width = image.shape[:2]
+            first.update(size=(height, width), working=working_size(height, width, selection.max_size),
+                         undistortion=selection.undistortion_for(width, height))
+        elif image.shape[:2] != first["size"]:
+            raise FormatError(path, f"frames of different sizes: {where} is {image.shape[1]}x{image.shape[0]}, "
+                              f"the first is {first['size'][1]}x{first['size'][0]}", "resize or crop the frames "
+                              "to one size")
+        if first["undistortion"] is not None:  # a pinhole image with the same K
+            image = cv2.undistort(image, *first["undistortion"])
+        h, w = first["working"]
+        return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA) if (h, w) != image.shape[:2] else image
+
     if kind == "video":
-        images, kept, times, fps = _decode_video(path, selection)
+        images, kept, times, fps = _decode_video(path, selection, to_working)
         files = None
     else:
         files = source_frame_files(path)
         indices = list(range(len(files)))[selection.start:selection.end:selection.stride]
         files = [files[i] for i in indices]
-        images = [_image_to_rgb8(f) for f in files]
+        images = [to_working(_image_to_rgb8(f), str(f)) for f in files]
         kept, fps = indices, 0.0
         times = [float(i) for i in indices]
     if not images:
@@ -215,23 +238,9 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     if len(images) < 2:
         raise FormatError(path, "only one frame", "dynadepth needs a video of at least 2 frames (10 or more "
                           "for useful results)")
-    sizes = {im.shape[:2] for im in images}
-    if len(sizes) != 1:
-        first = images[0].shape[:2]
-        odd = next(i for i, im in enumerate(images) if im.shape[:2] != first)
-        where = files[odd] if files else f"frame {kept[odd]}"
-        raise FormatError(path, f"frames of different sizes: {where} is {images[odd].shape[1]}x"
-                          f"{images[odd].shape[0]}, the first is {first[1]}x{first[0]}",
-                          "resize or crop the frames to one size")
-    height, width = images[0].shape[:2]
-    h, w = working_size(height, width, selection.max_size)
+    (height, width), (h, w) = first["size"], first["working"]
     records = []
-    undistortion = selection.undistortion_for(width, height)
     for k, (image, index, t) in enumerate(zip(images, kept, times, strict=True)):
-        if undistortion is not None:  # a pinhole image with the same K
-            image = cv2.undistort(image, *undistortion)
-        if (h, w) != (height, width):
-            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
         name = f"frame_{k + 1:04d}"
         write_image(out / f"{name}.png", image)
         records.append({"index": k, "name": name, "source_index": index, "time": t,
