@@ -159,11 +159,15 @@ def stage_frames(ws: Workspace, source: Path, options: RunOptions) -> dict:
 def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, gaps: tuple[int, ...],
                device: str) -> None:
     settings = {"estimator": options.flow, "gaps": list(gaps), "version": flow_io.VERSION}
+    if options.flow == "gt":
+        settings["ground_truth_pairs"] = "source_index"  # earlier versions paired workspace indices
     with ws.stage("flow", settings, after=("frames",)) as todo:
         if not todo:
             return
         if options.flow == "gt":
-            flow_io.ground_truth_flow(source, ws.path("flow"), len(frames), gaps, frames.shape[1:3])
+            meta = json.loads(ws.path("frames", "frames.json").read_text())
+            sources = [record["source_index"] for record in meta["frames"]]
+            flow_io.ground_truth_flow(source, ws.path("flow"), sources, gaps, frames.shape[1:3])
         else:
             flow_device = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
             flow_io.compute_flow(frames, ws.path("flow"), options.flow, gaps, flow_device)

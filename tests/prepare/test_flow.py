@@ -110,3 +110,18 @@ def test_raft_errors_name_the_file_and_suggest_dis(tmp_path):
         make_estimator(f"raft:{tmp_path / 'bad.pth'}")
     with pytest.raises(ValueError, match="unknown estimator"):
         make_estimator("farneback")
+
+
+def test_ground_truth_flow_follows_the_frame_selection(room_folder, room_clip, tmp_path):
+    from dynadepth.cli import main
+    from dynadepth.prepare.flow import load_flow
+
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--flow", "gt", "--start", "2", "--stride", "2",
+                 "--until", "flow", "--preset", "smoke"]) == 0
+    # workspace frames 0, 1, 2, ... are the input's frames 2, 4, 6, ...: pair (0, 1) is the input's (2, 4)
+    for (i, j), (a, b) in (((0, 1), (2, 4)), ((1, 0), (4, 2)), ((1, 3), (4, 8))):
+        flow, valid = load_flow(ws / "flow", i, j)
+        truth, visible = room_clip.flow(a, b)
+        np.testing.assert_allclose(flow, truth, atol=1e-2)  # stored as float16
+        np.testing.assert_array_equal(valid, visible)

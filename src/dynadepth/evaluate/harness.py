@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import itertools
 import json
 import logging
 import math
@@ -222,37 +223,14 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
 
 
 def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]) -> list:
-    """Flow i -> i + 1 and visibility of the kept frames at the working size: a synthetic scene's exact
-    flow, or a Sintel folder's flow/*.flo and occlusions/*.png (nearest resize, vectors rescaled);
-    None for frames whose next frame was not selected or that have no flow file."""
-    from dynadepth.io.images import read_mask, resize_nearest
-    from dynadepth.io.sintel import read_flo
-    from dynadepth.prepare.flow import synthetic_scene
+    """Flow i -> i + 1 and visibility of the kept frames at the working size (prepare.flow.GroundTruthFlow:
+    a synthetic scene's exact flow, or a Sintel folder's .flo files resized); None for frames whose next
+    frame was not selected or that have no flow file."""
+    from dynadepth.prepare.flow import GroundTruthFlow
 
     sources = [meta["frames"][i]["source_index"] for i in keep]
-    scene = synthetic_scene(folder)
-    files = sorted((folder / "flow").glob("*.flo")) if scene is None else []
-    out = []
-    for a in range(len(keep) - 1):
-        i, j = sources[a], sources[a + 1]
-        if j != i + 1:
-            out.append(None)
-            continue
-        if scene is not None and (scene.height, scene.width) == tuple(size):
-            out.append(scene.flow(i, j))
-            continue
-        if i >= len(files):
-            out.append(None)
-            continue
-        flow = read_flo(files[i])
-        occ_path = folder / "occlusions" / f"{files[i].stem}.png"
-        visible = ~read_mask(occ_path) if occ_path.is_file() else np.ones(flow.shape[:2], bool)
-        if flow.shape[:2] != tuple(size):
-            sy, sx = size[0] / flow.shape[0], size[1] / flow.shape[1]
-            flow = resize_nearest(flow, size) * np.array([sx, sy], np.float32)
-            visible = resize_nearest(visible, size)
-        out.append((flow, visible))
-    return out
+    truth = GroundTruthFlow(folder, size, resize=True)
+    return [truth.pair(i, j) if j == i + 1 else None for i, j in itertools.pairwise(sources)]
 
 
 # -- the whole table -------------------------------------------------------------------------------

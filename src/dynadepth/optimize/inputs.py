@@ -17,7 +17,7 @@ from torch import Tensor
 
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_image, read_mask
-from dynadepth.io.sintel import read_dpt, read_flo
+from dynadepth.io.sintel import read_dpt
 
 log = logging.getLogger(__name__)
 
@@ -102,21 +102,17 @@ def load_sintel_folder(folder: str | Path, flow: str = "gt", prior: str = "simul
 
 
 def _load_gt_flow(folder: Path, inputs: ClipInputs, gaps: tuple[int, ...]) -> None:
-    from dynadepth.prepare.flow import frame_pairs, synthetic_scene
+    """Every frame of the folder is used, so workspace and source indices agree."""
+    from dynadepth.prepare.flow import GroundTruthFlow, frame_pairs
 
-    scene = synthetic_scene(folder)
-    if scene is not None:
-        for i, j in frame_pairs(inputs.frames, gaps):
-            flow, visible = scene.flow(i, j)
-            inputs.flows[(i, j)] = torch.from_numpy(flow).float()
-            inputs.valid[(i, j)] = torch.from_numpy(visible)
+    truth = GroundTruthFlow(folder, inputs.size)
+    pairs = frame_pairs(inputs.frames, gaps) if truth.every_pair else [(i, i + 1) for i in range(inputs.frames - 1)]
+    for i, j in pairs:
+        found = truth.pair(i, j)
+        if found is not None:
+            inputs.flows[(i, j)] = torch.from_numpy(found[0]).float()
+            inputs.valid[(i, j)] = torch.from_numpy(found[1])
+    if truth.every_pair:
         log.info("exact flow for gaps %s from the synthetic scene in %s", gaps, folder / "meta.json")
-        return
-    n = inputs.frames
-    for i in range(n - 1):
-        path = folder / "flow" / f"{inputs.names[i]}.flo"
-        inputs.flows[(i, i + 1)] = torch.from_numpy(read_flo(path))
-        occ = folder / "occlusions" / f"{inputs.names[i]}.png"
-        inputs.valid[(i, i + 1)] = (torch.from_numpy(~read_mask(occ)) if occ.is_file()
-                                    else torch.ones(inputs.size, dtype=torch.bool))
-    log.warning("%s: ground-truth flow exists only for gap 1; training uses gap 1 only", folder)
+    else:
+        log.warning("%s: ground-truth flow exists only for gap 1; training uses gap 1 only", folder)

@@ -259,35 +259,79 @@ def synthetic_scene(source: Path):
                       seed=meta["seed"])
 
 
-def ground_truth_flow(source: Path, out: Path, n: int, gaps: tuple[int, ...], size: tuple[int, int]) -> None:
-    """Exact flow of a synthetic scene (from meta.json), or a Sintel folder's gap-1 .flo files."""
-    scene = synthetic_scene(source)
-    if scene is not None:
-        if (scene.height, scene.width) != tuple(size):
-            raise ValueError(f"--flow gt: {source} is {scene.width}x{scene.height} but the working size is "
-                             f"{size[1]}x{size[0]}; raise --max-size to {max(scene.height, scene.width)}")
-        for i, j in frame_pairs(n, gaps):
-            if pair_path(out, i, j).is_file() and pair_path(out, j, i).is_file():
-                continue
-            (fw, vf), (bw, vb) = scene.flow(i, j), scene.flow(j, i)
-            save_pair(out, i, j, fw, bw, np.float32, vf, vb)
-        log.info("flow: exact ground truth for gaps %s from %s", gaps, source / "meta.json")
-        return
-    from dynadepth.io.images import read_mask
-    from dynadepth.io.sintel import read_flo
+class GroundTruthFlow:
+    """The ground-truth flow between two frames of a Sintel-layout folder, addressed by SOURCE frame
+    index (``frames.json``'s ``source_index``, so that --start / --stride select the right pairs): a
+    synthetic scene's exact flow for any pair (from its meta.json), or MPI Sintel's flow/*.flo and
+    occlusions/*.png for consecutive frames. The one reader of ground-truth flow (the flow stage, the
+    method benchmark's inputs and the evaluation all use it).
 
-    files = sorted((source / "flow").glob("*.flo"))
-    if not files:
-        raise FileNotFoundError(f"{source / 'flow'}: no .flo files for --flow gt; use --flow dis")
-    for i, path in enumerate(files[: n - 1]):
-        flow = read_flo(path)
-        if flow.shape[:2] != tuple(size):
-            raise ValueError(f"--flow gt: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
-                             f"{size[1]}x{size[0]}; raise --max-size or use --flow dis")
-        occ = source / "occlusions" / f"{path.stem}.png"
-        valid = ~read_mask(occ) if occ.is_file() else np.ones(flow.shape[:2], bool)
-        save_npz(pair_path(out, i, i + 1), flow=flow.astype(np.float32), valid=valid)
-    log.warning("%s: ground-truth flow exists only for gap 1; training uses gap 1 only", source)
+    ``size`` is the working size; ``resize`` allows .flo files of another size (nearest, pixel centres
+    aligned, vectors rescaled: for evaluation); a synthetic scene must be rendered at the working size.
+    """
+
+    def __init__(self, source: Path, size: tuple[int, int], resize: bool = False) -> None:
+        self.source, self.size, self.resize = Path(source), tuple(size), resize
+        self.scene = synthetic_scene(self.source)
+        if self.scene is not None and (self.scene.height, self.scene.width) != self.size and not resize:
+            raise ValueError(f"--flow gt: {source} is {self.scene.width}x{self.scene.height} but the working size "
+                             f"is {size[1]}x{size[0]}; raise --max-size to {max(self.scene.height, self.scene.width)}")
+        self.files = sorted((self.source / "flow").glob("*.flo"))
+        if self.scene is None and not self.files:
+            raise FileNotFoundError(f"{self.source / 'flow'}: no .flo files for --flow gt; use --flow dis")
+
+    @property
+    def every_pair(self) -> bool:
+        """True when any pair has ground truth (a synthetic scene at the working size), not only i -> i + 1."""
+        return self.scene is not None and (self.scene.height, self.scene.width) == self.size
+
+    def pair(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(flow (H, W, 2) float32, visible (H, W) bool) from source frame i to j, or None where none exists."""
+        if self.every_pair:
+            flow, visible = self.scene.flow(i, j)
+            return flow.astype(np.float32), visible
+        if j != i + 1 or not 0 <= i < len(self.files):
+            return None
+        from dynadepth.io.images import read_mask, resize_nearest
+        from dynadepth.io.sintel import read_flo
+
+        path = self.files[i]
+        flow = read_flo(path).astype(np.float32)
+        occlusion = self.source / "occlusions" / f"{path.stem}.png"
+        visible = ~read_mask(occlusion) if occlusion.is_file() else np.ones(flow.shape[:2], bool)
+        if flow.shape[:2] != self.size:
+            if not self.resize:
+                raise ValueError(f"--flow gt: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
+                                 f"{self.size[1]}x{self.size[0]}; raise --max-size or use --flow dis")
+            sy, sx = self.size[0] / flow.shape[0], self.size[1] / flow.shape[1]
+            flow = resize_nearest(flow, self.size) * np.array([sx, sy], np.float32)
+            visible = resize_nearest(visible, self.size)
+        return flow, visible
+
+
+def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[int, ...],
+                      size: tuple[int, int]) -> None:
+    """Write the ground-truth flow of the workspace's frame pairs; ``sources[k]`` is workspace frame k's
+    index in the input (frames.json's source_index)."""
+    truth = GroundTruthFlow(source, size)
+    n, written = len(sources), 0
+    for i, j in frame_pairs(n, gaps):
+        if pair_path(out, i, j).is_file() and (not truth.every_pair or pair_path(out, j, i).is_file()):
+            continue
+        forward = truth.pair(sources[i], sources[j])
+        if forward is None:
+            continue
+        if truth.every_pair:
+            (fw, vf), (bw, vb) = forward, truth.pair(sources[j], sources[i])
+            save_pair(out, i, j, fw, bw, np.float32, vf, vb)
+        else:
+            save_npz(pair_path(out, i, j), flow=forward[0], valid=forward[1])
+        written += 1
+    if truth.every_pair:
+        log.info("flow: exact ground truth for gaps %s from %s", gaps, source / "meta.json")
+    else:
+        log.warning("%s: ground-truth flow exists only between consecutive input frames (gap 1, stride 1); "
+                    "training uses those pairs only", source)
 
 
 def load_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
