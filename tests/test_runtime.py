@@ -146,3 +146,15 @@ def test_a_short_runs_depth_is_as_good_in_bf16(inputs):
     assert l1["false"] < prior["full"]["l1_rel"]  # the run did something to compare
     assert abs(l1["true"] - l1["false"]) <= 0.05 * l1["false"], l1
     print(f"L1 rel fp32 {l1['false']:.4f}, bf16 {l1['true']:.4f}, prior {prior['full']['l1_rel']:.4f}")
+
+
+def test_one_device_choice_with_clear_errors():
+    from dynadepth.runtime import resolve_device
+
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert resolve_device("auto").type == expected and resolve_device("cpu") == torch.device("cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="'cuda:1' requested but CUDA is not available"):
+            resolve_device("cuda:1")
+    with pytest.raises(ValueError, match="use auto, cpu, cuda or cuda:N"):
+        resolve_device("gpu0")

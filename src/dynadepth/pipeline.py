@@ -32,7 +32,7 @@ from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import calibrate, triangulate_from_flow
 from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
-from dynadepth.runtime import colmap_threads, machine_info
+from dynadepth.runtime import colmap_threads, machine_info, resolve_device
 from dynadepth.viz.colormap import colorize_depth
 
 log = logging.getLogger(__name__)
@@ -114,12 +114,13 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
         return {}
     frames, names = load_frames(ws.path("frames"))
     gaps = tuple(sorted(set(config.gaps) | set(MASK_GAPS)))
-    stage_flow(ws, source, options, frames, gaps, config.device)
+    device = str(resolve_device(config.device))  # flow, prior and training networks on one device
+    stage_flow(ws, source, options, frames, gaps, device)
     if until == "flow":
         return {}
     prior_after_cameras = options.prior == "sfm"
     if not prior_after_cameras:
-        stage_prior(ws, source, options, frames, names, meta, after=("frames",))
+        stage_prior(ws, source, options, frames, names, meta, after=("frames",), device=device)
         if until == "prior":
             return {}
     K_hint = _intrinsics_hint(options, meta)
@@ -130,7 +131,7 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     if until == "cameras":
         return {}
     if prior_after_cameras:
-        stage_prior(ws, source, options, frames, names, meta, after=("frames", "cameras", "masks"))
+        stage_prior(ws, source, options, frames, names, meta, after=("frames", "cameras", "masks"), device=device)
         if until == "prior":
             return {}
     stage_scale(ws, names, meta)
@@ -169,12 +170,11 @@ def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndar
             sources = [record["source_index"] for record in meta["frames"]]
             flow_io.ground_truth_flow(source, ws.path("flow"), sources, gaps, frames.shape[1:3])
         else:
-            flow_device = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
-            flow_io.compute_flow(frames, ws.path("flow"), options.flow, gaps, flow_device)
+            flow_io.compute_flow(frames, ws.path("flow"), options.flow, gaps, device)
 
 
 def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, names: list[str], meta: dict,
-                after: tuple[str, ...]) -> None:
+                after: tuple[str, ...], device: str = "cpu") -> None:
     kind, arg = priors.parse_spec(options.prior)
     settings = {"spec": options.prior, "kind": options.prior_kind, "version": priors.PRIOR_VERSION}
     folder = source / "prior" if kind == "simulated" else Path(arg) if kind == "folder" else None
@@ -201,7 +201,6 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
             points = "sparse_tracks" if ws.path("sfm", "sparse_tracks").is_dir() else "sparse"
             priors.sfm_prior(frames, names, ws.path("sfm", points), final_masks(ws, names), out)
         else:
-            device = "cuda" if torch.cuda.is_available() else "cpu"
             priors.network_prior(kind, arg, frames, names, out, device)
 
 

@@ -49,6 +49,20 @@ WARM_FRACTION = 1 / 64
 _explicit_threads: int | None = None
 
 
+def resolve_device(name: str) -> torch.device:
+    """The one place a device is chosen (training, flow and prior networks alike): "auto" -> CUDA when
+    available, else the CPU; otherwise the named device, with a clear error when CUDA is asked for and
+    absent."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError as exc:
+        raise ValueError(f"device {name!r}: {exc}; use auto, cpu, cuda or cuda:N") from None
+
+
 def available_cores() -> int:
     """CPU cores this process may run on (its affinity mask: a container's or a job scheduler's share)."""
     if hasattr(os, "sched_getaffinity"):
@@ -305,4 +319,4 @@ def _write_cache(key: str, choice: Precision) -> None:
 
 __all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads",
            "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info", "parse_precision",
-           "set_threads"]
+           "resolve_device", "set_threads"]

@@ -35,7 +35,7 @@ from dynadepth.io.atomic import atomic_path
 from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
-from dynadepth.runtime import Precision, choose_precision
+from dynadepth.runtime import Precision, choose_precision, resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -77,15 +77,6 @@ def residual_depth_model(frames: int, config: TrainConfig) -> ResidualDepth:
     """The ``residual`` depth model as the config sets it up."""
     return ResidualDepth(frames, width=config.residual_width, grid=config.deformation_grid,
                          detail_kernel=config.detail_kernel, detail_edge_sigma=config.detail_edge_sigma)
-
-
-def resolve_device(name: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu; otherwise the named device (a clear error if absent)."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
-    return torch.device(name)
 
 
 _STOP = threading.Event()
