@@ -96,6 +96,8 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     options = _resolve(RunOptions(**vars(options) | {k: v for k, v in
                                                      (("flow", flow), ("prior", prior), ("cameras", cameras))
                                                      if v is not None}), source)
+    if options.until not in ("frames", "flow"):  # before any stage: nothing is computed for a prior that cannot run
+        priors.check_available(options.prior)
     ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
     distortion = cam_io.parse_distortion(options.intrinsics)
     if distortion is not None:

@@ -172,3 +172,18 @@ def test_midas_checkpoints_load_through_the_user_path(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"junk")
     with pytest.raises(FormatError, match=r"bad\.pt"):
         NetworkPrior("midas", str(tmp_path / "bad.pt"))
+
+
+def test_a_prior_that_cannot_run_fails_before_any_stage(room_video_folder, tmp_path, capsys):
+    from dynadepth.cli import main
+
+    ws = tmp_path / "ws"
+    for spec, message in ((f"hf:{tmp_path / 'no-model'}", "no folder"), ("midas:missing.pt", "no checkpoint file"),
+                          (f"folder:{tmp_path / 'none'}", "no folder")):
+        assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(ws), "--prior", spec]) == 2
+        assert message in capsys.readouterr().err
+        assert not (ws / "frames").exists()  # nothing was computed first
+    empty = tmp_path / "empty-model"
+    empty.mkdir()
+    assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(ws), "--prior", f"hf:{empty}"]) == 2
+    assert "has no config.json" in capsys.readouterr().err

@@ -47,6 +47,38 @@ def parse_spec(spec: str) -> tuple[str, str]:
     return kind, arg
 
 
+def check_available(spec: str) -> None:
+    """Fail before any stage runs when the prior's weights or files cannot be had (a network prior would
+    otherwise fail only after the frames and the flow were computed)."""
+    kind, arg = parse_spec(spec)
+    if kind == "midas" and not Path(arg).is_file():
+        raise FileNotFoundError(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
+                                "priors) and give their path")
+    if kind == "folder" and not Path(arg).is_dir():
+        raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
+    if kind != "hf":
+        return
+    local = Path(arg)
+    if local.is_dir():
+        if not (local / "config.json").is_file():
+            raise FileNotFoundError(f"--prior {spec}: {local} has no config.json; it should be a folder saved with "
+                                    "save_pretrained (or downloaded from the Hugging Face hub)")
+        return
+    if arg.startswith((".", "/", "~")):
+        raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
+    try:
+        from huggingface_hub import hf_hub_download, try_to_load_from_cache
+
+        if isinstance(try_to_load_from_cache(arg, "config.json"), str):
+            return  # downloaded before: no network needed
+        hf_hub_download(arg, "config.json")  # a small download
+    except Exception as exc:  # offline, unknown model, no access: say so now, not after the flow stage
+        raise RuntimeError(f"--prior {spec}: the model's files cannot be had here ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0][:200]}); on a machine with internet run "
+                           f"`huggingface-cli download {arg} --local-dir DIR` and pass --prior hf:DIR, or use "
+                           "--prior sfm (no network) or --prior folder:DIR") from None
+
+
 def disparity_to_depth(disparity: np.ndarray) -> np.ndarray:
     """Relative disparity -> positive depth, clamping near-zero and negative disparity."""
     top = float(np.percentile(disparity, 99))
