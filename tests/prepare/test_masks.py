@@ -10,7 +10,7 @@ def test_automatic_masks_cover_the_moving_objects(room_video_clip, room_video_fo
     along their epipolar lines (toward / away from / with the camera), which flow alone cannot see."""
     clip = room_video_clip
     n, h, w = clip.depth.shape
-    ground_truth_flow(room_video_folder, tmp_path, n, (1, 2, 4, 8), (h, w))
+    ground_truth_flow(room_video_folder, tmp_path, list(range(n)), (1, 2, 4, 8), (h, w))
     masks = motion_masks(tmp_path, n, (h, w), (1, 2, 4, 8), prior=clip.prior, K=clip.K[0])
     truth = clip.dynamic_mask
     recall = (masks & truth).sum() / truth.sum()

@@ -314,7 +314,7 @@ def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[i
     """Write the ground-truth flow of the workspace's frame pairs; ``sources[k]`` is workspace frame k's
     index in the input (frames.json's source_index)."""
     truth = GroundTruthFlow(source, size)
-    n, written = len(sources), 0
+    n = len(sources)
     for i, j in frame_pairs(n, gaps):
         if pair_path(out, i, j).is_file() and (not truth.every_pair or pair_path(out, j, i).is_file()):
             continue
@@ -326,7 +326,6 @@ def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[i
             save_pair(out, i, j, fw, bw, np.float32, vf, vb)
         else:
             save_npz(pair_path(out, i, j), flow=forward[0], valid=forward[1])
-        written += 1
     if truth.every_pair:
         log.info("flow: exact ground truth for gaps %s from %s", gaps, source / "meta.json")
     else:
