@@ -94,3 +94,33 @@ def truth_workspace(room_clip, tmp_path_factory):
         [{"step": s, "phase": "warmup" if s < 5 else "joint", "flow_2d": 2.0 / s, "disparity": 0.5 / s,
           "prior": 0.01 / s, "static": 0.0, "total": 2.5 / s} for s in range(1, 11)]))
     return ws
+
+
+MODELS_ENV = "DYNADEPTH_MODELS"
+
+
+def _models_folder():
+    from pathlib import Path
+
+    if os.environ.get(MODELS_ENV):
+        return Path(os.environ[MODELS_ENV])
+    return Path(__file__).resolve().parents[2] / "shared" / "models"  # shared/ beside the checkout
+
+
+@pytest.fixture(scope="session")
+def real_model():
+    """real_model("fastdepth_7.onnx") -> the path of a real pretrained network's file (from
+    $DYNADEPTH_MODELS, else shared/models beside the checkout). Missing: the test is skipped with what is
+    missing, except under CI=true, where it fails: CI must exercise the real networks."""
+
+    def find(name: str):
+        path = _models_folder() / name
+        if not path.is_file():
+            message = (f"real network file {path} not found (set {MODELS_ENV} to the folder holding {name}; "
+                       "see the README, 'Real networks')")
+            if os.environ.get("CI", "").lower() == "true":
+                pytest.fail(message)
+            pytest.skip(message)
+        return path
+
+    return find

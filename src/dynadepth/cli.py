@@ -60,12 +60,21 @@ def build_parser() -> argparse.ArgumentParser:
                      help="keep COLMAP's poses as they are (default: refined by a bundle adjustment with the "
                      "flow's dense tracks on static pixels)")
     run.add_argument("--masks", help="folder of motion masks, white = moving (default: automatic)")
-    run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gt "
+    run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gmflow:FILE | gt "
                      "(default gt for Sintel-layout input, else dis)")
-    run.add_argument("--prior", help="hf:MODEL | midas:CHECKPOINT | folder:DIR | sfm | simulated "
+    run.add_argument("--flow-size", type=int, metavar="PX",
+                     help="gmflow: short side it runs at; smaller frames are upsampled for it (default 384: "
+                     "sub-pixel precision; 256 is about 2x faster)")
+    run.add_argument("--prior", help="hf:MODEL | midas:CHECKPOINT | onnx:FILE | folder:DIR | sfm | simulated "
                      "(default simulated for synthetic input, else hf:depth-anything/Depth-Anything-V2-Small-hf)")
-    run.add_argument("--prior-kind", choices=["depth", "disparity"], default="depth",
-                     help="what folder:DIR files hold (default depth)")
+    run.add_argument("--prior-kind", choices=["depth", "disparity"],
+                     help="what folder:DIR files hold or an onnx model predicts (default: the model's metadata, "
+                     "else depth)")
+    run.add_argument("--prior-size", type=int, metavar="PX",
+                     help="onnx: short side of the network input when the model's size is dynamic (default 384)")
+    run.add_argument("--prior-normalize", choices=["none", "imagenet"],
+                     help="onnx: input values, RGB in [0, 1] as they are or ImageNet mean/std (default: the "
+                     "model's metadata, else none)")
     run.add_argument("--gt", help="Sintel-layout folder to score against (writes WS/metrics.json)")
     run.add_argument("--start", type=int, default=0, help="first input frame (0-based, default 0)")
     run.add_argument("--end", type=int, help="stop before this input frame (default: the last)")
@@ -274,7 +283,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"preset {args.preset} with --prior {args.prior}: " + ", ".join(
             f"{k}={getattr(config, k)}" for k in adjusted) + " (README, Presets; --set KEY=VALUE overrides)")
     options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
-                         prior=args.prior, prior_kind=args.prior_kind, gt=args.gt,
+                         flow_size=args.flow_size,
+                         prior=args.prior, prior_kind=args.prior_kind, prior_size=args.prior_size,
+                         prior_normalize=args.prior_normalize, gt=args.gt,
                          selection=Selection(args.start, args.end, args.stride, args.max_size),
                          refine_cameras=args.refine_cameras, until=args.until, force=args.force)
     metrics = run(args.input, args.output, config, preset=args.preset, resume=not args.fresh,
@@ -289,6 +300,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             init, final = metrics["init"][region]["l1_rel"], metrics["final"][region]["l1_rel"]
             if init is not None:
                 print(f"{region:8} {init:>12.4f} {final:>8.4f}")
+        for gap, e in metrics.get("scene_flow", {}).items():
+            if e.get("moving") is not None:
+                print(f"scene flow {gap.replace('_', ' ')}: static {e['static']:.4f}, moving {e['moving']:.4f} "
+                      f"(scene units; {e['moving_relative']:.2f} of the true motion {e['true_motion']:.4f})")
     return 0
 
 

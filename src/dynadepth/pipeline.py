@@ -51,9 +51,12 @@ class RunOptions:
     cameras: str | None = None  # sfm | gt | FILE; default gt for Sintel-layout input, else sfm
     intrinsics: str | None = None  # fx,fy,cx,cy in the input's own pixels
     masks: str | None = None  # a folder of masks, white = moving; default: automatic
-    flow: str | None = None  # dis | raft | raft-small | raft:FILE | gt; default gt for Sintel-layout, else dis
+    flow: str | None = None  # dis | raft[-small][:FILE] | gmflow:FILE | gt; default gt for Sintel-layout, else dis
+    flow_size: int | None = None  # gmflow: short side it runs at (default dynadepth.model.gmflow.MIN_SIDE)
     prior: str | None = None  # see dynadepth.prepare.priors; default simulated for Sintel-layout, else hf:...
-    prior_kind: str = "depth"
+    prior_kind: str | None = None  # depth | disparity: what folder:DIR files or an onnx model give (default depth)
+    prior_size: int | None = None  # onnx: short side of a model with dynamic input size
+    prior_normalize: str | None = None  # onnx: none | imagenet (default: the model's metadata, else none)
     gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
     selection: Selection = field(default_factory=Selection)
     refine_cameras: bool = True  # bundle-adjust SfM poses with the flow's dense tracks (prepare/refine.py)
@@ -96,7 +99,9 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     options = _resolve(RunOptions(**vars(options) | {k: v for k, v in
                                                      (("flow", flow), ("prior", prior), ("cameras", cameras))
                                                      if v is not None}), source)
-    if options.until not in ("frames", "flow"):  # before any stage: nothing is computed for a prior that cannot run
+    if options.until != "frames":  # before any stage: nothing is computed for a flow or prior that cannot run
+        flow_io.check_available(options.flow)
+    if options.until not in ("frames", "flow"):
         priors.check_available(options.prior)
     ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
     distortion = cam_io.parse_distortion(options.intrinsics)
@@ -164,6 +169,13 @@ def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndar
     settings = {"estimator": options.flow, "gaps": list(gaps), "version": flow_io.VERSION}
     if options.flow == "gt":
         settings["ground_truth_pairs"] = "source_index"  # earlier versions paired workspace indices
+    weights = options.flow.partition(":")[2]
+    if weights and Path(weights).is_file():  # other weights under the same name are noticed
+        settings["weights"] = content_digest(Path(weights))
+    if options.flow.startswith("gmflow"):
+        from dynadepth.model.gmflow import MIN_SIDE
+
+        settings["network_short_side"] = options.flow_size or MIN_SIDE
     with ws.stage("flow", settings, after=("frames",)) as todo:
         if not todo:
             return
@@ -172,16 +184,20 @@ def stage_flow(ws: Workspace, source: Path, options: RunOptions, frames: np.ndar
             sources = [record["source_index"] for record in meta["frames"]]
             flow_io.ground_truth_flow(source, ws.path("flow"), sources, gaps, frames.shape[1:3])
         else:
-            flow_io.compute_flow(frames, ws.path("flow"), options.flow, gaps, device)
+            flow_io.compute_flow(frames, ws.path("flow"), options.flow, gaps, device, options.flow_size)
 
 
 def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.ndarray, names: list[str], meta: dict,
                 after: tuple[str, ...], device: str = "cpu") -> None:
     kind, arg = priors.parse_spec(options.prior)
-    settings = {"spec": options.prior, "kind": options.prior_kind, "version": priors.PRIOR_VERSION}
+    settings = {"spec": options.prior, "kind": options.prior_kind or "depth", "version": priors.PRIOR_VERSION}
     folder = source / "prior" if kind == "simulated" else Path(arg) if kind == "folder" else None
     if folder is not None and folder.is_dir():  # recomputed priors in the same folder are noticed
         settings["content"] = content_digest(folder)
+    onnx_options = {"size": options.prior_size, "normalize": options.prior_normalize, "kind": options.prior_kind}
+    if kind == "onnx":  # another model file under the same name is noticed
+        settings |= {"size": options.prior_size, "normalize": options.prior_normalize,
+                     "content": content_digest(Path(arg))}
     with ws.stage("prior", settings, after=after) as todo:
         if not todo:
             return
@@ -193,7 +209,8 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
             if kind == "simulated" and not folder.is_dir():
                 raise FileNotFoundError(f"{folder}: no simulated prior here; --prior simulated is for folders written "
                                         "by `dynadepth synth`")
-            loaded = priors.folder_prior(folder, names, sources, "depth" if kind == "simulated" else options.prior_kind)
+            loaded = priors.folder_prior(folder, names, sources,
+                                         "depth" if kind == "simulated" else options.prior_kind or "depth")
             for name, (path, depth) in zip(names, loaded, strict=True):
                 save_npy(out / f"{name}.npy", _fit_size(depth, size, path).astype(np.float32))
         elif kind == "sfm":
@@ -203,7 +220,7 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
             points = "sparse_tracks" if ws.path("sfm", "sparse_tracks").is_dir() else "sparse"
             priors.sfm_prior(frames, names, ws.path("sfm", points), final_masks(ws, names), out)
         else:
-            priors.network_prior(kind, arg, frames, names, out, device)
+            priors.network_prior(kind, arg, frames, names, out, device, onnx_options)
 
 
 def _fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarray:
@@ -495,6 +512,8 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
     metrics = {}
     if inputs.gt_depth is not None:
         metrics = evaluate(inputs, depth)
+        if options.cameras == "gt":
+            metrics["scene_flow"] = score_scene_flow(trainer, depth, Path(options.gt), meta, inputs)
         metrics |= {"seconds": time.perf_counter() - start, "stage_seconds": ws.seconds(), "preset": preset,
                     "config": config.to_dict(), "flow": options.flow, "cameras": options.cameras,
                     "prior": options.prior} | runtime
@@ -537,6 +556,37 @@ def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
     for name, pred in (("init", inputs.prior[:, 0].numpy()), ("final", depth)):
         result[name] = evaluate_sequence(pred, inputs.gt_depth, dynamic, scale="median")
     return result
+
+
+SCENE_FLOW_GAPS = (1, 8)
+"""Gaps at which the scene flow is scored against a synthetic scene's exact one."""
+
+
+def score_scene_flow(trainer: Trainer, depth: np.ndarray, truth_folder: Path, meta: dict,
+                     inputs: ClipInputs) -> dict:
+    """3D end-point error of the motion model's scene flow S_{i->i+k} against a synthetic scene's exact
+    scene flow (evaluate.metrics.scene_flow_errors), for k in SCENE_FLOW_GAPS, over every frame i with a
+    frame k later; {} when the truth is not a synthetic scene at the working size. Scene units: the run's
+    cameras must be the ground truth's (--cameras gt)."""
+    from dynadepth.evaluate.metrics import scene_flow_errors
+
+    scene = flow_io.synthetic_scene(truth_folder)
+    if scene is None or (scene.height, scene.width) != tuple(inputs.size):
+        return {}
+    source = {r["name"]: r["source_index"] for r in meta["frames"]}
+    sources = [source[n] for n in inputs.names]
+    out = {}
+    for k in SCENE_FLOW_GAPS:
+        rows = list(range(inputs.frames - k))
+        if not rows:
+            continue
+        pred = [trainer.predict_scene_flow_over(depth, i, k) for i in rows]
+        if pred[0] is None:
+            return {}
+        truth = np.stack([scene.scene_flow(sources[i], sources[i + k]) for i in rows])
+        moving = np.stack([scene.dynamic_mask(sources[i]) for i in rows])
+        out[f"gap_{k}"] = scene_flow_errors(np.stack(pred), truth, moving)
+    return out
 
 
 def write_outputs(ws: Path, inputs: ClipInputs, depth: np.ndarray, scene_flow: np.ndarray,

@@ -54,3 +54,19 @@ def test_empty_region_and_shape_errors():
     assert m["dynamic"]["count"] == 0 and m["dynamic"]["l1_rel"] is None
     with pytest.raises(ValueError, match="shape"):
         evaluate_sequence(np.ones((1, 2, 3)), gt)
+
+
+def test_scene_flow_errors_against_exact_motion(room_clip):
+    """On a synthetic clip's exact scene flow: the truth scores 0, zero motion scores exactly 1 of the true
+    motion on moving pixels and 0 on static ones, and a prediction twice the truth scores 1 too."""
+    from dynadepth.evaluate.metrics import scene_flow_errors
+
+    truth = np.stack([room_clip.scene_flow(i, i + 1) for i in range(3)])
+    moving = room_clip.dynamic_mask[:3]
+    exact = scene_flow_errors(truth, truth, moving)
+    assert exact["static"] == 0 and exact["moving"] == 0 and exact["true_motion"] > 0
+    zero = scene_flow_errors(np.zeros_like(truth), truth, moving)
+    assert zero["static"] == 0 and zero["moving_relative"] == pytest.approx(1.0)
+    assert scene_flow_errors(2 * truth, truth, moving)["moving_relative"] == pytest.approx(1.0)
+    shifted = truth + np.array([0.0, 0.0, 0.1])  # every pixel 0.1 off: static pixels report it
+    assert scene_flow_errors(shifted, truth, moving)["static"] == pytest.approx(0.1)

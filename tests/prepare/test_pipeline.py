@@ -249,3 +249,52 @@ def test_run_settings_do_not_rerun_a_finished_optimisation(room_folder, tmp_path
     # what it computes is: another alpha trains again
     assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--set", "alpha=0.5"]) == 0
     assert json.loads((ws / "stages.json").read_text())["optimize"] != finished
+
+
+def test_real_networks_from_the_cli_onnx_prior_and_gmflow(room_folder, tmp_path, real_model):
+    """--prior onnx:FILE and --flow gmflow:FILE through the stages: the prior files are FastDepth's maps of
+    the frames, the flow is GMFlow's (close to the exact flow on most static pixels), and the settings
+    record what ran."""
+    from dynadepth.io.images import read_image
+    from dynadepth.model.onnx_depth import OnnxDepth
+    from dynadepth.prepare.flow import GroundTruthFlow, load_flow
+
+    fastdepth, gmflow = real_model("fastdepth_7.onnx"), real_model("gmflow-with-refine.pkl")
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--prior", f"onnx:{fastdepth}", "--flow", f"gmflow:{gmflow}",
+                 "--flow-size", "192", "--end", "4", "--until", "prior"]) == 0
+    stages = json.loads((ws / "stages.json").read_text())
+    assert stages["flow"]["settings"]["estimator"] == f"gmflow:{gmflow}"
+    assert stages["flow"]["settings"]["network_short_side"] == 192
+    frame = read_image(ws / "frames" / "frame_0002.png")
+    np.testing.assert_allclose(np.load(ws / "prior" / "frame_0002.npy"), OnnxDepth(fastdepth)(frame), rtol=1e-5)
+    flow, valid = load_flow(ws / "flow", 1, 2)
+    truth, visible = GroundTruthFlow(room_folder, flow.shape[:2]).pair(1, 2)
+    error = np.linalg.norm(flow - truth, axis=-1)[visible & valid]
+    assert valid.mean() > 0.5 and float(np.median(error)) < 1.0
+
+
+def test_a_learned_flow_without_weights_fails_before_any_stage(room_folder, tmp_path, capsys):
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--flow", "gmflow"]) == 2
+    assert "official GMFlow release" in capsys.readouterr().err
+    assert not (ws / "frames").exists()
+    assert main(["run", str(room_folder), "-o", str(ws), "--prior", "onnx:nowhere.onnx"]) == 2
+    assert "no such file" in capsys.readouterr().err and not (ws / "frames").exists()
+
+
+def test_scene_flow_is_scored_against_the_exact_one(room_folder, tmp_path):
+    """With ground-truth cameras the run scores its scene flow at gaps 1 and 8 (metrics.json): the static
+    motion model predicts no motion, which scores 0 on static pixels and exactly the true motion (1) on
+    moving ones; the MLP's scene flow is scored too."""
+    ws = tmp_path / "static"
+    assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--motion", "static"]) == 0
+    flow = json.loads((ws / "metrics.json").read_text())["scene_flow"]
+    assert set(flow) == {"gap_1", "gap_8"}
+    for gap in flow.values():
+        assert gap["static"] == 0 and gap["moving_relative"] == pytest.approx(1.0) and gap["true_motion"] > 0
+    assert flow["gap_8"]["true_motion"] > flow["gap_1"]["true_motion"]
+    ws = tmp_path / "mlp"
+    assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke"]) == 0
+    flow = json.loads((ws / "metrics.json").read_text())["scene_flow"]
+    assert flow["gap_1"]["static"] > 0 and np.isfinite(flow["gap_8"]["moving"])

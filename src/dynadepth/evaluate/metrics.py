@@ -83,3 +83,20 @@ def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, dynamic_mask: np.ndarray
     result["scale"] = s
     result["max_depth"] = max_depth
     return result
+
+
+def scene_flow_errors(pred: np.ndarray, truth: np.ndarray, moving: np.ndarray) -> dict:
+    """3D end-point error of scene flow against the exact one, (N, H, W, 3) each, in scene units.
+
+    ``static``: mean |S| on static pixels (the truth there is 0); ``moving``: mean |S - S_true| on moving
+    pixels, and ``moving_relative``, that mean over the mean true motion |S_true| (1 = an error as large
+    as the motion itself; a zero prediction scores exactly 1)."""
+    error = np.linalg.norm(pred - truth, axis=-1)
+    ok = np.all(np.isfinite(truth), axis=-1) & np.all(np.isfinite(pred), axis=-1)
+    out: dict = {"static": float(error[ok & ~moving].mean()) if (ok & ~moving).any() else None}
+    sel = ok & moving
+    if sel.any():
+        magnitude = float(np.linalg.norm(truth, axis=-1)[sel].mean())
+        out |= {"moving": float(error[sel].mean()), "moving_relative": float(error[sel].mean()) / max(magnitude, 1e-12),
+                "true_motion": magnitude}
+    return out

@@ -482,6 +482,23 @@ class Trainer:
         return torch.stack(out).float().cpu().numpy()
 
     @torch.no_grad()
+    def predict_scene_flow_over(self, depth: np.ndarray, i: int, k: int) -> np.ndarray | None:
+        """(H, W, 3) S_{i->i+k} in world units: frame i's points carried k steps by the scene-flow MLP
+        (X_i, then X + G(X, i), X + G(X, i + 1), ...), zero for the static model, None for the analytic
+        baseline (its scene flow exists only between frames joined by flow)."""
+        data = self.inputs
+        points = unproject(torch.from_numpy(depth[i]).to(self.device), data.K[i], data.world_from_cam[i])
+        points = points.reshape(-1, 3)
+        if self.config.motion == "static":
+            return np.zeros((*data.size, 3), np.float32)
+        if self.config.motion != "mlp":
+            return None
+        current = points
+        for step in range(k):
+            current = current + torch.cat([self._mlp_step(c, float(i + step)) for c in current.split(65536)])
+        return (current - points).reshape(*data.size, 3).float().cpu().numpy()
+
+    @torch.no_grad()
     def predict_scene_flow(self, depth: np.ndarray) -> np.ndarray:
         """(N - 1, H, W, 3) dense S_{i->i+1} in world units, from the motion model."""
         data = self.inputs

@@ -11,7 +11,8 @@ forward-backward check (:func:`chain_check`).
 Estimators: ``dis`` (OpenCV DIS refined to full resolution, the CPU default; ``dis-medium`` is
 OpenCV's MEDIUM preset), ``raft`` / ``raft-small``
 (torchvision RAFT with its standard pretrained weights, or ``raft:FILE`` / ``raft-small:FILE`` for a
-weights file on disk), ``gt`` (a Sintel-layout input: exact flow of a synthetic scene from its
+weights file on disk), ``gmflow:FILE`` (GMFlow with refinement, :mod:`dynadepth.model.gmflow`, both
+directions of a pair in one pass), ``gt`` (a Sintel-layout input: exact flow of a synthetic scene from its
 meta.json, otherwise its gap-1 .flo files).
 """
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -34,6 +36,9 @@ log = logging.getLogger(__name__)
 
 VERSION = 3
 """Bumped when an estimator's settings change, so that workspaces recompute their flow."""
+
+PROGRESS_SECONDS = 30.0
+"""Slow estimators (learned flow on a CPU) log their progress and time to go this often."""
 
 FB_THRESHOLD = 1.0
 """Forward-backward disagreement (pixels) above which a pixel counts as occluded."""
@@ -144,8 +149,29 @@ class RAFTFlow:
         return flows[-1][0, :, :h, :w].permute(1, 2, 0).cpu().numpy()
 
 
-def make_estimator(spec: str, device: str = "cpu") -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """``dis``, ``raft``, ``raft-small``, ``raft:FILE`` or ``raft-small:FILE``."""
+ESTIMATORS = "dis, dis-medium, raft, raft-small, raft:FILE, raft-small:FILE, gmflow:FILE or gt"
+
+
+def check_available(spec: str) -> None:
+    """Fail before any stage runs when a flow estimator's weights file is missing or the name is unknown."""
+    name, _, arg = spec.partition(":")
+    if name not in ("dis", "dis-medium", "raft", "raft-large", "raft-small", "gmflow", "gt"):
+        raise ValueError(f"--flow {spec}: unknown estimator; use {ESTIMATORS}")
+    if name == "gmflow":
+        from dynadepth.model.gmflow import WEIGHTS_HELP
+
+        if not arg:
+            raise ValueError(f"--flow gmflow needs a weights file, --flow gmflow:FILE ({WEIGHTS_HELP})")
+        if not Path(arg).is_file():
+            raise FileNotFoundError(f"--flow {spec}: no such file ({WEIGHTS_HELP})")
+    if name.startswith("raft") and arg and not Path(arg).is_file():
+        raise FileNotFoundError(f"--flow {spec}: no such file ({RAFT_WEIGHTS_HELP})")
+
+
+def make_estimator(spec: str, device: str = "cpu",
+                   size: int | None = None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """``dis``, ``dis-medium``, ``raft``, ``raft-small``, ``raft:FILE``, ``raft-small:FILE`` or ``gmflow:FILE``;
+    ``size``: the short side GMFlow runs at (default :data:`dynadepth.model.gmflow.MIN_SIDE`)."""
     name, _, arg = spec.partition(":")
     if name == "dis":
         return DISFlow()
@@ -153,18 +179,42 @@ def make_estimator(spec: str, device: str = "cpu") -> Callable[[np.ndarray, np.n
         return DISFlow("medium")
     if name in ("raft", "raft-large", "raft-small"):
         return RAFTFlow("small" if name == "raft-small" else "large", arg or None, device=device)
-    raise ValueError(f"--flow {spec}: unknown estimator; use dis, dis-medium, raft, raft-small, raft:FILE or gt")
+    if name == "gmflow":
+        from dynadepth.model.gmflow import GMFlowEstimator
+
+        return GMFlowEstimator(arg or None, device=device, min_side=size)
+    raise ValueError(f"--flow {spec}: unknown estimator; use {ESTIMATORS}")
 
 
-def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...], device: str = "cpu") -> None:
-    """Estimate flow for every forward pair and its backward pair; skips pairs already written."""
-    estimator = make_estimator(spec, device)
+def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...], device: str = "cpu",
+                 size: int | None = None) -> None:
+    """Estimate flow for every forward pair and its backward pair; skips pairs already written (an
+    interrupted stage continues where it stopped). Estimators that give both directions at once
+    (GMFlow) get the pairs in batches."""
+    estimator = make_estimator(spec, device, size)
     pairs = [p for p in frame_pairs(len(frames), gaps)
              if not (pair_path(out, *p).is_file() and pair_path(out, p[1], p[0]).is_file())]
-    for i, j in tqdm(pairs, desc=f"flow ({spec})", unit="pair", leave=False, disable=None):
-        forward, backward = estimator(frames[i], frames[j]), estimator(frames[j], frames[i])
-        save_pair(out, i, j, forward, backward, np.float16)
-    log.info("flow: %d pairs (x2 directions) with %s, gaps %s", len(pairs), spec, gaps)
+    batch = getattr(estimator, "batch", 1) if getattr(estimator, "bidirectional", False) else 1
+    start, logged = time.perf_counter(), time.perf_counter()
+    with tqdm(total=len(pairs), desc=f"flow ({spec})", unit="pair", leave=False, disable=None) as bar:
+        for s in range(0, len(pairs), batch):
+            chunk = pairs[s:s + batch]
+            if batch > 1 or getattr(estimator, "bidirectional", False):
+                both = estimator.both([frames[i] for i, _ in chunk], [frames[j] for _, j in chunk])
+            else:
+                both = [(estimator(frames[i], frames[j]), estimator(frames[j], frames[i])) for i, j in chunk]
+            for (i, j), (forward, backward) in zip(chunk, both, strict=True):
+                save_pair(out, i, j, forward, backward, np.float16)
+            bar.update(len(chunk))
+            done = s + len(chunk)
+            if time.perf_counter() - logged > PROGRESS_SECONDS and done < len(pairs):
+                logged = time.perf_counter()
+                rate = (logged - start) / done
+                log.info("flow: %d / %d pairs, %.2f s a pair, about %.0f s to go", done, len(pairs), rate,
+                         rate * (len(pairs) - done))
+    if pairs:
+        log.info("flow: %d pairs (x2 directions) with %s, gaps %s, in %.0f s", len(pairs), spec, gaps,
+                 time.perf_counter() - start)
     chain_check(out, len(frames), gaps)
 
 

@@ -7,6 +7,9 @@
   Intel/dpt-hybrid-midas). Relative models predict disparity; it becomes depth with a positive clamp.
 - ``midas:CHECKPOINT``: an original MiDaS v2 or v2.1-small ``.pt`` checkpoint (the paper's prior),
   built with timm (:mod:`dynadepth.model.midas`).
+- ``onnx:FILE``: any single-frame depth network exported to ONNX, through onnxruntime
+  (:mod:`dynadepth.model.onnx_depth`): input layout, size and normalisation from the model, else
+  ``--prior-size`` / ``--prior-normalize``; ``--prior-kind`` says whether it predicts depth or disparity.
 - ``folder:DIR``: precomputed per-frame depth or disparity (npy, npz, 16-bit PNG, EXR), with
   ``--prior-kind depth|disparity``; files matched by frame name, else by position.
 - ``sfm``: no network: each frame's sparse SfM depth densified by an edge-aware, image-guided
@@ -37,13 +40,13 @@ DEPTH_SUFFIXES = (".npy", ".npz", ".png", ".exr", ".pfm", ".tif", ".tiff")
 
 def parse_spec(spec: str) -> tuple[str, str]:
     kind, _, arg = spec.partition(":")
-    if kind not in ("hf", "midas", "folder", "sfm", "simulated"):
-        raise ValueError(f"--prior {spec}: unknown prior; use hf:MODEL, midas:CHECKPOINT, folder:DIR, sfm or "
-                         "simulated")
-    if kind in ("hf", "midas", "folder") and not arg:
+    if kind not in ("hf", "midas", "onnx", "folder", "sfm", "simulated"):
+        raise ValueError(f"--prior {spec}: unknown prior; use hf:MODEL, midas:CHECKPOINT, onnx:FILE, folder:DIR, "
+                         "sfm or simulated")
+    if kind in ("hf", "midas", "onnx", "folder") and not arg:
         raise ValueError(f"--prior {spec}: {kind} needs an argument, e.g. {kind}:"
                          + {"hf": "depth-anything/Depth-Anything-V2-Small-hf", "midas": "midas_v21_small_256.pt",
-                            "folder": "DIR"}[kind])
+                            "onnx": "depth_model.onnx", "folder": "DIR"}[kind])
     return kind, arg
 
 
@@ -54,6 +57,15 @@ def check_available(spec: str) -> None:
     if kind == "midas" and not Path(arg).is_file():
         raise FileNotFoundError(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
                                 "priors) and give their path")
+    if kind == "onnx":
+        if not Path(arg).is_file():
+            raise FileNotFoundError(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            from dynadepth.model.onnx_depth import INSTALL_HINT
+
+            raise ImportError(f"--prior {spec} needs onnxruntime: {INSTALL_HINT}") from None
     if kind == "folder" and not Path(arg).is_dir():
         raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
     if kind != "hf":
@@ -199,8 +211,16 @@ class NetworkPrior:
         return self.net(x)[0, 0].cpu().numpy().astype(np.float32)
 
 
-def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str], out: Path, device: str) -> None:
-    net = NetworkPrior(spec_kind, arg, device)
+def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str], out: Path, device: str,
+                  onnx_options: dict | None = None) -> None:
+    """Run a network prior (hf, midas or onnx) on every frame not yet written; ``onnx_options`` are
+    :class:`~dynadepth.model.onnx_depth.OnnxDepth`'s size, normalize and kind."""
+    if spec_kind == "onnx":
+        from dynadepth.model.onnx_depth import OnnxDepth
+
+        net = OnnxDepth(arg, device=device, **(onnx_options or {}))
+    else:
+        net = NetworkPrior(spec_kind, arg, device)
     todo = [i for i, n in enumerate(names) if not (out / f"{n}.npy").is_file()]
     for i in tqdm(todo, desc=f"prior ({spec_kind})", unit="frame", leave=False, disable=None):
         depth = net(frames[i])
