@@ -24,7 +24,7 @@ def test_windows_round_trip_and_order():
 def brute_force_shifted_attention(q, k, v, splits):
     """Per-pixel attention over the pixels in the same window of the map rolled by half a window, and in
     the same region of the unrolled map (no wrap-around), written out pixel by pixel."""
-    b, h, w, c = q.shape
+    _, h, w, c = q.shape
     wh, ww = h // splits, w // splits
     sy, sx = wh // 2, ww // 2
     out = torch.zeros_like(q)
