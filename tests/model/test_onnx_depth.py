@@ -83,7 +83,7 @@ def test_models_that_do_not_fit_name_their_inputs_and_outputs(tmp_path):
     with pytest.raises(FormatError, match=r"image0 \[1, 3, 'h', 'w'\].*image1"):
         OnnxDepth(channel_mean_model(tmp_path / "two.onnx", inputs=2))
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
-    with pytest.raises(FormatError, match="junk.onnx: onnxruntime cannot load it"):
+    with pytest.raises(FormatError, match=r"junk\.onnx: onnxruntime cannot load it"):
         OnnxDepth(tmp_path / "junk.onnx")
     with pytest.raises(FileNotFoundError, match="no such file"):
         OnnxDepth(tmp_path / "missing.onnx")
