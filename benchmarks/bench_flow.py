@@ -125,6 +125,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--pairs", type=int, default=8)
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "real", "cost"])
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -134,8 +135,11 @@ def main() -> int:
         name = spec.partition(":")[0]
         for size in args.gmflow_sizes if name == "gmflow" else [None]:
             estimators[name if size is None else f"{name} @{size}"] = make_estimator(spec, size=size)
-    result = {"benchmark": "flow", "machine": machine_info(), "synthetic": synthetic(estimators, args.scenes,
-              args.seed, args.pairs), "real": real(estimators), "cost": cost(estimators)}
+    result = {"benchmark": "flow", "machine": machine_info(),
+              "synthetic": [] if "synthetic" in args.skip else synthetic(estimators, args.scenes, args.seed,
+                                                                          args.pairs),
+              "real": [] if "real" in args.skip else real(estimators),
+              "cost": [] if "cost" in args.skip else cost(estimators)}
     text = json.dumps(result, indent=1)
     print(text)
     if args.json:

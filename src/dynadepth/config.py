@@ -56,6 +56,11 @@ class TrainConfig:
     """Weight of L_prior (constant velocity); 0 disables it (ablation 'w/o L_prior')."""
     gamma: float = 100.0
     """Weight of L_static, used only with static masks."""
+    anchor: float = 0.0
+    """Weight of L_anchor (not in the paper): on the motion masks' moving pixels, the squared difference
+    between the depth model's log correction of the prior and its median over the frame's static pixels.
+    What flow and cameras cannot determine (a moving object's distance along its rays) then stays where
+    the prior put it; 0 disables it."""
     static_mask: bool = False
     """Use the motion masks' static regions for L_static (the paper's 'w/ mask')."""
     mlp_output_scale: float = 0.01

@@ -513,7 +513,8 @@ def optimize(ws: Workspace, source: Path, options: RunOptions, config: TrainConf
     if inputs.gt_depth is not None:
         metrics = evaluate(inputs, depth)
         if options.cameras == "gt":
-            metrics["scene_flow"] = score_scene_flow(trainer, depth, Path(options.gt), meta, inputs)
+            scale = json.loads(ws.path("scale.json").read_text())["scale"]
+            metrics["scene_flow"] = score_scene_flow(trainer, depth, Path(options.gt), meta, inputs, scale)
         metrics |= {"seconds": time.perf_counter() - start, "stage_seconds": ws.seconds(), "preset": preset,
                     "config": config.to_dict(), "flow": options.flow, "cameras": options.cameras,
                     "prior": options.prior} | runtime
@@ -563,11 +564,12 @@ SCENE_FLOW_GAPS = (1, 8)
 
 
 def score_scene_flow(trainer: Trainer, depth: np.ndarray, truth_folder: Path, meta: dict,
-                     inputs: ClipInputs) -> dict:
+                     inputs: ClipInputs, scale: float) -> dict:
     """3D end-point error of the motion model's scene flow S_{i->i+k} against a synthetic scene's exact
     scene flow (evaluate.metrics.scene_flow_errors), for k in SCENE_FLOW_GAPS, over every frame i with a
-    frame k later; {} when the truth is not a synthetic scene at the working size. Scene units: the run's
-    cameras must be the ground truth's (--cameras gt)."""
+    frame k later; {} when the truth is not a synthetic scene at the working size. In the scene's units:
+    the run's cameras must be the ground truth's (--cameras gt), which the scale stage multiplied by
+    ``scale`` (scale.json) into the prior's units, so the prediction is divided by it."""
     from dynadepth.evaluate.metrics import scene_flow_errors
 
     scene = flow_io.synthetic_scene(truth_folder)
@@ -585,7 +587,7 @@ def score_scene_flow(trainer: Trainer, depth: np.ndarray, truth_folder: Path, me
             return {}
         truth = np.stack([scene.scene_flow(sources[i], sources[i + k]) for i in rows])
         moving = np.stack([scene.dynamic_mask(sources[i]) for i in rows])
-        out[f"gap_{k}"] = scene_flow_errors(np.stack(pred), truth, moving)
+        out[f"gap_{k}"] = scene_flow_errors(np.stack(pred) / scale, truth, moving)
     return out
 
 

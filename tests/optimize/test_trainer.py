@@ -315,3 +315,31 @@ def test_a_checkpoint_continues_under_other_run_settings(inputs, tmp_path, caplo
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match=r"another config \(alpha differ\)"):
         Trainer(inputs, _config(alpha=0.5)).load(tmp_path / "last.pt")
+
+
+def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surroundings(inputs):
+    """L_anchor is 0 when the depth is the prior times one factor per frame (whatever the factor), grows
+    with a moving region's own change of depth, and its gradient pulls that region back; static pixels
+    and the per-frame factor are not pulled."""
+    trainer = Trainer(inputs, _config(anchor=1.0))
+    idx = torch.arange(4)
+    prior = inputs.prior[idx]
+    moving = inputs.dynamic_mask[idx][:, None]
+    assert moving.any()
+
+    def term(depth):
+        total, count = trainer._anchor_term(idx, depth)
+        return total / count
+
+    factors = torch.tensor([0.5, 1.0, 2.0, 3.0]).view(-1, 1, 1, 1)
+    assert float(term(prior * factors)) == pytest.approx(0.0, abs=1e-10)
+    pushed = lambda d: prior * factors * torch.exp(d * moving)  # noqa: E731  moving regions d farther in log
+    assert float(term(pushed(0.5))) == pytest.approx(0.25, rel=1e-4)
+    offset = torch.tensor(0.5, requires_grad=True)
+    depth = prior * factors * torch.exp(offset * moving)
+    depth.retain_grad()
+    term(depth).backward()
+    assert float(offset.grad) > 0  # descending the gradient brings the region back toward the prior
+    assert torch.all(depth.grad[~moving.expand_as(depth)] == 0)
+    total = trainer.window_losses(0, True, 0.0)
+    assert float(total["anchor"]) == pytest.approx(0.0, abs=1e-8)  # step 0: the model reproduces the prior

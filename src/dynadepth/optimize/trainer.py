@@ -39,7 +39,7 @@ from dynadepth.runtime import Precision, choose_precision, resolve_device
 
 log = logging.getLogger(__name__)
 
-TERMS = ("total", "flow_2d", "disparity", "prior", "static")
+TERMS = ("total", "flow_2d", "disparity", "prior", "static", "anchor")
 
 
 def scene_normalizer(inputs: ClipInputs, stride: int = 4) -> SceneNormalizer:
@@ -290,10 +290,36 @@ class Trainer:
             if k == 1:
                 self._first_step_terms(sums, counts, points[sel_t], flow3d, sel, anchors, local, depth,
                                        pix[sel_t], target_uv, beta, steps)
+        if cfg.anchor > 0 and train_depth:
+            sums["anchor"], counts["anchor"] = self._anchor_term(idx, depth)
         out = {t: sums[t] / counts[t].clamp_min(1.0) for t in TERMS[1:]}
         out["total"] = (out["flow_2d"] + cfg.alpha * out["disparity"] + beta * out["prior"]
-                        + (cfg.gamma * out["static"] if cfg.static_mask else 0.0))
+                        + (cfg.gamma * out["static"] if cfg.static_mask else 0.0) + cfg.anchor * out["anchor"])
         return out
+
+    def _anchor_term(self, idx: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
+        """(sum, count) of L_anchor over the window's moving pixels: (c(x) - m_i)^2, c = log(D / prior) the
+        depth model's correction and m_i its median over frame i's static pixels (held fixed), so that a
+        moving region keeps the prior's depth relative to its corrected surroundings unless the other
+        terms pay for moving it. Flow and cameras fix the static scene's depth, not a moving object's
+        distance along its rays: without this term the scene-flow MLP absorbs any such distance and the
+        objects drift (with a real prior, to the correction's bound)."""
+        data = self.inputs
+        moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
+        if moving is None:
+            zero = depth.new_zeros(())
+            return zero, zero
+        moving = moving[idx.to(moving.device)].to(self.device)  # (F, H, W)
+        correction = (depth[:, 0].clamp_min(1e-6) / data.prior[idx.to(data.prior.device), 0].to(self.device)).log()
+        total, count = depth.new_zeros(()), depth.new_zeros(())
+        for f in range(len(idx)):
+            if not moving[f].any() or moving[f].all():
+                continue
+            reference = correction[f][~moving[f]].detach().median()
+            deviation = correction[f][moving[f]] - reference
+            total = total + (deviation * deviation).sum()
+            count = count + deviation.numel()
+        return total, count
 
     def _first_step_terms(self, sums, counts, points, now, sel, anchors, local, depth, pix, target_uv, beta, steps):
         """L_prior (constant velocity over steps i->i+1->i+2) and L_static, on the gap-1 pairs."""
@@ -453,7 +479,8 @@ class Trainer:
 
     def load(self, path: Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)
-        saved = state["config"]
+        # a field added since the checkpoint was made counts as its default (what that run used)
+        saved = TrainConfig().to_dict() | state["config"]
         if {k: v for k, v in saved.items() if k not in RUNTIME_FIELDS} != self.config.identity():
             changed = sorted(k for k, v in self.config.identity().items() if saved.get(k) != v)
             raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
