@@ -1,0 +1,81 @@
+"""The method with a REAL network's prior on exact ground truth: how much better than the prior it gets.
+
+    python benchmarks/bench_prior.py [--scenes room cube] [--seeds 11 12 13] [--prior onnx:FILE]
+                                     [--set KEY=VALUE ...] [--threads N] [--workdir DIR] [--json OUT]
+
+Each scene (48 frames, 128x224) is rendered at each seed and run through the pipeline with ground-truth
+cameras and flow and the given prior (default FastDepth, ``shared/models/fastdepth_7.onnx`` beside the
+checkout: trained on NYU, metric, blurry, with a domain gap), ``fast`` preset: L1 rel Full / Dynamic /
+Static of the prior and of the final depth (one median scale per sequence), the relative change, and
+the scene flow's 3D end-point error against the exact one (gaps 1 and 8, static pixels in scene units,
+moving pixels relative to the true motion). Targets: ours at least 30% better than the prior on Full,
+and on Dynamic never worse than it. Prints JSON, then a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+from dynadepth.config import make_config
+from dynadepth.pipeline import RunOptions, run
+from dynadepth.runtime import describe_machine, machine_info, set_threads
+from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+
+
+def one(scene: str, seed: int, args, root: Path) -> dict:
+    folder = root / f"{scene}_{seed}"
+    if not (folder / "meta.json").is_file():
+        write_sintel_folder(render_clip(make_scene(scene, seed=seed)), folder)
+    ws = root / f"ws_{scene}_{seed}"
+    metrics = run(folder, ws, make_config("fast", args.set, prior=args.prior), options=RunOptions(prior=args.prior))
+    row = {"scene": scene, "seed": seed}
+    for key in ("init", "final"):
+        row[key] = {region: metrics[key][region]["l1_rel"] for region in ("full", "dynamic", "static")}
+    row["change"] = {r: row["final"][r] / row["init"][r] - 1 for r in row["init"] if row["init"][r]}
+    row["scene_flow"] = metrics.get("scene_flow", {})
+    row["seconds"] = metrics.get("seconds")
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", nargs="+", default=["room", "cube"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[11, 12, 13])
+    parser.add_argument("--prior", default=f"onnx:{SHARED / 'models' / 'fastdepth_7.onnx'}")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--threads", type=int)
+    parser.add_argument("--workdir", type=Path)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    set_threads(args.threads)
+    root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_prior_"))
+    rows = [one(scene, seed, args, root) for scene in args.scenes for seed in args.seeds]
+    result = {"benchmark": "prior", "machine": machine_info(), "prior": args.prior, "overrides": args.set,
+              "rows": rows}
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.json:
+        args.json.write_text(text)
+    print(f"\n{args.prior} {' '.join(args.set)} on {describe_machine(result['machine'])}\n")
+    print("| scene | seed | prior Full / Dynamic / Static | ours Full / Dynamic / Static | change Full / Dynamic | "
+          "scene flow gap 1: static, moving (of motion) | gap 8 |\n|---|---|---|---|---|---|---|")
+    for r in rows:
+        a, b, c = r["init"], r["final"], r["change"]
+        flow = [f"{g['static']:.4f}, {g['moving_relative']:.2f}" if g.get("moving") is not None else "-"
+                for g in (r["scene_flow"].get("gap_1", {}), r["scene_flow"].get("gap_8", {}))]
+        print(f"| {r['scene']} | {r['seed']} | {a['full']:.3f} / {a['dynamic']:.3f} / {a['static']:.3f} | "
+              f"{b['full']:.3f} / {b['dynamic']:.3f} / {b['static']:.3f} | {c['full']:+.0%} / {c['dynamic']:+.0%} | "
+              f"{flow[0]} | {flow[1]} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
