@@ -61,6 +61,9 @@ class TrainConfig:
     between the depth model's log correction of the prior and its median over the frame's static pixels.
     What flow and cameras cannot determine (a moving object's distance along its rays) then stays where
     the prior put it; 0 disables it."""
+    anchor_form: str = "l1"
+    """L_anchor's penalty of a moving pixel's deviation d: l1 (sqrt(d^2 + 0.02^2) - 0.02, a constant pull)
+    or l2 (d^2, which also blocks the large corrections an observable motion calls for)."""
     static_mask: bool = False
     """Use the motion masks' static regions for L_static (the paper's 'w/ mask')."""
     mlp_output_scale: float = 0.01
@@ -95,6 +98,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         self.bf16 = parse_precision(self.bf16, "bf16")
         self.bf16_depth = parse_precision(self.bf16_depth, "bf16_depth")
+        if self.anchor_form not in ("l1", "l2"):
+            raise ValueError(f"anchor_form={self.anchor_form!r}: use l1 or l2")
         if self.disparity_form not in ("disparity", "log"):
             raise ValueError(f"disparity_form={self.disparity_form!r}: use disparity (the paper's L_disp) or log")
         if self.detail_kernel < 0 or (self.detail_kernel and self.detail_kernel % 2 == 0):

@@ -321,7 +321,7 @@ def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surro
     """L_anchor is 0 when the depth is the prior times one factor per frame (whatever the factor), grows
     with a moving region's own change of depth, and its gradient pulls that region back; static pixels
     and the per-frame factor are not pulled."""
-    trainer = Trainer(inputs, _config(anchor=1.0))
+    trainer = Trainer(inputs, _config(anchor=1.0, anchor_form="l2"))
     idx = torch.arange(4)
     prior = inputs.prior[idx]
     moving = inputs.dynamic_mask[idx][:, None]
@@ -343,3 +343,6 @@ def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surro
     assert torch.all(depth.grad[~moving.expand_as(depth)] == 0)
     total = trainer.window_losses(0, True, 0.0)
     assert float(total["anchor"]) == pytest.approx(0.0, abs=1e-8)  # step 0: the model reproduces the prior
+    trainer.config = dataclasses.replace(trainer.config, anchor_form="l1")  # a constant pull beyond 2%
+    assert float(term(pushed(0.5))) == pytest.approx(np.hypot(0.5, 0.02) - 0.02, rel=1e-4)
+    assert float(term(pushed(-1.0))) == pytest.approx(np.hypot(1.0, 0.02) - 0.02, rel=1e-4)

@@ -39,6 +39,9 @@ from dynadepth.runtime import Precision, choose_precision, resolve_device
 
 log = logging.getLogger(__name__)
 
+ANCHOR_SMOOTH = 0.02
+"""L_anchor's l1 form is sqrt(d^2 + e^2) - e with e this (log depth): quadratic within +-2%, linear beyond."""
+
 TERMS = ("total", "flow_2d", "disparity", "prior", "static", "anchor")
 
 
@@ -298,12 +301,14 @@ class Trainer:
         return out
 
     def _anchor_term(self, idx: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
-        """(sum, count) of L_anchor over the window's moving pixels: (c(x) - m_i)^2, c = log(D / prior) the
+        """(sum, count) of L_anchor over the window's moving pixels: rho(c(x) - m_i), c = log(D / prior) the
         depth model's correction and m_i its median over frame i's static pixels (held fixed), so that a
         moving region keeps the prior's depth relative to its corrected surroundings unless the other
         terms pay for moving it. Flow and cameras fix the static scene's depth, not a moving object's
         distance along its rays: without this term the scene-flow MLP absorbs any such distance and the
-        objects drift (with a real prior, to the correction's bound)."""
+        objects drift (with a real prior, to the correction's bound). rho is the squared difference
+        (``anchor_form = l2``) or a smooth absolute value (``l1``): a constant pull that weak evidence
+        cannot overcome but strong evidence (an object whose constant velocity fixes its depth) can."""
         data = self.inputs
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
         if moving is None:
@@ -317,7 +322,11 @@ class Trainer:
                 continue
             reference = correction[f][~moving[f]].detach().median()
             deviation = correction[f][moving[f]] - reference
-            total = total + (deviation * deviation).sum()
+            if self.config.anchor_form == "l1":  # smooth near 0, a constant pull beyond ANCHOR_SMOOTH
+                cost = (deviation * deviation + ANCHOR_SMOOTH**2).sqrt() - ANCHOR_SMOOTH
+            else:
+                cost = deviation * deviation
+            total = total + cost.sum()
             count = count + deviation.numel()
         return total, count
 
