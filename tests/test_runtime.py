@@ -18,6 +18,7 @@ from dynadepth.runtime import choose_precision, parse_precision
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv(runtime.CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setattr(runtime, "machine_busy", lambda: 0.0)  # whatever else runs beside the tests
     before = torch.get_num_threads()
     yield tmp_path / "cache" / "precision.json"
     runtime.set_threads(None)
@@ -63,6 +64,26 @@ def test_auto_picks_the_faster_precision_per_network_and_caches_it(cache, monkey
     other = choose_precision({"mlp": "auto", "depth": "auto"}, {"mlp": slow_bf16, "depth": fast_bf16},
                              torch.device("cpu"), "shape B")
     assert other.source == "measured"  # another batch shape is measured on its own
+
+
+def test_a_choice_measured_on_a_busy_machine_is_not_cached(cache, monkeypatch):
+    """Timings taken beside other work (where fewer threads can look faster) decide this run only."""
+    monkeypatch.setattr(runtime, "machine_busy", lambda: 3.2)
+    work = {"mlp": Timed(fp32_ms=20, bf16_ms=360)}
+    assert choose_precision({"mlp": "auto"}, work, torch.device("cpu"), "shape A").source == "measured"
+    assert not cache.is_file()
+    assert choose_precision({"mlp": "auto"}, work, torch.device("cpu"), "shape A").source == "measured"
+    monkeypatch.setattr(runtime, "machine_busy", lambda: 0.0)
+    choose_precision({"mlp": "auto"}, work, torch.device("cpu"), "shape A")
+    assert cache.is_file()
+
+
+def test_busy_means_load_beyond_the_runs_own_cores(monkeypatch):
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    monkeypatch.setattr(runtime.os, "getloadavg", lambda: (2.4, 0.0, 0.0))
+    assert runtime.machine_busy() == 0.0
+    monkeypatch.setattr(runtime.os, "getloadavg", lambda: (3.1, 0.0, 0.0))
+    assert runtime.machine_busy() == pytest.approx(3.1)
 
 
 def test_forced_settings_measure_nothing_where_the_cpu_has_bf16(cache, monkeypatch):

@@ -246,9 +246,15 @@ def choose_precision(requested: dict[str, str], workloads: dict[str, Workload], 
         torch.set_num_threads(choice.threads)
         log.info("precision: %s (measured earlier on this machine; cache %s)", choice.describe(), _cache_file())
     else:
+        busy = machine_busy()
         choice = _measure(requested, workloads, to_measure, threads_fixed)
-        _write_cache(key, choice)
-        log.info("precision: %s (measured now on %s)", choice.describe(), describe_machine(machine_info("cpu")))
+        if busy:  # timings taken beside other work (e.g. fewer threads looking faster) are not kept
+            log.info("precision: %s (measured now on %s; not cached: the machine was busy, load average %.1f "
+                     "on %d cores)", choice.describe(), describe_machine(machine_info("cpu")), busy,
+                     available_cores())
+        else:
+            _write_cache(key, choice)
+            log.info("precision: %s (measured now on %s)", choice.describe(), describe_machine(machine_info("cpu")))
     for n in names:
         if requested[n] == "true" and cpu_has_bf16() is False:
             fp32, bf16 = choice.timings_ms.get(f"{n}_fp32"), choice.timings_ms.get(f"{n}_bf16_est",
@@ -294,6 +300,20 @@ def _measure(requested: dict[str, str], workloads: dict[str, Workload], to_measu
         flags[name] = requested[name] == "true" or bf16 <= BF16_WIN * full
     return Precision(flags.get("mlp", False), flags.get("depth", False), threads, "cpu", "measured",
                      {k: round(v, 2) for k, v in timings.items()})
+
+
+BUSY_LOAD = 0.5
+"""Runnable processes beyond one per available core (the run's own threads) that make the machine busy."""
+
+
+def machine_busy() -> float:
+    """The 1-minute load average when it exceeds the available cores by BUSY_LOAD (other work running
+    beside a run that uses every core), else 0."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # not on every platform
+        return 0.0
+    return load if load > available_cores() + BUSY_LOAD else 0.0
 
 
 def _cache_file() -> Path:
