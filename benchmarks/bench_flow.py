@@ -125,6 +125,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--pairs", type=int, default=8)
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--device", default="cpu", help="where learned flow runs (cpu, cuda)")
     parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "real", "cost"])
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
@@ -134,8 +135,8 @@ def main() -> int:
     for spec in args.estimators:
         name = spec.partition(":")[0]
         for size in args.gmflow_sizes if name == "gmflow" else [None]:
-            estimators[name if size is None else f"{name} @{size}"] = make_estimator(spec, size=size)
-    result = {"benchmark": "flow", "machine": machine_info(),
+            estimators[name if size is None else f"{name} @{size}"] = make_estimator(spec, args.device, size)
+    result = {"benchmark": "flow", "machine": machine_info(args.device),
               "synthetic": [] if "synthetic" in args.skip else synthetic(estimators, args.scenes, args.seed,
                                                                           args.pairs),
               "real": [] if "real" in args.skip else real(estimators),

@@ -4,7 +4,8 @@
 #      in $WHEELS (default .gpu_wheels/, made with `make gpu-wheels` on a machine with the package index)
 #      for the packages the GPU image does not ship (PyAV, pycolmap, OpenEXR);
 #   2. runs the test suite's CUDA-marked tests (CPU against CUDA: one window's losses and gradients, a short run);
-#   3. times the demo's method run (room, 48 frames 128x224, fast preset, GT cameras and flow) and the 60-frame
+#   3. times GMFlow on the GPU (benchmarks/bench_flow.py, cost only) when its weights lie in shared/models;
+#   4. times the demo's method run (room, 48 frames 128x224, fast preset, GT cameras and flow) and the 60-frame
 #      224x384 clip from its mp4 through every stage (benchmarks/bench_clip.py), on the GPU.
 # Usage: bash benchmarks/gpu_check.sh [OUT_DIR]   (results in OUT_DIR/gpu_check.json, default $OUT or ./gpu_check)
 set -uo pipefail
@@ -35,6 +36,12 @@ start=$(date +%s)
 "$python" -m pytest -q -m cuda tests/test_cuda.py -p no:cacheprovider | tee "$out/cuda_tests.txt"
 tests_rc=${PIPESTATUS[0]}
 tests_s=$(( $(date +%s) - start ))
+
+gmflow="${GMFLOW:-../shared/models/gmflow-with-refine.pkl}"
+if [ -f "$gmflow" ]; then
+  "$python" benchmarks/bench_flow.py --skip synthetic real --device cuda --estimators dis "gmflow:$gmflow" \
+    --json "$out/flow_cost.json" | tail -8
+fi
 
 work="$out/work"
 demo_rc=127 demo_s=0 clip_rc=127

@@ -56,3 +56,20 @@ def test_a_short_run_agrees_on_cpu_and_cuda(inputs):
         l1[device] = evaluate_sequence(trainer.predict_depth(), inputs.gt_depth,
                                        inputs.dynamic_mask.numpy())["full"]["l1_rel"]
     assert abs(l1["cuda"] - l1["cpu"]) <= 0.05 * l1["cpu"], l1
+
+
+def test_gmflow_gives_the_same_flow_on_cuda(room_clip, real_model, strict_fp32):
+    """GMFlow (real weights) on the GPU: the same flow as on the CPU, both directions, batched."""
+    import numpy as np
+
+    from dynadepth.io.images import to_uint8
+    from dynadepth.model.gmflow import GMFlowEstimator
+
+    frames = [to_uint8(room_clip.rgb[i]) for i in range(4)]
+    out = {}
+    for device in ("cpu", "cuda"):
+        estimator = GMFlowEstimator(real_model("gmflow-with-refine.pkl"), device=device, min_side=128)
+        out[device] = estimator.both(frames[:3], frames[1:])
+    for (fc, bc), (fg, bg) in zip(out["cpu"], out["cuda"], strict=True):
+        np.testing.assert_allclose(fg, fc, atol=0.05)
+        np.testing.assert_allclose(bg, bc, atol=0.05)
