@@ -184,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "and the runs go")
     ev.add_argument("--methods", help="comma-separated subset of prior,cvd,analytic,ours-noprior,ours,ours-mask "
                     "(default all)")
-    ev.add_argument("--flow", default="dis", help="dis | dis-medium | raft | raft-small | raft:FILE | gt (default dis)")
+    ev.add_argument("--flow", default="dis", help="dis | dis-medium | raft | raft-small | raft:FILE | gmflow:FILE | gt "
+                    "(default dis)")
     ev.add_argument("--cameras", default="gt", choices=["gt", "sfm"], help="default gt (the data's .cam files)")
     ev.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
     ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
