@@ -111,6 +111,17 @@ def test_checkpoint_of_another_config_is_refused(inputs, tmp_path):
         Trainer(inputs, _config(alpha=0.5)).load(tmp_path / "last.pt")
 
 
+def test_a_checkpoint_from_before_a_new_field_loads_with_that_fields_default(inputs, tmp_path):
+    trainer = Trainer(inputs, _config())
+    state = trainer.state()
+    for added in ("anchor", "anchor_form"):  # as a checkpoint written before these fields existed
+        del state["config"][added]
+    torch.save(state, tmp_path / "old.pt")
+    Trainer(inputs, _config()).load(tmp_path / "old.pt")  # the defaults are what that run used
+    with pytest.raises(ValueError, match="anchor differ"):
+        Trainer(inputs, _config(anchor=0.5)).load(tmp_path / "old.pt")
+
+
 def _plain_reference(trainer, start):
     """The paper's losses written plainly: every pair of the window on its own, every pixel, summed."""
     data, cfg = trainer.inputs, trainer.config
