@@ -353,7 +353,7 @@ def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surro
     assert float(offset.grad) > 0  # descending the gradient brings the region back toward the prior
     assert torch.all(depth.grad[~moving.expand_as(depth)] == 0)
     total = trainer.window_losses(0, True, 0.0)
-    assert float(total["anchor"]) == pytest.approx(0.0, abs=1e-8)  # step 0: the model reproduces the prior
+    assert float(total["anchor"].detach()) == pytest.approx(0.0, abs=1e-8)  # step 0: the model reproduces the prior
     trainer.config = dataclasses.replace(trainer.config, anchor_form="l1")  # a constant pull beyond 2%
     assert float(term(pushed(0.5))) == pytest.approx(np.hypot(0.5, 0.02) - 0.02, rel=1e-4)
     assert float(term(pushed(-1.0))) == pytest.approx(np.hypot(1.0, 0.02) - 0.02, rel=1e-4)
