@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import onnx  # in the [dev] extra: the tiny test models are built with it
 import pytest
+from onnx import TensorProto, helper
 
 from dynadepth.io.errors import FormatError
 from dynadepth.model.onnx_depth import OnnxDepth
-
-onnx = pytest.importorskip("onnx")
-from onnx import TensorProto, helper  # noqa: E402
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
 IMAGENET_STD = np.array([0.229, 0.224, 0.225])
