@@ -5,23 +5,25 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_output
 
-.PHONY: setup demo test lint bench clean browser gpu-wheels
+.PHONY: setup demo test lint bench clean browser gpu-wheels lock
 
 setup: $(STAMP)
 
-# torch/torchvision are pinned (pyproject.toml); installing them first keeps pip from resolving another build.
+# Reproducible: every package at the version constraints.txt pins (pyproject.toml itself states ranges).
+# torch/torchvision go first, so that pip takes the pinned build (from a local wheel cache where there is
+# one) before resolving anything else.
 # torch's CUDA build and its libraries take about 6 GiB in .venv: say so up front rather than let pip die
 # half-way with "No space left on device".
 NEED_GIB := 7
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || { \
 	  free=$$(df -Pk . | awk 'NR==2 {print int($$4 / 1048576)}'); \
 	  [ "$$free" -ge $(NEED_GIB) ] || { echo "setup needs about $(NEED_GIB) GiB free here for .venv" \
 	    "(torch 2.14.1 and its CUDA libraries); $$(pwd) has $$free GiB: free some space and run make again" >&2; exit 1; }; }
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet --no-cache-dir torch==2.14.1 torchvision==0.29.1
-	$(BIN)/python -m pip install --quiet --no-cache-dir -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-cache-dir -c constraints.txt torch torchvision
+	$(BIN)/python -m pip install --quiet --no-cache-dir -c constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
 demo: $(STAMP)
@@ -34,12 +36,22 @@ test: $(STAMP) lint browser
 	$(BIN)/python -m pytest -q
 
 # The report test opens WS/report.html in headless Chromium (Debian packages chromium, chromium-driver).
-SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+# As root (CI) it is installed; otherwise the test is skipped with a message.
 browser:
 	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || { \
-	  echo "installing headless Chromium for the report test (apt-get install chromium chromium-driver)"; \
-	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq \
-	    chromium chromium-driver >/dev/null; }
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing headless Chromium for the report test (apt-get install chromium chromium-driver)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; \
+	  else \
+	    echo "note: chromium and chromedriver not found; the report test will be skipped" \
+	      "(sudo apt-get install chromium chromium-driver to run it)"; \
+	  fi; }
+
+# Re-pin constraints.txt from the current .venv (after changing a range in pyproject.toml and installing).
+lock: $(STAMP)
+	{ echo "# The exact set of packages that \`make setup\` installs (Python 3.11, Linux x86-64): pip install -c constraints.txt."; \
+	  echo "# Regenerate with \`make lock\` after changing pyproject.toml's ranges. Package metadata itself pins nothing."; \
+	  $(BIN)/python -m pip freeze --exclude-editable | grep -viE '^dynadepth'; } > constraints.txt
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_synth.py

@@ -111,16 +111,64 @@ def _models_folder():
 def real_model():
     """real_model("fastdepth_7.onnx") -> the path of a real pretrained network's file (from
     $DYNADEPTH_MODELS, else shared/models beside the checkout). Missing: the test is skipped with what is
-    missing, except under CI=true, where it fails: CI must exercise the real networks."""
+    missing (under CI=true a skip fails the run: see pytest_terminal_summary)."""
 
     def find(name: str):
         path = _models_folder() / name
         if not path.is_file():
             message = (f"real network file {path} not found (set {MODELS_ENV} to the folder holding {name}; "
                        "see the README, 'Real networks')")
-            if os.environ.get("CI", "").lower() == "true":
-                pytest.fail(message)
             pytest.skip(message)
         return path
 
     return find
+
+
+@pytest.fixture(autouse=True)
+def _needs(request):
+    """@pytest.mark.needs("transformers", ...): skipped, naming the extra to install, when a module of an
+    optional extra (dynadepth.extras) or a test-only package is missing."""
+    marker = request.node.get_closest_marker("needs")
+    if marker is None:
+        return
+    import importlib.util
+
+    from dynadepth.extras import EXTRAS, install_hint
+
+    for module in marker.args:
+        if importlib.util.find_spec(module) is None:
+            extra = next((e for e, entries in EXTRAS.items() if any(m == module for m, _, _ in entries)), "dev")
+            pytest.skip(f"needs {module}: {install_hint(extra)}")
+
+
+ALLOWED_SKIPS = ("cuda",)
+"""Markers of the tests that may skip under CI=true: CI machines have no GPU."""
+
+
+_ALLOWED_IDS = pytest.StashKey[set]()
+
+
+def _ci() -> bool:
+    return os.environ.get("CI", "").lower() == "true"
+
+
+def pytest_collection_modifyitems(config, items):
+    config.stash[_ALLOWED_IDS] = {item.nodeid for item in items
+                                  if any(item.get_closest_marker(m) for m in ALLOWED_SKIPS)}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Under CI=true every part (extras, real networks, the browser) must be there: a skipped test other
+    than a GPU test fails the run, naming what was missing."""
+    if not _ci():
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is None:
+        return
+    allowed = session.config.stash.get(_ALLOWED_IDS, set())
+    skipped = [r for r in reporter.stats.get("skipped", []) if r.nodeid not in allowed]
+    if skipped:
+        for r in skipped:
+            reason = r.longrepr[2] if isinstance(r.longrepr, tuple) else str(r.longrepr)
+            reporter.write_line(f"CI=true: skipped without a GPU reason: {r.nodeid}: {reason}", red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -272,6 +272,7 @@ def test_keyframe_masks_are_read_by_frame_name_or_index_and_bad_names_are_refuse
         read_keyframe_masks(tmp_path / "nothing", names, (16, 20))
 
 
+@pytest.mark.needs("yaml")
 def test_segment_from_keyframe_masks_through_the_cli_follows_the_moving_objects(truth_workspace, room_clip, seed):
     import cv2
 

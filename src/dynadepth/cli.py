@@ -8,6 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
+from dynadepth.extras import MissingExtra, require
+
 log = logging.getLogger("dynadepth")
 
 
@@ -201,6 +203,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "after the other)")
     ev.add_argument("--threads", type=int, help="torch threads per run (default: all cores with --jobs 1, "
                     "else cores / jobs)")
+
+    doctor = sub.add_parser("doctor", help="what this machine can run before a long run: versions, devices, the "
+                            "precision auto picks, disk, which priors / flows / weights are ready, what to install")
+    doctor.add_argument("-o", "--output", type=Path, help="where the workspace will go (free disk is checked there; "
+                        "default the current folder)")
+    doctor.add_argument("--weights", type=Path, nargs="*", default=[], metavar="FILE",
+                        help="weights files to check (ONNX depth models, GMFlow / RAFT / MiDaS checkpoints)")
+    doctor.add_argument("--json", action="store_true", help="print the report as JSON")
+    doctor.add_argument("--no-probe", action="store_true", help="skip the short fp32 / bf16 timing")
 
     demo = sub.add_parser("demo", help="the demo: render 'room', run the method and baselines, print a table")
     _add_synth_args(demo, default_out="demo_output")
@@ -406,6 +417,14 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from dynadepth.doctor import collect, format_report
+
+    info = collect(args.output, args.weights, probe=not args.no_probe)
+    print(json.dumps(info, indent=2) if args.json else format_report(info))
+    return 0
+
+
 def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -450,8 +469,7 @@ def cmd_apps(args: argparse.Namespace) -> int:
         if args.proxies is not None:
             proxies = load_proxies(args.proxies)
         else:
-            import yaml
-
+            yaml = require("yaml", "writing proxies.yaml")
             masks = read_keyframe_masks(args.keyframe_masks, results.names, results.depth.shape[1:])
             proxies = fit_box_proxies(results, masks, margin=args.margin, depth_margin=args.depth_margin)
             out.mkdir(parents=True, exist_ok=True)
@@ -528,7 +546,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 COMMANDS = {"synth": cmd_synth, "synth-suite": cmd_synth_suite, "eval": cmd_eval, "demo": cmd_demo,
             "run": cmd_run, "export": cmd_export, "viz": cmd_viz, "view": cmd_view, "apps": cmd_apps,
-            "bench": cmd_bench}
+            "bench": cmd_bench, "doctor": cmd_doctor}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -536,6 +554,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
+    if sys.stderr.isatty():  # the bars show the progress; its log lines go to WS/run.log only
+        from dynadepth.progress import HideProgressOnTerminal
+
+        for handler in logging.getLogger().handlers:
+            handler.addFilter(HideProgressOnTerminal())
     try:
         if args.command in ("run", "bench", "demo"):
             from dynadepth.runtime import describe_machine, set_threads
@@ -543,7 +566,7 @@ def main(argv: list[str] | None = None) -> int:
             set_threads(args.threads)
             log.info("machine: %s", describe_machine())
         return COMMANDS[args.command](args)
-    except (ValueError, FileNotFoundError, OSError, RuntimeError) as exc:
+    except (ValueError, FileNotFoundError, OSError, RuntimeError, MissingExtra) as exc:
         log.debug("failed", exc_info=True)
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -32,6 +32,7 @@ from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import calibrate, triangulate_from_flow
 from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
+from dynadepth.progress import log_to_file
 from dynadepth.runtime import colmap_threads, machine_info, resolve_device
 from dynadepth.viz.colormap import colorize_depth
 
@@ -104,6 +105,14 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     if options.until not in ("frames", "flow"):
         priors.check_available(options.prior)
     ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
+    with log_to_file(ws.root / "run.log"):
+        log.info("run: %s -> %s (preset %s, flow %s, prior %s, cameras %s)", source, ws.root, preset, options.flow,
+                 options.prior, options.cameras)
+        return _run_stages(ws, source, options, config, preset, require_checkpoint, start)
+
+
+def _run_stages(ws: Workspace, source: Path, options: RunOptions, config: TrainConfig, preset: str,
+                require_checkpoint: bool, start: float) -> dict:
     distortion = cam_io.parse_distortion(options.intrinsics)
     if distortion is not None:
         options.selection.undistort = (cam_io.parse_intrinsics(options.intrinsics), distortion)

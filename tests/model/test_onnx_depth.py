@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
-import onnx  # in the [dev] extra: the tiny test models are built with it
 import pytest
-from onnx import TensorProto, helper
 
-from dynadepth.io.errors import FormatError
-from dynadepth.model.onnx_depth import OnnxDepth
+onnx = pytest.importorskip("onnx", reason="the tiny test models are built with onnx: pip install 'dynadepth[dev]'")
+pytest.importorskip("onnxruntime", reason="--prior onnx needs onnxruntime: pip install 'dynadepth[onnx]'")
+from onnx import TensorProto, helper  # noqa: E402
+
+from dynadepth.io.errors import FormatError  # noqa: E402
+from dynadepth.model.onnx_depth import OnnxDepth  # noqa: E402
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
 IMAGENET_STD = np.array([0.229, 0.224, 0.225])

@@ -251,6 +251,7 @@ def test_run_settings_do_not_rerun_a_finished_optimisation(room_folder, tmp_path
     assert json.loads((ws / "stages.json").read_text())["optimize"] != finished
 
 
+@pytest.mark.needs("onnxruntime")
 def test_real_networks_from_the_cli_onnx_prior_and_gmflow(room_folder, tmp_path, real_model):
     """--prior onnx:FILE and --flow gmflow:FILE through the stages: the prior files are FastDepth's maps of
     the frames, the flow is GMFlow's (close to the exact flow on most static pixels), and the settings

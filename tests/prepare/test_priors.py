@@ -106,6 +106,7 @@ def _tiny_depth_anything(folder):
     return model
 
 
+@pytest.mark.needs("transformers")
 def test_transformers_depth_models_load_from_a_local_folder(tmp_path):
     import torch.nn.functional as F
 
@@ -125,6 +126,7 @@ def test_transformers_depth_models_load_from_a_local_folder(tmp_path):
     np.testing.assert_allclose(depth, disparity_to_depth(raw.numpy()), rtol=1e-4)
 
 
+@pytest.mark.needs("transformers")
 def test_finetuning_starts_at_the_network_prior_and_trains_its_weights(tmp_path):
     from dynadepth.model.depth import FinetuneDepth
     from dynadepth.model.pretrained import load_network
@@ -141,12 +143,14 @@ def test_finetuning_starts_at_the_network_prior_and_trains_its_weights(tmp_path)
     assert grads and any(g.abs().sum() > 0 for g in grads)
 
 
+@pytest.mark.needs("transformers")
 def test_a_missing_hf_model_says_what_to_do(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(RuntimeError, match="--prior sfm"):
         NetworkPrior("hf", str(tmp_path / "no-such-model"))
 
 
+@pytest.mark.needs("timm")
 def test_midas_checkpoints_load_through_the_user_path(tmp_path):
     from dynadepth.model.midas import MiDaS
 

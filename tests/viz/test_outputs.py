@@ -71,7 +71,8 @@ def _browser():
 
     chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
     if not chromium or not driver:
-        pytest.fail("headless Chromium is needed: `make test` installs it (apt-get install chromium chromium-driver)")
+        pytest.skip("headless Chromium not found: apt-get install chromium chromium-driver (`make test` does "
+                    "it when run as root)")
     options = Options()
     for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files"):
         options.add_argument(flag)
@@ -79,6 +80,7 @@ def _browser():
     return webdriver.Chrome(service=Service(driver), options=options)
 
 
+@pytest.mark.browser
 def test_the_report_opens_from_disk_and_its_images_and_videos_load(truth_workspace):
     assert main(["viz", str(truth_workspace)]) == 0
     report = truth_workspace / "report.html"
@@ -108,6 +110,7 @@ def test_the_report_opens_from_disk_and_its_images_and_videos_load(truth_workspa
     assert svg == 4  # total, flow_2d, disparity, prior (static is zero throughout)
 
 
+@pytest.mark.needs("rerun")
 def test_the_rerun_recording_holds_the_cameras_points_depth_and_scene_flow(truth_workspace, room_clip):
     import rerun.chunk as chunk
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.apps.keyframes import pose
+from dynadepth.extras import require
 from dynadepth.synthetic.scene import Primitive, Trajectory
 from dynadepth.synthetic.texture import SolidTexture
 
@@ -51,10 +52,7 @@ class InsertedObject:
 
 
 def _load_mesh(path: str | None, scale: float):
-    try:
-        import trimesh
-    except ImportError as exc:  # pragma: no cover - trimesh is a dependency
-        raise RuntimeError("mesh insertion needs trimesh (pip install trimesh)") from exc
+    trimesh = require("trimesh", "inserting a mesh file")
     if path is None or not Path(path).is_file():
         raise FileNotFoundError(f"{path}: no such mesh file (obj, ply, stl, glb, ...)")
     mesh = trimesh.load(path, force="mesh")

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from dynadepth.extras import MissingExtra, require
+
 
 def read_spec(path: str | Path, what: str):
     """A JSON or YAML file (by suffix: .yaml / .yml are YAML) parsed, with errors naming the file."""
@@ -23,10 +25,11 @@ def read_spec(path: str | Path, what: str):
     text = path.read_text()
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
+            yaml = require("yaml", f"the YAML {what} file {path}")
             return yaml.safe_load(text)
         return json.loads(text)
+    except MissingExtra:
+        raise
     except Exception as exc:  # json and yaml raise their own error types
         raise ValueError(f"{path}: cannot parse this {what} file ({exc})") from exc
 

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dynadepth.extras import require
 from dynadepth.io.errors import FormatError
 
 ARCHS = {
@@ -61,7 +62,7 @@ class MiDaS(nn.Module):
 
     def __init__(self, arch: str = "v21_small") -> None:
         super().__init__()
-        import timm
+        timm = require("timm", "a MiDaS prior")
 
         if arch not in ARCHS:
             raise ValueError(f"unknown MiDaS architecture {arch!r}; known: {', '.join(ARCHS)}")

@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dynadepth.extras import require
 from dynadepth.io.errors import FormatError
 
 log = logging.getLogger(__name__)
@@ -35,9 +36,6 @@ DYNAMIC_SHORT_SIDE = 384
 NORMALIZATIONS = {"none": (np.zeros(3, np.float32), np.ones(3, np.float32)),
                   "imagenet": (np.array([0.485, 0.456, 0.406], np.float32),
                                np.array([0.229, 0.224, 0.225], np.float32))}
-
-INSTALL_HINT = "pip install 'dynadepth[onnx]' (onnxruntime, or onnxruntime-gpu for CUDA)"
-
 
 def _describe(values) -> str:
     return ", ".join(f"{v.name} {list(v.shape)} {v.type}" for v in values) or "none"
@@ -56,10 +54,7 @@ class OnnxDepth:
         if not self.path.is_file():
             raise FileNotFoundError(f"--prior onnx:{path}: no such file; give the path of a depth model exported "
                                     "to ONNX (e.g. Depth Anything, MiDaS or DPT exports)")
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            raise ImportError(f"--prior onnx:{path} needs onnxruntime: {INSTALL_HINT}") from None
+        ort = require("onnxruntime", f"--prior onnx:{path}")
         options = ort.SessionOptions()
         options.log_severity_level = 3  # unused-initialiser notices of exported graphs are not the user's business
         if threads:

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dynadepth.extras import require
+
 CLAMP = 1e-3
 """Disparity below this fraction of the frame's 99th percentile is clamped (sky, far background).
 The numpy path of the folder priors uses the same constant."""
@@ -37,7 +39,9 @@ class HFNetwork(nn.Module):
 
     def __init__(self, model_id: str) -> None:
         super().__init__()
-        from transformers import AutoImageProcessor, AutoModelForDepthEstimation
+        transformers = require("transformers", f"the depth network {model_id}")
+        AutoImageProcessor = transformers.AutoImageProcessor
+        AutoModelForDepthEstimation = transformers.AutoModelForDepthEstimation
 
         processor = AutoImageProcessor.from_pretrained(model_id)
         self.model = AutoModelForDepthEstimation.from_pretrained(model_id)

@@ -17,7 +17,6 @@ import itertools
 import logging
 import math
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -26,7 +25,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from dynadepth import losses
 from dynadepth.config import RUNTIME_FIELDS, TrainConfig
@@ -35,6 +33,7 @@ from dynadepth.io.atomic import atomic_path
 from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
+from dynadepth.progress import Progress
 from dynadepth.runtime import Precision, choose_precision, resolve_device
 
 log = logging.getLogger(__name__)
@@ -404,9 +403,8 @@ class Trainer:
     def _train(self, checkpoint, stop_after, callback, every) -> None:
         cfg = self.config
         total = cfg.total_steps
-        last_save = began = time.monotonic()
-        first_step = self.step
-        bar = tqdm(total=total, initial=self.step, desc=f"optimize ({cfg.motion})", disable=not sys.stderr.isatty())
+        last_save = time.monotonic()
+        bar = Progress(f"optimize ({cfg.motion})", total, "steps", log, initial=self.step)
         end = total if stop_after is None else min(total, self.step + stop_after)
         while self.step < end:
             if _STOP.is_set():
@@ -444,18 +442,15 @@ class Trainer:
             if not all(math.isfinite(record[k]) for k in TERMS):
                 raise FloatingPointError(f"loss became {record} at step {self.step}; lower the learning rates")
             self.history.append(record)
-            bar.update(1)
-            bar.set_postfix({k[:4]: f"{record[k]:.3g}" for k in TERMS})
-            if bar.disable and (self.step % max(total // 10, 1) == 0 or self.step == end):
-                per_step = (time.monotonic() - began) / max(self.step - first_step, 1)
-                log.info("step %d/%d (%s, %.2f s/step, about %.0f s to go): %s", self.step, total, record["phase"],
-                         per_step, per_step * (end - self.step), ", ".join(f"{k} {record[k]:.4g}" for k in TERMS))
+            bar.update(1, f"{record['phase']}: " + ", ".join(f"{k} {record[k]:.4g}" for k in TERMS),
+                       {k[:4]: f"{record[k]:.3g}" for k in TERMS})
             if callback is not None and self.step % every == 0:
                 callback(self)
             if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
                 self.save(checkpoint)
                 last_save = time.monotonic()
-        bar.close()
+        last = self.history[-1] if self.history else None
+        bar.close(", ".join(f"{k} {last[k]:.4g}" for k in TERMS) if last else "")
         self._frozen_depth = None
         if checkpoint is not None:
             self.save(checkpoint)

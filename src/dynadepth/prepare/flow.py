@@ -20,25 +20,22 @@ from __future__ import annotations
 
 import json
 import logging
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.errors import FormatError
+from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
 
 VERSION = 3
 """Bumped when an estimator's settings change, so that workspaces recompute their flow."""
 
-PROGRESS_SECONDS = 30.0
-"""Slow estimators (learned flow on a CPU) log their progress and time to go this often."""
 
 FB_THRESHOLD = 1.0
 """Forward-backward disagreement (pixels) above which a pixel counts as occluded."""
@@ -195,8 +192,7 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
     pairs = [p for p in frame_pairs(len(frames), gaps)
              if not (pair_path(out, *p).is_file() and pair_path(out, p[1], p[0]).is_file())]
     batch = getattr(estimator, "batch", 1) if getattr(estimator, "bidirectional", False) else 1
-    start, logged = time.perf_counter(), time.perf_counter()
-    with tqdm(total=len(pairs), desc=f"flow ({spec})", unit="pair", leave=False, disable=None) as bar:
+    with Progress(f"flow ({spec})", len(pairs), "pairs", log) as bar:
         for s in range(0, len(pairs), batch):
             chunk = pairs[s:s + batch]
             if batch > 1 or getattr(estimator, "bidirectional", False):
@@ -206,15 +202,7 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
             for (i, j), (forward, backward) in zip(chunk, both, strict=True):
                 save_pair(out, i, j, forward, backward, np.float16)
             bar.update(len(chunk))
-            done = s + len(chunk)
-            if time.perf_counter() - logged > PROGRESS_SECONDS and done < len(pairs):
-                logged = time.perf_counter()
-                rate = (logged - start) / done
-                log.info("flow: %d / %d pairs, %.2f s a pair, about %.0f s to go", done, len(pairs), rate,
-                         rate * (len(pairs) - done))
-    if pairs:
-        log.info("flow: %d pairs (x2 directions) with %s, gaps %s, in %.0f s", len(pairs), spec, gaps,
-                 time.perf_counter() - start)
+        bar.close(f"both directions, gaps {', '.join(map(str, gaps))}")
     chain_check(out, len(frames), gaps)
 
 

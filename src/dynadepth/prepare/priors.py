@@ -25,11 +25,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from dynadepth.extras import require
 from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import FormatError
 from dynadepth.model.pretrained import CLAMP as DISPARITY_CLAMP
+from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -54,18 +55,17 @@ def check_available(spec: str) -> None:
     """Fail before any stage runs when the prior's weights or files cannot be had (a network prior would
     otherwise fail only after the frames and the flow were computed)."""
     kind, arg = parse_spec(spec)
+    if kind == "midas":
+        require("timm", f"--prior {spec}")
+    if kind == "hf":
+        require("transformers", f"--prior {spec}")
     if kind == "midas" and not Path(arg).is_file():
         raise FileNotFoundError(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
                                 "priors) and give their path")
     if kind == "onnx":
         if not Path(arg).is_file():
             raise FileNotFoundError(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
-        try:
-            import onnxruntime  # noqa: F401
-        except ImportError:
-            from dynadepth.model.onnx_depth import INSTALL_HINT
-
-            raise ImportError(f"--prior {spec} needs onnxruntime: {INSTALL_HINT}") from None
+        require("onnxruntime", f"--prior {spec}")
     if kind == "folder" and not Path(arg).is_dir():
         raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
     if kind != "hf":
@@ -222,10 +222,12 @@ def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str]
     else:
         net = NetworkPrior(spec_kind, arg, device)
     todo = [i for i, n in enumerate(names) if not (out / f"{n}.npy").is_file()]
-    for i in tqdm(todo, desc=f"prior ({spec_kind})", unit="frame", leave=False, disable=None):
-        depth = net(frames[i])
-        save_npy(out / f"{names[i]}.npy", check_depth(depth, out / f"{names[i]}.npy"))
-    log.info("prior: %d frames with %s:%s", len(todo), spec_kind, arg)
+    with Progress(f"prior ({spec_kind})", len(todo), "frames", log) as bar:
+        for i in todo:
+            depth = net(frames[i])
+            save_npy(out / f"{names[i]}.npy", check_depth(depth, out / f"{names[i]}.npy"))
+            bar.update()
+        bar.close(f"{spec_kind}:{arg}")
 
 
 SPARSE_OUTLIER_RATIO = 20.0
@@ -292,10 +294,13 @@ def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.
     registered = [n for n in names if available[n] is not None and len(available[n][1]) >= 3]
     if not registered:
         raise ValueError(f"--prior sfm: no frame has sparse SfM depth in {sparse_dir}; it needs --cameras sfm")
-    for i, name in enumerate(tqdm(names, desc="prior (sfm)", unit="frame", leave=False, disable=None)):
-        if (out / f"{name}.npy").is_file():
-            continue
-        source = name if name in registered else min(registered, key=lambda r: abs(names.index(r) - i))
-        uv, depth = available[source]
-        save_npy(out / f"{name}.npy", densify(frames[i], uv, depth, None if masks is None else masks[i]))
+    todo = [i for i, name in enumerate(names) if not (out / f"{name}.npy").is_file()]
+    with Progress("prior (sfm)", len(todo), "frames", log) as bar:
+        for i in todo:
+            name = names[i]
+            source = name if name in registered else min(registered, key=lambda r: abs(names.index(r) - i))
+            uv, depth = available[source]
+            save_npy(out / f"{name}.npy", densify(frames[i], uv, depth, None if masks is None else masks[i]))
+            bar.update()
+        bar.close()
     log.info("prior: sparse SfM depth densified for %d frames", len(names))

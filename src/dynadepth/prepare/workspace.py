@@ -65,8 +65,11 @@ def _link_or_copy(src, dst) -> None:
 
 def file_digest(path: Path) -> str:
     """A short hash of a file's bytes (BLAKE2b: 0.7 s per 500 MB on 2 cores)."""
+    digest = hashlib.blake2b()
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, "blake2b").hexdigest()[:16]
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
 
 
 def content_digest(path: Path, files: list[Path] | None = None) -> str:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.export import load_results, world_points
+from dynadepth.extras import require
 from dynadepth.io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,7 @@ log = logging.getLogger(__name__)
 
 def write_recording(ws: str | Path, path: str | Path | None = None, stride: int = 2, flow_stride: int = 8,
                     min_motion: float = 0.002) -> Path:
-    import rerun as rr
+    rr = require("rerun", "dynadepth view")
 
     ws = Path(ws)
     results = load_results(ws)

@@ -1,0 +1,77 @@
+"""dynadepth doctor reports what is installed, cached and given, and what to install for the rest."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+
+from dynadepth import doctor
+from dynadepth.cli import main
+from dynadepth.runtime import cpu_has_bf16
+
+
+@pytest.fixture
+def caches(tmp_path, monkeypatch):
+    """Empty Hugging Face and torch hub caches of the test's own."""
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    return tmp_path
+
+
+def test_weights_in_the_caches_and_files_given_are_found(caches):
+    info = doctor.collect(caches, [], probe=False)
+    assert not info["priors"]["hf:MODEL"]["ready"] and not info["flows"]["raft"]["ready"]
+    assert info["priors"]["sfm"]["ready"] and info["flows"]["dis"]["ready"]
+
+    snapshot = caches / "hf" / "models--depth-anything--Depth-Anything-V2-Small-hf" / "snapshots" / "abc"
+    snapshot.mkdir(parents=True)
+    (snapshot / "config.json").write_text("{}")
+    (caches / "hf" / "models--bert-base-uncased" / "snapshots" / "x").mkdir(parents=True)  # not a depth model
+    from torchvision.models.optical_flow import Raft_Large_Weights
+
+    raft = caches / "torch" / "hub" / "checkpoints" / Raft_Large_Weights.DEFAULT.url.rsplit("/", 1)[-1]
+    raft.parent.mkdir(parents=True)
+    raft.write_bytes(b"0" * 1024)
+    onnx_file, missing = caches / "depth.onnx", caches / "nowhere.pkl"
+    onnx_file.write_bytes(b"0" * 2048)
+
+    info = doctor.collect(caches, [onnx_file, missing], probe=False)
+    assert doctor.hf_depth_models() == ["depth-anything/Depth-Anything-V2-Small-hf"]
+    assert info["priors"]["hf:MODEL"]["ready"] == doctor.available("transformers")
+    assert info["flows"]["raft"] == {"ready": True, "note": str(raft)}
+    assert not info["flows"]["raft-small"]["ready"]
+    given = {w["path"]: w for w in info["weights_given"]}
+    assert given[str(onnx_file)]["found"] and given[str(onnx_file)]["use"] == f"--prior onnx:{onnx_file}"
+    assert not given[str(missing)]["found"]
+    assert not info["flows"]["gmflow:FILE"]["ready"]  # the GMFlow file given does not exist
+    text = doctor.format_report(info)
+    assert f"{missing}: NOT FOUND" in text and "depth-anything/Depth-Anything-V2-Small-hf" in text
+
+
+def test_a_missing_extra_is_named_with_its_pip_line(caches, monkeypatch):
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    monkeypatch.setattr(doctor.importlib.util, "find_spec",
+                        lambda name, *a: None if name == "onnxruntime" else object())
+    info = doctor.collect(caches, [], probe=False)
+    assert info["missing_extras"] == {"onnx": ["onnxruntime"]}
+    assert info["priors"]["onnx:FILE"] == {"ready": False, "note": "pip install 'dynadepth[onnx]'"}
+    assert "pip install 'dynadepth[onnx]'  (onnxruntime)" in doctor.format_report(info)
+
+
+def test_the_precision_probe_agrees_with_the_cpu_instructions():
+    probe = doctor.precision_probe()
+    assert probe["fp32_ms"] > 0 and probe["bf16_ms"] > 0
+    if cpu_has_bf16() is False:  # no bf16 kernels: oneDNN emulates it, many times slower
+        assert probe["auto_expected"] == "fp32" and probe["bf16_ms"] > 2 * probe["fp32_ms"], probe
+
+
+def test_the_cli_prints_json_and_warns_of_low_disk(caches, capsys, monkeypatch):
+    assert main(["doctor", "--json", "--no-probe", "-o", str(caches / "new" / "ws")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["disk"]["folder"] == str(caches / "new" / "ws") and info["disk"]["free_gib"] > 0
+    assert info["devices"]["cores"] >= 1 and info["versions"]["torch"]
+    monkeypatch.setattr(doctor, "MIN_FREE_GIB", 1e9)
+    assert main(["doctor", "--no-probe", "-o", str(caches)]) == 0
+    assert "GiB free  LOW" in capsys.readouterr().out
