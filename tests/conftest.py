@@ -85,6 +85,7 @@ def truth_workspace(room_clip, tmp_path_factory):
         write_image(ws / "frames" / f"{name}.png", clip.rgb[i])
         save_npz(ws / "depth" / f"{name}.npz", depth=clip.depth[i].astype(np.float32))
         save_npy(ws / "prior" / f"{name}.npy", clip.prior[i].astype(np.float32))
+        write_image(ws / "masks" / f"{name}.png", clip.dynamic_mask[i].astype(np.uint8) * 255)
         if i + 1 < clip.frames:
             save_npz(ws / "scene_flow" / f"{name}.npz", scene_flow=clip.scene_flow(i, i + 1).astype(np.float32))
             (fw, vf), (bw, vb) = clip.flow(i, i + 1), clip.flow(i + 1, i)

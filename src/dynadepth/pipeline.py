@@ -293,10 +293,7 @@ def _self_calibrated(ws: Workspace, names: list[str], size: tuple[int, int], gap
 
 def final_masks(ws: Workspace, names: list[str]) -> np.ndarray | None:
     """The refined masks (after SfM) when they exist, else the masks stage's."""
-    for folder in (ws.path("sfm", "masks"), ws.path("masks")):
-        if folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names):
-            return mask_io.read_masks(folder, names)
-    return None
+    return mask_io.final_masks(ws.root, names)
 
 
 def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, names: list[str],

@@ -10,6 +10,7 @@ from dynadepth.cli import main
 from dynadepth.export import load_results, projected_scene_flow
 from dynadepth.io.images import read_image
 from dynadepth.viz.outputs import prior_scene_flow, reproject, xt_slice
+from dynadepth.viz.report import camera_path_svg, summary
 
 
 def test_xt_slice_is_one_row_over_time():
@@ -99,7 +100,14 @@ def test_the_report_opens_from_disk_and_its_images_and_videos_load(truth_workspa
             if all(v[1] >= 1 for v in videos) or time.time() > deadline:
                 break
             time.sleep(0.2)
-        svg = browser.execute_script("return document.querySelectorAll('svg polyline').length")
+        svg = browser.execute_script("return document.querySelectorAll('svg[aria-label=\"loss curves\"] polyline')"
+                                     ".length")
+        circles = browser.execute_script("return document.querySelectorAll('svg[aria-label=\"camera path\"] "
+                                         "circle.registered').length")
+        consistency = browser.execute_script("return document.querySelectorAll('svg[aria-label=\"static "
+                                             "consistency\"] polyline').length")
+        first_heading = browser.execute_script("return document.querySelector('h2').textContent")
+        summary_text = browser.execute_script("return document.querySelector('table.summary').textContent")
     finally:
         browser.quit()
     names = {v[0].split("/")[-1] for v in videos}
@@ -108,6 +116,78 @@ def test_the_report_opens_from_disk_and_its_images_and_videos_load(truth_workspa
     assert all(v[1] >= 1 and v[2] == 0 and v[3] > 0 for v in videos), videos  # metadata loaded, no error
     assert images and all(complete and width > 0 for _, complete, width in images), images
     assert svg == 4  # total, flow_2d, disparity, prior (static is zero throughout)
+    clip = load_results(truth_workspace)
+    assert circles == len(clip.names) and consistency == 2  # every camera registered; prior and ours
+    stills = [src for src, _, _ in images if "/stills/" in src]
+    assert len(stills) == 3 and first_heading.startswith("Frames")  # the stills come before any video
+    assert f"{len(clip.names)} of {len(clip.names)} registered" in summary_text
+
+
+def test_per_frame_consistency_is_near_zero_for_exact_depth_and_high_for_the_prior(truth_workspace, seed):
+    import json
+
+    assert main(["viz", str(truth_workspace)]) == 0
+    per_frame = json.loads((truth_workspace / "out" / "viz" / "consistency.json").read_text())
+    n = len(load_results(truth_workspace).names)
+    assert len(per_frame["ours"]) == len(per_frame["prior"]) == len(per_frame["pairs"]) == n - 1
+    # exact depth, cameras and flow: the static scene agrees up to bilinear lookups at depth edges
+    assert max(per_frame["ours"]) < 2e-3, f"seed {seed}: {per_frame['ours']}"
+    # the simulated prior is distorted differently in every frame
+    assert min(per_frame["prior"]) > 5 * max(per_frame["ours"]), f"seed {seed}: {per_frame}"
+
+
+def _poses(centres, forward=(0.0, 0.0, 1.0)):
+    """Cameras at ``centres`` (RDF: x right, y down, z ahead), all looking along ``forward``."""
+    z = np.asarray(forward, float) / np.linalg.norm(forward)
+    x = np.cross([0.0, 1.0, 0.0], z)  # right of the view, y down
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    out = []
+    for c in centres:
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, y, z], axis=1)
+        T[:3, 3] = c
+        out.append(T.tolist())
+    return out
+
+
+def _circles(svg):
+    import re
+
+    return [(float(cx), float(cy), cls) for cls, cx, cy in
+            re.findall(r'<circle class="(\w+)" cx="([-\d.]+)" cy="([-\d.]+)"', svg)]
+
+
+def test_the_camera_path_is_drawn_from_above_with_interpolated_frames_marked():
+    # walking right then ahead: from above, right is +x on the page and ahead is up (smaller y)
+    centres = [(0, 0, 0), (1, 0, 0), (2, 0, 0), (2, 0, 1), (2, 0, 2)]
+    frames = [{"name": f"frame_{i + 1:04d}", "world_from_cam": T, "registered": i != 3}
+              for i, T in enumerate(_poses(centres))]
+    dots = _circles(camera_path_svg({"frames": frames}))
+    assert [c for _, _, c in dots] == ["registered"] * 3 + ["interpolated", "registered"]
+    xs, ys = [x for x, _, _ in dots], [y for _, y, _ in dots]
+    assert xs[0] < xs[1] < xs[2] and abs(xs[2] - xs[4]) < 1e-6 and abs(ys[0] - ys[2]) < 1e-6
+    assert ys[2] > ys[3] > ys[4]
+    # the same walk in a world turned upside down (y up, as some SfM frames are): the page is the same
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    turned = [dict(f, world_from_cam=(flip @ np.array(f["world_from_cam"])).tolist()) for f in frames]
+    assert np.allclose([d[:2] for d in _circles(camera_path_svg({"frames": turned}))], [d[:2] for d in dots])
+
+
+def test_the_summary_reads_the_run_from_its_files(room_folder, tmp_path):
+    import json
+
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--set", "joint_epochs=1"]) == 0
+    facts = summary(ws)
+    metrics = json.loads((ws / "metrics.json").read_text())
+    stages = json.loads((ws / "stages.json").read_text())
+    assert facts["frames"] == 12 and facts["size"] == "80x48" and facts["input"] == str(room_folder.resolve())
+    assert facts["registered"] == facts["cameras"] == 12
+    assert set(facts["seconds"]) == set(stages)
+    assert facts["l1_rel"]["ours full"] == metrics["final"]["full"]["l1_rel"]
+    assert facts["l1_rel"]["prior dynamic"] == metrics["init"]["dynamic"]["l1_rel"]
+    assert "fp32" in facts["precision"] or "bf16" in facts["precision"]
 
 
 @pytest.mark.needs("rerun")
@@ -138,3 +218,15 @@ def test_the_rerun_recording_holds_the_cameras_points_depth_and_scene_flow(truth
     arrows = tables[("/world/scene_flow", "Arrows3D:vectors")]
     assert len(arrows) == room_clip.frames - 1 and all(len(a) > 0 for a in arrows.values())  # the movers
     assert any(k[0] == "/world/camera/image/depth" for k in tables)
+
+
+@pytest.mark.parametrize(("low", "high"), [(0, 37), (0, 8), (1, 700), (0, 0.013), (-3, 3)])
+def test_chart_ticks_are_round_and_inside_the_range(low, high):
+    from dynadepth.viz.report import nice_ticks
+
+    ticks = nice_ticks(low, high)
+    steps = np.diff(ticks)
+    assert len(ticks) >= 3 and np.allclose(steps, steps[0])
+    mantissa = steps[0] / 10 ** np.floor(np.log10(steps[0]))
+    assert min(abs(mantissa - m) for m in (1, 2, 5)) < 1e-9
+    assert low <= ticks[0] < low + steps[0] + 1e-12 and high - steps[0] - 1e-12 < ticks[-1] <= high

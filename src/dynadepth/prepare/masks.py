@@ -260,3 +260,12 @@ def read_masks(folder: Path, names: list[str]) -> np.ndarray:
     from dynadepth.io.images import read_mask
 
     return np.stack([read_mask(folder / f"{n}.png") for n in names])
+
+
+def final_masks(root: Path, names: list[str]) -> np.ndarray | None:
+    """A workspace's moving-region masks as training used them: the refined masks (after SfM) when they
+    exist, else the masks stage's; None when neither covers every name."""
+    for folder in (root / "sfm" / "masks", root / "masks"):
+        if folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names):
+            return read_masks(folder, names)
+    return None

@@ -8,7 +8,12 @@
   (z-buffered splatting; paper Fig. 1b): a consistent depth makes the static scene stand still;
 - ``scene_flow.mp4`` and ``scene_flow/frame_0001.png``: optical flow | scene flow derived from the
   prior | our scene flow, the two scene flows projected to the image (camera held still), coloured by
-  direction with saturation by magnitude, white for zero (paper Fig. 7), one magnitude scale for both.
+  direction with saturation by magnitude, white for zero (paper Fig. 7), one magnitude scale for both;
+- ``stills/frame_0001.png``: input | prior | ours for the first, middle and last frame (the report reads
+  without playing a video);
+- ``consistency.json``: per frame pair (i, i + 1), the median relative disagreement of the static scene's
+  depth moved along the flow into the next camera (:mod:`dynadepth.evaluate.temporal`), for the prior and
+  for ours: how much each flickers, frame by frame.
 """
 
 from __future__ import annotations
@@ -18,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dynadepth.evaluate.temporal import pair_disagreement
 from dynadepth.export import Results, load_results, projected_scene_flow, world_points
+from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
 from dynadepth.viz.colormap import colorize_depth, colorize_flow
@@ -89,6 +96,29 @@ def prior_scene_flow(prior: np.ndarray, flow: np.ndarray, valid: np.ndarray, K_i
     return np.where(valid[..., None], target - X_i, 0.0)
 
 
+def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, index: list[int]) -> dict:
+    """Median relative disagreement per pair (i, i + 1) over static pixels the flow sees in both frames, for
+    the prior (in the cameras' units: the scale stage calibrated the cameras to it) and ours; None where a
+    pair has no flow or no static pixel."""
+    from dynadepth.prepare.flow import load_flow
+    from dynadepth.prepare.masks import final_masks
+
+    moving = final_masks(ws, results.names)
+    out: dict = {"pairs": [[a, b] for a, b in zip(results.names[:-1], results.names[1:], strict=True)],
+                 "prior": [], "ours": []}
+    for i in range(len(results.names) - 1):
+        pair = load_flow(ws / "flow", index[i], index[i + 1])
+        valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])
+        for key, depth in (("prior", prior), ("ours", results.depth)):
+            if depth is None or valid is None or not valid.any():
+                out[key].append(None)
+                continue
+            values = pair_disagreement(depth[i], depth[i + 1], results.K[i], results.K[i + 1],
+                                       results.world_from_cam[i], results.world_from_cam[i + 1], pair[0], valid)
+            out[key].append(float(np.median(values)) if len(values) else None)
+    return out
+
+
 def write_viz(ws: str | Path, row: int | None = None, reference: int | None = None) -> dict[str, Path]:
     """Write every output of the module docstring; returns name -> path."""
     from dynadepth.prepare.flow import load_flow
@@ -119,14 +149,21 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     xt = np.repeat(xt, max(1, 96 // n), axis=0) if n < 96 else xt  # short clips: taller rows to be readable
     write_image(out / f"xt_row_{row}.png", xt)
     written["xt"] = out / f"xt_row_{row}.png"
+    for k, i in enumerate(sorted({0, n // 2, n - 1})):
+        path = out / "stills" / f"{results.names[i]}.png"
+        write_image(path, side_by_side([panel[i] for panel in panels]))
+        written[f"still_{k}"] = path
     reference = n // 2 if reference is None else reference
     if not 0 <= reference < n:
         raise ValueError(f"--reference {reference}: frames are 0-{n - 1}")
     video("reprojected", reproject(results, reference))
+    # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
+    all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
+    index = [all_names.index(name) for name in results.names]
+    per_frame = static_consistency(ws, results, prior, index)
+    atomic_write_json(out / "consistency.json", per_frame)
+    written["consistency"] = out / "consistency.json"
     if results.scene_flow is not None:
-        # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
-        all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
-        index = [all_names.index(name) for name in results.names]
         pictures, magnitudes = [], []
         for i in range(n - 1):
             ours_px = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i],
