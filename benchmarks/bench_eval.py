@@ -4,7 +4,7 @@
 
 Renders `dynadepth synth-suite --seed S` (six sequences, 32 frames, 112x192), runs `dynadepth eval`
 with every method (input flow from the flow stage, DIS by default; cameras from the .cam files) and
-prints the JSON, the table and the issue's checks on the mean over sequences:
+prints the JSON, the table and its acceptance checks on the mean over sequences:
 
 - ours reduces L1 rel against prior by at least 40% over Full, and improves Dynamic and Static;
 - ours-noprior is worse than ours; ours-mask is at least as good as ours on Static;

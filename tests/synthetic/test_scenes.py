@@ -1,4 +1,4 @@
-"""The scenes have the character the issue asks for, for any seed."""
+"""The scenes have the character their documentation promises, for any seed."""
 
 import cv2
 import numpy as np

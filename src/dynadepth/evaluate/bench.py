@@ -52,7 +52,7 @@ def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, i
 
 
 def checks(result: dict) -> dict[str, bool]:
-    """The issue's acceptance criteria on one seed's accuracy result."""
+    """The method benchmark's acceptance criteria on one seed's accuracy result."""
     cube, room = result["cube"], result["room"]
 
     def l1(scene, method, region="full"):

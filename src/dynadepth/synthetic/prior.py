@@ -1,7 +1,7 @@
 """The simulated single-frame depth prior: a stand-in for a monocular depth network's output.
 
-No pretrained weights can be downloaded on the development machines, so synthetic scenes come with
-a prior that makes the mistakes such networks make, seeded and documented. It is always labelled
+Synthetic scenes come with a prior, so that the method can be measured against exact ground truth without
+any network's weights: a prior that makes the mistakes such networks make, seeded and documented. It is always labelled
 "simulated" (meta.json, file names, logs). Applied to ground-truth depth D, in this order:
 
 1. each moving object's depth is scaled by its own factor f, drawn in ``object_scale_range`` with
@@ -38,7 +38,7 @@ class PriorConfig:
     affine_shift_std: float = 0.05
     """Std of the per-frame disparity offset b_i, in units of the frame's median disparity."""
     spatial_amplitude: float = 0.3
-    """Amplitude of the smooth log-depth distortion field n (unit variance). The issue's 0.15 put the
+    """Amplitude of the smooth log-depth distortion field n (unit variance). A first choice of 0.15 put the
     prior's static-region L1 rel at 0.14-0.16, below the 0.2-0.6 that a real network shows; 0.3 puts it at 0.25-0.3."""
     spatial_cycles: tuple[float, float] = (2.0, 4.0)
     """Range of the distortion's spatial frequency, in cycles across the image."""
