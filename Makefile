@@ -36,12 +36,15 @@ test: $(STAMP) lint browser
 	$(BIN)/python -m pytest -q
 
 # The report test opens WS/report.html in headless Chromium (Debian packages chromium, chromium-driver).
-# As root (CI) it is installed; otherwise the test is skipped with a message.
+# As root, or under CI=true with password-less sudo, it is installed; otherwise the test is skipped with a message.
 browser:
 	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || { \
-	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  if [ "$$(id -u)" = 0 ]; then as_root=""; elif [ "$$CI" = true ] && sudo -n true 2>/dev/null; then as_root=sudo; \
+	  else as_root=none; fi; \
+	  if [ "$$as_root" != none ] && command -v apt-get >/dev/null; then \
 	    echo "installing headless Chromium for the report test (apt-get install chromium chromium-driver)"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; \
+	    $$as_root apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$as_root apt-get install -y -qq \
+	      chromium chromium-driver >/dev/null; \
 	  else \
 	    echo "note: chromium and chromedriver not found; the report test will be skipped" \
 	      "(sudo apt-get install chromium chromium-driver to run it)"; \

@@ -118,7 +118,7 @@ def real_model():
         path = _models_folder() / name
         if not path.is_file():
             message = (f"real network file {path} not found (set {MODELS_ENV} to the folder holding {name}; "
-                       "see the README, 'Real networks')")
+                       "see docs/usage.md, 'Real networks for tests and benchmarks')")
             pytest.skip(message)
         return path
 

@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                      "else depth)")
     run.add_argument("--prior-size", type=int, metavar="PX",
                      help="onnx: short side of the network input when the model's size is dynamic (default 384)")
+    run.add_argument("--prior-alignment", choices=["auto", "scale", "scale-shift"], default="auto",
+                     help="how the prior is brought to the cameras: scale (one factor for the clip) or scale-shift "
+                     "(each frame's disparity fitted to its static SfM points in scale and shift, then the scale); "
+                     "auto (default): scale-shift for relative priors (hf and midas relative networks, disparity "
+                     "given with --prior-kind disparity), scale for metric ones")
     run.add_argument("--prior-normalize", choices=["none", "imagenet"],
                      help="onnx: input values, RGB in [0, 1] as they are or ImageNet mean/std (default: the "
                      "model's metadata, else none)")
@@ -297,7 +302,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
                          flow_size=args.flow_size,
                          prior=args.prior, prior_kind=args.prior_kind, prior_size=args.prior_size,
-                         prior_normalize=args.prior_normalize, gt=args.gt,
+                         prior_normalize=args.prior_normalize, prior_alignment=args.prior_alignment, gt=args.gt,
                          selection=Selection(args.start, args.end, args.stride, args.max_size),
                          refine_cameras=args.refine_cameras, until=args.until, force=args.force)
     metrics = run(args.input, args.output, config, preset=args.preset, resume=not args.fresh,

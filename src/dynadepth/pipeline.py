@@ -30,7 +30,7 @@ from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
-from dynadepth.prepare.scale import calibrate, triangulate_from_flow
+from dynadepth.prepare.scale import align_disparity, calibrate, triangulate_from_flow
 from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
 from dynadepth.progress import log_to_file
 from dynadepth.runtime import colmap_threads, machine_info, resolve_device
@@ -58,6 +58,7 @@ class RunOptions:
     prior_kind: str | None = None  # depth | disparity: what folder:DIR files or an onnx model give (default depth)
     prior_size: int | None = None  # onnx: short side of a model with dynamic input size
     prior_normalize: str | None = None  # onnx: none | imagenet (default: the model's metadata, else none)
+    prior_alignment: str = "auto"  # auto | scale | scale-shift (prepare/scale.py): relative priors get scale-shift
     gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
     selection: Selection = field(default_factory=Selection)
     refine_cameras: bool = True  # bundle-adjust SfM poses with the flow's dense tracks (prepare/refine.py)
@@ -150,7 +151,7 @@ def _run_stages(ws: Workspace, source: Path, options: RunOptions, config: TrainC
         stage_prior(ws, source, options, frames, names, meta, after=("frames", "cameras", "masks"), device=device)
         if until == "prior":
             return {}
-    stage_scale(ws, names, meta)
+    stage_scale(ws, names, meta, options.prior_alignment)
     if until == "scale":
         return {}
     with ws.stage("optimize", {"config": config.identity(), "gt": options.gt},
@@ -222,14 +223,17 @@ def stage_prior(ws: Workspace, source: Path, options: RunOptions, frames: np.nda
                                          "depth" if kind == "simulated" else options.prior_kind or "depth")
             for name, (path, depth) in zip(names, loaded, strict=True):
                 save_npy(out / f"{name}.npy", _fit_size(depth, size, path).astype(np.float32))
+            relative = kind == "folder" and options.prior_kind == "disparity"
         elif kind == "sfm":
             if not ws.path("sfm", "sparse").is_dir():
                 raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
             # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)
             points = "sparse_tracks" if ws.path("sfm", "sparse_tracks").is_dir() else "sparse"
             priors.sfm_prior(frames, names, ws.path("sfm", points), final_masks(ws, names), out)
+            relative = False
         else:
-            priors.network_prior(kind, arg, frames, names, out, device, onnx_options)
+            relative = priors.network_prior(kind, arg, frames, names, out, device, onnx_options)
+        atomic_write_json(out / PRIOR_INFO, {"spec": options.prior, "relative": relative})
 
 
 def _fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarray:
@@ -242,8 +246,21 @@ def _fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarra
     return depth
 
 
-def load_prior(ws: Workspace, names: list[str]) -> np.ndarray:
-    return np.stack([np.load(ws.path("prior", f"{n}.npy")) for n in names])
+PRIOR_INFO = "prior.json"
+"""WS/prior/prior.json: the prior's spec and whether it is relative (disparity up to scale and shift)."""
+
+
+def prior_is_relative(ws: Workspace) -> bool:
+    path = ws.path("prior", PRIOR_INFO)
+    return bool(json.loads(path.read_text()).get("relative")) if path.is_file() else False
+
+
+def load_prior(ws: Workspace, names: list[str], aligned: bool = True) -> np.ndarray:
+    """The prior the training starts from: WS/prior_aligned/ when the scale stage aligned it in scale and
+    shift (``aligned``), else WS/prior/."""
+    folder = "prior_aligned" if aligned and all(ws.path("prior_aligned", f"{n}.npy").is_file() for n in names) \
+        else "prior"
+    return np.stack([np.load(ws.path(folder, f"{n}.npy")) for n in names])
 
 
 def _intrinsics_hint(options: RunOptions, meta: dict) -> np.ndarray | None:
@@ -276,7 +293,7 @@ def stage_masks(ws: Workspace, options: RunOptions, meta: dict, names: list[str]
                 K = K_hint if K_hint is not None else _self_calibrated(ws, names, size, gaps, masks)
                 if K is not None:
                     masks = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps,
-                                                 prior=load_prior(ws, names), K=K)
+                                                 prior=load_prior(ws, names, aligned=False), K=K)
         mask_io.write_masks(ws.path("masks"), names, masks)
         log.info("masks: %.1f%% of pixels marked moving", 100 * masks.mean())
 
@@ -378,7 +395,7 @@ def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: t
 def _refine_masks(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
                   masks: np.ndarray, cams: cam_io.Cameras, prior_after_cameras: bool) -> np.ndarray:
     """The automatic masks sharpened with the first SfM pass's poses (written to WS/sfm/masks)."""
-    prior = None if prior_after_cameras else load_prior(ws, names)
+    prior = None if prior_after_cameras else load_prior(ws, names, aligned=False)
     poses = list(zip(cams.K, cams.world_from_cam, strict=True))
     refined = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps, prior=prior, K=cams.K[0], cameras=poses)
     if refined.mean() > 1.2 * masks.mean() + 0.02:
@@ -393,14 +410,18 @@ def _refine_masks(ws: Workspace, names: list[str], size: tuple[int, int], gaps: 
     return refined
 
 
-def stage_scale(ws: Workspace, names: list[str], meta: dict) -> None:
-    with ws.stage("scale", {"method": "mean of per-frame median ratios"}, after=("cameras", "prior", "flow")) as todo:
+def stage_scale(ws: Workspace, names: list[str], meta: dict, alignment: str = "auto") -> None:
+    if alignment not in ("auto", "scale", "scale-shift"):
+        raise ValueError(f"--prior-alignment {alignment}: use auto, scale or scale-shift")
+    shift = alignment == "scale-shift" or (alignment == "auto" and prior_is_relative(ws))
+    settings = {"method": "mean of per-frame median ratios"} | ({"alignment": "scale-shift"} if shift else {})
+    with ws.stage("scale", settings, after=("cameras", "prior", "flow")) as todo:
         if not todo:
             return
         from dynadepth.prepare.sfm import read_sparse_depth
 
         cams = cam_io.load_json(ws.path("sfm", "cameras_raw.json"))
-        prior = load_prior(ws, names)
+        prior = load_prior(ws, names, aligned=False)
         moving = final_masks(ws, names)
         sparse_dir = ws.path("sfm", "sparse")
         if cams.source == "sfm" and sparse_dir.is_dir():
@@ -409,7 +430,14 @@ def stage_scale(ws: Workspace, names: list[str], meta: dict) -> None:
         else:
             sparse = _triangulated(ws, cams, moving)
             origin = "static pixels triangulated from the flow"
+        alignment_record = None
+        if shift:
+            prior, alignment_record = align_disparity(prior, sparse, moving)
+            for name, depth in zip(names, prior, strict=True):
+                save_npy(ws.path("prior_aligned", f"{name}.npy"), depth)
         result = calibrate(prior, sparse, moving) | {"points": origin}
+        if alignment_record is not None:
+            result["alignment"] = {"method": "scale and shift of each frame's disparity", "per_frame": alignment_record}
         scaled = cams.scaled(result["scale"])
         scaled.save(ws.path("cameras.json"))
         atomic_write_json(ws.path("scale.json"), result)

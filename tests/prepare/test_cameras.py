@@ -79,3 +79,30 @@ def test_tum_needs_intrinsics_and_eight_fields(tmp_path):
         load_tum(path, ["a", "b"], [1.0, 2.0], None, (10, 10))
     with pytest.raises(FormatError, match="line 2 has 7 fields"):
         load_tum(path, ["a", "b"], [1.0, 2.0], np.eye(3), (10, 10))
+
+
+@pytest.mark.needs("evo")
+def test_the_trajectory_error_is_the_standard_one(seed):
+    """Against evo's APE (translation part, Sim(3) Umeyama alignment with scale), on a noisy trajectory."""
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    n = 30
+    truth = np.tile(np.eye(4), (n, 1, 1))
+    truth[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.2, (n, 3))).as_matrix()
+    truth[:, :3, 3] = np.cumsum(rng.normal(0, 0.3, (n, 3)), axis=0)
+    R_sim, s_sim, t_sim = Rotation.from_rotvec(rng.normal(0, 1, 3)).as_matrix(), 2.5, rng.normal(0, 5, 3)
+    estimate = truth.copy()  # a similarity of the truth, with noisy centres
+    estimate[:, :3, :3] = R_sim @ truth[:, :3, :3]
+    estimate[:, :3, 3] = s_sim * truth[:, :3, 3] @ R_sim.T + t_sim + rng.normal(0, 0.05, (n, 3))
+
+    ours = trajectory_errors(estimate, truth)
+    ref, est = (PoseTrajectory3D(poses_se3=list(p), timestamps=np.arange(n, dtype=float)) for p in (truth, estimate))
+    est.align(ref, correct_scale=True)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert ours["ate_rmse"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6), f"seed {seed}"
+    assert ours["ate_rmse"] > 0.02  # the noise shows
+    assert ours["scale"] == pytest.approx(1 / 2.5, rel=0.05)

@@ -369,12 +369,34 @@ def similarity_align(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, np
     return s, R, mu_b - s * R @ mu_a
 
 
+def umeyama(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """s, R, t minimising sum |s R a_i + t - b_i|^2 over (N, 3) points (Umeyama 1991): the alignment of
+    the standard absolute trajectory error (TUM's tools, evo's ``align(correct_scale=True)``)."""
+    mu_a, mu_b = a.mean(0), b.mean(0)
+    da, db = a - mu_a, b - mu_b
+    cov = db.T @ da / len(a)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.diag([1.0, 1.0, -1.0 if np.linalg.det(U) * np.linalg.det(Vt) < 0 else 1.0])
+    R = U @ S @ Vt
+    var_a = np.mean(np.sum(da ** 2, axis=1))
+    s = float(np.trace(np.diag(D) @ S) / max(var_a, 1e-18))
+    return s, R, mu_b - s * R @ mu_a
+
+
 def trajectory_errors(estimate: np.ndarray, truth: np.ndarray) -> dict:
-    """Absolute trajectory error after a similarity alignment, and rotation errors, of (N, 4, 4) poses."""
-    s, R, t = similarity_align(estimate, truth)
-    centres = (s * (R @ estimate[:, :3, 3].T)).T + t
+    """Errors of (N, 4, 4) camera-to-world poses against the truth.
+
+    ``ate_rmse``: the standard absolute trajectory error, RMSE of the camera centres after the Umeyama
+    similarity alignment of the centres (as TUM's tools and evo compute it). Rotation errors: each
+    camera's orientation after the rotation that best aligns the orientations (:func:`similarity_align`;
+    centres on a line leave Umeyama's rotation about that line free, which would count as orientation
+    error), and the relative rotation between neighbouring frames (no alignment).
+    """
+    s, R_pos, t = umeyama(estimate[:, :3, 3], truth[:, :3, 3])
+    centres = (s * (R_pos @ estimate[:, :3, 3].T)).T + t
     err = np.linalg.norm(centres - truth[:, :3, 3], axis=1)
     path = float(np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1).sum())
+    _, R, _ = similarity_align(estimate, truth)
     rot = []
     for e, g in zip(estimate, truth, strict=True):
         d = (R @ e[:3, :3]).T @ g[:3, :3]

@@ -214,13 +214,17 @@ class NetworkPrior:
 def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str], out: Path, device: str,
                   onnx_options: dict | None = None) -> None:
     """Run a network prior (hf, midas or onnx) on every frame not yet written; ``onnx_options`` are
-    :class:`~dynadepth.model.onnx_depth.OnnxDepth`'s size, normalize and kind."""
+    :class:`~dynadepth.model.onnx_depth.OnnxDepth`'s size, normalize and kind. Returns whether the network
+    is relative (disparity up to scale and shift: MiDaS, relative Depth Anything / DPT, an ONNX model
+    giving disparity) rather than metric."""
     if spec_kind == "onnx":
         from dynadepth.model.onnx_depth import OnnxDepth
 
         net = OnnxDepth(arg, device=device, **(onnx_options or {}))
+        relative = net.kind == "disparity"
     else:
         net = NetworkPrior(spec_kind, arg, device)
+        relative = not getattr(net.net, "metric", False)
     todo = [i for i, n in enumerate(names) if not (out / f"{n}.npy").is_file()]
     with Progress(f"prior ({spec_kind})", len(todo), "frames", log) as bar:
         for i in todo:
@@ -228,6 +232,7 @@ def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str]
             save_npy(out / f"{names[i]}.npy", check_depth(depth, out / f"{names[i]}.npy"))
             bar.update()
         bar.close(f"{spec_kind}:{arg}")
+    return relative
 
 
 SPARSE_OUTLIER_RATIO = 20.0

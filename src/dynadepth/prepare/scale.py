@@ -4,6 +4,12 @@ s = mean over frames of median(D_prior / D_sparse) over each frame's sparse poin
 translation is multiplied by s, so that the prior's depth and the cameras agree before training.
 Sparse points are the SfM reconstruction's (WS/sfm/sparse/) or, for cameras that came with no points
 (``gt``, a FILE), static pixels triangulated from the flow between the frame and a distant one.
+
+A relative depth network (Depth Anything, MiDaS, DPT; any prior given as disparity) predicts disparity
+up to a scale AND a shift, and both change from frame to frame; a scale alone cannot undo a shift (it
+bends depth: far things come out too near). For such priors each frame's disparity is first aligned to
+its static sparse points, 1 / D_sparse = a_i / D_prior + b_i, by a robust least-squares fit
+(:func:`align_disparity`); metric priors keep the scale alone.
 """
 
 from __future__ import annotations
@@ -57,6 +63,70 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     u = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
     v = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
     return depth[v, u]
+
+
+ALIGN_MIN_POINTS = 20
+"""Frames with fewer static sparse points than this take the (a, b) of the nearest frame fitted."""
+
+ALIGN_CLAMP = 1e-3
+"""Aligned disparity below this fraction of the frame's 99th percentile is clamped (as the priors' own)."""
+
+
+def fit_scale_shift(x: np.ndarray, y: np.ndarray, iterations: int = 6) -> tuple[float, float, float]:
+    """Robust y = a x + b: least squares, then refits on the points within 3 robust sigmas (MAD) of the
+    line, a few times. Returns a, b and the share of points kept."""
+    keep = np.ones(len(x), bool)
+    a, b = 1.0, 0.0
+    for _ in range(iterations):
+        A = np.stack([x[keep], np.ones(keep.sum())], axis=1)
+        (a, b), *_ = np.linalg.lstsq(A, y[keep], rcond=None)
+        residual = np.abs(a * x + b - y)
+        sigma = 1.4826 * np.median(residual[keep]) + 1e-12 * np.median(np.abs(y))
+        new = residual <= 3 * sigma
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    return float(a), float(b), float(keep.mean())
+
+
+def align_disparity(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | None],
+                    moving: np.ndarray | None = None, min_points: int = ALIGN_MIN_POINTS) -> tuple[np.ndarray, dict]:
+    """Each frame's prior disparity aligned to its static sparse points in scale and shift (module doc).
+
+    Returns the aligned depth (N, H, W), in the sparse points' units, and a record: per frame a, b, the
+    points used and the share kept as inliers, or the frame whose fit it borrowed."""
+    fits: dict[int, tuple[float, float, int, float]] = {}
+    for i, entry in enumerate(sparse):
+        if entry is None:
+            continue
+        uv, d = entry
+        if moving is not None and len(uv):
+            keep = ~sample_depth(moving[i].astype(np.float32), uv).astype(bool)
+            uv, d = uv[keep], d[keep]
+        if len(d) < min_points:
+            continue
+        a, b, inliers = fit_scale_shift(1.0 / sample_depth(prior[i], uv).astype(np.float64), 1.0 / d.astype(np.float64))
+        if a > 0:
+            fits[i] = (a, b, len(d), inliers)
+    if not fits:
+        raise ValueError("scale: no frame has enough static sparse points to align the prior's disparity; "
+                         "use --prior-alignment scale, or cameras with more points")
+    fitted = np.array(sorted(fits))
+    aligned = np.empty_like(prior, dtype=np.float32)
+    record = {}
+    for i in range(len(prior)):
+        source = i if i in fits else int(fitted[np.argmin(np.abs(fitted - i))])
+        a, b, count, inliers = fits[source]
+        disparity = a / prior[i].astype(np.float64) + b
+        floor = ALIGN_CLAMP * np.percentile(disparity, 99)
+        aligned[i] = (1.0 / np.maximum(disparity, max(floor, 1e-12))).astype(np.float32)
+        record[str(i)] = {"a": a, "b": b, "points": count, "inliers": round(inliers, 4)} if source == i else \
+            {"a": a, "b": b, "from_frame": source}
+    shift = [fits[i][1] / np.median(1.0 / prior[i]) / fits[i][0] for i in fits]  # b relative to the frame's scale
+    log.info("scale: prior disparity aligned in scale and shift on %d of %d frames (shift / disparity median "
+             "%.1f%% over frames, %d borrowed from a neighbour)", len(fits), len(prior), 100 * float(np.median(shift)),
+             len(prior) - len(fits))
+    return aligned, record
 
 
 def calibrate(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | None],

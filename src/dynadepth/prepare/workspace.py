@@ -29,7 +29,7 @@ STAGES = ("frames", "flow", "prior", "masks", "cameras", "scale", "optimize")
 ``--force`` take these names."""
 
 OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras": ["cameras.json", "sfm"],
-           "prior": ["prior"], "scale": ["scale.json"],
+           "prior": ["prior"], "scale": ["scale.json", "prior_aligned"],
            "optimize": ["checkpoints", "depth", "scene_flow", "disparity", "preview", "loss_curves.json",
                         "metrics.json"]}
 """What each stage writes, relative to the workspace (removed when the stage starts over)."""
