@@ -268,7 +268,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         rows.setdefault("prior (simulated)", metrics["init"])
         rows[label] = metrics["final"] | {"seconds": metrics["seconds"]}
     print(f"\nL1 rel / log RMSE against exact ground truth, '{args.preset}' preset, GT cameras and flow, "
-          "one scale per sequence:\n")
+          "one median scale per sequence:\n")
     print(f"| {'method':<22} | {'Full':^15} | {'Dynamic':^15} | {'Static':^15} | {'time':>6} |")
     print(f"|{'-' * 24}|{'-' * 17}|{'-' * 17}|{'-' * 17}|{'-' * 8}|")
     for label, m in rows.items():
@@ -312,7 +312,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 0
     print(f"wrote {args.output}: depth/, scene_flow/, disparity/, preview/, cameras.json, loss_curves.json")
     if metrics:
-        print(f"{'':8} {'L1 rel init':>12} {'final':>8}")
+        print(f"{'':8} {'L1 rel init':>12} {'final':>8}   (one {metrics.get('scale_method', 'median')} scale "
+              "per sequence)")
         for region in ("full", "dynamic", "static"):
             init, final = metrics["init"][region]["l1_rel"], metrics["final"][region]["l1_rel"]
             if init is not None:

@@ -590,6 +590,7 @@ def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
     result = {}
     for name, pred in (("init", inputs.prior[:, 0].numpy()), ("final", depth)):
         result[name] = evaluate_sequence(pred, inputs.gt_depth, dynamic, scale="median")
+    result["scale_method"] = "median"  # named in the output; `dynadepth eval` defaults to the calibration scale
     return result
 
 

@@ -186,6 +186,7 @@ def test_the_summary_reads_the_run_from_its_files(room_folder, tmp_path):
     assert facts["registered"] == facts["cameras"] == 12
     assert set(facts["seconds"]) == set(stages)
     assert facts["l1_rel"]["ours full"] == metrics["final"]["full"]["l1_rel"]
+    assert metrics["scale_method"] == "median"  # the evaluation names its scale
     assert facts["l1_rel"]["prior dynamic"] == metrics["init"]["dynamic"]["l1_rel"]
     assert "fp32" in facts["precision"] or "bf16" in facts["precision"]
 
