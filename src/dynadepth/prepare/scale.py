@@ -73,10 +73,15 @@ ALIGN_CLAMP = 1e-3
 
 
 def fit_scale_shift(x: np.ndarray, y: np.ndarray, iterations: int = 6) -> tuple[float, float, float]:
-    """Robust y = a x + b: least squares, then refits on the points within 3 robust sigmas (MAD) of the
-    line, a few times. Returns a, b and the share of points kept."""
+    """Robust y = a x + b, with errors in both x (the prior) and y (the sparse points).
+
+    Inliers are found by least squares refitted on the points within 3 robust sigmas (MAD) of the line,
+    a few times; the line is then the reduced-major-axis fit of the inliers (slope sign(r) std(y) / std(x),
+    through the means). Least squares of y on x shrinks the slope toward 0 by the prior's own error (on the
+    synthetic room's simulated prior to a quarter of the true one, flattening the depth); the reduced major
+    axis does not. A non-positive correlation gives a = 0 (no fit). Returns a, b and the share of inliers.
+    """
     keep = np.ones(len(x), bool)
-    a, b = 1.0, 0.0
     for _ in range(iterations):
         A = np.stack([x[keep], np.ones(keep.sum())], axis=1)
         (a, b), *_ = np.linalg.lstsq(A, y[keep], rcond=None)
@@ -86,7 +91,12 @@ def fit_scale_shift(x: np.ndarray, y: np.ndarray, iterations: int = 6) -> tuple[
         if new.sum() < 3 or np.array_equal(new, keep):
             break
         keep = new
-    return float(a), float(b), float(keep.mean())
+    xk, yk = x[keep], y[keep]
+    r = float(np.corrcoef(xk, yk)[0, 1]) if np.std(xk) > 0 and np.std(yk) > 0 else 0.0
+    if not r > 0:
+        return 0.0, 0.0, float(keep.mean())
+    a = float(np.std(yk) / np.std(xk))
+    return a, float(yk.mean() - a * xk.mean()), float(keep.mean())
 
 
 def align_disparity(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | None],
@@ -122,8 +132,9 @@ def align_disparity(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray
         aligned[i] = (1.0 / np.maximum(disparity, max(floor, 1e-12))).astype(np.float32)
         record[str(i)] = {"a": a, "b": b, "points": count, "inliers": round(inliers, 4)} if source == i else \
             {"a": a, "b": b, "from_frame": source}
-    shift = [fits[i][1] / np.median(1.0 / prior[i]) / fits[i][0] for i in fits]  # b relative to the frame's scale
-    log.info("scale: prior disparity aligned in scale and shift on %d of %d frames (shift / disparity median "
+    # the prior's own disparity offset, -b / a, relative to its median disparity
+    shift = [abs(fits[i][1] / fits[i][0]) / np.median(1.0 / prior[i]) for i in fits]
+    log.info("scale: prior disparity aligned in scale and shift on %d of %d frames (its offset / its median "
              "%.1f%% over frames, %d borrowed from a neighbour)", len(fits), len(prior), 100 * float(np.median(shift)),
              len(prior) - len(fits))
     return aligned, record
