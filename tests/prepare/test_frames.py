@@ -159,3 +159,22 @@ def test_jpeg_exif_orientation_is_applied(tmp_path):
     out, _ = load_frames(tmp_path / "ws")
     assert out.shape == (3, 64, 40, 3)  # portrait, as the phone showed it
     assert out[0, :6].mean() > 200 and out[0, 20:].mean() < 30  # the band is on top
+
+
+@pytest.mark.parametrize("rotation", [90, -90, 180])
+def test_a_phone_clip_with_a_display_rotation_comes_out_upright(tmp_path, rotation):
+    rng = np.random.default_rng(rotation % 360)
+    upright = np.kron(rng.integers(0, 255, (3, 6, 4, 3)), np.ones((1, 8, 8, 1))).astype(np.uint8)  # portrait
+    upright[:, :8, :8] = 255  # a white top-left corner: any turn or mirror moves it
+    write_video(tmp_path / "phone.mp4", upright, rotation=rotation)  # stored turned, with the display matrix
+    import av
+
+    with av.open(str(tmp_path / "phone.mp4")) as container:
+        stored = next(container.decode(video=0))
+        assert stored.rotation % 360 == rotation % 360
+        assert (stored.height, stored.width) == (upright.shape[1:3] if rotation % 180 == 0 else upright.shape[2:0:-1])
+    extract_frames(tmp_path / "phone.mp4", tmp_path / "frames", Selection(max_size=64))
+    frames, _ = load_frames(tmp_path / "frames")
+    assert frames.shape == upright.shape
+    assert np.abs(frames.astype(int) - upright).mean() < 6  # H.264's loss, not a turn
+    assert frames[:, :6, :6].min() > 200

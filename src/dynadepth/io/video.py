@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import struct
 from pathlib import Path
 
 import av
@@ -15,12 +16,16 @@ from dynadepth.io.images import to_uint8
 log = logging.getLogger(__name__)
 
 
-def write_video(path: str | Path, frames: np.ndarray, fps: float = 24.0, crf: int = 18) -> None:
+def write_video(path: str | Path, frames: np.ndarray, fps: float = 24.0, crf: int = 18, rotation: int = 0) -> None:
     """Encode (N, H, W, 3) RGB frames (float in [0, 1] or uint8) as an H.264 mp4, atomically.
 
     4:2:0 chroma needs even sides; odd-sized frames are encoded 4:4:4 instead (fewer players
-    support that profile, so a warning says so).
+    support that profile, so a warning says so). ``rotation`` (degrees counter-clockwise, a multiple of
+    90) is how a player must turn the stored frames to show them, as a phone records portrait video:
+    the frames are stored turned the other way and the track's display matrix says so.
     """
+    if rotation % 90:
+        raise ValueError(f"rotation {rotation}: use a multiple of 90 degrees")
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
         raise ValueError(f"{path}: need (N, H, W, 3) frames with N >= 1, got {frames.shape}")
@@ -30,6 +35,8 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float = 24.0, crf: in
         pix_fmt = "yuv444p"
         log.warning("%s: odd frame size %dx%d, encoding H.264 4:4:4 (some players cannot open it)",
                     path, width, height)
+    frames = np.rot90(frames, k=-(rotation // 90) % 4, axes=(1, 2)) if rotation % 360 else frames
+    height, width = frames.shape[1:3]
     with atomic_path(path) as tmp:
         with av.open(str(tmp), mode="w", format="mp4") as container:
             stream = container.add_stream("libx264", rate=round(fps))
@@ -41,6 +48,29 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float = 24.0, crf: in
                     container.mux(packet)
             for packet in stream.encode():
                 container.mux(packet)
+        if rotation % 360:
+            set_display_rotation(tmp, rotation)
+
+
+_MATRIX_ONE, _MATRIX_W = 1 << 16, 1 << 30  # 16.16 and 2.30 fixed point, as ISO/IEC 14496-12 stores them
+
+
+def set_display_rotation(path: str | Path, rotation: int) -> None:
+    """Write the display matrix of an mp4's (first) video track: turn by ``rotation`` degrees
+    counter-clockwise to show, as FFmpeg (and PyAV's ``frame.rotation``) report it."""
+    data = bytearray(Path(path).read_bytes())
+    at = data.find(b"tkhd")
+    if at < 4:
+        raise FormatError(path, "no track header (tkhd) box", "write it with write_video first")
+    version = data[at + 4]
+    # after the box type: version and flags (4), times, track id, reserved, duration (5 x 4, or 8+8+4+4+8
+    # in version 1), reserved (8), layer, alternate group, volume, reserved (2 each): then the matrix
+    offset = at + 4 + 4 + (32 if version == 1 else 20) + 8 + 8
+    cos, sin = {0: (1, 0), 90: (0, 1), 180: (-1, 0), 270: (0, -1)}[rotation % 360]
+    # stored as a, b, u, c, d, v, x, y, w; [a b; c d] = [cos -sin; sin cos] reads back as +rotation in FFmpeg
+    matrix = [cos * _MATRIX_ONE, -sin * _MATRIX_ONE, 0, sin * _MATRIX_ONE, cos * _MATRIX_ONE, 0, 0, 0, _MATRIX_W]
+    data[offset:offset + 36] = struct.pack(">9i", *matrix)
+    Path(path).write_bytes(bytes(data))
 
 
 def read_video(path: str | Path) -> np.ndarray:
