@@ -1,7 +1,7 @@
 """From a video file to consistent depth: the acceptance numbers of the pre-processing, measured.
 
-    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady] [--flow dis|raft|...] [--workdir DIR]
-                                     [--json OUT]
+    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady phone] [--flow dis|raft|...]
+                                     [--phone native upscaled portrait] [--workdir DIR] [--json OUT]
 
 - room: a synthetic `room` clip handed over only as video.mp4 (plus --prior folder:DIR/prior, and --gt
   for scoring): registered frames, camera-centre RMSE after a similarity alignment as a fraction of the
@@ -9,6 +9,13 @@
   ground-truth cameras and flow. ``--flow`` picks the room run's flow estimator (default dis, the CPU
   default; e.g. ``raft`` or ``raft:FILE`` where RAFT's pretrained weights can be had); a non-default
   estimator gets its own workspace, ``ws_room_SEED_video_FLOW``.
+- phone: footage as a phone gives it. The room rendered at 270x480 (16:9) is run from its own mp4
+  ("native"), from the same frames upscaled to a 1920x1080 H.264 mp4 ("upscaled"), and rendered at
+  480x270 and stored as a phone stores portrait video: 1920x1080 pixels turned, with a display rotation
+  of -90 degrees ("portrait"). Each works at 448x252 (or 252x448), a side that is not a multiple of 8,
+  with SfM cameras and the simulated prior, scored against the exact ground truth at the working size:
+  focal length on each axis (<= 1%), camera rotation (<= 1 degree max), centres (<= 2% of the path),
+  and depth L1 rel within 10% of the native run's.
 - tum: the real TUM fr2/desk frames: registered frames, ATE / path length and rotation errors against
   the motion-capture ground truth, with the published intrinsics (and distortion) and without any.
 - lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
@@ -34,12 +41,14 @@ import numpy as np
 
 from dynadepth.config import make_config, prior_adjustment
 from dynadepth.evaluate.temporal import temporal_consistency
+from dynadepth.io.images import read_image
 from dynadepth.io.sintel import read_cam
+from dynadepth.io.video import write_video
 from dynadepth.pipeline import RunOptions, final_masks, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
-from dynadepth.runtime import machine_info
+from dynadepth.runtime import machine_info, set_threads
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -91,6 +100,67 @@ def bench_room(root: Path, seed: int, preset: str, flow: str = "dis") -> dict:
                        "centre RMSE <= 2% of path": cams["ate_fraction_of_path"] <= 0.02,
                        "rotation error <= 1 deg": cams["rotation_error_deg_max"] <= 1.0,
                        "L1 rel <= 1.15 x GT-input run": ratio <= 1.15}}
+
+
+PHONE_SIZE = (270, 480)
+"""The phone benchmark's landscape render size (16:9); the portrait clip is rendered at its transpose."""
+
+
+def _phone_clip(root: Path, seed: int, variant: str) -> tuple[Path, Path]:
+    """The Sintel folder of the scene a variant shows, and the video file to run."""
+    portrait = variant == "portrait"
+    height, width = PHONE_SIZE[::-1] if portrait else PHONE_SIZE
+    folder = root / f"phone_{'portrait' if portrait else 'landscape'}_{seed}"
+    if not (folder / "meta.json").is_file():
+        write_sintel_folder(render_clip(make_scene("room", height=height, width=width, seed=seed)), folder)
+    if variant == "native":
+        return folder, folder / "video.mp4"
+    video = folder / f"{variant}.mp4"
+    if not video.is_file():
+        import cv2
+
+        frames = np.stack([read_image(p) for p in sorted((folder / "clean").glob("*.png"))])
+        big = (1080, 1920) if portrait else (1920, 1080)  # (width, height) for cv2
+        frames = np.stack([cv2.resize(f, big, interpolation=cv2.INTER_CUBIC) for f in frames])
+        write_video(video, frames, rotation=-90 if portrait else 0)
+    return folder, video
+
+
+def bench_phone(root: Path, seed: int, preset: str, variants: list[str]) -> dict:
+    out = {}
+    for variant in variants:
+        folder, video = _phone_clip(root, seed, variant)
+        truth, true_focal = _sintel_poses(folder)
+        ws = root / f"ws_phone_{variant}_{seed}"
+        metrics = run(video, ws, make_config(preset), preset,
+                      options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder)))
+        cams = load_json(ws / "cameras.json")
+        frames = json.loads((ws / "frames" / "frames.json").read_text())
+        height, width = frames["size"]
+        meta = json.loads((folder / "meta.json").read_text())
+        render_height, render_width = meta["height"], meta["width"]
+        fx, fy = true_focal * width / render_width, true_focal * height / render_height
+        errors = trajectory_errors(cams.world_from_cam, truth)
+        out[variant] = {
+            "video": video.name, "working_size": [height, width], "stored_size": frames["original_size"],
+            "registered": int(cams.registered.sum()), "frames": len(cams),
+            "focal_error_x": float(cams.K[0, 0, 0] / fx - 1), "focal_error_y": float(cams.K[0, 1, 1] / fy - 1),
+            "rotation_error_deg_max": errors["rotation_error_deg_max"],
+            "rotation_error_deg_mean": errors["rotation_error_deg_mean"],
+            "ate_fraction_of_path": errors["ate_fraction_of_path"],
+            "l1_rel": {r: metrics["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
+            "prior_l1_rel": {r: metrics["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
+            "seconds": sum(Workspace(ws).seconds().values())}
+    native = out.get("native", {}).get("l1_rel", {}).get("full")
+    for r in out.values():
+        r["l1_ratio_to_native"] = r["l1_rel"]["full"] / native if native else None
+        r["checks"] = {"focal within 1% on each axis": max(abs(r["focal_error_x"]), abs(r["focal_error_y"])) <= 0.01,
+                       "rotation error <= 1 deg (max)": r["rotation_error_deg_max"] <= 1.0,
+                       "centres <= 2% of the path": r["ate_fraction_of_path"] <= 0.02,
+                       "all frames registered": r["registered"] == r["frames"]}
+        if r["l1_ratio_to_native"] is not None:
+            r["checks"]["L1 rel within 10% of the native run"] = r["l1_ratio_to_native"] <= 1.10
+    return out
 
 
 def bench_tum(root: Path, data: Path) -> dict:
@@ -160,13 +230,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--preset", default="fast")
-    parser.add_argument("--skip", nargs="*", default=[], choices=["room", "tum", "lady"])
+    parser.add_argument("--skip", nargs="*", default=[], choices=["room", "tum", "lady", "phone"])
+    parser.add_argument("--phone", nargs="+", default=["native", "upscaled", "portrait"],
+                        choices=["native", "upscaled", "portrait"], help="the phone benchmark's clips")
     parser.add_argument("--flow", default="dis", help="the room run's flow estimator: dis (default) | dis-medium | "
                         "raft | raft-small | raft:FILE | raft-small:FILE (as dynadepth run --flow)")
     parser.add_argument("--workdir", type=Path)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--threads", type=int, help="threads for torch, OpenCV and COLMAP (default: as dynadepth run)")
     parser.add_argument("--data", type=Path, default=DATA, help=f"the shared real footage (default {DATA})")
     args = parser.parse_args(argv)
+    set_threads(args.threads)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
@@ -174,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
         result: dict = {"benchmark": "video", "machine": machine_info(), "preset": args.preset}
         if "room" not in args.skip:
             result["room"] = {str(s): bench_room(root, s, args.preset, args.flow) for s in args.seeds}
+        if "phone" not in args.skip:
+            result["phone"] = {str(s): bench_phone(root, s, args.preset, args.phone) for s in args.seeds}
         if "tum" not in args.skip:
             result["tum"] = bench_tum(root, args.data)
         if "lady" not in args.skip:
@@ -197,6 +273,21 @@ def print_tables(result: dict) -> None:
               f"({c['true_focal']:.1f}) | {r['prior']['full']:.3f} | {r['video']['full']:.3f} | "
               f"{r['gt_cameras_gt_flow']['full']:.3f} | {r['l1_ratio_video_over_gt']:.2f} |")
         _checks(r["checks"])
+    for seed, variants in result.get("phone", {}).items():
+        print(f"\n### phone-like clips, room seed {seed} (rendered 270x480 / 480x270)\n")
+        print("| clip | stored | working | registered | focal error x / y | rotation err mean / max | centres / path | "
+              "L1 rel Full / Dynamic / Static | prior | ratio to native |\n|---|---|---|---|---|---|---|---|---|---|")
+        for name, r in variants.items():
+            ratio = f"{r['l1_ratio_to_native']:.3f}" if r["l1_ratio_to_native"] is not None else "-"
+            print(f"| {name} | {r['stored_size'][1]}x{r['stored_size'][0]} | {r['working_size'][1]}x"
+                  f"{r['working_size'][0]} | {r['registered']}/{r['frames']} | {100 * r['focal_error_x']:+.2f}% / "
+                  f"{100 * r['focal_error_y']:+.2f}% | {r['rotation_error_deg_mean']:.2f} / "
+                  f"{r['rotation_error_deg_max']:.2f} deg | {100 * r['ate_fraction_of_path']:.2f}% | "
+                  + " / ".join(f"{r['l1_rel'][g]:.3f}" for g in ("full", "dynamic", "static"))
+                  + f" | {r['prior_l1_rel']['full']:.3f} | {ratio} |")
+        for name, r in variants.items():
+            print(f"\n{name}:", end="")
+            _checks(r["checks"])
     if "tum" in result:
         print("\n### TUM fr2/desk (20 real frames)\n")
         print("| intrinsics | registered | ATE / path | rotation err mean / max | relative rotation err | focal "

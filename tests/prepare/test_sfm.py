@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -43,3 +45,38 @@ def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):
     # COLMAP's own log lines go to the workspace, not the terminal.
     assert ".cc:" not in capfd.readouterr().err
     assert "feature" in (tmp_path / "sfm" / "colmap.log").read_text().lower()
+
+
+def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed, monkeypatch):
+    import pycolmap
+
+    from dynadepth.prepare import sfm
+
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
+    for name, image in zip(names, clip.rgb, strict=True):
+        write_image(tmp_path / "frames" / f"{name}.png", image)
+    calls = []
+    extract = pycolmap.extract_features
+    monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: (calls.append(a[0]), extract(*a, **k))[1])
+    monkeypatch.setattr(sfm, "FOCAL_TRIES", (1.0, 1.2))
+    true_focal = clip.K[0, 0, 0]
+    size = clip.depth.shape[1:]
+    # enough > 1: every focal start is tried, as on a clip where none registers every frame
+    run_sfm(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size, focal=true_focal, enough=1.01)
+    assert len(calls) == 1, calls  # one extraction for both starts
+    # the second start ran on the reused database with its own focal start: it maps as a fresh try does
+    reused = json.loads((tmp_path / "sfm" / "features.json").read_text())["key"]
+    fresh, _ = sfm._run_sfm_once(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "fresh", size, None,
+                                 1.2 * true_focal, 1)
+    assert len(calls) == 2 and json.loads((tmp_path / "fresh" / "features.json").read_text())["key"] == reused
+    again, _ = sfm._run_sfm_once(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size, None,
+                                 1.2 * true_focal, 1)
+    assert len(calls) == 2  # reused again
+    assert abs(again.K[0, 0, 0] / fresh.K[0, 0, 0] - 1) < 1e-6, f"seed {seed}"
+    assert np.abs(again.world_from_cam - fresh.world_from_cam).max() < 1e-6
+    # other masks are other features
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_PINHOLE"
+    sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], None, tmp_path / "sfm", reader, 1)
+    assert len(calls) == 3

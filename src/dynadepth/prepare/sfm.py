@@ -13,10 +13,13 @@ WS/sfm/colmap.log.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import logging
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -131,17 +134,9 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
 
     height, width = size
     work.mkdir(parents=True, exist_ok=True)
-    database = work / "database.db"
-    if database.exists():
-        database.unlink()  # an interrupted run leaves a partial database; features are cheap to redo
     image_names = [f"{n}.png" for n in names]
     pycolmap.set_random_seed(0)
     reader = pycolmap.ImageReaderOptions()
-    if masks is not None:
-        mask_dir = work / "colmap_masks"
-        for name, mask in zip(image_names, masks, strict=True):
-            write_image(mask_dir / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
-        reader.mask_path = str(mask_dir)
     if K is not None:
         reader.camera_model = "PINHOLE"
         reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
@@ -149,23 +144,17 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
         reader.camera_model = "SIMPLE_PINHOLE"
         if focal is not None:  # a self-calibrated start; bundle adjustment refines it
             reader.camera_params = f"{focal:.6f},{(width - 1) / 2 + 0.5:.6f},{(height - 1) / 2 + 0.5:.6f}"
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = threads
-    extraction.sift.max_num_features = 4096
-    with colmap_log(work / "colmap.log"):
-        pycolmap.extract_features(database, frames_dir, image_names=image_names,
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = threads
-    pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = 10
-    pairing.quadratic_overlap = True
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = 0  # COLMAP's default (-1) seeds from the clock: runs would differ
-    with colmap_log(work / "colmap.log"):
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
+    database = work / "database.db"
+    shutil.copyfile(_feature_database(frames_dir, image_names, masks, work, reader, threads), database)
+    if K is None and focal is not None:  # this try's focal start, on the features and matches of the first
+        db = pycolmap.Database.open(str(database))
+        try:
+            for camera in db.read_all_cameras():
+                camera.params = [focal, (width - 1) / 2 + 0.5, (height - 1) / 2 + 0.5]
+                camera.has_prior_focal_length = True
+                db.update_camera(camera)
+        finally:
+            db.close()
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = threads
     options.multiple_models = True  # when a first model stops growing, later ones start from other pairs
@@ -207,6 +196,60 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
         raise SfMError(f"{work}: COLMAP registered only {count} of {len(names)} frames (fewer than half), too few "
                        f"to trust the poses ({SFM_HELP})")
     return cams, float(recon.compute_mean_reprojection_error())
+
+
+FEATURES_VERSION = 1
+"""Part of the feature database's key: bumped when extraction or matching options change."""
+
+
+def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarray | None, work: Path, reader,
+                      threads: int) -> Path:
+    """WS/sfm/features.db: SIFT features (moving regions masked) and sequentially matched, verified pairs,
+    computed once for these frames, masks and camera model and reused by every later try (focal starts,
+    the held-focal mapping, initial pairs): each try copies it and sets its own focal start. Written
+    under another name and renamed when complete, so an interrupted extraction is redone, not reused."""
+    import pycolmap
+
+    digest = hashlib.blake2b(digest_size=12)
+    digest.update(json.dumps([FEATURES_VERSION, image_names, reader.camera_model,
+                              reader.camera_params if reader.camera_model == "PINHOLE" else None]).encode())
+    if masks is not None:
+        digest.update(np.packbits(np.asarray(masks, bool)).tobytes())
+    key = digest.hexdigest()
+    cached, record = work / "features.db", work / "features.json"
+    if cached.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
+        log.info("sfm: features and matches reused from %s", cached)
+        return cached
+    partial = work / "features.partial.db"
+    partial.unlink(missing_ok=True)
+    if masks is not None:
+        mask_dir = work / "colmap_masks"
+        shutil.rmtree(mask_dir, ignore_errors=True)
+        for name, mask in zip(image_names, masks, strict=True):
+            write_image(mask_dir / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
+        reader.mask_path = str(mask_dir)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = threads
+    extraction.sift.max_num_features = 4096
+    start = time.perf_counter()
+    with colmap_log(work / "colmap.log"):
+        pycolmap.extract_features(partial, frames_dir, image_names=image_names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = 10
+    pairing.quadratic_overlap = True
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0  # COLMAP's default (-1) seeds from the clock: runs would differ
+    with colmap_log(work / "colmap.log"):
+        pycolmap.match_sequential(partial, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
+    os.replace(partial, cached)
+    record.write_text(json.dumps({"key": key}))
+    log.info("sfm: features extracted and matched in %.1f s", time.perf_counter() - start)
+    return cached
 
 
 def init_pairs(n: int, overlap: int = 10) -> list[tuple[int, int] | None]:
