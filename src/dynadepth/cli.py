@@ -209,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--threads", type=int, help="torch threads per run (default: all cores with --jobs 1, "
                     "else cores / jobs)")
 
+    batch = sub.add_parser("batch", help="many clips, each its own workspace OUT/<name>/, as Ray tasks: "
+                           "dynadepth batch INPUT... -o OUT [-- options of dynadepth run]")
+    from dynadepth.batch import add_arguments
+
+    add_arguments(batch)
+
     doctor = sub.add_parser("doctor", help="what this machine can run before a long run: versions, devices, the "
                             "precision auto picks, disk, which priors / flows / weights are ready, what to install")
     doctor.add_argument("-o", "--output", type=Path, help="where the workspace will go (free disk is checked there; "
@@ -423,6 +429,17 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    from dynadepth.batch import batch
+
+    rows = batch(args.inputs, args.output, args.run_args, args.address, args.cpus_per_video, args.gpus_per_video,
+                 args.retries)
+    print((args.output / "batch.md").read_text())
+    failed = [r for r in rows if r.get("status") != "done"]
+    print(f"{len(rows) - len(failed)} of {len(rows)} clips done; summary in {args.output / 'batch.json'}")
+    return 1 if failed else 0
+
+
 def cmd_doctor(args: argparse.Namespace) -> int:
     from dynadepth.doctor import collect, format_report
 
@@ -552,12 +569,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 COMMANDS = {"synth": cmd_synth, "synth-suite": cmd_synth_suite, "eval": cmd_eval, "demo": cmd_demo,
             "run": cmd_run, "export": cmd_export, "viz": cmd_viz, "view": cmd_view, "apps": cmd_apps,
-            "bench": cmd_bench, "doctor": cmd_doctor}
+            "bench": cmd_bench, "doctor": cmd_doctor, "batch": cmd_batch}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    run_args: list[str] = []
+    if "batch" in argv[:1] + argv[1:2] and "--" in argv:  # batch: what follows -- is for dynadepth run
+        cut = argv.index("--")
+        argv, run_args = argv[:cut], argv[cut + 1:]
     args = parser.parse_args(argv)
+    if args.command == "batch":
+        args.run_args = run_args
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     if sys.stderr.isatty():  # the bars show the progress; its log lines go to WS/run.log only

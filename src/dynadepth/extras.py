@@ -20,6 +20,7 @@ EXTRAS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "viewer": (("rerun", "rerun-sdk", "dynadepth view (4D recordings)"),),
     "apps": (("trimesh", "trimesh", "mesh files for apps insert"),
              ("yaml", "pyyaml", "YAML proxy and trajectory files")),
+    "batch": (("ray", "ray", "dynadepth batch and eval --jobs (Ray)"),),
 }
 
 

@@ -123,9 +123,10 @@ def test_unknown_methods_and_folders_are_refused_with_the_names(tmp_path):
         find_sequences([tmp_path], tmp_path / "out")
 
 
+@pytest.mark.needs("ray")
 def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder, tmp_path):
     # Two sequences (the room and a renamed copy) and two trained methods: four runs, finishing in an
-    # order of their own on two worker processes. With the same thread count every run must give the
+    # order of their own as Ray tasks, two at a time. With the same thread count every run must give the
     # same numbers as in the sequential loop, land in its own (sequence, method) cell, and the table
     # and CSV keep the sequences' order.
     twin = tmp_path / "data" / "twin"
@@ -149,17 +150,3 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
     assert order == ["mean", room_folder.name, "twin"]
     with pytest.raises(ValueError, match="--jobs 0"):
         evaluate_all([room_folder], tmp_path / "three", settings, jobs=0)
-
-
-def test_a_worker_asked_to_stop_starts_no_further_run(tmp_path):
-    # After the eval's SIGTERM (a Ctrl-C in the main process) a worker's queued runs return at once: a
-    # run that started would have reported the missing folder as an error.
-    from dynadepth.optimize import trainer as trainer_module
-
-    args = ("seq", tmp_path / "missing", "ours", tmp_path / "prep", tmp_path / "runs", EvalSettings())
-    assert "error" in harness._worker_task(*args)
-    trainer_module.request_stop()
-    try:
-        assert harness._worker_task(*args) == {"interrupted": True}
-    finally:
-        trainer_module._STOP.clear()

@@ -341,93 +341,41 @@ def _torch_threads(threads: int | None):
         torch.set_num_threads(before)
 
 
-def _worker_init(threads: int, level: int) -> None:
-    import torch
-
-    from dynadepth.optimize.trainer import request_stop
-
-    torch.set_num_threads(threads)
-    # Ctrl-C reaches the whole process group; the main process alone decides, and asks each worker to
-    # stop with SIGTERM, which stops its training at a step boundary with a checkpoint.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, request_stop)
-    logging.basicConfig(level=level, format="%(levelname)s %(processName)s %(name)s: %(message)s")
-
-
-def _worker_task(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
-    """One run in a worker; {"interrupted": True} when a stop was requested (then no later run starts)."""
-    from dynadepth.optimize.trainer import stop_requested
-
-    if stop_requested():
-        return {"interrupted": True}
-    try:
-        return _timed_method(seq, folder, method, prep, runs, settings)
-    except KeyboardInterrupt:
-        return {"interrupted": True}
-
-
 def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, settings: EvalSettings, jobs: int,
                   threads: int | None, results: dict, out: Path) -> None:
-    """The runs of ``todo`` on a pool of ``jobs`` processes; each result is kept as soon as it is in."""
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    """The runs of ``todo`` as Ray tasks (dynadepth.engine), ``jobs`` at once with ``threads`` CPUs each;
+    each result is kept as soon as it is in. A worker that dies is retried and continues from the run's
+    checkpoint; Ctrl-C (or SIGTERM) cancels what has not finished."""
+    from dynadepth import engine
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     threads = threads or max(1, cores // jobs)
-    log.info("eval: %d runs on %d processes, %d torch thread(s) each", len(todo), jobs, threads)
+    log.info("eval: %d runs, %d at once, %d thread(s) each", len(todo), jobs, threads)
     order = sorted(todo, key=lambda task: -COST.get(task[1], 2))
-    context = multiprocessing.get_context("spawn")  # never fork a process that has started torch's threads
-    pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init,
-                               initargs=(threads, logging.getLogger().getEffectiveLevel()))
-    pending: dict = {}
-    interrupted = False
+    tasks = [engine.Task(task, _timed_method, (task[0], sequences[task[0]], task[1], task[2], runs, settings),
+                         cpus=threads) for task in order]
 
-    def collect() -> None:
-        finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-        for future in finished:
-            task = pending.pop(future)
-            if future.cancelled():
-                continue
-            try:
-                metrics = future.result()
-            except Exception as exc:  # the worker itself died (out of memory, killed)
-                metrics = {"error": f"worker failed: {exc}"}
-                log.error("eval: %s / %s: %s", task[0], task[1], metrics["error"])
-            if metrics.get("interrupted"):
-                continue  # its checkpoint is on disk: a rerun continues it
-            _record(results, runs, task, metrics)
-            write_tables(results, out)
+    def record(task: engine.Task, result: dict) -> None:
+        status = result.pop("status", None)
+        if status == "interrupted":
+            return  # its checkpoint is on disk: a rerun continues it
+        if status == "failed":  # _timed_method reports a run's own failure as {"error"}; this is the worker's
+            result = {"error": result.get("error", "worker failed")}
+            log.error("eval: %s / %s: %s", task.key[0], task.key[1], result["error"])
+        _record(results, runs, task.key, result)
+        write_tables(results, out)
 
+    started = engine.start(cpus=jobs * threads)
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:  # a scheduler's SIGTERM: as a Ctrl-C (the workers would otherwise run on, orphaned)
         before_term = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        for task in order:
-            seq, method, prep, _ = task
-            pending[pool.submit(_worker_task, seq, sequences[seq], method, prep, runs, settings)] = task
-        while pending:
-            collect()
-    except KeyboardInterrupt:  # a first Ctrl-C: the running runs stop at a checkpoint, nothing new starts
-        interrupted = True
-        log.warning("eval: interrupted; the running runs stop at their next step with a checkpoint (Ctrl-C "
-                    "again to stop at once); the same command continues from there")
-        for future in pending:
-            future.cancel()
-        for process in list(getattr(pool, "_processes", {}).values()):  # the pool keeps its workers here
-            process.terminate()  # SIGTERM: request_stop in the worker
-        try:
-            while pending:
-                collect()
-        except KeyboardInterrupt:  # a second: at once
-            for process in list(getattr(pool, "_processes", {}).values()):
-                process.kill()
-            raise
+        engine.run_tasks(tasks, record, what=f"eval of {len(tasks)} runs")
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
         if main_thread:
             signal.signal(signal.SIGTERM, before_term)
-    if interrupted:
-        raise KeyboardInterrupt
+        if started:
+            engine.stop()
 
 
 def _interrupt(signum, frame) -> None:

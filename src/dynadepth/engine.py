@@ -1,0 +1,119 @@
+"""Many runs at once, on Ray: `dynadepth batch` (one video's whole pipeline a task) and `dynadepth eval --jobs`.
+
+Ray starts embedded on this machine by default (``ray.init`` with its cores; nothing to set up), or joins
+a running cluster with ``address`` ("auto", or "HOST:PORT" of ``ray start --head``). Each task asks for
+its CPUs and GPUs; Ray places as many at once as the resources allow. A task that raises is reported
+with its error and the others go on; a worker that dies (out of memory, killed) is retried, and since
+every stage and the optimisation resume from what is on disk, the retry continues where the dead one
+stopped. Workspaces must be on a filesystem every node sees (one machine: any folder).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from dynadepth.extras import require
+from dynadepth.progress import Progress
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Task:
+    """One unit of work: ``function(*args)`` run in a worker (a module-level function, so that workers can
+    import it), with its resources."""
+
+    key: Any
+    function: Callable
+    args: tuple = ()
+    cpus: float = 1.0
+    gpus: float = 0.0
+    retries: int = 2
+    """How often a task whose worker died is started again (an exception raised by the task is not retried:
+    it is the task's answer)."""
+    info: dict = field(default_factory=dict)
+
+
+def start(address: str | None = None, cpus: int | None = None) -> bool:
+    """Connect to Ray (``address``) or start it embedded with ``cpus`` (default: this process's cores).
+    Returns whether this call started it (and so should shut it down)."""
+    ray = require("ray", "running many videos at once (dynadepth batch, eval --jobs)")
+    if ray.is_initialized():
+        return False
+    from dynadepth.runtime import available_cores
+
+    if address:
+        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+    else:  # each task logs into its own workspace (WS/run.log); here, the progress over tasks
+        ray.init(num_cpus=cpus or available_cores(), include_dashboard=False, logging_level=logging.WARNING,
+                 log_to_driver=False)
+    resources = ray.cluster_resources()
+    log.info("ray: %s, %g CPUs, %g GPUs", f"cluster at {address}" if address else "embedded on this machine",
+             resources.get("CPU", 0), resources.get("GPU", 0))
+    return True
+
+
+def stop() -> None:
+    ray = require("ray")
+    if ray.is_initialized():
+        ray.shutdown()
+
+
+def _call(function: Callable, args: tuple, threads: int, level: int) -> dict:
+    """The worker side: torch / OpenCV / COLMAP threads set to the task's CPUs, logging as the driver's;
+    an exception becomes {"error": ...} so that one broken input fails alone."""
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)
+    from dynadepth.runtime import set_threads
+
+    set_threads(max(1, threads))
+    start = time.perf_counter()
+    try:
+        result = function(*args) or {}
+    except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):
+            return {"status": "interrupted", "seconds": time.perf_counter() - start}
+        return {"status": "failed", "error": f"{type(exc).__name__}: {exc}".splitlines()[0],
+                "traceback": traceback.format_exc(), "seconds": time.perf_counter() - start}
+    return {"status": "done", "seconds": time.perf_counter() - start} | result
+
+
+def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], what: str = "tasks") -> None:
+    """Run every task on Ray (start() first), calling ``on_result(task, result)`` in this process as each
+    finishes; a result is {"status": "done" | "failed" | "interrupted", "seconds", ...}. Ctrl-C cancels
+    what has not finished (a cancelled optimisation keeps its last checkpoint) and re-raises."""
+    ray = require("ray", "running many videos at once (dynadepth batch, eval --jobs)")
+    remote = ray.remote(_call)
+    level = logging.getLogger().getEffectiveLevel()
+    pending = {}
+    tasks = list(tasks)
+    for task in tasks:
+        ref = remote.options(num_cpus=task.cpus, num_gpus=task.gpus, max_retries=task.retries,
+                             retry_exceptions=False).remote(task.function, task.args, int(task.cpus), level)
+        pending[ref] = task
+    bar = Progress(what, len(tasks), what.split()[-1] if " " in what else "tasks", log)
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                task = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except Exception as exc:  # the worker died more often than the retries allow
+                    result = {"status": "failed", "error": f"worker failed: {type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else ''}"}
+                on_result(task, result)
+                bar.update(1, f"{task.key}: {result.get('status')}")
+    except KeyboardInterrupt:
+        log.warning("%s: interrupted; cancelling %d unfinished (checkpoints and finished stages are kept: run the "
+                    "same command again to continue)", what, len(pending))
+        for ref in pending:
+            ray.cancel(ref)
+        raise
+    finally:
+        bar.close()
