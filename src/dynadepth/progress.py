@@ -93,9 +93,14 @@ def log_to_file(path: Path, logger: str = "dynadepth") -> Iterator[Path]:
     handler.setLevel(logging.INFO)
     handler.setFormatter(logging.Formatter(LOG_FORMAT))
     target = logging.getLogger(logger)
-    level = target.level
-    if target.getEffectiveLevel() > logging.INFO:
+    level, effective = target.level, target.getEffectiveLevel()
+    quieter: list[tuple[logging.Handler, logging.Filter]] = []
+    if effective > logging.INFO:  # INFO records must be made for the file, but not reach the user's handlers
         target.setLevel(logging.INFO)
+        keep = _AtLeast(effective, logger)
+        for other in logging.getLogger().handlers:
+            other.addFilter(keep)
+            quieter.append((other, keep))
     target.addHandler(handler)
     try:
         yield path
@@ -108,4 +113,19 @@ def log_to_file(path: Path, logger: str = "dynadepth") -> Iterator[Path]:
     finally:
         target.removeHandler(handler)
         target.setLevel(level)
+        for other, keep in quieter:
+            other.removeFilter(keep)
         handler.close()
+
+
+class _AtLeast(logging.Filter):
+    """Lets through what the user's configuration would have: records of ``logger`` at ``level`` and above,
+    and everything from other loggers."""
+
+    def __init__(self, level: int, logger: str) -> None:
+        super().__init__()
+        self.level, self.prefix = level, logger
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        ours = record.name == self.prefix or record.name.startswith(self.prefix + ".")
+        return record.levelno >= self.level or not ours

@@ -82,3 +82,24 @@ def test_a_run_writes_its_log_into_the_workspace_and_a_rerun_appends(room_video_
     assert main(["run", video, "-o", str(ws), "--until", "flow", "--stride", "2"]) == 0
     again = (ws / "run.log").read_text()
     assert again.startswith(text) and "stage flow: up to date, skipped" in again[len(text):]
+
+
+def test_the_run_log_does_not_make_the_console_more_verbose(room_video_folder, tmp_path, capsys):
+    """A caller that configured WARNING sees no INFO lines on its console, while run.log gets them."""
+    import logging
+
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import RunOptions, run
+
+    root = logging.getLogger()
+    handler = logging.StreamHandler()  # the caller's console, at WARNING
+    before = root.level, list(root.handlers)
+    root.handlers, root.level = [handler], logging.WARNING
+    try:
+        run(room_video_folder / "video.mp4", tmp_path / "ws", make_config("smoke"),
+            options=RunOptions(until="frames"))
+    finally:
+        root.level, root.handlers = before
+    assert "stage frames: done" in (tmp_path / "ws" / "run.log").read_text()
+    assert "stage frames" not in capsys.readouterr().err
+    assert not handler.filters  # nothing left behind
