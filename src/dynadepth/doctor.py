@@ -23,7 +23,7 @@ from dynadepth.extras import EXTRAS, available, install_hint
 from dynadepth.runtime import available_cores, cache_dir, cpu_has_bf16, cpu_model
 
 PACKAGES = ("torch", "torchvision", "numpy", "pycolmap", "av", "opencv-python-headless", "OpenEXR", "onnxruntime",
-            "onnxruntime-gpu", "transformers", "timm", "rerun-sdk", "trimesh", "PyYAML")
+            "onnxruntime-gpu", "transformers", "timm", "rerun-sdk", "trimesh", "PyYAML", "ray")
 
 MIN_FREE_GIB = 2.0
 """Below this much free space where the workspace goes, doctor warns (a 60-frame clip's workspace, with
