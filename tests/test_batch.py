@@ -105,3 +105,12 @@ def test_a_killed_worker_s_clip_finishes_from_its_checkpoint(clips, tmp_path, ra
     assert "resuming from" in log  # the retry continued the killed run's optimisation
     history = json.loads((out / "room" / "loss_curves.json").read_text())
     assert [h["step"] for h in history] == list(range(1, len(history) + 1))  # every step once, none lost or twice
+
+
+def test_ray_leaves_the_signal_handlers_as_it_found_them():
+    from dynadepth import engine
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    assert engine.start(cpus=1)
+    engine.stop()
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before

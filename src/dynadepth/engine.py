@@ -11,6 +11,8 @@ stopped. Workspaces must be on a filesystem every node sees (one machine: any fo
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -47,6 +49,8 @@ def start(address: str | None = None, cpus: int | None = None) -> bool:
         return False
     from dynadepth.runtime import available_cores
 
+    if threading.current_thread() is threading.main_thread():  # ray.init installs its own; stop() puts them back
+        _HANDLERS.update({s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)})
     if address:
         ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
     else:  # each task logs into its own workspace (WS/run.log); here, the progress over tasks
@@ -58,10 +62,18 @@ def start(address: str | None = None, cpus: int | None = None) -> bool:
     return True
 
 
+_HANDLERS: dict = {}
+"""The signal handlers before start(): Ray's driver handlers (SIGTERM exits the process) do not outlive it."""
+
+
 def stop() -> None:
     ray = require("ray")
     if ray.is_initialized():
         ray.shutdown()
+    if threading.current_thread() is threading.main_thread():
+        for signum, handler in _HANDLERS.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        _HANDLERS.clear()
 
 
 def _call(function: Callable, args: tuple, threads: int, level: int) -> dict:
