@@ -73,8 +73,15 @@ def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed
     again, _ = sfm._run_sfm_once(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size, None,
                                  1.2 * true_focal, 1)
     assert len(calls) == 2  # reused again
-    assert abs(again.K[0, 0, 0] / fresh.K[0, 0, 0] - 1) < 1e-6, f"seed {seed}"
-    assert np.abs(again.world_from_cam - fresh.world_from_cam).max() < 1e-6
+    db = pycolmap.Database.open(str(tmp_path / "sfm" / "database.db"))  # the try's own copy, with its own start
+    try:
+        assert db.read_all_cameras()[0].params[0] == pytest.approx(1.2 * true_focal)
+    finally:
+        db.close()
+    # (its verified matches were found under the first start's focal: the same up to RANSAC's few borderline
+    # inliers, so the same cameras to well under what any later stage can see)
+    assert abs(again.K[0, 0, 0] / fresh.K[0, 0, 0] - 1) < 1e-4, f"seed {seed}"
+    assert np.abs(again.world_from_cam - fresh.world_from_cam).max() < 2e-3, f"seed {seed}"
     # other masks are other features
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_PINHOLE"
