@@ -127,7 +127,7 @@ def test_unknown_methods_and_folders_are_refused_with_the_names(tmp_path):
 def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder, tmp_path):
     # Two sequences (the room and a renamed copy) and two trained methods: four runs, finishing in an
     # order of their own as Ray tasks, two at a time. With the same thread count every run must give the
-    # same numbers as in the sequential loop, land in its own (sequence, method) cell, and the table
+    # same numbers as in the sequential loop (to rounding), land in its own (sequence, method) cell, and the table
     # and CSV keep the sequences' order.
     twin = tmp_path / "data" / "twin"
     shutil.copytree(room_folder, twin)
@@ -138,8 +138,10 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
         for seq in (room_folder.name, "twin"):
             mine, theirs = two["methods"][method]["sequences"][seq], one["methods"][method]["sequences"][seq]
             for region in ("full", "dynamic", "static"):
+                # the same to rounding: Ray's workers run numpy's BLAS on their own CPUs' threads, which changes
+                # the order of a few float sums (differences of 1e-9 seen)
                 assert {k: mine[region][k] for k in harness.METRICS} == \
-                    {k: theirs[region][k] for k in harness.METRICS}, (method, seq, region)
+                    pytest.approx({k: theirs[region][k] for k in harness.METRICS}, rel=1e-6), (method, seq, region)
             assert (tmp_path / "two" / "runs" / seq / method / "result.json").is_file()
     # The methods differ, so a result put in the wrong cell would show.
     cells = {two["methods"][m]["sequences"]["twin"]["full"]["l1_rel"] for m in settings.methods}
