@@ -275,8 +275,9 @@ def print_tables(result: dict) -> None:
         _checks(r["checks"])
     for seed, variants in result.get("phone", {}).items():
         print(f"\n### phone-like clips, room seed {seed} (rendered 270x480 / 480x270)\n")
-        print("| clip | decoded (upright) | working | registered | focal error x / y | rotation err mean / max | centres / path | "
-              "L1 rel Full / Dynamic / Static | prior | ratio to native |\n|---|---|---|---|---|---|---|---|---|---|")
+        print("| clip | decoded (upright) | working | registered | focal error x / y | rotation err mean / max | "
+              "centres / path | L1 rel Full / Dynamic / Static | prior | ratio to native |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for name, r in variants.items():
             ratio = f"{r['l1_ratio_to_native']:.3f}" if r["l1_ratio_to_native"] is not None else "-"
             print(f"| {name} | {r['stored_size'][1]}x{r['stored_size'][0]} | {r['working_size'][1]}x"
