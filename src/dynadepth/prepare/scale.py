@@ -65,6 +65,23 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return depth[v, u]
 
 
+def static_points(sparse: list[tuple[np.ndarray, np.ndarray] | None], moving: np.ndarray | None,
+                  min_points: int) -> list[tuple[int, tuple[np.ndarray, np.ndarray]]]:
+    """(frame, (uv, depth)) of each frame's sparse points outside the motion masks, for the frames that keep
+    at least ``min_points`` of them."""
+    out = []
+    for i, entry in enumerate(sparse):
+        if entry is None:
+            continue
+        uv, d = entry
+        if moving is not None and len(uv):
+            keep = ~sample_depth(moving[i].astype(np.float32), uv).astype(bool)
+            uv, d = uv[keep], d[keep]
+        if len(d) >= min_points:
+            out.append((i, (uv, d)))
+    return out
+
+
 ALIGN_MIN_POINTS = 20
 """Frames with fewer static sparse points than this take the (a, b) of the nearest frame fitted."""
 
@@ -106,15 +123,7 @@ def align_disparity(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray
     Returns the aligned depth (N, H, W), in the sparse points' units, and a record: per frame a, b, the
     points used and the share kept as inliers, or the frame whose fit it borrowed."""
     fits: dict[int, tuple[float, float, int, float]] = {}
-    for i, entry in enumerate(sparse):
-        if entry is None:
-            continue
-        uv, d = entry
-        if moving is not None and len(uv):
-            keep = ~sample_depth(moving[i].astype(np.float32), uv).astype(bool)
-            uv, d = uv[keep], d[keep]
-        if len(d) < min_points:
-            continue
+    for i, (uv, d) in static_points(sparse, moving, min_points):
         a, b, inliers = fit_scale_shift(1.0 / sample_depth(prior[i], uv).astype(np.float64), 1.0 / d.astype(np.float64))
         if a > 0:
             fits[i] = (a, b, len(d), inliers)
@@ -144,15 +153,8 @@ def calibrate(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | No
               moving: np.ndarray | None = None, min_points: int = 10) -> dict:
     """s = mean_i median(D_prior / D_sparse) over frames with at least ``min_points`` static points."""
     per_frame = {}
-    for i, entry in enumerate(sparse):
-        if entry is None:
-            continue
-        uv, d = entry
-        if moving is not None and len(uv):
-            keep = ~sample_depth(moving[i].astype(np.float32), uv).astype(bool)
-            uv, d = uv[keep], d[keep]
-        if len(d) >= min_points:
-            per_frame[i] = float(np.median(sample_depth(prior[i], uv) / d))
+    for i, (uv, d) in static_points(sparse, moving, min_points):
+        per_frame[i] = float(np.median(sample_depth(prior[i], uv) / d))
     if not per_frame:
         raise ValueError("scale: no frame has enough sparse points to calibrate the scale; the cameras may have "
                          "too little translation (try --cameras sfm, or check the camera file)")
