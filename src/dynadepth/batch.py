@@ -135,7 +135,7 @@ def batch(inputs: list[str], out: Path, run_args: list[str], address: str | None
 
     started = start(address, None)
     try:
-        run_tasks(tasks, record, what=f"batch of {len(tasks)} clips")
+        run_tasks(tasks, record, what=f"batch of {len(tasks)} clips", unit="clips")
     finally:
         if started:
             stop()

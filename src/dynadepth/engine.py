@@ -95,7 +95,8 @@ def _call(function: Callable, args: tuple, threads: int, level: int) -> dict:
     return {"status": "done", "seconds": time.perf_counter() - start} | result
 
 
-def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], what: str = "tasks") -> None:
+def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], what: str = "tasks",
+              unit: str = "tasks") -> None:
     """Run every task on Ray (start() first), calling ``on_result(task, result)`` in this process as each
     finishes; a result is {"status": "done" | "failed" | "interrupted", "seconds", ...}. Ctrl-C cancels
     what has not finished (a cancelled optimisation keeps its last checkpoint) and re-raises."""
@@ -108,7 +109,7 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], wh
         ref = remote.options(num_cpus=task.cpus, num_gpus=task.gpus, max_retries=task.retries,
                              retry_exceptions=False).remote(task.function, task.args, int(task.cpus), level)
         pending[ref] = task
-    bar = Progress(what, len(tasks), what.split()[-1] if " " in what else "tasks", log)
+    bar = Progress(what, len(tasks), unit, log)
     try:
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)

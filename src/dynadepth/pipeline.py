@@ -258,9 +258,8 @@ def prior_is_relative(ws: Workspace) -> bool:
 def load_prior(ws: Workspace, names: list[str], aligned: bool = True) -> np.ndarray:
     """The prior the training starts from: WS/prior_aligned/ when the scale stage aligned it in scale and
     shift (``aligned``), else WS/prior/."""
-    folder = "prior_aligned" if aligned and all(ws.path("prior_aligned", f"{n}.npy").is_file() for n in names) \
-        else "prior"
-    return np.stack([np.load(ws.path(folder, f"{n}.npy")) for n in names])
+    folder = priors.starting_prior_folder(ws.root, names) if aligned else ws.path("prior")
+    return np.stack([np.load(folder / f"{n}.npy") for n in names])
 
 
 def _intrinsics_hint(options: RunOptions, meta: dict) -> np.ndarray | None:

@@ -370,7 +370,7 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
     if main_thread:  # a scheduler's SIGTERM: as a Ctrl-C (the workers would otherwise run on, orphaned)
         before_term = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        engine.run_tasks(tasks, record, what=f"eval of {len(tasks)} runs")
+        engine.run_tasks(tasks, record, what=f"eval of {len(tasks)} runs", unit="runs")
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, before_term)

@@ -63,13 +63,13 @@ class OnnxDepth:
         providers = (["CUDAExecutionProvider"] if str(device).startswith("cuda")
                      and "CUDAExecutionProvider" in available else []) + ["CPUExecutionProvider"]
         try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=providers)
+            self.graph = ort.InferenceSession(str(self.path), options, providers=providers)
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable models
             raise FormatError(self.path, f"onnxruntime cannot load it ({str(exc).splitlines()[0][:200]})",
                               "is it an ONNX model file?") from exc
-        self.provider = self.session.get_providers()[0]
-        meta = {k.lower(): v for k, v in self.session.get_modelmeta().custom_metadata_map.items()}
-        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        self.provider = self.graph.get_providers()[0]
+        meta = {k.lower(): v for k, v in self.graph.get_modelmeta().custom_metadata_map.items()}
+        inputs, outputs = self.graph.get_inputs(), self.graph.get_outputs()
         where = f"inputs: {_describe(inputs)}; outputs: {_describe(outputs)}"
         images = [i for i in inputs if len(i.shape) == 4 and "float" in i.type]
         if len(inputs) != 1 or len(images) != 1:
@@ -133,7 +133,7 @@ class OnnxDepth:
         x = (x.astype(np.float32) / 255.0 - self.mean) / self.std
         x = x[None] if self.layout == "NHWC" else x.transpose(2, 0, 1)[None]
         x = np.ascontiguousarray(x, np.float16 if self.half else np.float32)
-        out = np.asarray(self.session.run([self.output_name], {self.input_name: x})[0], np.float32)
+        out = np.asarray(self.graph.run([self.output_name], {self.input_name: x})[0], np.float32)
         out = out.reshape(out.shape[-2:]) if out.ndim == 3 or out.shape[1] == 1 else out[0, ..., 0]
         if out.ndim != 2:
             raise FormatError(self.path, f"the output has shape {list(out.shape)}, not one map",

@@ -39,6 +39,13 @@ DEFAULT_VIDEO_PRIOR = "hf:depth-anything/Depth-Anything-V2-Small-hf"
 DEPTH_SUFFIXES = (".npy", ".npz", ".png", ".exr", ".pfm", ".tif", ".tiff")
 
 
+def starting_prior_folder(root: Path, names: list[str]) -> Path:
+    """The prior a workspace's training starts from: WS/prior_aligned/ when the scale stage aligned a relative
+    prior in scale and shift (every frame there), else WS/prior/."""
+    aligned = root / "prior_aligned"
+    return aligned if all((aligned / f"{n}.npy").is_file() for n in names) else root / "prior"
+
+
 def parse_spec(spec: str) -> tuple[str, str]:
     kind, _, arg = spec.partition(":")
     if kind not in ("hf", "midas", "onnx", "folder", "sfm", "simulated"):

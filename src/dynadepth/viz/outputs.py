@@ -128,9 +128,10 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     out = ws / "out" / "viz"
     n, height, width = results.depth.shape
     near, far = depth_range(results.depth)
-    # the prior training started from: aligned in scale and shift by the scale stage when it was relative
-    folder = "prior_aligned" if all((ws / "prior_aligned" / f"{n}.npy").is_file() for n in results.names) else "prior"
-    prior_files = [ws / folder / f"{name}.npy" for name in results.names]
+    from dynadepth.prepare.priors import starting_prior_folder
+
+    folder = starting_prior_folder(ws, results.names)  # the prior training started from
+    prior_files = [folder / f"{name}.npy" for name in results.names]
     prior = np.stack([np.load(p) for p in prior_files]) if all(p.is_file() for p in prior_files) else None
     ours = np.stack([colorize_depth(d, near, far) for d in results.depth])
     prior_coloured = None if prior is None else np.stack([colorize_depth(p, near, far) for p in prior])
