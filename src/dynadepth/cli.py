@@ -62,6 +62,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="keep COLMAP's poses as they are (default: refined by a bundle adjustment with the "
                      "flow's dense tracks on static pixels)")
     run.add_argument("--masks", help="folder of motion masks, white = moving (default: automatic)")
+    run.add_argument("--camera-motion", choices=["auto", "translating", "rotating"], default="auto",
+                     help="what the camera does: translating (SfM), rotating (a pan, tilt or tripod: focal length "
+                     "and rotations from the flow's homographies, then any small translation with the depth prior "
+                     "held); auto (default) decides from the flow and writes its evidence into cameras.json")
+    run.add_argument("--overlay-mask", default="auto", metavar="auto|none|FILE",
+                     help="logos, timestamps, subtitles and black borders burnt into the frames, kept out of SfM, "
+                     "the scale and the losses: auto (default: found from zero flow and fixed colour while the "
+                     "camera moves), none, or one image, white = overlay")
     run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gmflow:FILE | gt "
                      "(default gt for Sintel-layout input, else dis)")
     run.add_argument("--flow-size", type=int, metavar="PX",
@@ -310,7 +318,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                          prior=args.prior, prior_kind=args.prior_kind, prior_size=args.prior_size,
                          prior_normalize=args.prior_normalize, prior_alignment=args.prior_alignment, gt=args.gt,
                          selection=Selection(args.start, args.end, args.stride, args.max_size),
-                         refine_cameras=args.refine_cameras, until=args.until, force=args.force)
+                         refine_cameras=args.refine_cameras, camera_motion=args.camera_motion,
+                         overlay_mask=args.overlay_mask, fields_set=tuple(k.partition("=")[0] for k in args.set or ()),
+                         until=args.until, force=args.force)
     metrics = run(args.input, args.output, config, preset=args.preset, resume=not args.fresh,
                   require_checkpoint=args.resume, options=options)
     if args.until and args.until != "optimize":

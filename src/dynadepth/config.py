@@ -167,6 +167,25 @@ PRIOR_ADJUSTMENTS: dict[tuple[str, str], dict] = {
 """Fields a preset changes for one kind of prior (--prior SPEC's kind), before ``fields`` and --set."""
 
 
+CAMERA_MOTION_ADJUSTMENTS: dict[str, dict] = {
+    # A camera that only turns gives no parallax: nothing but the prior says how far a moving object is,
+    # and the scene-flow MLP absorbs any distance, so the objects drift. L_anchor (l2) keeps them at the
+    # prior's depth relative to their corrected surroundings. Synthetic pan, seed 0 (Benchmarks,
+    # bench_pan.py): L1 rel Full / Dynamic 0.196 / 0.656 without it, 0.136 / 0.087 with it; prior 0.265 / 0.264.
+    "rotating": {"anchor": 1.0, "anchor_form": "l2"},
+    "static": {"anchor": 1.0, "anchor_form": "l2"},
+}
+"""Fields every preset changes when the cameras come from the rotation path (a rotating or static camera,
+prepare/rotation.py), unless set by hand (--set)."""
+
+
+def camera_motion_adjustment(config: TrainConfig, kind: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig, dict]:
+    """``config`` with CAMERA_MOTION_ADJUSTMENTS[kind] applied to the fields not in ``keep``, and what changed."""
+    changes = {k: v for k, v in CAMERA_MOTION_ADJUSTMENTS.get(kind, {}).items()
+               if k not in keep and getattr(config, k) != v}
+    return (dataclasses.replace(config, **changes) if changes else config), changes
+
+
 def make_config(preset: str = "fast", overrides: list[str] | None = None, prior: str | None = None,
                 **fields) -> TrainConfig:
     """The preset's config, its adjustment for the kind of ``prior`` (PRIOR_ADJUSTMENTS), then
@@ -207,4 +226,5 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
         raise ValueError(f"--set {key}={text}: not a valid {kind}") from None
 
 
-__all__ = ["PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "TrainConfig", "make_config", "prior_adjustment"]
+__all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "TrainConfig",
+           "camera_motion_adjustment", "make_config", "prior_adjustment"]

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dynadepth.config import TrainConfig
+from dynadepth.config import TrainConfig, camera_motion_adjustment
 from dynadepth.evaluate import evaluate_sequence
 from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npy, save_npz
 from dynadepth.io.errors import FormatError
@@ -25,10 +25,10 @@ from dynadepth.io.images import write_image, write_png16
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.trainer import Trainer, residual_depth_model
+from dynadepth.prepare import camera_motion, priors
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
-from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
 from dynadepth.prepare.scale import align_disparity, calibrate, triangulate_from_flow
 from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
@@ -62,6 +62,9 @@ class RunOptions:
     gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
     selection: Selection = field(default_factory=Selection)
     refine_cameras: bool = True  # bundle-adjust SfM poses with the flow's dense tracks (prepare/refine.py)
+    camera_motion: str = "auto"  # auto | translating | rotating (prepare/camera_motion.py)
+    overlay_mask: str = "auto"  # auto | none | FILE: burnt-in logos and borders (prepare/camera_motion.py)
+    fields_set: tuple[str, ...] = ()  # TrainConfig fields set by hand (--set): no automatic adjustment changes them
     until: str | None = None
     force: str | None = None
 
@@ -78,6 +81,8 @@ def _resolve(options: RunOptions, source: Path) -> RunOptions:
         out.gt = str(source)
     if options.masks is None and sintel and (source / "dynamic_mask").is_dir():
         out.masks = str(source / "dynamic_mask")  # a Sintel-layout folder's motion masks
+    if options.camera_motion not in ("auto", *camera_motion.KINDS[:2]):
+        raise ValueError(f"--camera-motion {options.camera_motion}: use auto, translating or rotating")
     if options.until is not None and options.until not in STAGES:
         raise ValueError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
     if not sintel and (out.cameras == "gt" or out.flow == "gt" or out.prior == "simulated"):
@@ -141,7 +146,7 @@ def _run_stages(ws: Workspace, source: Path, options: RunOptions, config: TrainC
         if until == "prior":
             return {}
     K_hint = _intrinsics_hint(options, meta)
-    stage_masks(ws, options, meta, names, gaps, None if prior_after_cameras else "prior", K_hint)
+    stage_masks(ws, options, meta, names, gaps, None if prior_after_cameras else "prior", K_hint, frames)
     if until == "masks":
         return {}
     stage_cameras(ws, source, options, meta, names, gaps, K_hint, prior_after_cameras)
@@ -154,6 +159,7 @@ def _run_stages(ws: Workspace, source: Path, options: RunOptions, config: TrainC
     stage_scale(ws, names, meta, options.prior_alignment)
     if until == "scale":
         return {}
+    config = _adjusted_for_cameras(ws, config, options)
     with ws.stage("optimize", {"config": config.identity(), "gt": options.gt},
                   after=("frames", "flow", "prior", "masks", "scale")) as todo:
         metrics = optimize(ws, source, options, config, preset, names, meta, require_checkpoint, start, todo)
@@ -273,28 +279,66 @@ def _intrinsics_hint(options: RunOptions, meta: dict) -> np.ndarray | None:
 
 
 def stage_masks(ws: Workspace, options: RunOptions, meta: dict, names: list[str], gaps: tuple[int, ...],
-                prior_stage: str | None, K_hint: np.ndarray | None) -> None:
+                prior_stage: str | None, K_hint: np.ndarray | None, frames: np.ndarray) -> None:
+    """Moving regions, burnt-in overlays (merged into the masks: neither fits a static 3D point, and
+    WS/masks/overlay.png keeps them apart) and what the camera does (WS/masks/camera_motion.json)."""
     after = ("frames", "flow") + ((prior_stage,) if prior_stage and not options.masks else ())
     settings = {"masks": str(Path(options.masks).resolve()) if options.masks else "auto",
-                "intrinsics": options.intrinsics}
+                "intrinsics": options.intrinsics, "overlay": options.overlay_mask,
+                "camera_motion": options.camera_motion, "version": MASKS_VERSION}
     if options.masks and Path(options.masks).is_dir():
         settings["content"] = content_digest(Path(options.masks))
+    if options.overlay_mask not in ("auto", "none") and Path(options.overlay_mask).is_file():
+        settings["overlay_content"] = content_digest(Path(options.overlay_mask))
     with ws.stage("masks", settings, after=after) as todo:
         if not todo:
             return
         size = tuple(meta["size"])
+        if options.overlay_mask == "none":
+            overlay, overlay_record = np.zeros(size, bool), {"method": "none", "fraction": 0.0}
+        elif options.overlay_mask == "auto":
+            overlay, overlay_record = camera_motion.detect_overlay(frames, ws.path("flow"), gaps)
+        else:
+            overlay = camera_motion.read_overlay_mask(Path(options.overlay_mask), size)
+            overlay_record = {"method": str(Path(options.overlay_mask).resolve()), "fraction": float(overlay.mean())}
         if options.masks:
             masks = mask_io.read_user_masks(Path(options.masks), names, [r["source_index"] for r in meta["frames"]],
                                             size)
         else:
             masks = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps)
-            if prior_stage is not None:
-                K = K_hint if K_hint is not None else _self_calibrated(ws, names, size, gaps, masks)
-                if K is not None:
-                    masks = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps,
-                                                 prior=load_prior(ws, names, aligned=False), K=K)
+        motion = camera_motion.classify_camera_motion(ws.path("flow"), len(names), size, masks | overlay, gaps)
+        if options.camera_motion != "auto":
+            if motion["kind"] != options.camera_motion:
+                log.info("camera motion: the flow looks %s; --camera-motion %s is followed", motion["kind"],
+                         options.camera_motion)
+            motion |= {"measured": motion["kind"], "kind": options.camera_motion}
+        log.info("camera motion: %s (%s)", motion["kind"], ", ".join(
+            f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in motion.items() if k != "kind"))
+        if not options.masks and prior_stage is not None and motion["kind"] == "translating":
+            # the parallax test needs a translation to compare the flow's parallax with the prior's
+            K = K_hint if K_hint is not None else _self_calibrated(ws, names, size, gaps, masks)
+            if K is not None:
+                masks = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps,
+                                             prior=load_prior(ws, names, aligned=False), K=K)
+        moving = float(masks.mean())
+        masks |= overlay
         mask_io.write_masks(ws.path("masks"), names, masks)
-        log.info("masks: %.1f%% of pixels marked moving", 100 * masks.mean())
+        write_image(ws.path("masks", mask_io.OVERLAY_FILE), overlay.astype(np.uint8) * 255)
+        atomic_write_json(ws.path("masks", CAMERA_MOTION_FILE), {"camera_motion": motion, "overlay": overlay_record})
+        log.info("masks: %.1f%% of pixels marked moving, %.2f%% overlay", 100 * moving, 100 * overlay.mean())
+
+
+MASKS_VERSION = 2
+"""The masks stage's own version: 2 added the overlays and the camera-motion classification."""
+
+CAMERA_MOTION_FILE = "camera_motion.json"
+"""WS/masks/camera_motion.json: the camera-motion class with its evidence, and how overlays were found."""
+
+
+def camera_motion_record(ws: Workspace) -> dict:
+    """The masks stage's camera-motion record ({"kind": "translating"} for workspaces without one)."""
+    path = ws.path("masks", CAMERA_MOTION_FILE)
+    return json.loads(path.read_text()) if path.is_file() else {"camera_motion": {"kind": "translating"}}
 
 
 def _self_calibrated(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
@@ -352,7 +396,8 @@ def stage_cameras(ws: Workspace, source: Path, options: RunOptions, meta: dict, 
         if first > 0 or last < len(names):
             log.warning("cameras: frames %s-%s are not registered at the ends of the clip and are trimmed",
                         ", ".join(names[:first]) or "-", ", ".join(names[last:]) or "-")
-        cams.extra = {"trim": [first, last], "registered_count": registered}
+        cams.extra = {"trim": [first, last], "registered_count": registered} | (
+            {"camera_motion": cams.extra["camera_motion"]} if "camera_motion" in cams.extra else {})
         cams.names = list(names)
         cams.save(ws.path("sfm", "cameras_raw.json"))
         cams.save(ws.path("cameras.json"))
@@ -368,11 +413,15 @@ def _timestamp(record: dict) -> float:
 
 def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
                  K_hint: np.ndarray | None, options: RunOptions, prior_after_cameras: bool) -> cam_io.Cameras:
-    """Two passes when the masks are automatic: SfM with the first masks, masks refined with those poses,
-    SfM again with the refined masks; then the poses refined with the flow's tracks (prepare/refine.py)."""
+    """Translating cameras: two passes when the masks are automatic: SfM with the first masks, masks
+    refined with those poses, SfM again with the refined masks; then the poses refined with the flow's
+    tracks (prepare/refine.py). Rotating or static cameras: prepare/rotation.py (no SfM)."""
     from dynadepth.prepare.sfm import run_sfm
 
     masks = mask_io.read_masks(ws.path("masks"), names)
+    motion = camera_motion_record(ws)["camera_motion"]
+    if motion["kind"] != "translating":
+        return _rotation_cameras(ws, names, size, gaps, K_hint, masks, motion, prior_after_cameras)
     focal = None
     if K_hint is None:
         K_guess = _self_calibrated(ws, names, size, gaps, masks)
@@ -388,6 +437,24 @@ def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: t
         from dynadepth.prepare.refine import refine_cameras
 
         cams = refine_cameras(ws.path("sfm"), names, ws.path("flow"), masks, gaps, K_hint is None, cams)
+    cams.extra["camera_motion"] = motion
+    return cams
+
+
+def _rotation_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
+                      K_hint: np.ndarray | None, masks: np.ndarray, motion: dict,
+                      prior_after_cameras: bool) -> cam_io.Cameras:
+    from dynadepth.prepare.rotation import rotation_cameras
+
+    if prior_after_cameras:
+        raise ValueError(f"{ws.root}: the camera {'only turns' if motion['kind'] == 'rotating' else 'stands still'}"
+                         " (see WS/masks/camera_motion.json), so SfM has no parallax to triangulate and --prior sfm "
+                         "has no points to densify; use a depth network prior (the default hf prior, or "
+                         "--prior onnx:FILE), or --camera-motion translating if the camera does travel")
+    log.info("cameras: a %s camera: focal length and rotations from the flow's homographies, no SfM", motion["kind"])
+    prior = load_prior(ws, names, aligned=False)
+    cams, record = rotation_cameras(ws.path("flow"), names, size, masks, gaps, motion["kind"], K_hint, prior)
+    cams.extra["camera_motion"] = motion | {"fit": record}
     return cams
 
 
@@ -397,6 +464,9 @@ def _refine_masks(ws: Workspace, names: list[str], size: tuple[int, int], gaps: 
     prior = None if prior_after_cameras else load_prior(ws, names, aligned=False)
     poses = list(zip(cams.K, cams.world_from_cam, strict=True))
     refined = mask_io.motion_masks(ws.path("flow"), len(names), size, gaps, prior=prior, K=cams.K[0], cameras=poses)
+    overlay = mask_io.read_overlay(ws.root)
+    if overlay is not None:
+        refined |= overlay
     if refined.mean() > 1.2 * masks.mean() + 0.02:
         # Poses too poor to sharpen the masks (typically a wrong focal length): keep the first masks.
         log.info("masks: refinement with the first poses marks %.1f%% moving (was %.1f%%); keeping the first masks",
@@ -420,6 +490,16 @@ def stage_scale(ws: Workspace, names: list[str], meta: dict, alignment: str = "a
         from dynadepth.prepare.sfm import read_sparse_depth
 
         cams = cam_io.load_json(ws.path("sfm", "cameras_raw.json"))
+        kind = cams.extra.get("camera_motion", {}).get("kind", "translating")
+        if cams.source == "rotation":
+            # The translation was fitted with the prior's own depth: the cameras are in its units already.
+            if shift:
+                log.warning("scale: a %s camera gives no parallax to align a relative prior's shift with; its "
+                            "depth is used as the network gave it (up to one scale for the clip)", kind)
+            atomic_write_json(ws.path("scale.json"), {"scale": 1.0, "points": f"none: a {kind} camera, whose "
+                              "translation was fitted with the prior's depth held", "frames_used": 0})
+            cams.save(ws.path("cameras.json"))
+            return
         prior = load_prior(ws, names, aligned=False)
         moving = final_masks(ws, names)
         sparse_dir = ws.path("sfm", "sparse")
@@ -467,6 +547,21 @@ def _triangulated(ws: Workspace, cams: cam_io.Cameras, moving: np.ndarray | None
 # -- optimisation ----------------------------------------------------------------------------------
 
 
+def _adjusted_for_cameras(ws: Workspace, config: TrainConfig, options: RunOptions) -> TrainConfig:
+    """The config with config.CAMERA_MOTION_ADJUSTMENTS applied when the cameras come from the rotation
+    path (no parallax), except the fields set by hand."""
+    cams = cam_io.load_json(ws.path("cameras.json"))
+    if cams.source != "rotation":
+        return config
+    kind = cams.extra.get("camera_motion", {}).get("kind", "rotating")
+    config, changes = camera_motion_adjustment(config, kind, options.fields_set)
+    if changes:
+        log.info("optimize: a %s camera gives no parallax to place moving objects by: %s (--set overrides)", kind,
+                 ", ".join(f"{k}={v}" for k, v in changes.items()))
+    return config
+
+
+
 def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, options: RunOptions,
                           meta: dict) -> ClipInputs:
     """ClipInputs from the workspace, trimmed to the registered range of frames."""
@@ -482,12 +577,16 @@ def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, 
                         K=torch.from_numpy(cams.K[keep]).float(),
                         world_from_cam=torch.from_numpy(cams.world_from_cam[keep]).float(),
                         names=[names[i] for i in keep])
+    overlay = mask_io.read_overlay(ws.root)
     for k in config.gaps:
         for a in range(len(keep) - k):
             pair = flow_io.load_flow(ws.path("flow"), keep[a], keep[a + k])
             if pair is not None:
-                inputs.flows[(a, a + k)] = torch.from_numpy(pair[0])
-                inputs.valid[(a, a + k)] = torch.from_numpy(pair[1])
+                flow, valid = pair
+                if overlay is not None and overlay.any():
+                    valid = valid & ~overlay & ~_lands_in(flow, overlay)  # the logo is not the scene
+                inputs.flows[(a, a + k)] = torch.from_numpy(flow)
+                inputs.valid[(a, a + k)] = torch.from_numpy(valid)
     if not inputs.flows:
         raise ValueError(f"{ws.path('flow')}: no flow for the training gaps {config.gaps}")
     masks = final_masks(ws, names)
@@ -498,6 +597,15 @@ def load_workspace_inputs(ws: Workspace, names: list[str], config: TrainConfig, 
     if masks is not None:  # L_static trusts the masks the pipeline computed or was given, not --gt's
         inputs.motion_mask = torch.from_numpy(masks[keep])
     return inputs
+
+
+def _lands_in(flow: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels whose flow lands (nearest pixel) inside ``region``."""
+    h, w = region.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    tx = np.clip(np.rint(xs + flow[..., 0]), 0, w - 1).astype(int)
+    ty = np.clip(np.rint(ys + flow[..., 1]), 0, h - 1).astype(int)
+    return region[ty, tx]
 
 
 def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]):

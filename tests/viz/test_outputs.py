@@ -184,6 +184,7 @@ def test_the_summary_reads_the_run_from_its_files(room_folder, tmp_path):
     stages = json.loads((ws / "stages.json").read_text())
     assert facts["frames"] == 12 and facts["size"] == "80x48" and facts["input"] == str(room_folder.resolve())
     assert facts["registered"] == facts["cameras"] == 12
+    assert facts["camera_motion"] == "translating" and facts["overlay"] == 0.0  # the room dollies; no logo
     assert set(facts["seconds"]) == set(stages)
     assert facts["l1_rel"]["ours full"] == metrics["final"]["full"]["l1_rel"]
     assert metrics["scale_method"] == "median"  # the evaluation names its scale

@@ -4,9 +4,10 @@ From ``--masks DIR`` when given (any image per frame, white = moving; resized to
 otherwise an automatic motion segmentation from the optical flow and the epipolar geometry: for each
 frame the dominant camera motion is fitted to its flow towards neighbouring frames (a fundamental matrix
 by RANSAC, or a homography when the camera mostly rotates), and pixels whose flow disagrees with it are
-marked, cleaned and dilated. Once SfM poses exist the masks are refined with the known epipolar geometry
-(:func:`refine_with_cameras`). The masks keep moving content out of SfM's features and, with
-``--static-mask``, feed L_static.
+marked, cleaned and dilated. Burnt-in overlays (logos, borders: :mod:`dynadepth.prepare.camera_motion`)
+are merged into every frame's mask and kept apart in WS/masks/overlay.png. Once SfM poses exist the
+masks are refined with the known epipolar geometry (:func:`refine_with_cameras`). The masks keep moving
+content out of SfM's features and, with ``--static-mask``, feed L_static.
 """
 
 from __future__ import annotations
@@ -269,3 +270,15 @@ def final_masks(root: Path, names: list[str]) -> np.ndarray | None:
         if folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names):
             return read_masks(folder, names)
     return None
+
+
+OVERLAY_FILE = "overlay.png"
+"""WS/masks/overlay.png: the clip's burnt-in overlay (255), one image for every frame."""
+
+
+def read_overlay(root: Path) -> np.ndarray | None:
+    """A workspace's overlay mask (H, W) bool, or None when the masks stage wrote none."""
+    from dynadepth.io.images import read_mask
+
+    path = root / "masks" / OVERLAY_FILE
+    return read_mask(path) if path.is_file() else None

@@ -30,8 +30,9 @@ from dynadepth.prepare.cameras import Cameras, from_reconstruction
 
 log = logging.getLogger(__name__)
 
-SFM_HELP = ("what to try: make sure the camera translates (SfM cannot recover a camera that only rotates "
-            "or stands still), give the intrinsics with --intrinsics fx,fy,cx,cy, give moving-object masks "
+SFM_HELP = ("what to try: if the camera mostly turns or stands still, --camera-motion rotating (no SfM: "
+            "rotations and focal length from the flow's homographies), give the intrinsics with --intrinsics "
+            "fx,fy,cx,cy, give moving-object masks "
             "with --masks DIR if large parts of the frame move, use --stride 2 for more baseline between "
             "frames, or bring your own poses with --cameras FILE (COLMAP model, TUM trajectory or cameras.json)")
 

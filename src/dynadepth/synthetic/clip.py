@@ -16,7 +16,7 @@ from dynadepth.io.images import to_uint8, write_image
 from dynadepth.io.sintel import write_cam, write_dpt, write_flo
 from dynadepth.io.video import write_video
 from dynadepth.synthetic.prior import PriorConfig, simulate_prior
-from dynadepth.synthetic.scene import Scene
+from dynadepth.synthetic.scene import Scene, logo_overlay
 from dynadepth.viz.colormap import colorize_depth, colorize_flow
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,7 @@ class SyntheticClip:
     prior: np.ndarray  # (N, H, W) float32, the SIMULATED single-frame prior
     prior_info: dict = field(default_factory=dict)
     render_seconds: float = 0.0
+    overlay_mask: np.ndarray | None = None  # (H, W) bool: pixels of a burnt-in logo (scene.logo), else None
 
     @property
     def frames(self) -> int:
@@ -70,6 +71,10 @@ def render_clip(scene: Scene, prior_config: PriorConfig | None = None) -> Synthe
     start = time.perf_counter()
     n = scene.frames
     rgb = np.stack([scene.render_rgb(i) for i in _progress(range(n), f"render {scene.name}", n)])
+    overlay = None
+    if scene.logo:
+        overlay, colour = logo_overlay(scene.height, scene.width)
+        rgb[:, overlay] = colour[overlay]
     depth = np.stack([scene.depth(i) for i in range(n)])
     object_index = np.stack([scene.truth(i).object_index for i in range(n)]).astype(np.int16)
     if np.any(object_index < 0):
@@ -80,7 +85,7 @@ def render_clip(scene: Scene, prior_config: PriorConfig | None = None) -> Synthe
         scene=scene, rgb=rgb, depth=depth.astype(np.float32), K=np.repeat(scene.K[None], n, axis=0),
         world_from_cam=np.stack([scene.world_from_cam(i) for i in range(n)]), dynamic_mask=dynamic,
         object_index=object_index, prior=prior, prior_info=prior_info,
-        render_seconds=time.perf_counter() - start)
+        render_seconds=time.perf_counter() - start, overlay_mask=overlay)
     log.info("rendered %s: %d frames %dx%d in %.1f s", scene.name, n, scene.height, scene.width,
              clip.render_seconds)
     return clip
@@ -90,7 +95,8 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
     """Write the clip in MPI Sintel layout (see README.md), every file atomically.
 
     clean/ depth/ camdata_left/ flow/ (i -> i+1, N - 1 files) occlusions/ (255: not visible in i+1)
-    dynamic_mask/ prior/ (simulated, .npy float32 depth) video.mp4 meta.json, and with ``previews``
+    dynamic_mask/ prior/ (simulated, .npy float32 depth) video.mp4 meta.json (overlay_mask.png: a burnt-in
+    logo's pixels, 255, when the scene has one), and with ``previews``
     a preview/ folder of colour-mapped depth, prior and flow.
     """
     out = Path(out_dir)
@@ -115,6 +121,8 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
             write_image(out / "preview" / f"prior_{name}.png", colorize_depth(clip.prior[i], near, far))
     if previews:
         write_image(out / "preview" / "overview.png", overview_image(clip, near, far))
+    if clip.overlay_mask is not None:
+        write_image(out / "overlay_mask.png", clip.overlay_mask.astype(np.uint8) * 255)
     write_video(out / "video.mp4", to_uint8(clip.rgb), fps=clip.scene.fps)
     atomic_write_json(out / "meta.json", clip.meta())
     log.info("wrote %s", out)

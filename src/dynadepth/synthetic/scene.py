@@ -182,6 +182,7 @@ class Scene:
         seed: the seed the scene was built with (recorded in meta.json).
         supersample: n x n rays per pixel for anti-aliased colour (ground truth uses pixel centres).
         fps: frame rate written into video.mp4.
+        logo: burn a broadcaster's logo into the top-right corner of every frame (:func:`logo_overlay`).
     """
 
     name: str
@@ -194,6 +195,7 @@ class Scene:
     seed: int = 0
     supersample: int = 3
     fps: float = 24.0
+    logo: bool = False
     _truth_cache: dict[int, FrameTruth] = field(default_factory=dict, repr=False)
 
     # -- cameras ---------------------------------------------------------------------------------
@@ -331,9 +333,37 @@ class Scene:
         """JSON-ready description of the scene (for meta.json)."""
         return {
             "scene": self.name, "seed": self.seed, "height": self.height, "width": self.width,
-            "frames": self.frames, "fps": self.fps, "supersample": self.supersample,
+            "frames": self.frames, "fps": self.fps, "supersample": self.supersample, "logo": self.logo,
             "K": self.K.tolist(), "camera": self.camera.to_dict(),
             "objects": [{"name": o.name, "kind": o.kind, "size": list(o.size), "moving": o.moving,
                          "texture_seed": o.texture.seed, "trajectory": o.trajectory.to_dict()}
                         for o in self.objects],
         }
+
+
+_LOGO_GLYPHS = ("#...#.###.#...#.####",
+                "#...#..#..#...#.#...",
+                "#...#..#...#.#..###.",
+                "#...#..#...#.#..#...",
+                "####..###...#...####")
+"""A 5-row pixel font spelling LIVE: the logo's lettering."""
+
+
+def logo_overlay(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """A broadcaster's logo for the top-right corner: (H, W) bool mask of its pixels and (H, W, 3) float32
+    colour there (dark lettering on a light panel: edges that optical flow locks on to, fixed in the image
+    while the scene moves behind it)."""
+    glyphs = np.array([[c == "#" for c in row] for row in _LOGO_GLYPHS])
+    cell = max(1, round(width * 0.01))
+    pad = cell
+    h, w = glyphs.shape[0] * cell + 2 * pad, glyphs.shape[1] * cell + 2 * pad
+    top, right = max(1, round(0.04 * height)), max(1, round(0.03 * width))
+    left = width - right - w
+    mask = np.zeros((height, width), bool)
+    colour = np.zeros((height, width, 3), np.float32)
+    mask[top:top + h, left:left + w] = True
+    colour[top:top + h, left:left + w] = (0.92, 0.9, 0.82)
+    letters = np.kron(glyphs, np.ones((cell, cell), bool))
+    box = colour[top + pad:top + pad + letters.shape[0], left + pad:left + pad + letters.shape[1]]
+    box[letters] = (0.75, 0.08, 0.1)
+    return mask, colour

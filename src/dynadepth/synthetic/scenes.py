@@ -1,6 +1,9 @@
 """The named synthetic scenes: ``cube`` (the paper's Sec. 5.1 experiment), ``room``, and the evaluation
 suite's ``walker`` (a large foreground), ``traffic`` (small fast objects, weak camera motion), ``orbit``
-(strong camera motion, slow objects) and ``follow`` (objects moving along the camera's direction).
+(strong camera motion, slow objects) and ``follow`` (objects moving along the camera's direction);
+and two casual-footage cases with a broadcaster's logo burnt into a corner: ``pan`` (a telephoto camera
+that only turns, following an animal across a field) and ``nearpan`` (the same with a translation of
+about 1% of the scene's depth over the clip).
 
 Each builder takes the clip length, image size and a seed. The seed jitters textures, positions,
 speeds and camera wobble within ranges that keep the scene's character (what moves, and how); the
@@ -225,8 +228,58 @@ def build_follow(frames: int = 48, height: int = 128, width: int = 224, seed: in
     return Scene("follow", height, width, frames, intrinsics(height, width), camera, b.objects, seed=seed)
 
 
+PAN_FOV_DEG = 30.0
+"""Horizontal field of view of the pan scenes: a long focal length, as a zoomed-in follow shot has."""
+
+
+def _field(b: _Builder, frames: int, height: int, width: int, seed: int, name: str,
+           translation: tuple[float, float, float]) -> Scene:
+    """A field with posts and bushes at 9-40 m; an animal trots across at ~14 m and the camera turns to
+    follow it (a 24-30 degree pan with a little tilt); a bird flies the other way; ``translation``
+    (metres over the clip) moves the camera centre too."""
+    b.wall("ground", "y", 1.6, frequency=0.35)
+    b.wall("hills", "z", 42.0 + b.jitter(-2.0, 2.0), frequency=0.12)
+    pan = math.radians(24.0 + b.jitter(0.0, 6.0))
+    for k, x_frac in enumerate(np.linspace(-1.1, 1.1, 7)):
+        z = float(b.rng.uniform(9.0, 32.0))
+        x = float(x_frac * z * math.tan(pan / 2 + math.radians(PAN_FOV_DEG / 2)) + b.jitter(-0.6, 0.6))
+        tall = k % 2 == 0
+        size = (0.18, 1.2, 0.18) if tall else (0.9, 0.45, 0.6)
+        b.add(f"{'post' if tall else 'bush'}_{k + 1}", "box", size,
+              Trajectory(position=(x, 1.6 - size[1], z), rotation=(0.0, b.jitter(-0.5, 0.5), 0.0)),
+              frequency=1.2 if tall else 0.9)
+    depth = 14.0 + b.jitter(-1.0, 1.0)
+    travel = 2 * depth * math.tan(pan / 2) * (1.0 + b.jitter(-0.1, 0.1))
+    b.add("animal", "box", (0.75, 0.42, 0.3),
+          Trajectory(position=(-travel / 2, 1.6 - 0.42, depth), velocity=b.per_frame((travel, 0.0, 0.0)),
+                     wobble=(0.0, 0.06, 0.0), wobble_period=b.span / 6.0), frequency=2.2)
+    b.add("bird", "sphere", (0.3,),
+          Trajectory(position=(travel / 2 + 1.0, -1.2 + b.jitter(-0.3, 0.3), 20.0 + b.jitter(-2.0, 2.0)),
+                     velocity=b.per_frame((-1.3 * travel, 0.0, 0.0)), wobble=(0.0, 0.3, 0.0),
+                     wobble_period=b.span / 3.0), frequency=2.0)
+    camera = Trajectory(position=(0.0, 0.0, 0.0), velocity=b.per_frame(translation),
+                        rotation=(0.02, -pan / 2, 0.0), angular_velocity=b.per_frame((0.0, pan, 0.0)),
+                        rot_wobble=(0.006, 0.004, 0.002), rot_wobble_period=b.span / 1.6,
+                        rot_wobble_phase=b.jitter(0.0, 2 * math.pi))
+    return Scene(name, height, width, frames, intrinsics(height, width, PAN_FOV_DEG), camera, b.objects, seed=seed,
+                 logo=True)
+
+
+def build_pan(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """A telephoto pan: the camera turns about its optical centre (no translation at all) to follow an
+    animal across a field; a broadcaster's logo is burnt into the top-right corner."""
+    return _field(_Builder(seed, frames), frames, height, width, seed, "pan", (0.0, 0.0, 0.0))
+
+
+def build_nearpan(frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
+    """The pan with a hand-held drift: the camera centre moves 0.2 m sideways and 0.05 m forward over
+    the clip (about 1% of the scene's median depth), with the logo."""
+    return _field(_Builder(seed, frames), frames, height, width, seed, "nearpan", (0.4, 0.0, 0.1))
+
+
 SCENES: dict[str, Callable[..., Scene]] = {"cube": build_cube, "room": build_room, "walker": build_walker,
-                                           "traffic": build_traffic, "orbit": build_orbit, "follow": build_follow}
+                                           "traffic": build_traffic, "orbit": build_orbit, "follow": build_follow,
+                                           "pan": build_pan, "nearpan": build_nearpan}
 
 
 

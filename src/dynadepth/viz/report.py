@@ -195,6 +195,10 @@ def summary(ws: Path) -> dict:
         out["registered"] = sum(bool(f.get("registered", True)) for f in cameras["frames"])
         out["cameras"] = len(cameras["frames"])
         out["camera_source"] = cameras.get("source")
+    motion = _read(ws / "masks" / "camera_motion.json", {})
+    if motion:
+        out["camera_motion"] = motion["camera_motion"]["kind"]
+        out["overlay"] = motion["overlay"].get("fraction", 0.0)
     if runtime:
         from dynadepth.runtime import Precision, describe_machine
 
@@ -222,6 +226,9 @@ def _summary_html(facts: dict) -> str:
                      + (f" ({html.escape(str(facts['camera_source']))})" if facts.get("camera_source") else "")
                      + ("" if facts["registered"] == facts["cameras"] else
                         f"; {facts['cameras'] - facts['registered']} interpolated")))
+    if "camera_motion" in facts:
+        rows.append(("camera motion", f"{html.escape(facts['camera_motion'])}; burnt-in overlay "
+                     f"{100 * facts['overlay']:.2f}% of the frame"))
     if "seconds" in facts:
         total = sum(facts["seconds"].values())
         rows.append(("time", f"{total:.0f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in facts["seconds"].items())))

@@ -1,0 +1,182 @@
+"""Pans and overlays: the camera-motion classifier, the rotation path and the overlay mask, against the
+exact cameras, flow and logo of the synthetic pan scenes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dynadepth.io.atomic import save_npz
+from dynadepth.io.images import read_mask, to_uint8
+from dynadepth.prepare.camera_motion import classify_camera_motion, detect_overlay
+from dynadepth.prepare.cameras import trajectory_errors
+from dynadepth.prepare.flow import compute_flow, pair_path
+from dynadepth.prepare.rotation import rotation_cameras
+from dynadepth.synthetic import Trajectory, make_scene, render_clip, write_sintel_folder
+
+GAPS = (1, 2, 4, 8)
+SIZE = (96, 160)
+
+
+def _render(name: str, seed: int, camera: Trajectory | None = None):
+    scene = make_scene(name, frames=20, height=SIZE[0], width=SIZE[1], seed=seed)
+    scene.supersample = 1  # colour only; the ground truth is cast through pixel centres either way
+    if camera is not None:
+        scene = dataclasses.replace(scene, camera=camera, _truth_cache={})
+    return render_clip(scene)
+
+
+def _exact_flow(clip, folder):
+    n = clip.frames
+    for k in GAPS:
+        for i in range(n - k):
+            for a, b in ((i, i + k), (i + k, i)):
+                flow, visible = clip.flow(a, b)
+                save_npz(pair_path(folder, a, b), flow=flow.astype(np.float32), valid=visible)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def pan(seed):
+    return _render("pan", seed)
+
+
+@pytest.fixture(scope="module")
+def nearpan(seed):
+    return _render("nearpan", seed)
+
+
+@pytest.fixture(scope="module")
+def pan_flow(pan, tmp_path_factory):
+    return _exact_flow(pan, tmp_path_factory.mktemp("pan_flow"))
+
+
+def test_the_pan_scenes_turn_and_hold_still_or_drift_as_described(pan, nearpan):
+    """Independent of the code under test: the scenes' own cameras. The pan's centre never moves; the
+    near-pan's drifts about 1% of the scene's median depth; both turn 24-30 degrees; the logo is burnt in."""
+    assert np.abs(pan.world_from_cam[:, :3, 3]).max() == 0.0
+    drift = np.linalg.norm(nearpan.world_from_cam[-1, :3, 3] - nearpan.world_from_cam[0, :3, 3])
+    assert 0.005 < drift / np.median(nearpan.depth) < 0.02
+    R0, R1 = pan.world_from_cam[0, :3, :3], pan.world_from_cam[-1, :3, :3]
+    turn = np.degrees(np.arccos((np.trace(R0.T @ R1) - 1) / 2))
+    assert 22 < turn < 32
+    logo = pan.overlay_mask
+    assert logo is not None and 0.005 < logo.mean() < 0.05
+    assert np.all(pan.rgb[:, logo] == pan.rgb[0, logo][None])  # fixed in the image
+
+
+def test_the_classifier_tells_a_pan_from_a_dolly_and_a_tripod(pan, pan_flow, room_video_clip, tmp_path, seed):
+    moving = pan.dynamic_mask
+    motion = classify_camera_motion(pan_flow, pan.frames, SIZE, moving, GAPS)
+    assert motion["kind"] == "rotating", motion
+    assert abs(motion["homography_focal"] / pan.K[0, 0, 0] - 1) < 0.03
+    room = _exact_flow(room_video_clip, tmp_path / "room")
+    motion = classify_camera_motion(room, room_video_clip.frames, room_video_clip.depth.shape[1:],
+                                    room_video_clip.dynamic_mask, GAPS)
+    assert motion["kind"] == "translating", motion
+    tripod = _render("pan", seed, camera=Trajectory(rotation=(0.02, 0.1, 0.0)))
+    still = _exact_flow(tripod, tmp_path / "tripod")
+    assert classify_camera_motion(still, tripod.frames, SIZE, tripod.dynamic_mask, GAPS)["kind"] == "static"
+
+
+def test_a_pan_gets_its_focal_length_and_rotations_from_the_homographies(pan, pan_flow):
+    names = [f"frame_{i + 1:04d}" for i in range(pan.frames)]
+    cams, record = rotation_cameras(pan_flow, names, SIZE, pan.dynamic_mask, GAPS, "rotating", prior=pan.prior)
+    assert cams.registered.all()
+    assert abs(cams.K[0, 0, 0] / pan.K[0, 0, 0] - 1) < 0.02, record
+    errors = trajectory_errors(cams.world_from_cam, pan.world_from_cam)
+    assert errors["rotation_error_deg_max"] < 0.3, errors
+    # A pure rotation: the translation fitted to the prior's (wrong) depth does not pay for itself.
+    assert not record["depth_aware"]["translation_kept"]
+    assert np.abs(cams.world_from_cam[:, :3, 3]).max() == 0.0
+
+
+def test_a_near_pan_keeps_its_small_translation(nearpan, tmp_path):
+    flow = _exact_flow(nearpan, tmp_path)
+    names = [f"frame_{i + 1:04d}" for i in range(nearpan.frames)]
+    cams, record = rotation_cameras(flow, names, SIZE, nearpan.dynamic_mask, GAPS, "rotating",
+                                    prior=nearpan.depth)
+    assert record["depth_aware"]["translation_kept"], record
+    est = cams.world_from_cam[-1, :3, 3] - cams.world_from_cam[0, :3, 3]
+    true = nearpan.world_from_cam[-1, :3, 3] - nearpan.world_from_cam[0, :3, 3]
+    assert est @ true / (np.linalg.norm(est) * np.linalg.norm(true)) > 0.9
+    assert 0.5 < np.linalg.norm(est) / np.linalg.norm(true) < 1.5  # in the (here exact) depth's units
+    assert abs(cams.K[0, 0, 0] / nearpan.K[0, 0, 0] - 1) < 0.02
+    assert trajectory_errors(cams.world_from_cam, nearpan.world_from_cam)["rotation_error_deg_max"] < 0.5
+
+
+def test_the_logo_is_found_from_the_video_and_a_dolly_has_none(pan, room_video_clip, tmp_path):
+    frames = to_uint8(pan.rgb)
+    compute_flow(frames, tmp_path / "pan", "dis", GAPS)
+    overlay, record = detect_overlay(frames, tmp_path / "pan", GAPS)
+    logo = pan.overlay_mask
+    assert (overlay & logo).sum() >= 0.9 * logo.sum(), record
+    assert (overlay & ~logo).sum() <= 0.02 * (~logo).sum(), record
+    room = to_uint8(room_video_clip.rgb)
+    compute_flow(room, tmp_path / "room", "dis", GAPS)
+    overlay, _ = detect_overlay(room, tmp_path / "room", GAPS)
+    assert not overlay.any()
+
+
+@pytest.fixture(scope="module")
+def pan_folder(pan, tmp_path_factory):
+    return write_sintel_folder(pan, tmp_path_factory.mktemp("pan_folder"))
+
+
+def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path):
+    import json
+
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import RunOptions, run
+
+    ws = tmp_path / "ws"
+    options = RunOptions(prior=f"folder:{pan_folder / 'prior'}", until="scale")
+    run(pan_folder / "video.mp4", ws, make_config("smoke"), preset="smoke", options=options)
+    cams = json.loads((ws / "cameras.json").read_text())
+    assert cams["source"] == "rotation" and cams["camera_motion"]["kind"] == "rotating"
+    assert all(f["registered"] for f in cams["frames"]) and len(cams["frames"]) == pan.frames
+    assert json.loads((ws / "scale.json").read_text())["scale"] == 1.0
+    assert not (ws / "sfm" / "database.db").exists()  # SfM never ran
+    overlay = read_mask(ws / "masks" / "overlay.png")
+    assert (overlay & pan.overlay_mask).sum() >= 0.9 * pan.overlay_mask.sum()
+    assert all(read_mask(ws / "masks" / f"frame_{i + 1:04d}.png")[pan.overlay_mask].all() for i in range(pan.frames))
+    # Without parallax the moving objects are held at the prior's depth (L_anchor), unless set by hand.
+    from dynadepth.pipeline import _adjusted_for_cameras
+    from dynadepth.prepare.workspace import Workspace
+
+    config = make_config("fast")
+    assert config.anchor == 0.0
+    adjusted = _adjusted_for_cameras(Workspace(ws), config, options)
+    assert adjusted.anchor == 1.0 and adjusted.anchor_form == "l2"
+    kept = _adjusted_for_cameras(Workspace(ws), config, RunOptions(fields_set=("anchor",)))
+    assert kept.anchor == 0.0 and kept.anchor_form == "l2"
+
+    with pytest.raises(ValueError, match="only turns"):
+        run(pan_folder / "video.mp4", tmp_path / "ws_sfm", make_config("smoke"), preset="smoke",
+            options=RunOptions(prior="sfm", until="cameras"))
+
+
+def test_a_given_overlay_mask_and_a_forced_camera_motion_are_followed(pan, pan_folder, tmp_path):
+    import json
+
+    from PIL import Image
+
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import RunOptions, run
+
+    given = np.zeros(SIZE, np.uint8)
+    given[-10:, :30] = 255  # a timestamp in the other corner
+    Image.fromarray(given).save(tmp_path / "overlay.png")
+    ws = tmp_path / "ws"
+    options = RunOptions(prior=f"folder:{pan_folder / 'prior'}", overlay_mask=str(tmp_path / "overlay.png"),
+                         camera_motion="translating", until="masks")
+    run(pan_folder / "video.mp4", ws, make_config("smoke"), preset="smoke", options=options)
+    assert np.array_equal(read_mask(ws / "masks" / "overlay.png"), given > 0)
+    record = json.loads((ws / "masks" / "camera_motion.json").read_text())
+    assert record["camera_motion"]["kind"] == "translating" and record["camera_motion"]["measured"] == "rotating"
+    with pytest.raises(FileNotFoundError, match="overlay-mask"):
+        run(pan_folder / "video.mp4", tmp_path / "ws2", make_config("smoke"), preset="smoke",
+            options=RunOptions(prior=f"folder:{pan_folder / 'prior'}", overlay_mask=str(tmp_path / "missing.png"),
+                               until="masks"))
