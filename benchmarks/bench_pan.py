@@ -134,20 +134,24 @@ def bench_translating(root: Path, seed: int, data: Path) -> dict:
 
 
 def _timed_cameras(folder: Path, ws: Path, options: RunOptions) -> dict:
+    """Seconds of the cameras stage alone (the stages before it run first, untimed)."""
+    import dataclasses
+
+    run(folder / "video.mp4", ws, make_config("fast"), options=dataclasses.replace(options, until="masks",
+                                                                                    force=None))
     start = time.perf_counter()
     error = None
     try:
         run(folder / "video.mp4", ws, make_config("fast"), options=options)
     except (sfm.SfMError, ValueError) as exc:
         error = str(exc).split(" (")[0]
-    seconds = Workspace(ws).seconds()
-    cams = ws / "cameras.json"
+    seconds = time.perf_counter() - start
     registered = None
-    if cams.is_file():
-        c = load_json(cams)
+    if error is None:
+        c = load_json(ws / "cameras.json")
         registered = f"{int(c.registered.sum())}/{len(c)}"
-    return {"seconds_to_cameras": time.perf_counter() - start, "stage_seconds": seconds,
-            "cameras_stage_seconds": seconds.get("cameras"), "registered": registered, "error": error}
+    before = {k: v for k, v in Workspace(ws).seconds().items() if k in ("frames", "flow", "prior", "masks")}
+    return {"cameras_seconds": seconds, "stages_before_seconds": before, "registered": registered, "error": error}
 
 
 def bench_timing(root: Path, seed: int) -> dict:
@@ -231,15 +235,15 @@ def print_tables(result: dict) -> None:
     if "timing" in result:
         t = result["timing"]
         print(f"\n### time to the cameras, {t['clip']}\n")
-        print("| path | cameras stage | frames + flow + prior + masks | registered | note |\n|---|---|---|---|---|")
+        print("| path | cameras stage | stages before it (frames, flow, prior, masks) | cameras | note |")
+        print("|---|---|---|---|---|")
         for label, r in t.items():
             if label == "clip":
                 continue
-            before = sum(v for k, v in r["stage_seconds"].items() if k != "cameras")
-            cameras = r["cameras_stage_seconds"]
-            print(f"| {label} | {cameras:.0f} s | {before:.0f} s | {r['registered'] or '-'} | "
-                  f"{r['error'] or ''} |" if cameras is not None else
-                  f"| {label} | failed after {r['seconds_to_cameras']:.0f} s | {before:.0f} s | - | {r['error']} |")
+            before = r["stages_before_seconds"]
+            print(f"| {label} | {r['cameras_seconds']:.0f} s | {sum(before.values()):.0f} s ("
+                  + ", ".join(f"{k} {v:.0f}" for k, v in before.items()) + f") | {r['registered'] or 'none'} | "
+                  f"{'stopped: ' + r['error'].split(': ', 1)[-1] if r['error'] else ''} |")
 
 
 def _checks(checks: dict) -> None:

@@ -88,7 +88,7 @@ def test_large_frames(name, seed):
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="known scenes: cube, follow, orbit, room, traffic, walker"):
+    with pytest.raises(ValueError, match="known scenes: cube, follow, nearpan, orbit, pan, room, traffic, walker"):
         make_scene("kitchen")
     with pytest.raises(ValueError, match="at least 2 frames"):
         make_scene("room", frames=1)

@@ -45,9 +45,9 @@ LOW_PARALLAX_DEG = 1.0
 treated as rotating. A homography also wins where one plane fills most of the frame while the camera
 translates (the synthetic cube and walker scenes: their walls), so the parallax the homography leaves
 decides too. The measure (the leftover's 90th percentile, per frame of gap, times the clip's length,
-over the focal length) is rough; with exact flow, 32 frames: the pan 0.0, the near-pan 0.7, walker 1.5,
-cube 4.7, room 4.5 degrees; with DIS from the mp4, 48 frames: the pan 0.3, the near-pan 0.4; the TUM desk
-3.0 (and no homography win)."""
+over the focal length) is rough; with exact flow, 32 frames: the pan 0.0, the near-pan 0.7, traffic 0.7
+(the fundamental matrix wins), walker 1.5, room 4.4, cube 4.7 degrees; with DIS from the mp4, 48 frames:
+the pan 0.3, the near-pan 0.4, the room 3.9; the TUM desk 3.0 (and no homography win)."""
 
 VERY_LOW_PARALLAX_DEG = 0.5
 """Below this the clip is treated as rotating whichever model wins: SfM cannot start from so little."""
@@ -173,9 +173,12 @@ def classify_camera_motion(flow_dir: Path, n: int, size: tuple[int, int], masks:
         if corr is None:
             continue
         p, q = corr
-        if np.median(np.linalg.norm(q - p, axis=1)) < 0.5:
+        magnitude = np.linalg.norm(q - p, axis=1)
+        if np.median(magnitude) < 0.5:
             still += 1
             continue
+        if np.median(magnitude) > 2.0:  # an overlay the masks missed fits a fundamental matrix, not the turn
+            p, q = p[magnitude >= 0.5], q[magnitude >= 0.5]
         H, _ = cv2.findHomography(p, q, cv2.RANSAC, threshold)
         F, f_inliers = cv2.findFundamentalMat(p, q, cv2.FM_RANSAC, threshold, 0.999)
         if H is None or F is None or F.shape != (3, 3):
