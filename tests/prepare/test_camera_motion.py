@@ -79,6 +79,14 @@ def test_the_classifier_tells_a_pan_from_a_dolly_and_a_tripod(pan, pan_flow, roo
     tripod = _render("pan", seed, camera=Trajectory(rotation=(0.02, 0.1, 0.0)))
     still = _exact_flow(tripod, tmp_path / "tripod")
     assert classify_camera_motion(still, tripod.frames, SIZE, tripod.dynamic_mask, GAPS)["kind"] == "static"
+    # A tripod still gets a camera per frame: no turn, the focal length a logged guess (nothing measures it).
+    names = [f"frame_{i + 1:04d}" for i in range(tripod.frames)]
+    cams, record = rotation_cameras(still, names, SIZE, tripod.dynamic_mask, GAPS, "static", prior=tripod.prior)
+    assert cams.registered.all() and record["focal_from"].startswith("a guess")
+    assert cams.K[0, 0, 0] == pytest.approx(1.2 * max(SIZE))
+    relative = [R0.T @ R for R0 in cams.world_from_cam[:1, :3, :3] for R in cams.world_from_cam[:, :3, :3]]
+    assert max(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) for R in relative) < 0.05
+    assert np.abs(cams.world_from_cam[:, :3, 3]).max() == 0.0
 
 
 def test_a_pan_gets_its_focal_length_and_rotations_from_the_homographies(pan, pan_flow):

@@ -2,9 +2,10 @@
 
 **Overlays** (:func:`detect_overlay`): logos, timestamps, subtitles and black borders are burnt into
 the image, so they keep zero flow and the same colour while the camera moves; they fit no static 3D
-point. A pixel is an overlay when, over the pairs in which the camera clearly moves, its flow stays
-below half a pixel in at least OVERLAY_STILL of them and its colour stays within OVERLAY_STEADY of its
-median over the clip; near-black steady regions touching the border (letterbox and pillarbox bars)
+point. A pixel is an overlay when, over the pairs of one flow gap in which the camera clearly moves, its
+flow stays below half a pixel in at least OVERLAY_STILL of them (the gap where that share is highest:
+long gaps smear a small overlay's flow) and its colour stays within OVERLAY_STEADY of its median over
+the clip; near-black steady regions touching the border (letterbox and pillarbox bars)
 count too. Subjects a pan follows keep a small flow but not a fixed appearance, so they are not taken.
 ``--overlay-mask FILE`` gives the mask instead (one image, white = overlay), ``none`` turns it off.
 
@@ -70,25 +71,30 @@ def _pairs(flow_dir: Path, n: int, gaps: tuple[int, ...], most: int = 40, widest
 def detect_overlay(frames: np.ndarray, flow_dir: Path, gaps: tuple[int, ...]) -> tuple[np.ndarray, dict]:
     """(H, W) bool mask of burnt-in overlays and a record of how it was found (see the module's text)."""
     n, h, w = frames.shape[:3]
-    pairs = _pairs(flow_dir, n, gaps, most=24, widest=False)  # short gaps too: the flow is sharpest there
-    still = np.zeros((h, w))
-    moving_pairs = 0
+    pairs = _pairs(flow_dir, n, gaps, most=24, widest=False)
+    # Per gap: the share of its camera-moving pairs in which each pixel's flow stays still. Long gaps'
+    # large displacements smear the flow across a small overlay's edges, so the best gap decides.
+    counts: dict[int, list] = {}
     for i, j in pairs:
         flow, _ = load_flow(flow_dir, i, j)
         magnitude = np.linalg.norm(flow, axis=2)
         if np.median(magnitude) < 2.0:  # the camera barely moves here: zero flow says nothing
             continue
-        moving_pairs += 1
-        still += magnitude < 0.5
+        entry = counts.setdefault(j - i, [np.zeros((h, w)), 0])
+        entry[0] += magnitude < 0.5
+        entry[1] += 1
+    moving_pairs = sum(c for _, c in counts.values())
+    usable = [s / c for s, c in counts.values() if c >= 3]
+    still = np.max(usable, axis=0) if usable else np.zeros((h, w))
     record = {"method": "auto", "camera_moving_pairs": moving_pairs, "pairs": len(pairs)}
-    if moving_pairs < max(3, 0.3 * len(pairs)):
+    if not usable or moving_pairs < max(3, 0.3 * len(pairs)):
         log.info("overlays: the camera moves too little to tell overlays from the scene; none marked")
         return np.zeros((h, w), bool), record | {"fraction": 0.0}
     picks = np.unique(np.linspace(0, n - 1, min(n, 48)).round().astype(int))
     sample = frames[picks].astype(np.float32)
     deviation = np.percentile(np.abs(sample - np.median(sample, axis=0)).max(axis=3), 90, axis=0)
     steady = deviation <= OVERLAY_STEADY
-    overlay = steady & (still >= OVERLAY_STILL * moving_pairs)
+    overlay = steady & (still >= OVERLAY_STILL)
     dark = steady & (np.median(sample, axis=0).max(axis=2) < 20)
     labels, count = ndimage.label(dark)
     if count:

@@ -193,7 +193,7 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
     n = len(names)
     h, w = size
     corr = _correspondences(flow_dir, n, gaps, masks, size)
-    widest = max(j - i for i, j in corr["homographies"])
+    widest = max((j - i for i, j in corr["homographies"]), default=0)
     wide_h = [H for (i, j), H in corr["homographies"].items() if j - i == widest]
     record: dict = {"path": "rotation", "correspondences": len(corr["p"])}
     if K_hint is not None:
