@@ -30,6 +30,7 @@ from scipy import ndimage
 
 from dynadepth.io.images import read_user_mask
 from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.masks import sampson_distance
 
 log = logging.getLogger(__name__)
 
@@ -131,15 +132,6 @@ def read_overlay_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
 # -- camera motion ----------------------------------------------------------------------------------
 
 
-def _sampson(F: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    ph = np.concatenate([p, np.ones((len(p), 1))], axis=1)
-    qh = np.concatenate([q, np.ones((len(q), 1))], axis=1)
-    Fp, Ftq = ph @ F.T, qh @ F
-    num = np.sum(qh * Fp, axis=1)
-    den = Fp[:, 0] ** 2 + Fp[:, 1] ** 2 + Ftq[:, 0] ** 2 + Ftq[:, 1] ** 2
-    return np.abs(num) / np.sqrt(np.maximum(den, 1e-12))
-
-
 def gric(squared: np.ndarray, sigma: float, d: int, k: int, r: int = 4) -> float:
     """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters, from squared residuals (px^2)."""
     n = len(squared)
@@ -190,7 +182,7 @@ def classify_camera_motion(flow_dir: Path, n: int, size: tuple[int, int], masks:
         if H is None or F is None or F.shape != (3, 3):
             continue
         e_h = np.linalg.norm(cv2.perspectiveTransform(p[None], H)[0] - q, axis=1)
-        e_f = _sampson(F, p, q)
+        e_f = sampson_distance(F, p, q)
         sigma = max(0.1, 1.4826 * float(np.median(e_f)))
         if gric(e_h ** 2 / 2, sigma, 2, 8) < gric(e_f ** 2, sigma, 3, 7):
             votes += 1

@@ -52,7 +52,7 @@ def _partners(i: int, n: int, gaps: tuple[int, ...], folder: Path) -> list[int]:
     return out[:2]
 
 
-def _sampson(F: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+def sampson_distance(F: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """First-order geometric distance (pixels) of correspondences p -> q to the epipolar geometry F."""
     ph = np.concatenate([p, np.ones((len(p), 1))], axis=1)
     qh = np.concatenate([q, np.ones((len(q), 1))], axis=1)
@@ -70,7 +70,7 @@ def residual_to_camera_motion(flow: np.ndarray, valid: np.ndarray, rng: np.rando
     p = np.stack([xs.ravel(), ys.ravel()], axis=1)
     q = p + flow.reshape(-1, 2).astype(np.float64)
     if F is not None:
-        return _sampson(F, p, q).reshape(h, w)
+        return sampson_distance(F, p, q).reshape(h, w)
     idx = np.flatnonzero(valid.ravel())
     if len(idx) < 50:
         return np.zeros((h, w))
@@ -85,7 +85,7 @@ def residual_to_camera_motion(flow: np.ndarray, valid: np.ndarray, rng: np.rando
         return np.linalg.norm(mapped - q, axis=1).reshape(h, w)
     if n_f == 0:
         return np.zeros((h, w))
-    return _sampson(F_fit[:3], p, q).reshape(h, w)
+    return sampson_distance(F_fit[:3], p, q).reshape(h, w)
 
 
 def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K: np.ndarray,
