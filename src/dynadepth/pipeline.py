@@ -30,6 +30,7 @@ from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare.frames import Selection, extract_frames, input_kind, load_frames, source_frame_files
+from dynadepth.prepare.rotation import rotation_cameras
 from dynadepth.prepare.scale import align_disparity, calibrate, triangulate_from_flow
 from dynadepth.prepare.workspace import STAGES, Workspace, content_digest
 from dynadepth.progress import log_to_file
@@ -444,8 +445,6 @@ def _sfm_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: t
 def _rotation_cameras(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
                       K_hint: np.ndarray | None, masks: np.ndarray, motion: dict,
                       prior_after_cameras: bool) -> cam_io.Cameras:
-    from dynadepth.prepare.rotation import rotation_cameras
-
     if prior_after_cameras:
         raise ValueError(f"{ws.root}: the camera {'only turns' if motion['kind'] == 'rotating' else 'stands still'}"
                          " (see WS/masks/camera_motion.json), so SfM has no parallax to triangulate and --prior sfm "

@@ -29,6 +29,7 @@ import numpy as np
 from scipy import ndimage
 
 from dynadepth.io.images import read_user_mask
+from dynadepth.prepare.cameras import intrinsics_matrix
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.masks import sampson_distance
 
@@ -132,6 +133,45 @@ def read_overlay_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
 # -- camera motion ----------------------------------------------------------------------------------
 
 
+def centred_K(f: float, size: tuple[int, int]) -> np.ndarray:
+    h, w = size
+    return intrinsics_matrix(f, f, (w - 1) / 2, (h - 1) / 2)
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def rotation_focal(homographies: list[np.ndarray], size: tuple[int, int]) -> float | None:
+    """The focal length (px, principal point at the centre) that makes K^-1 H K most like a rotation,
+    the median of the pairs' own best; None when no pair turns enough to tell (under ~1 degree)."""
+    h, w = size
+    candidates = np.geomspace(0.25, 6.0, 300) * max(h, w)
+    best = []
+    for H in homographies:
+        costs = []
+        for f in candidates:
+            K = centred_K(f, size)
+            M = np.linalg.inv(K) @ H @ K
+            det = np.linalg.det(M)
+            if det <= 0:
+                costs.append(np.inf)
+                continue
+            s = np.linalg.svd(M / np.cbrt(det), compute_uv=False)
+            costs.append((s[0] - s[2]) / (s[0] + s[2]))
+        costs = np.array(costs)
+        k = int(np.argmin(costs))
+        turn = np.degrees(np.arccos(np.clip((np.trace(nearest_rotation(
+            np.linalg.inv(centred_K(candidates[k], size)) @ H @ centred_K(candidates[k], size))) - 1) / 2, -1, 1)))
+        finite = costs[np.isfinite(costs)]
+        if turn > 1.0 and 0 < k < len(candidates) - 1 and costs[k] < 0.5 * np.median(finite):
+            best.append(candidates[k])
+    if len(best) < 3:
+        return None
+    return float(np.median(best))
+
+
 def gric(squared: np.ndarray, sigma: float, d: int, k: int, r: int = 4) -> float:
     """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters, from squared residuals (px^2)."""
     n = len(squared)
@@ -159,8 +199,6 @@ def static_correspondences(flow_dir: Path, i: int, j: int, masks: np.ndarray | N
 def classify_camera_motion(flow_dir: Path, n: int, size: tuple[int, int], masks: np.ndarray | None,
                            gaps: tuple[int, ...], seed: int = 0) -> dict:
     """``{"kind": translating | rotating | static, ...}`` with the evidence (see the module's text)."""
-    from dynadepth.prepare.rotation import rotation_focal
-
     rng = np.random.default_rng(seed)
     h, w = size
     threshold = max(0.5, 0.003 * max(h, w))

@@ -6,7 +6,7 @@ length and the rotations without any depth. The path (chosen by :mod:`dynadepth.
 
 1. Static correspondences (outside the motion and overlay masks) from the flow of every computed pair,
    filtered by a RANSAC fundamental matrix (the moving pixels that escaped the masks).
-2. A focal start from the widest pairs' homographies (:func:`rotation_focal`: the focal length that makes
+2. A focal start from the widest pairs' homographies (camera_motion.rotation_focal: the focal length that makes
    K^-1 H K most like a rotation), or the one given with ``--intrinsics`` (then held).
 3. Rotation-only bundle adjustment: one shared focal length and every frame's rotation, minimising the
    robust (soft L1) reprojection error of all correspondences through the pure-rotation homographies.
@@ -30,52 +30,13 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
-from dynadepth.prepare.camera_motion import static_correspondences
-from dynadepth.prepare.cameras import Cameras, intrinsics_matrix
+from dynadepth.prepare.camera_motion import centred_K, nearest_rotation, rotation_focal, static_correspondences
+from dynadepth.prepare.cameras import Cameras
 
 log = logging.getLogger(__name__)
 
 SAMPLES_PER_PAIR = 150
 """Static correspondences drawn from each pair's flow for the bundle adjustments."""
-
-
-def _centred_K(f: float, size: tuple[int, int]) -> np.ndarray:
-    h, w = size
-    return intrinsics_matrix(f, f, (w - 1) / 2, (h - 1) / 2)
-
-
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-
-
-def rotation_focal(homographies: list[np.ndarray], size: tuple[int, int]) -> float | None:
-    """The focal length (px, principal point at the centre) that makes K^-1 H K most like a rotation,
-    the median of the pairs' own best; None when no pair turns enough to tell (under ~1 degree)."""
-    h, w = size
-    candidates = np.geomspace(0.25, 6.0, 300) * max(h, w)
-    best = []
-    for H in homographies:
-        costs = []
-        for f in candidates:
-            K = _centred_K(f, size)
-            M = np.linalg.inv(K) @ H @ K
-            det = np.linalg.det(M)
-            if det <= 0:
-                costs.append(np.inf)
-                continue
-            s = np.linalg.svd(M / np.cbrt(det), compute_uv=False)
-            costs.append((s[0] - s[2]) / (s[0] + s[2]))
-        costs = np.array(costs)
-        k = int(np.argmin(costs))
-        turn = np.degrees(np.arccos(np.clip((np.trace(_nearest_rotation(
-            np.linalg.inv(_centred_K(candidates[k], size)) @ H @ _centred_K(candidates[k], size))) - 1) / 2, -1, 1)))
-        finite = costs[np.isfinite(costs)]
-        if turn > 1.0 and 0 < k < len(candidates) - 1 and costs[k] < 0.5 * np.median(finite):
-            best.append(candidates[k])
-    if len(best) < 3:
-        return None
-    return float(np.median(best))
 
 
 def _correspondences(flow_dir: Path, n: int, gaps: tuple[int, ...], masks: np.ndarray | None,
@@ -107,14 +68,14 @@ def _correspondences(flow_dir: Path, n: int, gaps: tuple[int, ...], masks: np.nd
 
 def _initial_rotations(n: int, homographies: dict, f: float, size: tuple[int, int]) -> np.ndarray:
     """world_from_cam rotations chained from the neighbouring pairs' homographies (R_0 = identity)."""
-    K = _centred_K(f, size)
+    K = centred_K(f, size)
     K_inv = np.linalg.inv(K)
     R = np.repeat(np.eye(3)[None], n, axis=0)
     for i in range(1, n):
         step = None
         for k in (1, 2, 4, 8):
             if (i - k, i) in homographies:
-                step = (i - k, _nearest_rotation(K_inv @ homographies[(i - k, i)] @ K))  # R_i^T R_{i-k}
+                step = (i - k, nearest_rotation(K_inv @ homographies[(i - k, i)] @ K))  # R_i^T R_{i-k}
                 break
         if step is None:
             R[i] = R[i - 1]
@@ -247,7 +208,7 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
     poses = np.repeat(np.eye(4)[None], n, axis=0)
     poses[:, :3, :3] = R
     poses[:, :3, 3] = centres
-    K = np.repeat((K_hint if K_hint is not None else _centred_K(f, size))[None], n, axis=0)
+    K = np.repeat((K_hint if K_hint is not None else centred_K(f, size))[None], n, axis=0)
     turn = np.degrees(np.arccos(np.clip((np.trace(R[0].T @ R[-1]) - 1) / 2, -1, 1)))
     record |= {"focal": f, "turn_deg_first_to_last": float(turn)}
     return Cameras(K, poses, list(names), w, h, source="rotation"), record
