@@ -5,7 +5,8 @@ Units are pinned so that the weights alpha, beta, gamma mean something (docs/arc
 - L_disp, L_prior and L_static in a per-video normalised scene: lengths divided by the scene radius,
   so disparities are multiplied by it.
 Each loss is the mean over the pixels it is defined on (an unbiased estimate of the paper's sums up
-to a constant when pixels are sampled at random), and 0 when there are none.
+to a constant when pixels are sampled at random), and 0 when there are none. The trainer pools the
+terms of a window's pairs as sums over their pixels: the ``*_per_pixel`` forms are what it adds up.
 """
 
 from __future__ import annotations
@@ -53,15 +54,25 @@ def log_depth(reprojected_depth: Tensor, target_depth: Tensor, unit: float, vali
     return _masked_mean(diff.abs() * unit, valid)
 
 
+def constant_velocity_per_pixel(flow_now: Tensor, flow_next: Tensor, radius: float) -> Tensor:
+    """|S_{i->i+1}(x) - G(X_i + S_{i->i+1}, i+1)|_1 / radius of every pixel (..., 3) -> (...)."""
+    return (flow_now - flow_next).abs().sum(dim=-1) / radius
+
+
 def constant_velocity(flow_now: Tensor, flow_next: Tensor, radius: float, valid: Tensor | None = None) -> Tensor:
     """L_prior: |S_{i->i+1}(x) - G(X_i + S_{i->i+1}, i+1)|_1 in normalised units.
 
     flow_now, flow_next: (..., 3) world-space scene flow of the same surface point over two
     consecutive steps.
     """
-    return _masked_mean((flow_now - flow_next).abs().sum(dim=-1) / radius, valid)
+    return _masked_mean(constant_velocity_per_pixel(flow_now, flow_next, radius), valid)
+
+
+def static_per_pixel(flow: Tensor, radius: float) -> Tensor:
+    """|S_{i->i+1}(x)|_1 / radius of every pixel (..., 3) -> (...)."""
+    return flow.abs().sum(dim=-1) / radius
 
 
 def static(flow: Tensor, static_mask: Tensor, radius: float) -> Tensor:
     """L_static: |S_{i->i+1}(x)|_1 on static pixels, in normalised units."""
-    return _masked_mean(flow.abs().sum(dim=-1) / radius, static_mask)
+    return _masked_mean(static_per_pixel(flow, radius), static_mask)

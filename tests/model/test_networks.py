@@ -71,6 +71,28 @@ def test_motion_models(mlp):
     torch.testing.assert_close(MLPMotion(mlp).scene_flow(points, 0, 3, target), mlp.unroll(points, 0, 3))
 
 
+def test_the_motion_interface_agrees_with_the_unrolling(mlp):
+    """What the trainer reads through MotionModel (batched unrolling, one step, k steps carried) is the
+    paper's Eq. 6 unrolling of the MLP; the baselines answer what their definitions say."""
+    from dynadepth.model.motion import AnalyticMotion, make_motion
+
+    points = torch.randn(3, 5, 3, dtype=torch.float64)  # 3 anchors at frames 2, 3, 4
+    motion = make_motion("mlp", mlp)
+    steps = motion.unrolled(points, torch.tensor([[2.0], [3.0], [4.0]], dtype=torch.float64), [3, 2, 2])
+    assert [s.shape[0] for s in steps] == [3, 3, 1]
+    for a in range(3):
+        for k in range(1, 4 if a == 0 else 3):
+            torch.testing.assert_close(steps[k - 1][a], mlp.unroll(points[a], 2 + a, 2 + a + k))
+    torch.testing.assert_close(motion.carry(points[0], 2, 3) - points[0], mlp.unroll(points[0], 2, 5))
+    torch.testing.assert_close(motion.step(points[1], 3.0), mlp(points[1], 3.0).float())
+    static = make_motion("static", mlp)
+    assert torch.equal(static.carry(points[0], 0, 4), points[0]) and not static.learned and motion.learned
+    analytic = make_motion("analytic", mlp)
+    assert isinstance(analytic, AnalyticMotion) and analytic.reads_flow and analytic.carry(points[0], 0, 1) is None
+    with pytest.raises(ValueError, match="motion 'spline'"):
+        make_motion("spline", mlp)
+
+
 @pytest.fixture
 def residual():
     """A fresh residual model over 5 frames, and frames 1 and 3 of a random 16x24 clip with its prior."""

@@ -290,8 +290,8 @@ def test_the_unrolling_stops_each_anchor_at_its_longest_pair(inputs):
     trainer.mlp.double()
     points = torch.randn(len(lengths), 20, 3, dtype=torch.float64, requires_grad=True)
     anchor_t = torch.tensor(window[:-1], dtype=torch.float64)[:, None]
-    pruned = trainer._unroll(points, anchor_t, lengths)
-    full = trainer._unroll(points, anchor_t, [8] * len(lengths))
+    pruned = trainer.motion.unrolled(points, anchor_t, lengths)
+    full = trainer.motion.unrolled(points, anchor_t, [8] * len(lengths))
     assert [s.shape[0] for s in pruned] == [8, 8, 5, 5, 3, 3, 1, 1]  # 34 anchor-steps, not 64
     for step, (mine, whole) in enumerate(zip(pruned, full, strict=True)):
         torch.testing.assert_close(mine, whole[:len(mine)], rtol=0, atol=0, msg=f"step {step + 1}")
@@ -303,7 +303,7 @@ def test_the_unrolling_stops_each_anchor_at_its_longest_pair(inputs):
     for a, b in zip(mine, whole, strict=True):
         torch.testing.assert_close(a, b)
     with pytest.raises(ValueError, match="must not increase"):
-        trainer._unroll(points, anchor_t, [2, 4, 2, 2, 2, 2, 2, 2])
+        trainer.motion.unrolled(points, anchor_t, [2, 4, 2, 2, 2, 2, 2, 2])
 
 
 def test_a_checkpoint_continues_under_other_run_settings(inputs, tmp_path, caplog):

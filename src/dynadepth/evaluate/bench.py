@@ -95,7 +95,7 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
             model._depth(frames, inputs.images[frames], inputs.prior[frames]).mean().backward()
 
         def mlp_only():
-            sum(s.sum() for s in model._unroll(points, anchor_t, lengths)).backward()
+            sum(s.sum() for s in model.motion.unrolled(points, anchor_t, lengths)).backward()
 
         return timed(depth_only), timed(mlp_only)
 

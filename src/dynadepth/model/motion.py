@@ -4,16 +4,26 @@
 - ``analytic``: the paper's Sec. 5.1 baseline, S = X_j(p_ij(x)) - X_i(x) from the current depths and
   the input flow (satisfies L_2D and L_disp by construction; only L_prior drives it).
 - ``static``: zero scene flow, the static-scene (CVD-style) baseline.
+
+The trainer asks a model for its scene flow through this interface only: :meth:`MotionModel.unrolled`
+(every anchor's scene flow to every later frame of a window, from one unrolling; None for models whose
+scene flow is not a function of the points alone), :meth:`MotionModel.scene_flow` (from the flow
+target's points) and :meth:`MotionModel.step` / :meth:`MotionModel.carry` (dense outputs).
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 from abc import ABC, abstractmethod
 
 import torch
 from torch import Tensor, nn
 
 from dynadepth.model.scene_flow import SceneFlowMLP
+
+CHUNK = 65536
+"""Points per MLP call in the dense outputs (bounds the memory of a full frame)."""
 
 
 class MotionModel(nn.Module, ABC):
@@ -24,28 +34,82 @@ class MotionModel(nn.Module, ABC):
     """
 
     name: str = ""
+    learned: bool = False
+    """True when the model has parameters that the training fits (the MLP)."""
+    reads_flow: bool = False
+    """True when the scene flow is read off the input flow and the depths (the analytic baseline): its
+    L_prior second step then comes from the flow too, and it has no dense scene flow of its own."""
 
     @abstractmethod
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         """(P, 3) world points of frame i -> (P, 3) scene flow to frame j."""
 
+    @abstractmethod
+    def step(self, points: Tensor, t: float) -> Tensor | None:
+        """S_{t->t+1} (..., 3) of world points at frame t, or None when the model needs the flow for it."""
+
+    def unrolled(self, points: Tensor, anchor_t: Tensor, lengths: list[int]) -> list[Tensor] | None:
+        """[S_{a->a+1}, S_{a->a+2}, ...] for the anchors' points (A, P, 3) at times ``anchor_t`` (A, 1),
+        anchor n carried ``lengths[n]`` steps, or None when the scene flow is not a function of the
+        points (the trainer then uses :meth:`scene_flow` with the flow targets' points)."""
+        return None
+
+    def carry(self, points: Tensor, i: int, k: int) -> Tensor | None:
+        """Frame i's points carried k frames on (X + S_{i->i+k}, one step at a time), or None."""
+        current = points
+        for s in range(k):
+            step = self.step(current, float(i + s))
+            if step is None:
+                return None
+            current = current + step
+        return current
+
 
 class MLPMotion(MotionModel):
+    """The scene-flow MLP; ``bf16`` runs it under bf16 autocast (the trainer's precision choice)."""
+
     name = "mlp"
+    learned = True
 
     def __init__(self, mlp: SceneFlowMLP) -> None:
         super().__init__()
         self.mlp = mlp
+        self.bf16 = False
+
+    def _forward(self, points: Tensor, t: Tensor | float) -> Tensor:
+        device = points.device.type
+        with torch.autocast(device, dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext():
+            return self.mlp(points, t).float()
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         return self.mlp.unroll(points, i, j)
 
+    def step(self, points: Tensor, t: float) -> Tensor:
+        return torch.cat([self._forward(chunk, t) for chunk in points.split(CHUNK)])
+
+    def unrolled(self, points: Tensor, anchor_t: Tensor, lengths: list[int]) -> list[Tensor]:
+        """Step s is (A_s, P, 3) for the first A_s anchors, those whose length exceeds s: lengths must not
+        increase along the anchors (in a window of 9 frames the last anchors' pairs are short, and not
+        carrying them further halves the MLP's work without changing any scored scene flow)."""
+        if any(b > a for a, b in itertools.pairwise(lengths)):
+            raise ValueError(f"unroll lengths must not increase along the anchors: {lengths}")
+        current, out = points, []
+        for s in range(max(lengths, default=0)):
+            active = sum(n > s for n in lengths)
+            current = current[:active] + self._forward(current[:active], anchor_t[:active] + s)
+            out.append(current - points[:active])
+        return out
+
 
 class AnalyticMotion(MotionModel):
     name = "analytic"
+    reads_flow = True
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         return target_points - points
+
+    def step(self, points: Tensor, t: float) -> None:
+        return None
 
 
 class StaticMotion(MotionModel):
@@ -53,3 +117,16 @@ class StaticMotion(MotionModel):
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         return torch.zeros_like(points)
+
+    def step(self, points: Tensor, t: float) -> Tensor:
+        return torch.zeros_like(points)
+
+
+MOTION_MODELS = {"mlp": MLPMotion, "analytic": AnalyticMotion, "static": StaticMotion}
+
+
+def make_motion(name: str, mlp: SceneFlowMLP) -> MotionModel:
+    """The motion model ``name`` (config ``motion``); the MLP is used by ``mlp`` only."""
+    if name not in MOTION_MODELS:
+        raise ValueError(f"motion {name!r}: use one of {', '.join(MOTION_MODELS)}")
+    return MLPMotion(mlp) if name == "mlp" else MOTION_MODELS[name]()

@@ -13,7 +13,6 @@ elsewhere (the evaluation's worker processes call it on SIGTERM).
 from __future__ import annotations
 
 import contextlib
-import itertools
 import logging
 import math
 import signal
@@ -30,7 +29,8 @@ from dynadepth import losses
 from dynadepth.config import RUNTIME_FIELDS, TrainConfig
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
 from dynadepth.io.atomic import atomic_path
-from dynadepth.model import AnalyticMotion, MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion
+from dynadepth.model import ResidualDepth, SceneFlowMLP, SceneNormalizer
+from dynadepth.model.motion import make_motion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
 from dynadepth.progress import Progress
@@ -150,8 +150,7 @@ class Trainer:
         depth_model = depth_model or residual_depth_model(inputs.frames, config)
         self.depth_model = depth_model.to(self.device)
         self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
-        self.motion = {"mlp": lambda: MLPMotion(self.mlp), "analytic": AnalyticMotion,
-                       "static": StaticMotion}[config.motion]()
+        self.motion = make_motion(config.motion, self.mlp)
         direct = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
                    "lr": config.lr_depth}]
@@ -169,6 +168,7 @@ class Trainer:
         height, width = inputs.size
         self.grid = pixel_grid(height, width, device=self.device).reshape(-1, 2)
         self.precision = self._choose_precision()
+        self.motion.bf16 = self.precision.mlp_bf16
         self._frozen_depth: Tensor | None = None  # every frame's depth while the warm-up holds it fixed
 
     def _choose_precision(self) -> Precision:
@@ -199,7 +199,7 @@ class Trainer:
 
         workloads: dict = {}
         requested = {}
-        if cfg.motion == "mlp":
+        if self.motion.learned:
             workloads["mlp"], requested["mlp"] = mlp, cfg.bf16
         if isinstance(self.depth_model, ResidualDepth):
             workloads["depth"], requested["depth"] = depth, cfg.bf16_depth
@@ -218,10 +218,6 @@ class Trainer:
         chosen for it is bf16, in training and prediction alike (the final depth is the function trained)."""
         with self._autocast(self.precision.depth_bf16):
             return self.depth_model(idx, images, prior).float()
-
-    def _mlp_step(self, points: Tensor, t: Tensor | float) -> Tensor:
-        with self._autocast(self.precision.mlp_bf16):
-            return self.mlp(points, t).float()
 
     def window_losses(self, start: int, train_depth: bool, beta: float,
                       pair: tuple[int, int] | None = None) -> dict[str, Tensor]:
@@ -254,7 +250,7 @@ class Trainer:
         depth_a = depth[rows, 0].flatten(1).gather(1, pix)  # (A, P)
         points = unproject_points(uv, depth_a, data.K[anchors], data.world_from_cam[anchors])  # (A, P, 3)
         anchor_t = torch.tensor(anchors, dtype=points.dtype, device=self.device)[:, None]  # (A, 1)
-        steps = self._unroll(points, anchor_t, unroll_lengths(anchors, local, gaps)) if cfg.motion == "mlp" else []
+        steps = self.motion.unrolled(points, anchor_t, unroll_lengths(anchors, local, gaps)) or []
 
         sums = {t: points.new_zeros(()) for t in TERMS}
         counts = {t: points.new_zeros(()) for t in TERMS}
@@ -339,39 +335,22 @@ class Trainer:
             else:
                 nxt, ok = self._analytic_next(anchors, sel, local, depth, target_uv)
             if nxt is not None and ok.any():
-                per_pixel = (now - nxt).abs().sum(-1)[ok] / radius
+                per_pixel = losses.constant_velocity_per_pixel(now, nxt, radius)[ok]
                 sums["prior"] = sums["prior"] + per_pixel.sum()
                 counts["prior"] = counts["prior"] + per_pixel.numel()
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
         if cfg.static_mask and moving is not None:
             static = torch.stack([~moving[anchors[n]] for n in sel]).flatten(1).gather(1, pix)
             mask = static.to(now.dtype)
-            sums["static"] = sums["static"] + ((now.abs().sum(-1) / radius) * mask).sum()
+            sums["static"] = sums["static"] + (losses.static_per_pixel(now, radius) * mask).sum()
             counts["static"] = counts["static"] + mask.sum()
-
-    def _unroll(self, points: Tensor, anchor_t: Tensor, lengths: list[int]) -> list[Tensor]:
-        """[S_{a->a+1}, S_{a->a+2}, ...] for all anchors at once, from one unrolling, anchor n carried
-        ``lengths[n]`` steps (non-increasing along the anchors, as :func:`unroll_lengths` gives them).
-
-        Step s is (A_s, P, 3) for the first A_s anchors, those whose length exceeds s: in a window of 9
-        frames the last anchors' pairs are short, and not carrying them further halves the MLP's work
-        (34 anchor-steps instead of 64 for gaps 1-8) without changing any scored scene flow.
-        """
-        if any(b > a for a, b in itertools.pairwise(lengths)):
-            raise ValueError(f"unroll lengths must not increase along the anchors: {lengths}")
-        current, out = points, []
-        for s in range(max(lengths, default=0)):
-            active = sum(n > s for n in lengths)
-            current = current[:active] + self._mlp_step(current[:active], anchor_t[:active] + s)
-            out.append(current - points[:active])
-        return out
 
     def _analytic_next(self, anchors, sel, local, depth, target_uv):
         """Analytic S_{i+1->i+2} at p_{i->i+1}(x), where frames i+1 and i+2 and their flow exist."""
         data = self.inputs
         ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows for n in sel],
                           device=self.device)
-        if self.config.motion != "analytic" or not ok.any():
+        if not self.motion.reads_flow or not ok.any():
             return None, ok
         rows = []
         for row, n in enumerate(sel):
@@ -432,7 +411,7 @@ class Trainer:
             self.depth_optimizer.zero_grad(set_to_none=True)
             if values["total"].requires_grad:
                 values["total"].backward()
-                if cfg.motion == "mlp":
+                if self.motion.learned:
                     self.mlp_optimizer.step()
                 if not warmup:
                     self.depth_optimizer.step()
@@ -520,14 +499,10 @@ class Trainer:
         data = self.inputs
         points = unproject(torch.from_numpy(depth[i]).to(self.device), data.K[i], data.world_from_cam[i])
         points = points.reshape(-1, 3)
-        if self.config.motion == "static":
-            return np.zeros((*data.size, 3), np.float32)
-        if self.config.motion != "mlp":
+        carried = self.motion.carry(points, i, k)
+        if carried is None:
             return None
-        current = points
-        for step in range(k):
-            current = current + torch.cat([self._mlp_step(c, float(i + step)) for c in current.split(65536)])
-        return (current - points).reshape(*data.size, 3).float().cpu().numpy()
+        return (carried - points).reshape(*data.size, 3).float().cpu().numpy()
 
     @torch.no_grad()
     def predict_scene_flow(self, depth: np.ndarray) -> np.ndarray:
@@ -538,11 +513,10 @@ class Trainer:
         for i in range(data.frames - 1):
             points = unproject(torch.from_numpy(depth[i]).to(self.device), data.K[i], data.world_from_cam[i])
             points = points.reshape(-1, 3)
-            if self.config.motion == "mlp":
-                flow3d = torch.cat([self._mlp_step(chunk, float(i)) for chunk in points.split(65536)])
-            elif self.config.motion == "static" or (i, i + 1) not in data.flows:
+            flow3d = self.motion.step(points, float(i))
+            if flow3d is None and (i, i + 1) not in data.flows:
                 flow3d = torch.zeros_like(points)
-            else:
+            elif flow3d is None:  # the analytic baseline: read off the flow and the next frame's depth
                 target_uv = self.grid + data.flows[(i, i + 1)].reshape(-1, 2)
                 d_next, _ = _sample_map(torch.from_numpy(depth[i + 1]).to(self.device)[None], target_uv)
                 flow3d = unproject_points(target_uv, d_next[:, 0], data.K[i + 1], data.world_from_cam[i + 1]) - points
