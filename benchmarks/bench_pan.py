@@ -10,7 +10,7 @@
   auto``, ``--overlay-mask auto``). Scored against the exact ground truth: the camera-motion class, frames
   with a camera, rotation error (max), focal length, the logo's pixels masked and other pixels masked,
   depth L1 rel (Full, one median scale per sequence) of the final depth against the prior's, and the
-  temporal error along the exact flow (evaluate.temporal.temporal_error) against the prior's.
+  temporal error along the exact flow (metrics.temporal.temporal_error) against the prior's.
   Targets: every frame; rotation <= 1 degree max; focal within 3%; >= 90% of the logo and <= 2% of the
   other pixels; L1 rel (Full) not above the prior's; temporal error at most half the prior's.
 - translating: the clips the SfM path is for must still be called translating, with no overlay found:

@@ -5,7 +5,7 @@
 
 - tum: the TUM fr2/desk frames (static scene, motion-capture ground truth) with the published intrinsics
   and distortion: the cameras' ATE / path length and rotation errors, and the temporal consistency of the
-  depth (evaluate.temporal, every pixel static) for the prior and the final depth.
+  depth (metrics.temporal, every pixel static) for the prior and the final depth.
 - lady: lady-running (a runner followed by a panning camera, no ground truth): registered frames, the
   temporal consistency of the static background (outside the motion masks) for the prior and the final
   depth, and seconds per stage.
@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.config import make_config
-from dynadepth.evaluate.temporal import temporal_consistency
-from dynadepth.pipeline import RunOptions, final_masks, run
+from dynadepth.metrics.temporal import temporal_consistency
+from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace
 from dynadepth.runtime import describe_machine, machine_info
 
@@ -67,7 +68,7 @@ def bench(clip: str, root: Path, args) -> dict:
         out["cameras"] = trajectory_errors(cams.world_from_cam, truth.world_from_cam)
         out |= consistency(ws, None)
     else:
-        out |= consistency(ws, final_masks(Workspace(ws), cams.names))
+        out |= consistency(ws, final_masks(Path(ws), cams.names))
     return out
 
 

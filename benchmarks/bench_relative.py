@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.config import make_config
-from dynadepth.evaluate import evaluate_sequence
 from dynadepth.io.atomic import save_npy
+from dynadepth.metrics import evaluate_sequence
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.runtime import describe_machine, machine_info, set_threads
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder

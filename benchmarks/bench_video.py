@@ -20,7 +20,7 @@
   the motion-capture ground truth, with the published intrinsics (and distortion) and without any.
 - lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
   registered frames, how much of each frame the automatic motion mask covers, and the temporal
-  consistency of the static background (evaluate.temporal) for the prior and for the final depth, with
+  consistency of the static background (metrics.temporal) for the prior and for the final depth, with
   the preset as the CLI runs it with this prior (config.PRIOR_ADJUSTMENTS) and, on the same
   pre-processing, without that adjustment (the preset's own depth rates) for comparison.
 
@@ -40,13 +40,14 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.config import make_config, prior_adjustment
-from dynadepth.evaluate.temporal import temporal_consistency
 from dynadepth.io.images import read_image
 from dynadepth.io.sintel import read_cam
 from dynadepth.io.video import write_video
-from dynadepth.pipeline import RunOptions, final_masks, run
+from dynadepth.metrics.temporal import temporal_consistency
+from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
 from dynadepth.runtime import machine_info, set_threads
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
@@ -196,7 +197,7 @@ def bench_lady(root: Path, preset: str, data: Path) -> dict:
     run(data / "lady-running", plain, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
     cams = load_json(ws / "cameras.json")
     names = cams.names
-    masks = final_masks(Workspace(ws), names)
+    masks = final_masks(Path(ws), names)
     prior = np.stack([np.load(ws / "prior" / f"{n}.npy") for n in names])
     depth = np.stack([np.load(ws / "depth" / f"{n}.npz")["depth"] for n in names])
     depth_plain = np.stack([np.load(plain / "depth" / f"{n}.npz")["depth"] for n in names])

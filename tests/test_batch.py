@@ -58,9 +58,10 @@ def test_inputs_expand_from_folders_and_lists_and_a_missing_one_is_named(clips, 
 
 def test_a_batch_runs_every_clip_and_a_broken_one_fails_alone(clips, tmp_path, ray_cluster):
     from dynadepth.batch import batch
+    from dynadepth.cli import run_clip
 
     out = tmp_path / "out"
-    rows = batch([clips / "room", clips / "broken", clips / "cube"], out, ["--until", "flow"], cpus=1)
+    rows = batch([clips / "room", clips / "broken", clips / "cube"], out, ["--until", "flow"], run_clip, cpus=1)
     by_name = {os.path.basename(r["clip"]): r for r in rows}
     assert by_name["room"]["status"] == by_name["cube"]["status"] == "done"
     assert by_name["room"]["frames"] == 6 and (out / "room" / "flow" / "0000_0001.npz").is_file()
@@ -82,11 +83,13 @@ def test_the_cli_refuses_bad_run_options_before_starting(clips, tmp_path, capsys
 
 def test_a_killed_worker_s_clip_finishes_from_its_checkpoint(clips, tmp_path, ray_cluster):
     from dynadepth.batch import batch
+    from dynadepth.cli import run_clip
 
     out = tmp_path / "out"
     result = {}
     args = ["--preset", "smoke", "--set", "joint_epochs=40", "--set", "checkpoint_minutes=0.02"]  # one every 1.2 s
-    worker = threading.Thread(target=lambda: result.update(rows=batch([clips / "room"], out, args, retries=2)))
+    worker = threading.Thread(
+        target=lambda: result.update(rows=batch([clips / "room"], out, args, run_clip, retries=2)))
     worker.start()
     checkpoint = out / "room" / "checkpoints" / "last.pt"
     deadline = time.time() + 240

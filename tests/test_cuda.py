@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dynadepth.config import make_config
-from dynadepth.evaluate.metrics import evaluate_sequence
+from dynadepth.metrics.errors import evaluate_sequence
 from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 

@@ -9,7 +9,7 @@ import torch
 
 from dynadepth import runtime
 from dynadepth.config import make_config
-from dynadepth.evaluate.metrics import evaluate_sequence
+from dynadepth.metrics.errors import evaluate_sequence
 from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 from dynadepth.runtime import choose_precision, parse_precision

@@ -13,10 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 from dynadepth.engine import Task, run_tasks, start, stop
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.prepare.frames import IMAGE_SUFFIXES, sintel_frames_dir
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +59,6 @@ def expand_inputs(inputs: list[str | Path]) -> list[Path]:
 
 def _is_clip_folder(path: Path) -> bool:
     """A Sintel-layout folder or a folder of images is one clip; any other folder holds clips."""
-    from dynadepth.prepare.frames import IMAGE_SUFFIXES, sintel_frames_dir
-
     return sintel_frames_dir(path) is not None or any(p.suffix.lower() in IMAGE_SUFFIXES for p in path.iterdir())
 
 
@@ -72,15 +72,6 @@ def workspace_names(clips: list[Path]) -> list[str]:
             name += "_"
         names.append(name)
     return names
-
-
-def run_clip(clip: str, workspace: str, run_args: list[str]) -> dict:
-    """One clip's whole pipeline, as `dynadepth run` (runs in a Ray worker); its summary."""
-    from dynadepth.cli import build_parser, cmd_run
-
-    args = build_parser().parse_args(["run", clip, "-o", workspace, *run_args])
-    cmd_run(args)
-    return summarize(Path(workspace))
 
 
 def summarize(ws: Path) -> dict:
@@ -99,24 +90,15 @@ def summarize(ws: Path) -> dict:
     return out
 
 
-def check_run_args(run_args: list[str]) -> None:
-    """Refuse options `dynadepth run` would refuse, before anything starts."""
-    from dynadepth.cli import build_parser
+def batch(inputs: list[str], out: Path, run_args: list[str], run_clip: Callable[[str, str, list[str]], dict],
+          address: str | None = None, cpus: float = 1.0, gpus: float = 0.0, retries: int = 2) -> list[dict]:
+    """Run every clip (module doc); returns the summary rows, also written to OUT/batch.json and batch.md.
 
-    parser = build_parser()
-    try:
-        parser.parse_args(["run", "INPUT", "-o", "WS", *run_args])
-    except SystemExit as exc:
-        raise ValueError(f"batch: the run options after -- are not valid for dynadepth run: {' '.join(run_args)}") \
-            from exc
+    ``run_clip(clip, workspace, run_args)`` runs one clip's pipeline in a Ray worker (a module-level
+    function, so that Ray can import it there: the CLI gives :func:`dynadepth.cli.run_clip`) and returns
+    its summary; ``run_args`` were checked by the caller. ``-o`` is batch's own."""
     if any(a in ("-o", "--output") for a in run_args):
         raise ValueError("batch: give the output folder with batch's own -o; each clip gets OUT/<name>/")
-
-
-def batch(inputs: list[str], out: Path, run_args: list[str], address: str | None = None, cpus: float = 1.0,
-          gpus: float = 0.0, retries: int = 2) -> list[dict]:
-    """Run every clip (module doc); returns the summary rows, also written to OUT/batch.json and batch.md."""
-    check_run_args(run_args)
     clips = expand_inputs(inputs)
     names = workspace_names(clips)
     out.mkdir(parents=True, exist_ok=True)

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("scene", choices=sorted(SCENES), help="which scene")
     _add_synth_args(synth, default_out=None)
     synth.add_argument("--previews", action="store_true", help="also write colour-mapped previews")
+    synth.add_argument("--flow-gaps", type=_gaps, default=None, metavar="K,K,...",
+                       help="frame gaps of the exact flow written to exact_flow/ for --flow gt runs, both ways "
+                       "(default 1,2,4,6,8: the training's gaps; a run with --stride S needs S times them)")
 
     run = sub.add_parser("run", help="consistent depth and scene flow for a video file, an image folder or a "
                          "Sintel-layout folder")
@@ -242,15 +245,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _gaps(text: str) -> tuple[int, ...]:
+    try:
+        gaps = tuple(sorted({int(k) for k in text.split(",")}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give frame gaps as K,K,... (e.g. 1,2,4,6,8)") from None
+    if not gaps or gaps[0] < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: frame gaps are 1 or more")
+    return gaps
+
+
 def _render(args: argparse.Namespace, scene_name: str, previews: bool):
     from dynadepth.synthetic import PriorConfig, make_scene, render_clip, write_sintel_folder
+    from dynadepth.synthetic.clip import EXACT_FLOW_GAPS
 
     if args.frames < 2:
         raise ValueError(f"--frames must be at least 2, got {args.frames}")
     height, width = args.size
     scene = make_scene(scene_name, frames=args.frames, height=height, width=width, seed=args.seed)
     clip = render_clip(scene, PriorConfig(strength=args.prior_strength))
-    write_sintel_folder(clip, args.output, previews=previews)
+    write_sintel_folder(clip, args.output, previews=previews,
+                        flow_gaps=getattr(args, "flow_gaps", None) or EXACT_FLOW_GAPS)
     return clip
 
 
@@ -439,11 +454,29 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_clip(clip: str, workspace: str, run_args: list[str]) -> dict:
+    """One clip of `dynadepth batch`, as `dynadepth run CLIP -o WORKSPACE RUN_ARGS` (in a Ray worker); its summary."""
+    from dynadepth.batch import summarize
+
+    cmd_run(build_parser().parse_args(["run", clip, "-o", workspace, *run_args]))
+    return summarize(Path(workspace))
+
+
+def check_run_args(run_args: list[str]) -> None:
+    """Refuse options `dynadepth run` would refuse, before any clip of a batch starts."""
+    try:
+        build_parser().parse_args(["run", "INPUT", "-o", "WS", *run_args])
+    except SystemExit as exc:
+        raise ValueError(f"batch: the run options after -- are not valid for dynadepth run: {' '.join(run_args)}") \
+            from exc
+
+
 def cmd_batch(args: argparse.Namespace) -> int:
     from dynadepth.batch import batch
 
-    rows = batch(args.inputs, args.output, args.run_args, args.address, args.cpus_per_video, args.gpus_per_video,
-                 args.retries)
+    check_run_args(args.run_args)
+    rows = batch(args.inputs, args.output, args.run_args, run_clip, args.address, args.cpus_per_video,
+                 args.gpus_per_video, args.retries)
     print((args.output / "batch.md").read_text())
     failed = [r for r in rows if r.get("status") != "done"]
     print(f"{len(rows) - len(failed)} of {len(rows)} clips done; summary in {args.output / 'batch.json'}")

@@ -20,7 +20,7 @@ import torch
 
 from dynadepth import __version__
 from dynadepth.extras import EXTRAS, available, install_hint
-from dynadepth.runtime import available_cores, cache_dir, cpu_has_bf16, cpu_model
+from dynadepth.runtime import BF16_WIN, _read_cache, available_cores, cache_dir, cpu_has_bf16, cpu_model
 
 PACKAGES = ("torch", "torchvision", "numpy", "pycolmap", "av", "opencv-python-headless", "OpenEXR", "onnxruntime",
             "onnxruntime-gpu", "transformers", "timm", "rerun-sdk", "trimesh", "PyYAML", "ray")
@@ -85,16 +85,12 @@ def precision_probe() -> dict:
     fp32 = _fastest(lambda: a @ b)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         bf16 = _fastest(lambda: a @ b)
-    from dynadepth.runtime import BF16_WIN
-
     return {"matmul": f"{rows}x{width} @ {width}x{width}", "fp32_ms": round(1000 * fp32, 2),
             "bf16_ms": round(1000 * bf16, 2), "auto_expected": "bf16" if bf16 <= BF16_WIN * fp32 else "fp32"}
 
 
 def cached_precision() -> list[dict]:
     """The precision choices earlier runs measured on this CPU with this torch (dynadepth's cache)."""
-    from dynadepth.runtime import _read_cache
-
     prefix = f"{cpu_model()} | {torch.backends.cpu.get_cpu_capability()} | torch {torch.__version__} |"
     return [{"key": key, "for": " | ".join(key.split(" | ")[4:]), "mlp_bf16": value.get("mlp_bf16"),
              "depth_bf16": value.get("depth_bf16"),

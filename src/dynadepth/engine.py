@@ -21,6 +21,7 @@ from typing import Any
 
 from dynadepth.extras import require
 from dynadepth.progress import Progress
+from dynadepth.runtime import available_cores, set_threads
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +48,6 @@ def start(address: str | None = None, cpus: int | None = None) -> bool:
     ray = require("ray", "running many videos at once (dynadepth batch, eval --jobs)")
     if ray.is_initialized():
         return False
-    from dynadepth.runtime import available_cores
-
     if threading.current_thread() is threading.main_thread():  # ray.init installs its own; stop() puts them back
         _HANDLERS.update({s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)})
     if address:
@@ -81,8 +80,6 @@ def _call(function: Callable, args: tuple, threads: int, level: int) -> dict:
     an exception becomes {"error": ...} so that one broken input fails alone."""
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger().setLevel(level)
-    from dynadepth.runtime import set_threads
-
     set_threads(max(1, threads))
     start = time.perf_counter()
     try:

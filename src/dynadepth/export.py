@@ -30,6 +30,8 @@ from scipy import ndimage
 from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.formats import write_exr, write_ply
 from dynadepth.io.images import read_image, write_png16
+from dynadepth.prepare.cameras import export as export_cameras
+from dynadepth.prepare.cameras import load_json
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +51,6 @@ class Results:
 
 
 def load_results(ws: str | Path) -> Results:
-    from dynadepth.prepare.cameras import load_json
-
     ws = Path(ws)
     depth_dir = ws / "depth"
     if not depth_dir.is_dir() or not any(depth_dir.glob("*.npz")):
@@ -231,9 +231,6 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
 
 
 def _export_cameras(ws: Path, fmt: str, out: str | Path | None) -> Path:
-    from dynadepth.prepare.cameras import export as export_cameras
-    from dynadepth.prepare.cameras import load_json
-
     path = ws / "cameras.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until scale`")

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import torch
 
+from dynadepth.io.atomic import atomic_write_json
+
 log = logging.getLogger(__name__)
 
 CACHE_ENV = "DYNADEPTH_CACHE_DIR"
@@ -330,8 +332,6 @@ def _read_cache() -> dict:
 
 
 def _write_cache(key: str, choice: Precision) -> None:
-    from dynadepth.io.atomic import atomic_write_json
-
     entries = _read_cache()
     entries[key] = choice.to_dict()
     try:

@@ -151,14 +151,14 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
     assert (overlay & pan.overlay_mask).sum() >= 0.9 * pan.overlay_mask.sum()
     assert all(read_mask(ws / "masks" / f"frame_{i + 1:04d}.png")[pan.overlay_mask].all() for i in range(pan.frames))
     # Without parallax the moving objects are held at the prior's depth (L_anchor), unless set by hand.
-    from dynadepth.pipeline import _adjusted_for_cameras
     from dynadepth.prepare.workspace import Workspace
+    from dynadepth.stages.optimize import adjusted_for_cameras
 
     config = make_config("fast")
     assert config.anchor == 0.0
-    adjusted = _adjusted_for_cameras(Workspace(ws), config, options)
+    adjusted = adjusted_for_cameras(Workspace(ws), config, options.fields_set)
     assert adjusted.anchor == 1.0 and adjusted.anchor_form == "l2"
-    kept = _adjusted_for_cameras(Workspace(ws), config, RunOptions(fields_set=("anchor",)))
+    kept = adjusted_for_cameras(Workspace(ws), config, ("anchor",))
     assert kept.anchor == 0.0 and kept.anchor_form == "l2"
 
     with pytest.raises(ValueError, match="only turns"):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dynadepth.evaluate import evaluate_sequence
+from dynadepth.metrics import evaluate_sequence
 from dynadepth.synthetic import PriorConfig, make_scene, simulate_prior
 
 

@@ -1,5 +1,2 @@
-"""Evaluation against ground truth: the paper's depth metrics over Full, Dynamic and Static regions."""
-
-from dynadepth.evaluate.metrics import depth_errors, evaluate_sequence, sequence_scale
-
-__all__ = ["depth_errors", "evaluate_sequence", "sequence_scale"]
+"""The evaluation protocol: every method on every sequence (harness.py, `dynadepth eval`) and the method
+benchmark (bench.py, `dynadepth bench method`). Both run the pipeline; the scores are dynadepth.metrics."""

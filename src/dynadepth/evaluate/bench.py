@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from dynadepth.config import TrainConfig, make_config
-from dynadepth.evaluate.metrics import evaluate_sequence
+from dynadepth.metrics.errors import evaluate_sequence
 from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer, unroll_lengths
 from dynadepth.pipeline import run

@@ -7,11 +7,11 @@ its own workspace OUT/runs/SEQ/METHOD/ that starts from hard links to those file
 an interrupted one continues from its checkpoint; one that fails is reported in the table and the
 others go on.
 
-Metrics (:mod:`dynadepth.evaluate.metrics`): L1 rel, log RMSE, RMSE, delta < 1.25 over Full, Dynamic and
+Metrics (:mod:`dynadepth.metrics.errors`): L1 rel, log RMSE, RMSE, delta < 1.25 over Full, Dynamic and
 Static (the data's motion masks), ground truth beyond 80 m excluded, ONE scale per sequence: by default
 the pre-processing calibration's (the depth is in the prior's units, s = WS/scale.json, so metric depth
 is depth / s), or the median ratio to ground truth (``scale="median"``, the only choice with SfM
-cameras, whose units are arbitrary). Temporal: :func:`dynadepth.evaluate.temporal.temporal_error` along
+cameras, whose units are arbitrary). Temporal: :func:`dynadepth.metrics.temporal.temporal_error` along
 the data's ground-truth flow.
 """
 
@@ -34,9 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.evaluate.metrics import REGIONS, evaluate_sequence
-from dynadepth.evaluate.temporal import temporal_error
+from dynadepth import engine
+from dynadepth.config import make_config
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.metrics.errors import REGIONS, evaluate_sequence
+from dynadepth.metrics.temporal import temporal_error
+from dynadepth.optimize.inputs import load_ground_truth
+from dynadepth.pipeline import RunOptions, run
+from dynadepth.prepare.cameras import load_json
+from dynadepth.prepare.flow import GroundTruthFlow
+from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import fingerprint, share_preprocessing
 
 log = logging.getLogger(__name__)
@@ -142,9 +149,6 @@ def _sintel_view(root: Path, seq: str, images: str, view: Path) -> Path:
 
 
 def _prep_options(folder: Path, settings: EvalSettings):
-    from dynadepth.pipeline import RunOptions
-    from dynadepth.prepare.frames import Selection
-
     masks = folder / "dynamic_mask"
     return RunOptions(cameras=settings.cameras, flow=settings.flow, prior=settings.prior, gt=str(folder),
                       masks=str(masks) if masks.is_dir() else None,
@@ -153,9 +157,6 @@ def _prep_options(folder: Path, settings: EvalSettings):
 
 def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
     """The sequence's shared pre-processing (every stage before optimize) in RUNS/SEQ/prep/."""
-    from dynadepth.config import make_config
-    from dynadepth.pipeline import run
-
     prep = runs / seq / "prep"
     options = _prep_options(folder, settings)
     options.until = "scale"
@@ -170,9 +171,6 @@ def _prep_fingerprints(ws: Path) -> dict:
 
 def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
     """Train (or reuse) one method on one sequence and score it; returns the per-region metrics."""
-    from dynadepth.config import make_config
-    from dynadepth.pipeline import run
-
     ws = runs / seq / method
     if METHODS[method] is not None:
         config = make_config(settings.preset, settings.overrides, prior=settings.prior, **METHODS[method])
@@ -187,9 +185,6 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
 
 def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_only: bool = False) -> dict:
     """Metrics of a workspace's depth (or its prior, with ``prior_only``) against the sequence's truth."""
-    from dynadepth.pipeline import load_ground_truth
-    from dynadepth.prepare.cameras import load_json
-
     meta = json.loads((ws / "frames" / "frames.json").read_text())
     names = [f"frame_{i + 1:04d}" for i in range(len(meta["frames"]))]
     cams = load_json(ws / "cameras.json")
@@ -226,8 +221,6 @@ def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[in
     """Flow i -> i + 1 and visibility of the kept frames at the working size (prepare.flow.GroundTruthFlow:
     a synthetic scene's exact flow, or a Sintel folder's .flo files resized); None for frames whose next
     frame was not selected or that have no flow file."""
-    from dynadepth.prepare.flow import GroundTruthFlow
-
     sources = [meta["frames"][i]["source_index"] for i in keep]
     truth = GroundTruthFlow(folder, size, resize=True)
     return [truth.pair(i, j) if j == i + 1 else None for i, j in itertools.pairwise(sources)]
@@ -346,8 +339,6 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
     """The runs of ``todo`` as Ray tasks (dynadepth.engine), ``jobs`` at once with ``threads`` CPUs each;
     each result is kept as soon as it is in. A worker that dies is retried and continues from the run's
     checkpoint; Ctrl-C (or SIGTERM) cancels what has not finished."""
-    from dynadepth import engine
-
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     threads = threads or max(1, cores // jobs)
     log.info("eval: %d runs, %d at once, %d thread(s) each", len(todo), jobs, threads)

@@ -108,3 +108,17 @@ def write_flo(path: str | Path, flow: np.ndarray) -> None:
     height, width = flow.shape[:2]
     header = np.array([TAG_FLOAT], "<f4").tobytes() + np.array([width, height], "<i4").tobytes()
     atomic_write_bytes(path, header + flow.astype("<f4").tobytes())
+
+
+EXACT_FLOW_DIR = "exact_flow"
+"""A synthetic folder's exact flow between frames i and j: exact_flow/IIII_JJJJ.npz (0-based frame indices),
+keys ``flow`` (H, W, 2) float32 px from i to j and ``visible`` (H, W) bool (the target visible in j)."""
+
+EXACT_SCENE_FLOW_DIR = "exact_scene_flow"
+"""A synthetic folder's exact scene flow S_{i->j}: exact_scene_flow/IIII_JJJJ.npz, key ``scene_flow``
+(H, W, 3) float32 in world units, for frame i's pixels."""
+
+
+def pair_file(folder: str | Path, i: int, j: int) -> Path:
+    """The file of frame pair (i, j) in an exact_flow/ or exact_scene_flow/ folder."""
+    return Path(folder) / f"{i:04d}_{j:04d}.npz"

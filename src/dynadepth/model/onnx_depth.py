@@ -27,6 +27,7 @@ import numpy as np
 
 from dynadepth.extras import require
 from dynadepth.io.errors import FormatError
+from dynadepth.model.depth_maps import check_depth, disparity_to_depth
 
 log = logging.getLogger(__name__)
 
@@ -125,8 +126,6 @@ class OnnxDepth:
         return max(m, round(height * scale / m) * m), max(m, round(width * scale / m) * m)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        from dynadepth.prepare.priors import check_depth, disparity_to_depth
-
         height, width = image.shape[:2]
         h, w = self.input_size(height, width)
         x = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if h < height else cv2.INTER_CUBIC)

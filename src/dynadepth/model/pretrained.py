@@ -3,7 +3,7 @@
 One forward path serves both the prior stage (the network's depth is the prior) and the ``finetune``
 depth model (the same network's weights are then trained on the video, as in the paper), so step 0 of
 fine-tuning reproduces the prior exactly. Relative networks predict disparity; depth is its inverse
-with a positive clamp (:data:`dynadepth.prepare.priors.DISPARITY_CLAMP` of the frame's 99th percentile).
+with a positive clamp (:data:`dynadepth.model.depth_maps.CLAMP` of the frame's 99th percentile).
 """
 
 from __future__ import annotations
@@ -15,10 +15,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dynadepth.extras import require
-
-CLAMP = 1e-3
-"""Disparity below this fraction of the frame's 99th percentile is clamped (sky, far background).
-The numpy path of the folder priors uses the same constant."""
+from dynadepth.model.depth_maps import CLAMP
+from dynadepth.model.midas import load_midas
 
 
 def _fit_sides(height: int, width: int, short: int, multiple: int) -> tuple[int, int]:
@@ -72,8 +70,6 @@ class MiDaSNetwork(nn.Module):
 
     def __init__(self, checkpoint: str | Path) -> None:
         super().__init__()
-        from dynadepth.model.midas import load_midas
-
         self.model, self.short = load_midas(Path(checkpoint))
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)

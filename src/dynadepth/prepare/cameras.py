@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
 from dynadepth.io.errors import FormatError
+from dynadepth.io.sintel import read_cam
 
 log = logging.getLogger(__name__)
 
@@ -121,8 +122,6 @@ def load_json(path: Path) -> Cameras:
 
 def load_sintel_cameras(folder: Path, stems: list[str], names: list[str] | None = None) -> Cameras:
     """A Sintel-layout folder's camdata_left/STEM.cam files (K, cam_from_world) at its own resolution."""
-    from dynadepth.io.sintel import read_cam
-
     K, poses = [], []
     for stem in stems:
         path = folder / "camdata_left" / f"{stem}.cam"

@@ -12,8 +12,8 @@ Estimators: ``dis`` (OpenCV DIS refined to full resolution, the CPU default; ``d
 OpenCV's MEDIUM preset), ``raft`` / ``raft-small``
 (torchvision RAFT with its standard pretrained weights, or ``raft:FILE`` / ``raft-small:FILE`` for a
 weights file on disk), ``gmflow:FILE`` (GMFlow with refinement, :mod:`dynadepth.model.gmflow`, both
-directions of a pair in one pass), ``gt`` (a Sintel-layout input: exact flow of a synthetic scene from its
-meta.json, otherwise its gap-1 .flo files).
+directions of a pair in one pass), ``gt`` (a Sintel-layout input: a synthetic folder's exact flow,
+exact_flow/, otherwise its gap-1 .flo files).
 """
 
 from __future__ import annotations
@@ -29,6 +29,9 @@ import torch
 
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.errors import FormatError
+from dynadepth.io.images import read_mask, resize_nearest
+from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
+from dynadepth.model.gmflow import WEIGHTS_HELP, GMFlowEstimator
 from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -155,8 +158,6 @@ def check_available(spec: str) -> None:
     if name not in ("dis", "dis-medium", "raft", "raft-large", "raft-small", "gmflow", "gt"):
         raise ValueError(f"--flow {spec}: unknown estimator; use {ESTIMATORS}")
     if name == "gmflow":
-        from dynadepth.model.gmflow import WEIGHTS_HELP
-
         if not arg:
             raise ValueError(f"--flow gmflow needs a weights file, --flow gmflow:FILE ({WEIGHTS_HELP})")
         if not Path(arg).is_file():
@@ -177,8 +178,6 @@ def make_estimator(spec: str, device: str = "cpu",
     if name in ("raft", "raft-large", "raft-small"):
         return RAFTFlow("small" if name == "raft-small" else "large", arg or None, device=device)
     if name == "gmflow":
-        from dynadepth.model.gmflow import GMFlowEstimator
-
         return GMFlowEstimator(arg or None, device=device, min_side=size)
     raise ValueError(f"--flow {spec}: unknown estimator; use {ESTIMATORS}")
 
@@ -285,54 +284,43 @@ def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarr
     save_npz(pair_path(out, i, j), flow=forward.astype(dtype), valid=valid_ij)
 
 
-def synthetic_scene(source: Path):
-    """The synthetic scene a `dynadepth synth` folder was rendered from (its meta.json), or None."""
-    meta_path = source / "meta.json"
-    if not meta_path.is_file():
-        return None
-    from dynadepth.synthetic import make_scene
-
-    meta = json.loads(meta_path.read_text())
-    return make_scene(meta["scene"], frames=meta["frames"], height=meta["height"], width=meta["width"],
-                      seed=meta["seed"])
-
-
 class GroundTruthFlow:
     """The ground-truth flow between two frames of a Sintel-layout folder, addressed by SOURCE frame
     index (``frames.json``'s ``source_index``, so that --start / --stride select the right pairs): a
-    synthetic scene's exact flow for any pair (from its meta.json), or MPI Sintel's flow/*.flo and
-    occlusions/*.png for consecutive frames. The one reader of ground-truth flow (the flow stage, the
-    method benchmark's inputs and the evaluation all use it).
+    synthetic folder's exact flow (exact_flow/, written by ``dynadepth synth`` for the gaps it was
+    rendered with), or MPI Sintel's flow/*.flo and occlusions/*.png for consecutive frames. The one
+    reader of ground-truth flow (the flow stage, the method benchmark's inputs and the evaluation all use it).
 
     ``size`` is the working size; ``resize`` allows .flo files of another size (nearest, pixel centres
-    aligned, vectors rescaled: for evaluation); a synthetic scene must be rendered at the working size.
+    aligned, vectors rescaled: for evaluation); exact flow must be at the working size.
     """
 
     def __init__(self, source: Path, size: tuple[int, int], resize: bool = False) -> None:
         self.source, self.size, self.resize = Path(source), tuple(size), resize
-        self.scene = synthetic_scene(self.source)
-        if self.scene is not None and (self.scene.height, self.scene.width) != self.size and not resize:
-            raise ValueError(f"--flow gt: {source} is {self.scene.width}x{self.scene.height} but the working size "
-                             f"is {size[1]}x{size[0]}; raise --max-size to {max(self.scene.height, self.scene.width)}")
+        self.exact = self.source / EXACT_FLOW_DIR
+        self.exact_size = _rendered_size(self.source) if self.exact.is_dir() else None
+        if self.exact_size is not None and self.exact_size != self.size and not resize:
+            raise ValueError(f"--flow gt: {source} is {self.exact_size[1]}x{self.exact_size[0]} but the working "
+                             f"size is {size[1]}x{size[0]}; raise --max-size to {max(self.exact_size)}")
         self.files = sorted((self.source / "flow").glob("*.flo"))
-        if self.scene is None and not self.files:
+        if self.exact_size is None and not self.files:
             raise FileNotFoundError(f"{self.source / 'flow'}: no .flo files for --flow gt; use --flow dis")
 
     @property
     def every_pair(self) -> bool:
-        """True when any pair has ground truth (a synthetic scene at the working size), not only i -> i + 1."""
-        return self.scene is not None and (self.scene.height, self.scene.width) == self.size
+        """True when pairs beyond i -> i + 1 have ground truth (a synthetic folder at the working size)."""
+        return self.exact_size == self.size
 
     def pair(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
         """(flow (H, W, 2) float32, visible (H, W) bool) from source frame i to j, or None where none exists."""
         if self.every_pair:
-            flow, visible = self.scene.flow(i, j)
-            return flow.astype(np.float32), visible
+            path = pair_file(self.exact, i, j)
+            if not path.is_file():
+                return None
+            with np.load(path) as data:
+                return data["flow"].astype(np.float32), data["visible"]
         if j != i + 1 or not 0 <= i < len(self.files):
             return None
-        from dynadepth.io.images import read_mask, resize_nearest
-        from dynadepth.io.sintel import read_flo
-
         path = self.files[i]
         flow = read_flo(path).astype(np.float32)
         occlusion = self.source / "occlusions" / f"{path.stem}.png"
@@ -347,25 +335,42 @@ class GroundTruthFlow:
         return flow, visible
 
 
+def _rendered_size(source: Path) -> tuple[int, int] | None:
+    """(H, W) of a synthetic folder (its meta.json), or None."""
+    meta_path = source / "meta.json"
+    if not meta_path.is_file():
+        return None
+    meta = json.loads(meta_path.read_text())
+    return int(meta["height"]), int(meta["width"])
+
+
 def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[int, ...],
                       size: tuple[int, int]) -> None:
     """Write the ground-truth flow of the workspace's frame pairs; ``sources[k]`` is workspace frame k's
-    index in the input (frames.json's source_index)."""
+    index in the input (frames.json's source_index). Pairs the input has no ground truth for are left out,
+    named in a warning."""
     truth = GroundTruthFlow(source, size)
     n = len(sources)
+    missing = set()
     for i, j in frame_pairs(n, gaps):
         if pair_path(out, i, j).is_file() and (not truth.every_pair or pair_path(out, j, i).is_file()):
             continue
         forward = truth.pair(sources[i], sources[j])
-        if forward is None:
+        backward = truth.pair(sources[j], sources[i]) if truth.every_pair else None
+        if forward is None or (truth.every_pair and backward is None):
+            missing.add(abs(sources[j] - sources[i]))
             continue
         if truth.every_pair:
-            (fw, vf), (bw, vb) = forward, truth.pair(sources[j], sources[i])
+            (fw, vf), (bw, vb) = forward, backward
             save_pair(out, i, j, fw, bw, np.float32, vf, vb)
         else:
             save_npz(pair_path(out, i, j), flow=forward[0], valid=forward[1])
     if truth.every_pair:
-        log.info("flow: exact ground truth for gaps %s from %s", gaps, source / "meta.json")
+        log.info("flow: exact ground truth for gaps %s from %s", gaps, truth.exact)
+        if missing:
+            log.warning("%s: no exact flow at input gaps %s (the selection's stride times the gaps); training goes "
+                        "without those pairs (render with `dynadepth synth ... --flow-gaps` to include them)",
+                        truth.exact, ", ".join(map(str, sorted(missing))))
     else:
         log.warning("%s: ground-truth flow exists only between consecutive input frames (gap 1, stride 1); "
                     "training uses those pairs only", source)

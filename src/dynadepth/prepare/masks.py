@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from dynadepth.io.errors import FormatError
-from dynadepth.io.images import MASK_SUFFIXES, read_user_mask, write_image
+from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
 from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
@@ -258,8 +258,6 @@ def write_masks(folder: Path, names: list[str], masks: np.ndarray) -> None:
 
 
 def read_masks(folder: Path, names: list[str]) -> np.ndarray:
-    from dynadepth.io.images import read_mask
-
     return np.stack([read_mask(folder / f"{n}.png") for n in names])
 
 
@@ -278,7 +276,5 @@ OVERLAY_FILE = "overlay.png"
 
 def read_overlay(root: Path) -> np.ndarray | None:
     """A workspace's overlay mask (H, W) bool, or None when the masks stage wrote none."""
-    from dynadepth.io.images import read_mask
-
     path = root / "masks" / OVERLAY_FILE
     return read_mask(path) if path.is_file() else None

@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -29,7 +30,11 @@ import torch
 from dynadepth.extras import require
 from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import FormatError
-from dynadepth.model.pretrained import CLAMP as DISPARITY_CLAMP
+from dynadepth.model.depth_maps import check_depth, disparity_to_depth
+from dynadepth.model.onnx_depth import OnnxDepth
+from dynadepth.model.pretrained import load_network
+from dynadepth.prepare.sfm import read_sparse_depth
+from dynadepth.prepare.workspace import Workspace
 from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -96,24 +101,6 @@ def check_available(spec: str) -> None:
                            f"{str(exc).splitlines()[0][:200]}); on a machine with internet run "
                            f"`huggingface-cli download {arg} --local-dir DIR` and pass --prior hf:DIR, or use "
                            "--prior sfm (no network) or --prior folder:DIR") from None
-
-
-def disparity_to_depth(disparity: np.ndarray) -> np.ndarray:
-    """Relative disparity -> positive depth, clamping near-zero and negative disparity."""
-    top = float(np.percentile(disparity, 99))
-    if not np.isfinite(top) or top <= 0:
-        raise ValueError("the disparity map has no positive values")
-    return (1.0 / np.maximum(disparity, DISPARITY_CLAMP * top)).astype(np.float32)
-
-
-def check_depth(depth: np.ndarray, where: Path | str) -> np.ndarray:
-    if not np.all(np.isfinite(depth)):
-        raise FormatError(where, f"the prior has {int((~np.isfinite(depth)).sum())} NaN or inf values",
-                          "recompute it, or use another --prior")
-    if np.any(depth <= 0):
-        raise FormatError(where, "the prior has zero or negative depth",
-                          "if the file holds disparity use --prior-kind disparity")
-    return depth
 
 
 def read_depth_file(path: Path) -> np.ndarray:
@@ -196,8 +183,6 @@ class NetworkPrior:
     """A pretrained network (:mod:`dynadepth.model.pretrained`) run frame by frame: uint8 RGB -> depth."""
 
     def __init__(self, kind: str, arg: str, device: str = "cpu") -> None:
-        from dynadepth.model.pretrained import load_network
-
         try:
             self.net = load_network(kind, arg).eval().to(device)
         except (OSError, ValueError) as exc:
@@ -225,8 +210,6 @@ def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str]
     is relative (disparity up to scale and shift: MiDaS, relative Depth Anything / DPT, an ONNX model
     giving disparity) rather than metric."""
     if spec_kind == "onnx":
-        from dynadepth.model.onnx_depth import OnnxDepth
-
         net = OnnxDepth(arg, device=device, **(onnx_options or {}))
         relative = net.kind == "disparity"
     else:
@@ -300,8 +283,6 @@ def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.nda
 
 
 def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.ndarray | None, out: Path) -> None:
-    from dynadepth.prepare.sfm import read_sparse_depth
-
     available = {n: read_sparse_depth(sparse_dir, n) for n in names}
     registered = [n for n in names if available[n] is not None and len(available[n][1]) >= 3]
     if not registered:
@@ -316,3 +297,19 @@ def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.
             bar.update()
         bar.close()
     log.info("prior: sparse SfM depth densified for %d frames", len(names))
+
+
+PRIOR_INFO = "prior.json"
+"""WS/prior/prior.json: the prior's spec and whether it is relative (disparity up to scale and shift)."""
+
+
+def prior_is_relative(ws: Workspace) -> bool:
+    path = ws.path("prior", PRIOR_INFO)
+    return bool(json.loads(path.read_text()).get("relative")) if path.is_file() else False
+
+
+def load_prior(ws: Workspace, names: list[str], aligned: bool = True) -> np.ndarray:
+    """The prior the training starts from: WS/prior_aligned/ when the scale stage aligned it in scale and
+    shift (``aligned``), else WS/prior/."""
+    folder = starting_prior_folder(ws.root, names) if aligned else ws.path("prior")
+    return np.stack([np.load(folder / f"{n}.npy") for n in names])

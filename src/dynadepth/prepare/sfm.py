@@ -27,6 +27,7 @@ import numpy as np
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.images import write_image
 from dynadepth.prepare.cameras import Cameras, from_reconstruction
+from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
 
@@ -311,8 +312,6 @@ def estimate_focal(flow_dir: Path, n: int, size: tuple[int, int], masks: np.ndar
     short video baselines that the mapper fails; this start lands within a few percent.
     """
     import cv2
-
-    from dynadepth.prepare.flow import load_flow
 
     height, width = size
     rng = np.random.default_rng(seed)

@@ -11,15 +11,23 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dynadepth.io.atomic import atomic_write_json, save_npy
+from dynadepth.io.atomic import atomic_write_json, save_npy, save_npz
+from dynadepth.io.colormap import colorize_depth, colorize_flow
 from dynadepth.io.images import to_uint8, write_image
-from dynadepth.io.sintel import write_cam, write_dpt, write_flo
+from dynadepth.io.sintel import EXACT_FLOW_DIR, EXACT_SCENE_FLOW_DIR, pair_file, write_cam, write_dpt, write_flo
 from dynadepth.io.video import write_video
 from dynadepth.synthetic.prior import PriorConfig, simulate_prior
 from dynadepth.synthetic.scene import Scene, logo_overlay
-from dynadepth.viz.colormap import colorize_depth, colorize_flow
 
 log = logging.getLogger(__name__)
+
+
+EXACT_FLOW_GAPS = (1, 2, 4, 6, 8)
+"""Frame gaps of the exact flow a synthetic folder holds, both directions (``synth --flow-gaps``): the
+training's and the motion masks' gaps at stride 1."""
+
+SCENE_FLOW_GAPS = (1, 8)
+"""Frame gaps of the exact scene flow a synthetic folder holds (the runs score their scene flow there)."""
 
 
 def frame_name(i: int) -> str:
@@ -91,13 +99,16 @@ def render_clip(scene: Scene, prior_config: PriorConfig | None = None) -> Synthe
     return clip
 
 
-def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool = False) -> Path:
+def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool = False,
+                        flow_gaps: tuple[int, ...] = EXACT_FLOW_GAPS) -> Path:
     """Write the clip in MPI Sintel layout (see README.md), every file atomically.
 
     clean/ depth/ camdata_left/ flow/ (i -> i+1, N - 1 files) occlusions/ (255: not visible in i+1)
     dynamic_mask/ prior/ (simulated, .npy float32 depth) video.mp4 meta.json (overlay_mask.png: a burnt-in
     logo's pixels, 255, when the scene has one), and with ``previews``
-    a preview/ folder of colour-mapped depth, prior and flow.
+    a preview/ folder of colour-mapped depth, prior and flow. Beyond MPI Sintel's layout, what runs with
+    ``--flow gt`` and their scoring read: exact_flow/ (every pair i <-> i + k, k in ``flow_gaps``) and
+    exact_scene_flow/ (i -> i + k, k in SCENE_FLOW_GAPS), named by :func:`dynadepth.io.sintel.pair_file`.
     """
     out = Path(out_dir)
     n = clip.frames
@@ -121,12 +132,27 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
             write_image(out / "preview" / f"prior_{name}.png", colorize_depth(clip.prior[i], near, far))
     if previews:
         write_image(out / "preview" / "overview.png", overview_image(clip, near, far))
+    write_exact_flow(clip, out, flow_gaps)
     if clip.overlay_mask is not None:
         write_image(out / "overlay_mask.png", clip.overlay_mask.astype(np.uint8) * 255)
     write_video(out / "video.mp4", to_uint8(clip.rgb), fps=clip.scene.fps)
     atomic_write_json(out / "meta.json", clip.meta())
     log.info("wrote %s", out)
     return out
+
+
+def write_exact_flow(clip: SyntheticClip, out: Path, gaps: tuple[int, ...]) -> None:
+    """exact_flow/ for every pair at ``gaps`` both ways and exact_scene_flow/ at SCENE_FLOW_GAPS (float32)."""
+    n = clip.frames
+    pairs = [(i, i + k) for k in sorted(set(gaps)) for i in range(n - k)]
+    for i, j in _progress(pairs, "exact flow", len(pairs)):
+        for a, b in ((i, j), (j, i)):
+            flow, visible = clip.flow(a, b)
+            save_npz(pair_file(out / EXACT_FLOW_DIR, a, b), flow=flow.astype(np.float32), visible=visible)
+    for k in SCENE_FLOW_GAPS:
+        for i in range(n - k):
+            save_npz(pair_file(out / EXACT_SCENE_FLOW_DIR, i, i + k),
+                     scene_flow=clip.scene_flow(i, i + k).astype(np.float32))
 
 
 def overview_image(clip: SyntheticClip, near: float, far: float, rows: int = 4) -> np.ndarray:

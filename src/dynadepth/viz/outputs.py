@@ -12,7 +12,7 @@
 - ``stills/frame_0001.png``: input | prior | ours for the first, middle and last frame (the report reads
   without playing a video);
 - ``consistency.json``: per frame pair (i, i + 1), the median relative disagreement of the static scene's
-  depth moved along the flow into the next camera (:mod:`dynadepth.evaluate.temporal`), for the prior and
+  depth moved along the flow into the next camera (:mod:`dynadepth.metrics.temporal`), for the prior and
   for ours: how much each flickers, frame by frame.
 """
 
@@ -23,12 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.evaluate.temporal import pair_disagreement
 from dynadepth.export import Results, load_results, projected_scene_flow, world_points
 from dynadepth.io.atomic import atomic_write_json
+from dynadepth.io.colormap import colorize_depth, colorize_flow
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
-from dynadepth.viz.colormap import colorize_depth, colorize_flow
+from dynadepth.metrics.temporal import pair_disagreement
+from dynadepth.prepare.flow import load_flow, sample
+from dynadepth.prepare.masks import final_masks
+from dynadepth.prepare.priors import starting_prior_folder
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +89,6 @@ def prior_scene_flow(prior: np.ndarray, flow: np.ndarray, valid: np.ndarray, K_i
                      K_j: np.ndarray, T_j: np.ndarray) -> np.ndarray:
     """(H, W, 3) scene flow i -> i+1 the prior implies with the optical flow: X_j(x + v) - X_i(x)
     (paper Sec. 5.1's analytic scene flow, from the prior's depths); 0 where the flow is unreliable."""
-    from dynadepth.prepare.flow import sample
-
     height, width = prior[0].shape
     X_i = world_points(prior[0], K_i, T_i)
     X_j = world_points(prior[1], K_j, T_j)
@@ -100,9 +101,6 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
     """Median relative disagreement per pair (i, i + 1) over static pixels the flow sees in both frames, for
     the prior (in the cameras' units: the scale stage calibrated the cameras to it) and ours; None where a
     pair has no flow or no static pixel."""
-    from dynadepth.prepare.flow import load_flow
-    from dynadepth.prepare.masks import final_masks
-
     moving = final_masks(ws, results.names)
     out: dict = {"pairs": [[a, b] for a, b in zip(results.names[:-1], results.names[1:], strict=True)],
                  "prior": [], "ours": []}
@@ -121,15 +119,11 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
 
 def write_viz(ws: str | Path, row: int | None = None, reference: int | None = None) -> dict[str, Path]:
     """Write every output of the module docstring; returns name -> path."""
-    from dynadepth.prepare.flow import load_flow
-
     ws = Path(ws)
     results = load_results(ws)
     out = ws / "out" / "viz"
     n, height, width = results.depth.shape
     near, far = depth_range(results.depth)
-    from dynadepth.prepare.priors import starting_prior_folder
-
     folder = starting_prior_folder(ws, results.names)  # the prior training started from
     prior_files = [folder / f"{name}.npy" for name in results.names]
     prior = np.stack([np.load(p) for p in prior_files]) if all(p.is_file() for p in prior_files) else None

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_bytes
+from dynadepth.runtime import Precision, describe_machine
 
 COLOURS = {"total": "#222222", "flow_2d": "#1f77b4", "disparity": "#2ca02c", "prior": "#d62728", "static": "#9467bd",
            "ours": "#1f77b4"}
@@ -200,8 +201,6 @@ def summary(ws: Path) -> dict:
         out["camera_motion"] = motion["camera_motion"]["kind"]
         out["overlay"] = motion["overlay"].get("fraction", 0.0)
     if runtime:
-        from dynadepth.runtime import Precision, describe_machine
-
         out["machine"] = describe_machine(runtime["machine"])
         out["precision"] = Precision(**runtime["precision"]).describe()
     headline = {}

@@ -1,6 +1,6 @@
 import numpy as np
 
-from dynadepth.evaluate.temporal import temporal_consistency
+from dynadepth.metrics.temporal import temporal_consistency
 
 
 def test_true_depth_is_consistent_and_a_flickering_one_is_not(room_clip, seed):
@@ -18,7 +18,7 @@ def test_true_depth_is_consistent_and_a_flickering_one_is_not(room_clip, seed):
 
 
 def test_temporal_error_measures_wrong_depth_changes_in_every_region(room_clip, seed):
-    from dynadepth.evaluate.temporal import temporal_error
+    from dynadepth.metrics.temporal import temporal_error
 
     clip = room_clip
     flows = [clip.flow(i, i + 1) for i in range(clip.frames - 1)]

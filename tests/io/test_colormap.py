@@ -1,6 +1,6 @@
 import numpy as np
 
-from dynadepth.viz.colormap import colorize_depth, colorize_flow
+from dynadepth.io.colormap import colorize_depth, colorize_flow
 
 
 def test_zero_flow_is_white_and_saturation_grows_with_magnitude():

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from dynadepth.evaluate import depth_errors, evaluate_sequence, sequence_scale
+from dynadepth.metrics import depth_errors, evaluate_sequence, sequence_scale
 
 
 def test_hand_computed_values():
@@ -59,7 +59,7 @@ def test_empty_region_and_shape_errors():
 def test_scene_flow_errors_against_exact_motion(room_clip):
     """On a synthetic clip's exact scene flow: the truth scores 0, zero motion scores exactly 1 of the true
     motion on moving pixels and 0 on static ones, and a prediction twice the truth scores 1 too."""
-    from dynadepth.evaluate.metrics import scene_flow_errors
+    from dynadepth.metrics.errors import scene_flow_errors
 
     truth = np.stack([room_clip.scene_flow(i, i + 1) for i in range(3)])
     moving = room_clip.dynamic_mask[:3]

@@ -1,0 +1,131 @@
+"""What every stage shares: the run's options (:class:`RunOptions`), the state of one run (:class:`Run`)
+and the shape of a stage (:class:`Stage`).
+
+A stage is a function of (workspace, settings) -> outputs on disk plus a fingerprint: ``settings(run)``
+are its own parameters (fingerprinted with the stages it reads, ``after(run)``), ``compute(run)``
+writes its outputs into the workspace. The orchestrator (:mod:`dynadepth.pipeline`) orders the stages
+and handles --until / --force; a stage decides everything else.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from dynadepth.config import TrainConfig
+from dynadepth.prepare import cameras as cam_io
+from dynadepth.prepare.frames import Selection, load_frames
+from dynadepth.prepare.workspace import Workspace
+from dynadepth.runtime import resolve_device
+
+MASK_GAPS = (1, 2, 4, 8)
+"""Flow gaps the motion masks and the focal self-calibration read (computed whatever the training gaps)."""
+
+
+@dataclass
+class RunOptions:
+    """Where each pre-processing input comes from; None = the default for the kind of input."""
+
+    cameras: str | None = None  # sfm | gt | FILE; default gt for Sintel-layout input, else sfm
+    intrinsics: str | None = None  # fx,fy,cx,cy in the input's own pixels
+    masks: str | None = None  # a folder of masks, white = moving; default: automatic
+    flow: str | None = None  # dis | raft[-small][:FILE] | gmflow:FILE | gt; default gt for Sintel-layout, else dis
+    flow_size: int | None = None  # gmflow: short side it runs at (default dynadepth.model.gmflow.MIN_SIDE)
+    prior: str | None = None  # see dynadepth.prepare.priors; default simulated for Sintel-layout, else hf:...
+    prior_kind: str | None = None  # depth | disparity: what folder:DIR files or an onnx model give (default depth)
+    prior_size: int | None = None  # onnx: short side of a model with dynamic input size
+    prior_normalize: str | None = None  # onnx: none | imagenet (default: the model's metadata, else none)
+    prior_alignment: str = "auto"  # auto | scale | scale-shift (prepare/scale.py): relative priors get scale-shift
+    gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
+    selection: Selection = field(default_factory=Selection)
+    refine_cameras: bool = True  # bundle-adjust SfM poses with the flow's dense tracks (prepare/refine.py)
+    camera_motion: str = "auto"  # auto | translating | rotating (prepare/camera_motion.py)
+    overlay_mask: str = "auto"  # auto | none | FILE: burnt-in logos and borders (prepare/camera_motion.py)
+    fields_set: tuple[str, ...] = ()  # TrainConfig fields set by hand (--set): no automatic adjustment changes them
+    until: str | None = None
+    force: str | None = None
+
+
+@dataclass
+class Run:
+    """One run of the pipeline: where it reads and writes, its resolved options and training config, and
+    what the stages read from the workspace (loaded once, when first asked for)."""
+
+    ws: Workspace
+    source: Path
+    options: RunOptions
+    config: TrainConfig
+    preset: str = "fast"
+    require_checkpoint: bool = False
+    start: float = field(default_factory=time.perf_counter)
+    metrics: dict | None = None  # set by the optimize stage when it ran
+
+    @cached_property
+    def meta(self) -> dict:
+        """WS/frames/frames.json."""
+        return json.loads(self.ws.path("frames", "frames.json").read_text())
+
+    @cached_property
+    def _frames(self) -> tuple[np.ndarray, list[str]]:
+        return load_frames(self.ws.path("frames"))
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(N, H, W, 3) uint8, the working frames."""
+        return self._frames[0]
+
+    @property
+    def names(self) -> list[str]:
+        return self._frames[1]
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return tuple(self.meta["size"])  # type: ignore[return-value]
+
+    @property
+    def sources(self) -> list[int]:
+        """Each working frame's index in the input (frames.json's source_index)."""
+        return [record["source_index"] for record in self.meta["frames"]]
+
+    @cached_property
+    def gaps(self) -> tuple[int, ...]:
+        """The flow gaps computed: the training's and the masks'."""
+        return tuple(sorted(set(self.config.gaps) | set(MASK_GAPS)))
+
+    @cached_property
+    def device(self) -> str:
+        """Flow, prior and training networks run on one device."""
+        return str(resolve_device(self.config.device))
+
+    @property
+    def prior_after_cameras(self) -> bool:
+        """The sfm prior densifies the cameras' points, so its stage runs after the cameras stage."""
+        return self.options.prior == "sfm"
+
+    @cached_property
+    def K_hint(self) -> np.ndarray | None:
+        """--intrinsics rescaled from the input's resolution to the working one, or None."""
+        K = cam_io.parse_intrinsics(self.options.intrinsics)
+        if K is None:
+            return None
+        (H, W), (h, w) = self.meta["original_size"], self.meta["size"]
+        probe = cam_io.Cameras(K[None], np.eye(4)[None], ["x"], W, H)
+        return probe.resized(h, w).K[0]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage: its name in WS/stages.json, its fingerprinted settings, the stages it reads, what it writes."""
+
+    name: str
+    settings: Callable[[Run], dict]
+    after: Callable[[Run], tuple[str, ...]]
+    compute: Callable[[Run], None]
+    notes: Callable[[Run], dict] | None = None  # recorded beside the settings, not fingerprinted
+    skipped: Callable[[Run], None] | None = None  # called when the stage is up to date

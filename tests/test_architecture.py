@@ -1,0 +1,78 @@
+"""The shape of the package (docs/architecture.md): rooms depend on lower rooms only, the synthetic-scene
+generator is a producer of data that no stage, trainer or model imports, and imports sit at the top of
+modules (the CLI alone defers its subcommands' imports, so that `dynadepth --help` loads nothing heavy)."""
+
+from __future__ import annotations
+
+import ast
+import itertools
+from pathlib import Path
+
+import dynadepth
+
+PACKAGE = Path(dynadepth.__file__).parent
+
+LAYERS = {
+    0: {"io", "geometry", "metrics", "extras", "progress", "runtime", "config", "losses", "engine"},
+    1: {"model", "synthetic"},
+    2: {"prepare"},
+    3: {"optimize"},
+    4: {"stages"},
+    5: {"pipeline"},
+    6: {"evaluate", "viz", "export", "apps", "batch", "doctor"},
+    7: {"cli"},
+}
+LAYER = {room: level for level, rooms in LAYERS.items() for room in rooms}
+
+
+def _imports() -> list[tuple[str, str, bool]]:
+    """(importing module, imported dynadepth module, at the module's top level) for every import."""
+    out = []
+    for path in PACKAGE.rglob("*.py"):
+        module = ".".join(("dynadepth", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+        tree = ast.parse(path.read_text())
+        top = {id(node) for node in tree.body}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("dynadepth"):
+                targets = ([f"dynadepth.{a.name}" for a in node.names] if node.module == "dynadepth"
+                           else [node.module])
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names if a.name.startswith("dynadepth")]
+            else:
+                continue
+            out += [(module, target, id(node) in top) for target in targets]
+    return out
+
+
+def _room(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "dynadepth"
+
+
+def test_every_room_has_a_layer():
+    rooms = {_room(m) for m, _, _ in _imports()} - {"dynadepth", "__main__"}
+    assert rooms <= set(LAYER), f"rooms without a layer: {sorted(rooms - set(LAYER))}"
+
+
+def test_dependencies_point_one_way():
+    edges = {(_room(a), _room(b)) for a, b, _ in _imports()} - {(r, r) for r in LAYER}
+    edges = {(a, b) for a, b in edges if a in LAYER and b in LAYER}
+    upward = sorted((a, b) for a, b in edges if LAYER[b] > LAYER[a])
+    assert not upward, f"rooms importing from a higher room: {upward}"
+    # within a layer too: no two rooms import each other, through any path
+    reach = {r: {b for a, b in edges if a == r} for r in LAYER}
+    for _ in range(len(LAYER)):
+        for r in reach:
+            reach[r] |= set(itertools.chain.from_iterable(reach[s] for s in reach[r]))
+    assert not [r for r in reach if r in reach[r]], "a cycle between rooms"
+
+
+def test_nothing_that_runs_on_footage_imports_the_synthetic_scenes():
+    forbidden = sorted((a, b) for a, b, _ in _imports() if _room(b) == "synthetic"
+                       and _room(a) in ("prepare", "optimize", "model", "stages", "pipeline", "metrics"))
+    assert not forbidden, forbidden
+
+
+def test_imports_are_at_the_top_outside_the_cli():
+    local = sorted({(a, b) for a, b, top in _imports() if not top and _room(a) != "cli"})
+    assert not local, f"function-local imports: {local}"
