@@ -6,15 +6,14 @@ import torch
 
 from dynadepth.config import make_config
 from dynadepth.metrics.errors import evaluate_sequence
-from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")]
 
 
 @pytest.fixture(scope="module")
-def inputs(room_folder):
-    return load_sintel_folder(room_folder, gaps=(1, 2, 4))
+def inputs(room_folder, clip_inputs):
+    return clip_inputs(room_folder, (1, 2, 4))
 
 
 def _config(device: str, **fields):

@@ -10,7 +10,6 @@ import torch
 from dynadepth import runtime
 from dynadepth.config import make_config
 from dynadepth.metrics.errors import evaluate_sequence
-from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 from dynadepth.runtime import choose_precision, parse_precision
 
@@ -124,8 +123,8 @@ def test_threads_are_measured_unless_given(cache, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def inputs(room_folder):
-    return load_sintel_folder(room_folder, gaps=(1, 2, 4))
+def inputs(room_folder, clip_inputs):
+    return clip_inputs(room_folder, (1, 2, 4))
 
 
 def _config(precision: str, **fields):

@@ -8,13 +8,12 @@ import torch
 
 from dynadepth.config import make_config
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject
-from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
-def inputs(room_folder):
-    return load_sintel_folder(room_folder, gaps=(1, 2, 4))
+def inputs(room_folder, clip_inputs):
+    return clip_inputs(room_folder, (1, 2, 4))
 
 
 def _config(**fields):
@@ -225,8 +224,8 @@ def test_even_windows_visit_the_clip_ends_as_often_as_its_middle(inputs):
     assert starts == set(range(n - window + 1))
 
 
-def test_points_carried_onto_a_camera_plane_are_not_scored(room_folder):
-    inputs = load_sintel_folder(room_folder, gaps=(1, 2, 4))  # its own copy: the test edits it
+def test_points_carried_onto_a_camera_plane_are_not_scored(room_folder, clip_inputs):
+    inputs = clip_inputs(room_folder, (1, 2, 4))  # its own copy: the test edits it
     trainer = Trainer(inputs, _config(pixels=0))
     with torch.no_grad():
         usual = float(trainer.window_losses(0, train_depth=False, beta=0.0)["disparity"])

@@ -11,15 +11,14 @@ import pytest
 from dynadepth import progress
 from dynadepth.cli import main
 from dynadepth.config import make_config
-from dynadepth.optimize.inputs import load_sintel_folder
 from dynadepth.optimize.trainer import TERMS, Trainer
 
 LINE = re.compile(r"optimize \(mlp\): (\d+) / (\d+) steps, (.+) elapsed, about (.+) to go \((warmup|joint): (.+)\)")
 
 
 @pytest.fixture(scope="module")
-def trainer_inputs(room_folder):
-    return load_sintel_folder(room_folder, gaps=(1, 2))
+def trainer_inputs(room_folder, clip_inputs):
+    return clip_inputs(room_folder, (1, 2))
 
 
 def _trainer(inputs):

@@ -17,9 +17,10 @@ import torch
 
 from dynadepth.config import TrainConfig, make_config
 from dynadepth.metrics.errors import evaluate_sequence
-from dynadepth.optimize.inputs import load_sintel_folder
+from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.optimize.trainer import Trainer, unroll_lengths
-from dynadepth.pipeline import run
+from dynadepth.pipeline import RunOptions, run
+from dynadepth.prepare.workspace import Workspace
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 log = logging.getLogger(__name__)
@@ -69,10 +70,18 @@ def checks(result: dict) -> dict[str, bool]:
     }
 
 
+def workspace_inputs(folder: Path, config: TrainConfig) -> ClipInputs:
+    """A synthetic folder's clip as every run trains on it: its stages up to the scale stage, in a
+    workspace beside it (reused while its settings hold), then :func:`load_workspace`."""
+    ws = folder.parent / f"ws_{folder.name}_inputs"
+    run(folder, ws, config, options=RunOptions(until="scale"))
+    return load_workspace(Workspace(ws), config.gaps, gt=str(folder))
+
+
 def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
     """Seconds per joint training step and its parts (medians over ``repeats``), in the precision the run
     chooses (``precision``), and the MLP's and depth network's parts in fp32 and in bf16 (forced)."""
-    inputs = load_sintel_folder(folder, gaps=config.gaps)
+    inputs = workspace_inputs(folder, config)
     trainer = Trainer(inputs, config)
     frames = torch.arange(min(config.window, inputs.frames))
 
@@ -131,7 +140,7 @@ def batching(folder: Path, preset: str, overrides: list[str], paper: dict | None
     25 steps (evaluation time excluded), timed until it first reaches that target: ``speedup`` is the
     paper arm's seconds over ours.
     """
-    inputs = load_sintel_folder(folder, gaps=make_config(preset, overrides).gaps)
+    inputs = workspace_inputs(folder, make_config(preset, overrides))
     dynamic = inputs.dynamic_mask.numpy()
 
     def l1(trainer: Trainer) -> float:

@@ -1,8 +1,8 @@
 """What the trainer consumes: frames, prior depth, cameras, optical flow with occlusion masks.
 
-Loaded from a Sintel-layout folder (``dynadepth synth`` output or MPI Sintel). ``--flow gt`` on a
-synthetic folder rebuilds the scene from meta.json to get exact flow for every gap; on other folders
-only the gap-1 flow files exist.
+Always loaded from a workspace the pre-processing stages wrote (:func:`load_workspace`): a video, an
+image folder and a Sintel-layout folder (synthetic or MPI Sintel: ground-truth cameras and flow, given
+prior) all reach the trainer by the same stages and this one loader.
 """
 
 from __future__ import annotations
@@ -23,8 +23,6 @@ from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
-from dynadepth.prepare.cameras import load_sintel_cameras
-from dynadepth.prepare.flow import GroundTruthFlow, frame_pairs
 from dynadepth.prepare.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -65,61 +63,6 @@ class ClipInputs:
     @property
     def size(self) -> tuple[int, int]:
         return tuple(self.images.shape[-2:])  # type: ignore[return-value]
-
-
-def _stems(folder: Path, sub: str, suffix: str) -> list[Path]:
-    files = sorted((folder / sub).glob(f"*{suffix}"))
-    if not files:
-        raise FileNotFoundError(f"{folder / sub}: no {suffix} files (is {folder} a Sintel-layout folder?)")
-    return files
-
-
-def load_sintel_folder(folder: str | Path, flow: str = "gt", prior: str = "simulated",
-                       gaps: tuple[int, ...] = (1, 2, 4, 6, 8)) -> ClipInputs:
-    """Load a Sintel-layout folder with ground-truth cameras, the given flow and prior."""
-    folder = Path(folder)
-    images = [read_image(p) for p in _stems(folder, "clean", ".png")]
-    names = [p.stem for p in _stems(folder, "clean", ".png")]
-    shapes = {im.shape for im in images}
-    if len(shapes) != 1:
-        raise FormatError(folder / "clean", f"frames of different sizes {sorted(shapes)}", "resize them to one size")
-    if len(images) < 2:
-        raise FormatError(folder / "clean", "only one frame", "a video needs at least 2 frames")
-    cams = load_sintel_cameras(folder, names)
-    K, poses = cams.K, cams.world_from_cam
-    if prior != "simulated":
-        raise ValueError(f"--prior {prior}: only 'simulated' is available for Sintel-layout folders so far")
-    prior_maps = np.stack([np.load(folder / "prior" / f"{n}.npy") for n in names])
-    if not np.all(np.isfinite(prior_maps)) or np.any(prior_maps <= 0):
-        raise FormatError(folder / "prior", "the prior has NaN, inf or non-positive depth", "recompute it")
-    inputs = ClipInputs(
-        images=torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0,
-        prior=torch.from_numpy(prior_maps).float()[:, None],
-        K=torch.from_numpy(K).float(), world_from_cam=torch.from_numpy(poses).float(), names=names)
-    if (folder / "dynamic_mask").is_dir():
-        inputs.dynamic_mask = torch.from_numpy(np.stack([read_mask(folder / "dynamic_mask" / f"{n}.png")
-                                                         for n in names]))
-    if (folder / "depth").is_dir():
-        inputs.gt_depth = np.stack([read_dpt(folder / "depth" / f"{n}.dpt") for n in names])
-    if flow != "gt":
-        raise ValueError(f"--flow {flow}: only 'gt' is available for Sintel-layout folders so far")
-    _load_gt_flow(folder, inputs, gaps)
-    return inputs
-
-
-def _load_gt_flow(folder: Path, inputs: ClipInputs, gaps: tuple[int, ...]) -> None:
-    """Every frame of the folder is used, so workspace and source indices agree."""
-    truth = GroundTruthFlow(folder, inputs.size)
-    pairs = frame_pairs(inputs.frames, gaps) if truth.every_pair else [(i, i + 1) for i in range(inputs.frames - 1)]
-    for i, j in pairs:
-        found = truth.pair(i, j)
-        if found is not None:
-            inputs.flows[(i, j)] = torch.from_numpy(found[0]).float()
-            inputs.valid[(i, j)] = torch.from_numpy(found[1])
-    if truth.every_pair:
-        log.info("exact flow for gaps %s from the synthetic scene in %s", gaps, folder / "meta.json")
-    else:
-        log.warning("%s: ground-truth flow exists only for gap 1; training uses gap 1 only", folder)
 
 
 def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None) -> ClipInputs:
