@@ -42,13 +42,13 @@ def random_clip(frames: int, size: tuple[int, int], gaps: tuple[int, ...]) -> Cl
 
 def measure(frames: int, size: tuple[int, int], preset: str, repeats: int) -> dict:
     config = make_config(preset)
-    trainer = Trainer(random_clip(frames, size, config.gaps), config)
-    starts = torch.randint(0, max(frames - config.window, 0) + 1, (repeats + 1,), generator=torch.Generator()
+    trainer = Trainer(random_clip(frames, size, config.schedule.gaps), config)
+    starts = torch.randint(0, max(frames - config.schedule.window, 0) + 1, (repeats + 1,), generator=torch.Generator()
                            .manual_seed(0)).tolist()
     times = []
     for n, start in enumerate(starts):
         begin = time.perf_counter()
-        trainer.window_losses(start, train_depth=True, beta=config.beta)["total"].backward()
+        trainer.window_losses(start, train_depth=True, beta=config.losses.beta)["total"].backward()
         if n:  # the first builds the kernels
             times.append(time.perf_counter() - begin)
     step = statistics.median(times)

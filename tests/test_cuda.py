@@ -35,7 +35,7 @@ def test_one_windows_losses_and_gradients_agree_on_cpu_and_cuda(inputs, strict_f
     for device in ("cpu", "cuda"):
         trainer = Trainer(inputs, _config(device))
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False  # after the choice
-        values = trainer.window_losses(2, train_depth=True, beta=trainer.config.beta)
+        values = trainer.window_losses(2, train_depth=True, beta=trainer.config.losses.beta)
         values["total"].backward()
         grads = torch.cat([p.grad.flatten().cpu() for m in (trainer.mlp, trainer.depth_model)
                            for p in m.parameters() if p.grad is not None])

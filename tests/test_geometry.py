@@ -135,3 +135,39 @@ def test_transform_points_unbatched_shapes(shape):
     points = torch.zeros(*shape, 3, dtype=torch.float64)
     out = transform_points(pose, points)
     assert out.shape == (*shape, 3) and torch.all(out == torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+
+
+def test_the_numpy_twins_agree_with_the_torch_functions(seed):
+    """np_unproject / np_unproject_points / np_project / np_pixel_rays are the torch conventions in numpy."""
+    from dynadepth.geometry import np_pixel_rays, np_project, np_unproject, np_unproject_points
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[70.0 + 30 * rng.random(), 0.3, 31.5 + rng.random()], [0, 80.0, 23.0], [0, 0, 1]])
+    pose = random_pose(rng).numpy().astype(np.float64)
+    depth = 1.0 + 4.0 * rng.random((6, 9))
+    world = np_unproject(depth, K, pose)
+    torch_world = unproject(torch.from_numpy(depth), torch.from_numpy(K), torch.from_numpy(pose))
+    np.testing.assert_allclose(world, torch_world.numpy(), rtol=1e-12, atol=1e-12)
+    uv = rng.random((5, 2)) * [9, 6]
+    z = 1.0 + rng.random(5)
+    points = np_unproject_points(uv, z, K, pose)
+    np.testing.assert_allclose(points, unproject_points(torch.from_numpy(uv), torch.from_numpy(z), torch.from_numpy(K),
+                                                        torch.from_numpy(pose)).numpy(), rtol=1e-12, atol=1e-12)
+    back, depth_back = np_project(points, K, pose)
+    np.testing.assert_allclose(back, uv, atol=1e-9)  # a round trip returns the pixels and their depths
+    np.testing.assert_allclose(depth_back, z, rtol=1e-12)
+    rays = np_pixel_rays(uv, K)
+    np.testing.assert_allclose(rays[:, 2], 1.0)  # unit camera z
+    np.testing.assert_allclose((rays @ K.T)[:, :2], uv, atol=1e-9)
+
+
+def test_resized_intrinsics_keep_pixel_centres_aligned():
+    """A pixel's footprint maps onto the same scene ray at either resolution: the centre of the top-left
+    pixel of a 2x downsampled image covers the corner 2x2 block, whose centre is (0.5, 0.5) at full size."""
+    from dynadepth.geometry import np_pixel_rays, resize_intrinsics
+
+    K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
+    half = resize_intrinsics(K, 0.5, 0.5)
+    np.testing.assert_allclose(np_pixel_rays(np.array([0.0, 0.0]), half), np_pixel_rays(np.array([0.5, 0.5]), K))
+    np.testing.assert_allclose(half[[0, 1], [0, 1]], [50.0, 50.0])
+    np.testing.assert_allclose(resize_intrinsics(half, 2, 2), K)

@@ -40,8 +40,8 @@ class Timed:
 def test_precision_settings_are_parsed_and_checked():
     assert [parse_precision(v, "bf16") for v in (True, False, "1", "no", "AUTO")] == ["true", "false", "true",
                                                                                       "false", "auto"]
-    assert make_config("fast").bf16 == "auto" and make_config("smoke").bf16 == "false"
-    assert make_config("fast", ["bf16=true", "bf16_depth=0"]).bf16_depth == "false"
+    assert make_config("fast").runtime.bf16 == "auto" and make_config("smoke").runtime.bf16 == "false"
+    assert make_config("fast", ["bf16=true", "bf16_depth=0"]).runtime.bf16_depth == "false"
     with pytest.raises(ValueError, match="bf16='fast': use auto"):
         make_config("fast", ["bf16=fast"])
 
@@ -135,7 +135,7 @@ def _config(precision: str, **fields):
 def _gradient(trainer: Trainer) -> torch.Tensor:
     trainer.mlp.zero_grad()
     trainer.depth_model.zero_grad()
-    trainer.window_losses(2, train_depth=True, beta=trainer.config.beta)["total"].backward()
+    trainer.window_losses(2, train_depth=True, beta=trainer.config.losses.beta)["total"].backward()
     grads = [p.grad.flatten() for m in (trainer.mlp, trainer.depth_model) for p in m.parameters() if p.grad is not None]
     return torch.cat(grads)
 

@@ -6,47 +6,50 @@ Every field is documented here; ``--set key=value`` on the command line override
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from dynadepth.runtime import parse_precision
 
 
 @dataclass
-class TrainConfig:
-    """Test-time training of the depth model and the motion model (paper Sec. 3.3-4)."""
-
-    motion: str = "mlp"
-    """Motion model: mlp (the method), analytic (Sec. 5.1 baseline), static (zero scene flow, CVD-style)."""
-    depth_model: str = "residual"
+class DepthSettings:
+    """The depth model and its learning rates."""
+    model: str = "residual"
     """Depth model: residual (a CNN correction over a fixed prior, with one log-scale per frame) or
     finetune (a single-frame network's own weights fine-tuned, as in the paper)."""
-    warmup_epochs: int = 5
-    """Epochs training only the scene-flow MLP, depth frozen, beta = 0 (paper: 5)."""
-    joint_epochs: int = 20
-    """Epochs training both networks (paper: 20)."""
-    pairs_per_epoch: int = 2000
-    """Frame pairs scored per epoch, whatever the clip length (as the paper's official code)."""
-    gaps: tuple[int, ...] = (1, 2, 4, 6, 8)
-    """Frame gaps k of the pairs (i, i + k)."""
-    window: int = 9
-    """Frames per batch window: depth is computed once per frame and every pair inside is scored."""
-    even_windows: bool = True
-    """Draw window starts over [1 - window, frames - 1] and move them inside the clip, so that the first
-    and last frames lie in windows as often as the middle ones (and gap-1 pairs are scored about equally
-    often everywhere, as the paper's pass over all pairs); False: starts uniform over the clip, where the
-    end frames lie in 1/window as many windows as the middle ones."""
-    one_pair_per_step: bool = False
-    """Score one random pair per step instead of a window (the slow baseline of the batching benchmark)."""
-    pixels: int = 0
-    """Pixels sampled per anchor frame for the losses; 0 = every pixel (dense, the paper)."""
-    lr_mlp: float = 1e-3
-    """Adam learning rate of the scene-flow MLP (paper: 1e-3)."""
+    residual_width: int = 32
+    """Channels of the residual depth CNN (and of the small stand-in network of ``finetune``)."""
+    deformation_grid: tuple[int, ...] = (24, 42)
+    """Rows, cols of the residual model's per-frame log-depth deformation grid; 0,0 disables it
+    (was 6,10: too coarse for a prior's distortion of 2-4 cycles across the frame; README, Presets)."""
+    detail_kernel: int = 5
+    """Side of the residual model's zero-sum filter on the log prior (how much of the prior's pixel-scale
+    detail, e.g. its per-pixel noise, to keep; learned at lr_scale); 0 disables it."""
+    detail_edge_sigma: float = 0.0
+    """> 0: the detail filter is gated off where the log prior bends (depth edges), weight exp(-(L/sigma)^2)
+    with L its Laplacian after a 3x3 mean; 0 = no gate (fast: 0.02, README, Presets)."""
+    prior_fit_steps: int = 300
+    """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
     lr_depth: float = 1e-6
     """Adam learning rate of the depth model (paper: 1e-6 MiDaS-like init, 1e-5 MC-like init)."""
-    final_lr_fraction: float = 1.0
-    """Learning rates decay on a cosine over the joint phase to this fraction; 1 = constant (the paper)."""
     lr_scale: float = 0.0
     """Learning rate of the residual model's per-frame log-scales, deformation grids and detail filter; 0 = lr_depth."""
+
+
+@dataclass
+class MotionSettings:
+    """The motion model (scene flow) and its learning rate."""
+    model: str = "mlp"
+    """Motion model: mlp (the method), analytic (Sec. 5.1 baseline), static (zero scene flow, CVD-style)."""
+    mlp_output_scale: float = 0.01
+    """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
+    lr_mlp: float = 1e-3
+    """Adam learning rate of the scene-flow MLP (paper: 1e-3)."""
+
+
+@dataclass
+class LossSettings:
+    """The loss terms' weights and forms (paper Sec. 3.3; L_anchor is not in the paper)."""
     alpha: float = 0.1
     """Weight of L_disp."""
     disparity_form: str = "disparity"
@@ -66,21 +69,40 @@ class TrainConfig:
     or l2 (d^2, which also blocks the large corrections an observable motion calls for)."""
     static_mask: bool = False
     """Use the motion masks' static regions for L_static (the paper's 'w/ mask')."""
-    mlp_output_scale: float = 0.01
-    """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
-    residual_width: int = 32
-    """Channels of the residual depth CNN (and of the small stand-in network of ``finetune``)."""
-    deformation_grid: tuple[int, ...] = (24, 42)
-    """Rows, cols of the residual model's per-frame log-depth deformation grid; 0,0 disables it
-    (was 6,10: too coarse for a prior's distortion of 2-4 cycles across the frame; README, Presets)."""
-    detail_kernel: int = 5
-    """Side of the residual model's zero-sum filter on the log prior (how much of the prior's pixel-scale
-    detail, e.g. its per-pixel noise, to keep; learned at lr_scale); 0 disables it."""
-    detail_edge_sigma: float = 0.0
-    """> 0: the detail filter is gated off where the log prior bends (depth edges), weight exp(-(L/sigma)^2)
-    with L its Laplacian after a 3x3 mean; 0 = no gate (fast: 0.02, README, Presets)."""
-    prior_fit_steps: int = 300
-    """``finetune`` on synthetic data: steps fitting the stand-in network to the prior first."""
+
+
+@dataclass
+class ScheduleSettings:
+    """What is scored when: epochs, pairs, windows, pixels, the learning-rate decay, the seed."""
+    warmup_epochs: int = 5
+    """Epochs training only the scene-flow MLP, depth frozen, beta = 0 (paper: 5)."""
+    joint_epochs: int = 20
+    """Epochs training both networks (paper: 20)."""
+    pairs_per_epoch: int = 2000
+    """Frame pairs scored per epoch, whatever the clip length (as the paper's official code)."""
+    gaps: tuple[int, ...] = (1, 2, 4, 6, 8)
+    """Frame gaps k of the pairs (i, i + k)."""
+    window: int = 9
+    """Frames per batch window: depth is computed once per frame and every pair inside is scored."""
+    even_windows: bool = True
+    """Draw window starts over [1 - window, frames - 1] and move them inside the clip, so that the first
+    and last frames lie in windows as often as the middle ones (and gap-1 pairs are scored about equally
+    often everywhere, as the paper's pass over all pairs); False: starts uniform over the clip, where the
+    end frames lie in 1/window as many windows as the middle ones."""
+    one_pair_per_step: bool = False
+    """Score one random pair per step instead of a window (the slow baseline of the batching benchmark)."""
+    pixels: int = 0
+    """Pixels sampled per anchor frame for the losses; 0 = every pixel (dense, the paper)."""
+    final_lr_fraction: float = 1.0
+    """Learning rates decay on a cosine over the joint phase to this fraction; 1 = constant (the paper)."""
+    seed: int = 0
+    """Seeds the networks' initialisation and the pair and pixel sampling."""
+
+
+@dataclass
+class RuntimeSettings:
+    """Where and how a run executes, not what it computes: not part of its identity (precision changes
+    the result only at the level of rounding: tests/test_runtime.py)."""
     bf16: str = "auto"
     """bf16 autocast for the scene-flow MLP: auto (measured per machine at start-up and cached:
     dynadepth.runtime; on CUDA, when the GPU supports bf16), true, false. bf16 is 2.5-4.5x faster on CPUs
@@ -92,49 +114,117 @@ class TrainConfig:
     """Where to train: auto (CUDA when available, else CPU), cpu, cuda, cuda:1, ..."""
     checkpoint_minutes: float = 3.0
     """Write a checkpoint at least this often (and at the end)."""
-    seed: int = 0
-    """Seeds the networks' initialisation and the pair and pixel sampling."""
+
+
+@dataclass
+class TrainConfig:
+    """Test-time training of the depth model and the motion model (paper Sec. 3.3-4), in five sections.
+
+    A field is read as ``config.losses.alpha``; ``--set``, the presets and :func:`make_config` name it by
+    its flat name (``alpha``; ``motion`` and ``depth_model`` for the two ``model`` fields) or as
+    ``section.field``. :meth:`identity` (every section but ``runtime``) is the run's identity.
+    """
+
+    depth: DepthSettings = field(default_factory=DepthSettings)
+    motion: MotionSettings = field(default_factory=MotionSettings)
+    losses: LossSettings = field(default_factory=LossSettings)
+    schedule: ScheduleSettings = field(default_factory=ScheduleSettings)
+    runtime: RuntimeSettings = field(default_factory=RuntimeSettings)
 
     def __post_init__(self) -> None:
-        self.bf16 = parse_precision(self.bf16, "bf16")
-        self.bf16_depth = parse_precision(self.bf16_depth, "bf16_depth")
-        if self.anchor_form not in ("l1", "l2"):
-            raise ValueError(f"anchor_form={self.anchor_form!r}: use l1 or l2")
-        if self.disparity_form not in ("disparity", "log"):
-            raise ValueError(f"disparity_form={self.disparity_form!r}: use disparity (the paper's L_disp) or log")
-        if self.detail_kernel < 0 or (self.detail_kernel and self.detail_kernel % 2 == 0):
-            raise ValueError(f"detail_kernel={self.detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
-        if self.detail_edge_sigma < 0:
-            raise ValueError(f"detail_edge_sigma={self.detail_edge_sigma}: a positive value (0.01) or 0 (no gate)")
+        runtime, depth, losses = self.runtime, self.depth, self.losses
+        runtime.bf16 = parse_precision(runtime.bf16, "bf16")
+        runtime.bf16_depth = parse_precision(runtime.bf16_depth, "bf16_depth")
+        if self.motion.model not in ("mlp", "analytic", "static"):
+            raise ValueError(f"motion={self.motion.model!r}: use mlp, analytic or static")
+        if losses.anchor_form not in ("l1", "l2"):
+            raise ValueError(f"anchor_form={losses.anchor_form!r}: use l1 or l2")
+        if losses.disparity_form not in ("disparity", "log"):
+            raise ValueError(f"disparity_form={losses.disparity_form!r}: use disparity (the paper's L_disp) or log")
+        if depth.detail_kernel < 0 or (depth.detail_kernel and depth.detail_kernel % 2 == 0):
+            raise ValueError(f"detail_kernel={depth.detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
+        if depth.detail_edge_sigma < 0:
+            raise ValueError(f"detail_edge_sigma={depth.detail_edge_sigma}: a positive value (0.01) or 0 (no gate)")
+
+    @classmethod
+    def from_flat(cls, values: dict) -> TrainConfig:
+        """A config from flat names (or section.field), every other field at its default."""
+        parts: dict[str, dict] = {section: {} for section in SECTIONS}
+        for key, value in values.items():
+            section, leaf = locate(key)
+            parts[section][leaf] = value
+        return cls(**{section: SECTIONS[section](**fields) for section, fields in parts.items()})
+
+    def replace(self, **values) -> TrainConfig:
+        """A copy with the fields named (flat names or section.field) changed."""
+        return TrainConfig.from_flat(self.to_dict() | {flat_name(*locate(k)): v for k, v in values.items()})
 
     @property
     def total_steps(self) -> int:
-        return self.warmup_steps + self.joint_epochs * self.steps_per_epoch
+        return self.warmup_steps + self.schedule.joint_epochs * self.steps_per_epoch
 
     @property
     def warmup_steps(self) -> int:
-        return self.warmup_epochs * self.steps_per_epoch if self.motion == "mlp" else 0
+        return self.schedule.warmup_epochs * self.steps_per_epoch if self.motion.model == "mlp" else 0
 
     @property
     def steps_per_epoch(self) -> int:
-        if self.one_pair_per_step:
-            return self.pairs_per_epoch
-        pairs_per_window = sum(max(self.window - k, 0) for k in self.gaps)
-        return max(1, round(self.pairs_per_epoch / max(pairs_per_window, 1)))
+        schedule = self.schedule
+        if schedule.one_pair_per_step:
+            return schedule.pairs_per_epoch
+        pairs_per_window = sum(max(schedule.window - k, 0) for k in schedule.gaps)
+        return max(1, round(schedule.pairs_per_epoch / max(pairs_per_window, 1)))
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """Every field by its flat name (tuples as lists): what checkpoints and metrics.json record."""
+        out = {}
+        for section in SECTIONS:
+            for name, value in dataclasses.asdict(getattr(self, section)).items():
+                out[flat_name(section, name)] = list(value) if isinstance(value, tuple) else value
+        return out
 
     def identity(self) -> dict:
-        """The fields that decide the result: to_dict() without RUNTIME_FIELDS (where and how a run
+        """The fields that decide the result: to_dict() without the runtime section (where and how a run
         executes). The optimize stage's fingerprint and the checkpoint check use it, so a run moved to
         another device, saved more often or run in another precision continues instead of starting over."""
         return {k: v for k, v in self.to_dict().items() if k not in RUNTIME_FIELDS}
 
 
-RUNTIME_FIELDS = ("device", "checkpoint_minutes", "bf16", "bf16_depth")
-"""TrainConfig fields that say where and how a run executes, not what it computes (precision changes the
-result only at the level of rounding: tests/test_runtime.py)."""
+SECTIONS = {"depth": DepthSettings, "motion": MotionSettings, "losses": LossSettings, "schedule": ScheduleSettings,
+            "runtime": RuntimeSettings}
+"""TrainConfig's sections, by attribute name."""
+
+_FLAT_ALIASES = {"motion": ("motion", "model"), "depth_model": ("depth", "model")}
+_LEAVES = {f.name: section for section, cls in SECTIONS.items() for f in dataclasses.fields(cls)
+           if f.name != "model"}
+
+
+def locate(key: str) -> tuple[str, str]:
+    """(section, field) of a flat name (``alpha``, ``motion``) or of ``section.field``; KeyError if none."""
+    if "." in key:
+        section, _, leaf = key.partition(".")
+        if section in SECTIONS and leaf in {f.name for f in dataclasses.fields(SECTIONS[section])}:
+            return section, leaf
+        raise KeyError(key)
+    if key in _FLAT_ALIASES:
+        return _FLAT_ALIASES[key]
+    if key in _LEAVES:
+        return _LEAVES[key], key
+    raise KeyError(key)
+
+
+def flat_name(section: str, leaf: str) -> str:
+    """The flat name of a field (``motion`` for motion.model, ``depth_model`` for depth.model)."""
+    return {value: key for key, value in _FLAT_ALIASES.items()}.get((section, leaf), leaf)
+
+
+def _field(key: str) -> dataclasses.Field:
+    section, leaf = locate(key)
+    return next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == leaf)
+
+
+RUNTIME_FIELDS = tuple(flat_name("runtime", f.name) for f in dataclasses.fields(RuntimeSettings))
+"""Flat names of the runtime section's fields."""
 
 
 PRESETS: dict[str, dict] = {
@@ -181,9 +271,9 @@ prepare/rotation.py), unless set by hand (--set)."""
 
 def camera_motion_adjustment(config: TrainConfig, kind: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig, dict]:
     """``config`` with CAMERA_MOTION_ADJUSTMENTS[kind] applied to the fields not in ``keep``, and what changed."""
-    changes = {k: v for k, v in CAMERA_MOTION_ADJUSTMENTS.get(kind, {}).items()
-               if k not in keep and getattr(config, k) != v}
-    return (dataclasses.replace(config, **changes) if changes else config), changes
+    current = config.to_dict()
+    changes = {k: v for k, v in CAMERA_MOTION_ADJUSTMENTS.get(kind, {}).items() if k not in keep and current[k] != v}
+    return (config.replace(**changes) if changes else config), changes
 
 
 def make_config(preset: str = "fast", overrides: list[str] | None = None, prior: str | None = None,
@@ -193,13 +283,20 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
     values = dict(PRESETS[preset]) | prior_adjustment(preset, prior) | fields
-    types = {f.name: f for f in dataclasses.fields(TrainConfig)}
     for item in overrides or []:
         key, sep, text = item.partition("=")
-        if not sep or key not in types:
-            raise ValueError(f"--set {item!r}: expected key=value with key one of {', '.join(types)}")
-        values[key] = _parse(key, text, types[key])
-    return TrainConfig(**values)
+        try:
+            spec = _field(key)
+        except KeyError:
+            spec = None
+        if not sep or spec is None:
+            names = ", ".join(TrainConfig().to_dict())
+            raise ValueError(f"--set {item!r}: expected key=value with key one of {names} (or section.field)") from None
+        values[flat_name(*locate(key))] = _parse(key, text, spec)
+    unknown = [k for k in values if k not in _LEAVES and k not in _FLAT_ALIASES and "." not in k]
+    if unknown:
+        raise TypeError(f"unknown config fields {unknown}")
+    return TrainConfig.from_flat(values)
 
 
 def prior_adjustment(preset: str, prior: str | None) -> dict:
@@ -226,5 +323,6 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
         raise ValueError(f"--set {key}={text}: not a valid {kind}") from None
 
 
-__all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "TrainConfig",
-           "camera_motion_adjustment", "make_config", "prior_adjustment"]
+__all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "SECTIONS", "DepthSettings",
+           "LossSettings", "MotionSettings", "RuntimeSettings", "ScheduleSettings", "TrainConfig",
+           "camera_motion_adjustment", "flat_name", "locate", "make_config", "prior_adjustment"]

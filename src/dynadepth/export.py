@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from dynadepth.geometry import np_project, np_unproject
 from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.formats import write_exr, write_ply
 from dynadepth.io.images import read_image, write_png16
@@ -74,25 +75,14 @@ def load_results(ws: str | Path) -> Results:
 
 def world_points(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
     """(H, W, 3) world coordinates of every pixel centre at its z-depth: X = R (D K^-1 x~) + t."""
-    height, width = depth.shape
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    rays = np.stack([xs, ys, np.ones_like(xs)], axis=-1) @ np.linalg.inv(K).T
-    cam = rays * depth[..., None]
-    return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    return np_unproject(depth, K, world_from_cam)
 
 
 def projected_scene_flow(scene_flow: np.ndarray, depth: np.ndarray, K: np.ndarray,
                          world_from_cam: np.ndarray) -> np.ndarray:
     """(H, W, 2) image motion of each pixel's scene flow alone (camera held still), in pixels."""
     X = world_points(depth, K, world_from_cam)
-    cam_from_world = np.linalg.inv(world_from_cam)
-
-    def project(points):
-        cam = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        uv = cam @ K.T
-        return uv[..., :2] / np.maximum(uv[..., 2:3], 1e-9)
-
-    return project(X + scene_flow) - project(X)
+    return np_project(X + scene_flow, K, world_from_cam)[0] - np_project(X, K, world_from_cam)[0]
 
 
 def clean_depth_edges(depth: np.ndarray, moving: np.ndarray | None = None, radius: int = 1,

@@ -1,4 +1,5 @@
-"""Pure camera geometry on tensors. One convention for everything (docs/architecture.md):
+"""Pure camera geometry on tensors, and its numpy twins (``np_*``, at the end). One convention for
+everything (docs/architecture.md):
 
 - Poses are ``world_from_cam`` 4x4 matrices [R | t]: X_world = R X_cam + t (the paper's Eq. 1).
 - Depth is z-depth along the camera's optical axis; disparity is 1 / depth.
@@ -11,6 +12,7 @@ unbatched (3, 3) / (4, 4); points are channels-last (B, ..., 3) or (..., 3).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -129,3 +131,52 @@ def backward_warp(image: Tensor, uv: Tensor, mode: str = "bilinear") -> tuple[Te
     sampled = F.grid_sample(image, grid.to(image.dtype), mode=mode, padding_mode="border", align_corners=True)
     valid = (uv[..., 0] >= 0) & (uv[..., 0] <= width - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= height - 1)
     return sampled, valid
+
+
+# -- numpy twins ---------------------------------------------------------------------------------
+# The same conventions on numpy arrays (float64), for the pre-processing, the exports, the metrics and the
+# apps. Points are channels-last (..., 3), pixels (..., 2); tests/test_geometry.py holds them to the torch
+# functions above.
+
+
+def np_pixel_rays(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(..., 2) pixels -> (..., 3) camera-frame rays with unit z: K^-1 [u, v, 1]."""
+    uv = np.asarray(uv, np.float64)
+    return np.concatenate([uv, np.ones_like(uv[..., :1])], axis=-1) @ np.linalg.inv(K).T
+
+
+def np_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(..., 3) points through a 4x4 rigid transform: R X + t."""
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def np_unproject_points(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+    """(..., 2) pixels at z-depth (...) -> (..., 3) world points: X = R (D K^-1 x~) + t."""
+    return np_transform(world_from_cam, np_pixel_rays(uv, K) * np.asarray(depth, np.float64)[..., None])
+
+
+def np_unproject(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
+    """(H, W) z-depth -> (H, W, 3) world coordinates of every pixel centre."""
+    height, width = depth.shape
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    return np_unproject_points(np.stack([xs, ys], axis=-1), depth, K, world_from_cam)
+
+
+def np_project(points: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
+               eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 3) world points -> (..., 2) pixels and (...) z-depth in the camera (z clamped at ``eps`` for
+    the division only)."""
+    cam = np_transform(np.linalg.inv(world_from_cam), points)
+    uvw = cam @ np.asarray(K, np.float64).T
+    return uvw[..., :2] / np.maximum(uvw[..., 2:3], eps), cam[..., 2]
+
+
+def resize_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics (..., 3, 3) of the same images resized by (sx, sy), pixel centres kept aligned:
+    f' = s f, c' = (c + 0.5) s - 0.5 (integer coordinates are pixel centres)."""
+    K = np.array(K, np.float64)
+    K[..., 0, 0] *= sx
+    K[..., 1, 1] *= sy
+    K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return K

@@ -97,7 +97,7 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
         state = Run(ws, source, options, config, preset, require_checkpoint, start)
         for stage in stage_order(options):
             notes = stage.notes(state) if stage.notes else None
-            with ws.stage(stage.name, stage.settings(state), after=stage.after(state), notes=notes) as todo:
+            with ws.stage(stage.name, stage.fingerprinted(state), after=stage.after(state), notes=notes) as todo:
                 if todo:
                     stage.compute(state)
             if stage.name == options.until:

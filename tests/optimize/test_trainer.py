@@ -1,6 +1,5 @@
 """The trainer: a tiny end-to-end run, resume bit-for-bit, and sampled windows against dense pairs."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -23,9 +22,9 @@ def _config(**fields):
 def _dense_flow_loss(trainer) -> float:
     """L_2D over every pixel of overlapping windows covering the clip (no sampling noise)."""
     sampled = trainer.config
-    trainer.config = dataclasses.replace(sampled, pixels=0)
+    trainer.config = sampled.replace(pixels=0)
     try:
-        starts = range(0, trainer.inputs.frames - sampled.window + 1, 2)
+        starts = range(0, trainer.inputs.frames - sampled.schedule.window + 1, 2)
         with torch.no_grad():
             return float(np.mean([float(trainer.window_losses(s, train_depth=False, beta=0.0)["flow_2d"])
                                   for s in starts]))
@@ -124,14 +123,14 @@ def test_a_checkpoint_from_before_a_new_field_loads_with_that_fields_default(inp
 def _plain_reference(trainer, start):
     """The paper's losses written plainly: every pair of the window on its own, every pixel, summed."""
     data, cfg = trainer.inputs, trainer.config
-    frames = range(start, min(start + cfg.window, data.frames))
+    frames = range(start, min(start + cfg.schedule.window, data.frames))
     depth = {f: trainer.depth_model(torch.tensor([f]), data.images[f:f + 1], data.prior[f:f + 1])[0, 0]
              for f in frames}
     grid = pixel_grid(*data.size)
     sums = {"flow_2d": 0.0, "disparity": 0.0, "prior": 0.0}
     counts = {"flow_2d": 0, "disparity": 0, "prior": 0}
     for i in frames:
-        for k in cfg.gaps:
+        for k in cfg.schedule.gaps:
             j = i + k
             if j not in depth:
                 continue
@@ -143,7 +142,7 @@ def _plain_reference(trainer, start):
             valid = data.valid[(i, j)] & inside[0]
             sums["flow_2d"] += float((uv - target).abs().sum(-1)[valid].sum())
             r = trainer.normalizer.radius
-            if cfg.disparity_form == "log":  # scale-free form, in units of the disparity at the median depth
+            if cfg.losses.disparity_form == "log":  # scale-free form, in units of the disparity at the median depth
                 unit = r / float(data.prior[:, 0, ::4, ::4].median())
                 sums["disparity"] += float((unit * (z.log() - depth_j[0, 0].log()).abs())[valid].sum())
             else:
@@ -179,7 +178,7 @@ def test_unknown_preset_and_bad_override():
         make_config("turbo")
     with pytest.raises(ValueError, match="not a valid int"):
         make_config("fast", ["pixels=many"])
-    assert make_config("fast", ["gaps=1,2", "bf16=false"]).gaps == (1, 2)
+    assert make_config("fast", ["gaps=1,2", "bf16=false"]).schedule.gaps == (1, 2)
     with pytest.raises(ValueError, match="disparity_form='inverse': use disparity"):
         make_config("fast", ["disparity_form=inverse"])
     with pytest.raises(ValueError, match="detail_kernel=4: use an odd size"):
@@ -200,7 +199,7 @@ def _frame_coverage(trainer, draws=4000):
     counts = np.zeros(trainer.inputs.frames)
     for _ in range(draws):
         start, _pair = trainer._draw()
-        counts[start:start + trainer.config.window] += 1
+        counts[start:start + trainer.config.schedule.window] += 1
     return counts / draws
 
 
@@ -270,12 +269,15 @@ def test_callback_runs_every_n_steps(inputs):
 def test_the_sfm_prior_gets_the_fast_presets_gentler_depth_rates_unless_overridden():
     fast = make_config("fast")
     sfm = make_config("fast", prior="sfm")
-    assert sfm.lr_depth == pytest.approx(fast.lr_depth / 20) and sfm.lr_scale == pytest.approx(fast.lr_scale / 20)
-    assert sfm.static_mask
-    assert not fast.static_mask and make_config("fast", prior="hf:some/model").lr_depth == fast.lr_depth
-    assert make_config("paper", prior="sfm").lr_depth == make_config("paper").lr_depth  # the paper's own rates
+    assert sfm.depth.lr_depth == pytest.approx(fast.depth.lr_depth / 20)
+    assert sfm.depth.lr_scale == pytest.approx(fast.depth.lr_scale / 20)
+    assert sfm.losses.static_mask
+    assert not fast.losses.static_mask
+    assert make_config("fast", prior="hf:some/model").depth.lr_depth == fast.depth.lr_depth
+    assert make_config("paper", prior="sfm").depth.lr_depth == make_config("paper").depth.lr_depth  # the paper's
     overridden = make_config("fast", ["lr_depth=1e-4", "static_mask=false"], prior="sfm")
-    assert overridden.lr_depth == 1e-4 and not overridden.static_mask and overridden.lr_scale == sfm.lr_scale
+    assert overridden.depth.lr_depth == 1e-4 and not overridden.losses.static_mask
+    assert overridden.depth.lr_scale == sfm.depth.lr_scale
 
 
 def test_the_unrolling_stops_each_anchor_at_its_longest_pair(inputs):
@@ -314,7 +316,7 @@ def test_a_checkpoint_continues_under_other_run_settings(inputs, tmp_path, caplo
     interrupted = Trainer(inputs, config)
     interrupted.train(checkpoint=tmp_path / "last.pt", stop_after=4)
     # saved more often, on "another" device name for the CPU: where and how, not what, so it continues
-    elsewhere = Trainer(inputs, dataclasses.replace(config, checkpoint_minutes=0.5, device="cpu:0"))
+    elsewhere = Trainer(inputs, config.replace(checkpoint_minutes=0.5, device="cpu:0"))
     with caplog.at_level(logging.INFO, logger="dynadepth.optimize.trainer"):
         elsewhere.load(tmp_path / "last.pt")
     assert "checkpoint_minutes 3.0 -> 0.5" in caplog.text and "device auto -> cpu:0" in caplog.text
@@ -353,6 +355,6 @@ def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surro
     assert torch.all(depth.grad[~moving.expand_as(depth)] == 0)
     total = trainer.window_losses(0, True, 0.0)
     assert float(total["anchor"].detach()) == pytest.approx(0.0, abs=1e-8)  # step 0: the model reproduces the prior
-    trainer.config = dataclasses.replace(trainer.config, anchor_form="l1")  # a constant pull beyond 2%
+    trainer.config = trainer.config.replace(anchor_form="l1")  # a constant pull beyond 2%
     assert float(term(pushed(0.5))) == pytest.approx(np.hypot(0.5, 0.02) - 0.02, rel=1e-4)
     assert float(term(pushed(-1.0))) == pytest.approx(np.hypot(1.0, 0.02) - 0.02, rel=1e-4)

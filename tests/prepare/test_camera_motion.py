@@ -155,11 +155,11 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
     from dynadepth.stages.optimize import adjusted_for_cameras
 
     config = make_config("fast")
-    assert config.anchor == 0.0
+    assert config.losses.anchor == 0.0
     adjusted = adjusted_for_cameras(Workspace(ws), config, options.fields_set)
-    assert adjusted.anchor == 1.0 and adjusted.anchor_form == "l2"
+    assert adjusted.losses.anchor == 1.0 and adjusted.losses.anchor_form == "l2"
     kept = adjusted_for_cameras(Workspace(ws), config, ("anchor",))
-    assert kept.anchor == 0.0 and kept.anchor_form == "l2"
+    assert kept.losses.anchor == 0.0 and kept.losses.anchor_form == "l2"
 
     with pytest.raises(ValueError, match="only turns"):
         run(pan_folder / "video.mp4", tmp_path / "ws_sfm", make_config("smoke"), preset="smoke",

@@ -17,6 +17,7 @@ import numpy as np
 
 from dynadepth.apps.keyframes import pose
 from dynadepth.extras import require
+from dynadepth.geometry import np_pixel_rays
 from dynadepth.synthetic.scene import Primitive, Trajectory
 from dynadepth.synthetic.texture import SolidTexture
 
@@ -85,7 +86,7 @@ def render(obj: InsertedObject, t: float, K: np.ndarray, world_from_cam: np.ndar
     """The object in one frame: z-depth (H, W) (inf where it is not seen) and colour (H, W, 3) in [0, 1]."""
     height, width = size
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    rays_cam = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3) @ np.linalg.inv(K).T  # unit camera-z
+    rays_cam = np_pixel_rays(np.stack([xs, ys], -1).reshape(-1, 2), K)  # unit camera-z
     world_from_object = pose(obj.keyframes, t, "insert trajectory")
     object_from_cam = np.linalg.inv(world_from_object) @ world_from_cam
     origin = object_from_cam[:3, 3]

@@ -16,6 +16,7 @@ import numpy as np
 
 from dynadepth.apps.keyframes import interpolate
 from dynadepth.export import world_points
+from dynadepth.geometry import np_transform
 
 
 @dataclass
@@ -58,7 +59,7 @@ def shadowed(points: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_ca
     occluded = np.zeros(depth.shape, bool)
     for s in np.linspace(0.06, 0.97, samples):  # not right at the surface, where its own noise would shadow it
         sample = points + s * (light_position - points)
-        cam = sample @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        cam = np_transform(cam_from_world, sample)
         z = cam[..., 2]
         uv = cam @ K.T
         safe_z = np.where(z > 0, z, 1.0)

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -75,7 +74,7 @@ def workspace_inputs(folder: Path, config: TrainConfig) -> ClipInputs:
     workspace beside it (reused while its settings hold), then :func:`load_workspace`."""
     ws = folder.parent / f"ws_{folder.name}_inputs"
     run(folder, ws, config, options=RunOptions(until="scale"))
-    return load_workspace(Workspace(ws), config.gaps, gt=str(folder))
+    return load_workspace(Workspace(ws), config.schedule.gaps, gt=str(folder))
 
 
 def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
@@ -83,7 +82,7 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
     chooses (``precision``), and the MLP's and depth network's parts in fp32 and in bf16 (forced)."""
     inputs = workspace_inputs(folder, config)
     trainer = Trainer(inputs, config)
-    frames = torch.arange(min(config.window, inputs.frames))
+    frames = torch.arange(min(config.schedule.window, inputs.frames))
 
     def timed(fn) -> float:
         fn()
@@ -94,10 +93,10 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
             times.append(time.perf_counter() - start)
         return sorted(times)[len(times) // 2]
 
-    points = torch.randn(len(frames) - 1, config.pixels or inputs.size[0] * inputs.size[1], 3)
+    points = torch.randn(len(frames) - 1, config.schedule.pixels or inputs.size[0] * inputs.size[1], 3)
     anchor_t = torch.arange(len(frames) - 1, dtype=torch.float32)[:, None]
     window = [int(f) for f in frames]
-    lengths = unroll_lengths(window[:-1], {f: n for n, f in enumerate(window)}, config.gaps)  # as in a window
+    lengths = unroll_lengths(window[:-1], {f: n for n, f in enumerate(window)}, config.schedule.gaps)  # as in a window
 
     def parts(model: Trainer) -> tuple[float, float]:
         def depth_only():
@@ -109,10 +108,10 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
         return timed(depth_only), timed(mlp_only)
 
     def full_step():
-        trainer.window_losses(0, train_depth=True, beta=config.beta)["total"].backward()
+        trainer.window_losses(0, train_depth=True, beta=config.losses.beta)["total"].backward()
 
     def frozen_depth_step():
-        trainer.window_losses(0, train_depth=False, beta=config.beta)["total"].backward()
+        trainer.window_losses(0, train_depth=False, beta=config.losses.beta)["total"].backward()
 
     step, frozen = timed(full_step), timed(frozen_depth_step)
     depth, mlp = parts(trainer)
@@ -120,7 +119,7 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
            "precision": trainer.precision.to_dict()}
     for name in ("fp32", "bf16"):
         forced = "true" if name == "bf16" else "false"
-        other_depth, other_mlp = parts(Trainer(inputs, dataclasses.replace(config, bf16=forced, bf16_depth=forced)))
+        other_depth, other_mlp = parts(Trainer(inputs, config.replace(bf16=forced, bf16_depth=forced)))
         out[f"mlp_{name}_s"], out[f"depth_{name}_s"] = other_mlp, other_depth
     out["bf16_speedup"] = out["mlp_fp32_s"] / out["mlp_bf16_s"]
     out["depth_bf16_speedup"] = out["depth_fp32_s"] / out["depth_bf16_s"]
@@ -151,7 +150,7 @@ def batching(folder: Path, preset: str, overrides: list[str], paper: dict | None
     start = time.perf_counter()
     baseline.train()
     paper_seconds, target = time.perf_counter() - start, l1(baseline)
-    out: dict = {"paper_schedule": fields | {"pairs_per_epoch": baseline.config.pairs_per_epoch},
+    out: dict = {"paper_schedule": fields | {"pairs_per_epoch": baseline.config.schedule.pairs_per_epoch},
                  "paper": {"seconds": paper_seconds, "l1_rel_full": target, "optimizer_steps": baseline.step}}
 
     trainer = Trainer(inputs, make_config(preset, overrides))

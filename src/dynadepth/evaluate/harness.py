@@ -37,6 +37,7 @@ import numpy as np
 from dynadepth import engine
 from dynadepth.config import make_config
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.io.sintel import frame_name
 from dynadepth.metrics.errors import REGIONS, evaluate_sequence
 from dynadepth.metrics.temporal import temporal_error
 from dynadepth.optimize.inputs import load_ground_truth
@@ -186,7 +187,7 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
 def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_only: bool = False) -> dict:
     """Metrics of a workspace's depth (or its prior, with ``prior_only``) against the sequence's truth."""
     meta = json.loads((ws / "frames" / "frames.json").read_text())
-    names = [f"frame_{i + 1:04d}" for i in range(len(meta["frames"]))]
+    names = [frame_name(i) for i in range(len(meta["frames"]))]
     cams = load_json(ws / "cameras.json")
     first, last = cams.extra.get("trim", [0, len(names)])
     keep = list(range(first, last))

@@ -122,3 +122,8 @@ EXACT_SCENE_FLOW_DIR = "exact_scene_flow"
 def pair_file(folder: str | Path, i: int, j: int) -> Path:
     """The file of frame pair (i, j) in an exact_flow/ or exact_scene_flow/ folder."""
     return Path(folder) / f"{i:04d}_{j:04d}.npz"
+
+
+def frame_name(i: int) -> str:
+    """The file stem of 0-based frame i, in a workspace and a Sintel-layout folder alike: frame_0001 is frame 0."""
+    return f"frame_{i + 1:04d}"

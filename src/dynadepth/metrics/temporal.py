@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dynadepth.geometry import np_project, np_unproject_points
+
 
 def pair_disagreement(depth_i: np.ndarray, depth_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray,
                       world_from_cam_i: np.ndarray, world_from_cam_j: np.ndarray, flow: np.ndarray,
@@ -25,15 +27,13 @@ def pair_disagreement(depth_i: np.ndarray, depth_j: np.ndarray, K_i: np.ndarray,
     if len(xs) == 0:
         return np.zeros(0)
     z = depth_i[ys, xs].astype(np.float64)
-    rays = np.linalg.inv(K_i) @ np.stack([xs, ys, np.ones_like(xs)]).astype(np.float64)
-    points = world_from_cam_i[:3, :3] @ (rays * z) + world_from_cam_i[:3, 3:4]
-    cam_from_world_j = np.linalg.inv(world_from_cam_j)
-    in_j = cam_from_world_j[:3, :3] @ points + cam_from_world_j[:3, 3:4]
+    points = np_unproject_points(np.stack([xs, ys], axis=-1), z, K_i, world_from_cam_i)
+    z_j = np_project(points, K_j, world_from_cam_j)[1]
     tx = xs + flow[ys, xs, 0].astype(np.float64)
     ty = ys + flow[ys, xs, 1].astype(np.float64)
     target = map_coordinates(depth_j.astype(np.float64), [ty, tx], order=1, mode="nearest")
-    keep = (in_j[2] > 0) & (target > 0)
-    return np.abs(in_j[2][keep] - target[keep]) / target[keep]
+    keep = (z_j > 0) & (target > 0)
+    return np.abs(z_j[keep] - target[keep]) / target[keep]
 
 
 def temporal_consistency(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, flows: dict,

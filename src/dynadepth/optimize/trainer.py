@@ -77,8 +77,8 @@ def near_depth(inputs: ClipInputs) -> float:
 
 def residual_depth_model(frames: int, config: TrainConfig) -> ResidualDepth:
     """The ``residual`` depth model as the config sets it up."""
-    return ResidualDepth(frames, width=config.residual_width, grid=config.deformation_grid,
-                         detail_kernel=config.detail_kernel, detail_edge_sigma=config.detail_edge_sigma)
+    return ResidualDepth(frames, width=config.depth.residual_width, grid=config.depth.deformation_grid,
+                         detail_kernel=config.depth.detail_kernel, detail_edge_sigma=config.depth.detail_edge_sigma)
 
 
 _STOP = threading.Event()
@@ -141,28 +141,28 @@ class Trainer:
 
     def __init__(self, inputs: ClipInputs, config: TrainConfig, depth_model: torch.nn.Module | None = None) -> None:
         """``depth_model`` (frame indices, images, prior) -> depth; by default a fresh ResidualDepth."""
-        self.device = resolve_device(config.device)
+        self.device = resolve_device(config.runtime.device)
         self.inputs, self.config = inputs.to(self.device), config
-        torch.manual_seed(config.seed)
+        torch.manual_seed(config.schedule.seed)
         self.normalizer = scene_normalizer(self.inputs)
         self.near = near_depth(self.inputs)
         self.median_depth = float(prior_depth_sample(self.inputs).median())  # log L_disp's unit: radius / this
         depth_model = depth_model or residual_depth_model(inputs.frames, config)
         self.depth_model = depth_model.to(self.device)
-        self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.mlp_output_scale).to(self.device)
-        self.motion = make_motion(config.motion, self.mlp)
+        self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.motion.mlp_output_scale).to(self.device)
+        self.motion = make_motion(config.motion.model, self.mlp)
         direct = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
-                   "lr": config.lr_depth}]
+                   "lr": config.depth.lr_depth}]
         if isinstance(self.depth_model, ResidualDepth):
             params = [p for n, p in self.depth_model.named_parameters() if n in direct]
-            groups.append({"params": params, "lr": config.lr_scale or config.lr_depth})
+            groups.append({"params": params, "lr": config.depth.lr_scale or config.depth.lr_depth})
         self.depth_optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999))
-        self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.lr_mlp, betas=(0.9, 0.999))
+        self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.motion.lr_mlp, betas=(0.9, 0.999))
         for optimizer in (self.mlp_optimizer, self.depth_optimizer):
             for group in optimizer.param_groups:
                 group["base_lr"] = group["lr"]
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(config.schedule.seed)
         self.step = 0
         self.history: list[dict] = []
         height, width = inputs.size
@@ -175,9 +175,9 @@ class Trainer:
         """bf16 or fp32 for the MLP and the residual depth model (config ``bf16``, ``bf16_depth``: auto
         measures both at this run's batch shape, :mod:`dynadepth.runtime`), and the CPU threads."""
         cfg, data = self.config, self.inputs
-        window = 2 if cfg.one_pair_per_step else min(cfg.window, data.frames)
+        window = 2 if cfg.schedule.one_pair_per_step else min(cfg.schedule.window, data.frames)
         height, width = data.size
-        anchors, pixels = max(window - 1, 1), cfg.pixels or self.grid.shape[0]
+        anchors, pixels = max(window - 1, 1), cfg.schedule.pixels or self.grid.shape[0]
         probe = torch.Generator(device="cpu").manual_seed(12345)  # never the run's own random streams
         points = torch.randn(anchors, pixels, 3, generator=probe).to(self.device) * (0.3 * self.normalizer.radius)
         points = points + points.new_tensor(self.normalizer.centre)
@@ -200,9 +200,9 @@ class Trainer:
         workloads: dict = {}
         requested = {}
         if self.motion.learned:
-            workloads["mlp"], requested["mlp"] = mlp, cfg.bf16
+            workloads["mlp"], requested["mlp"] = mlp, cfg.runtime.bf16
         if isinstance(self.depth_model, ResidualDepth):
-            workloads["depth"], requested["depth"] = depth, cfg.bf16_depth
+            workloads["depth"], requested["depth"] = depth, cfg.runtime.bf16_depth
         shape = f"mlp {anchors}x{pixels} | depth {type(self.depth_model).__name__} {window}x{height}x{width}"
         choice = choose_precision(requested, workloads, self.device, shape)
         self.mlp.zero_grad(set_to_none=True)
@@ -227,8 +227,8 @@ class Trainer:
         paper's sum over pairs and pixels up to a constant factor.
         """
         cfg, data = self.config, self.inputs
-        frames = list(pair) if pair else list(range(start, min(start + cfg.window, data.frames)))
-        gaps = (pair[1] - pair[0],) if pair else cfg.gaps
+        frames = list(pair) if pair else list(range(start, min(start + cfg.schedule.window, data.frames)))
+        gaps = (pair[1] - pair[0],) if pair else cfg.schedule.gaps
         idx = torch.tensor(frames)
         if not train_depth and self._frozen_depth is not None:
             depth = self._frozen_depth[idx.to(self._frozen_depth.device)]
@@ -239,8 +239,8 @@ class Trainer:
         anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in gaps)]
         radius = self.normalizer.radius
         n_pixels = self.grid.shape[0]
-        count = cfg.pixels or n_pixels
-        if cfg.pixels:
+        count = cfg.schedule.pixels or n_pixels
+        if cfg.schedule.pixels:
             pix = torch.randint(0, n_pixels, (len(anchors), count), generator=self.generator)  # (A, P)
         else:
             pix = torch.arange(n_pixels).expand(len(anchors), n_pixels)
@@ -278,7 +278,7 @@ class Trainer:
             valid = valid & (z > self.near)  # on (or behind) the camera plane: no finite loss to score
             n_valid = valid.sum()  # the pure losses are means over valid pixels: back to sums for pooling
             sums["flow_2d"] = sums["flow_2d"] + losses.flow_2d(projected, target_uv, valid) * n_valid
-            if cfg.disparity_form == "log":
+            if cfg.losses.disparity_form == "log":
                 l_disp = losses.log_depth(z, depth_j, radius / self.median_depth, valid)
             else:
                 l_disp = losses.disparity(z, depth_j, radius, valid)
@@ -288,11 +288,12 @@ class Trainer:
             if k == 1:
                 self._first_step_terms(sums, counts, points[sel_t], flow3d, sel, anchors, local, depth,
                                        pix[sel_t], target_uv, beta, steps)
-        if cfg.anchor > 0 and train_depth:
+        if cfg.losses.anchor > 0 and train_depth:
             sums["anchor"], counts["anchor"] = self._anchor_term(idx, depth)
         out = {t: sums[t] / counts[t].clamp_min(1.0) for t in TERMS[1:]}
-        out["total"] = (out["flow_2d"] + cfg.alpha * out["disparity"] + beta * out["prior"]
-                        + (cfg.gamma * out["static"] if cfg.static_mask else 0.0) + cfg.anchor * out["anchor"])
+        w = cfg.losses  # the weights
+        out["total"] = (out["flow_2d"] + w.alpha * out["disparity"] + beta * out["prior"]
+                        + (w.gamma * out["static"] if w.static_mask else 0.0) + w.anchor * out["anchor"])
         return out
 
     def _anchor_term(self, idx: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
@@ -317,7 +318,7 @@ class Trainer:
                 continue
             reference = correction[f][~moving[f]].detach().median()
             deviation = correction[f][moving[f]] - reference
-            if self.config.anchor_form == "l1":  # smooth near 0, a constant pull beyond ANCHOR_SMOOTH
+            if self.config.losses.anchor_form == "l1":  # smooth near 0, a constant pull beyond ANCHOR_SMOOTH
                 cost = (deviation * deviation + ANCHOR_SMOOTH**2).sqrt() - ANCHOR_SMOOTH
             else:
                 cost = deviation * deviation
@@ -339,7 +340,7 @@ class Trainer:
                 sums["prior"] = sums["prior"] + per_pixel.sum()
                 counts["prior"] = counts["prior"] + per_pixel.numel()
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
-        if cfg.static_mask and moving is not None:
+        if cfg.losses.static_mask and moving is not None:
             static = torch.stack([~moving[anchors[n]] for n in sel]).flatten(1).gather(1, pix)
             mask = static.to(now.dtype)
             sums["static"] = sums["static"] + (losses.static_per_pixel(now, radius) * mask).sum()
@@ -383,7 +384,7 @@ class Trainer:
         cfg = self.config
         total = cfg.total_steps
         last_save = time.monotonic()
-        bar = Progress(f"optimize ({cfg.motion})", total, "steps", log, initial=self.step)
+        bar = Progress(f"optimize ({cfg.motion.model})", total, "steps", log, initial=self.step)
         end = total if stop_after is None else min(total, self.step + stop_after)
         while self.step < end:
             if _STOP.is_set():
@@ -398,15 +399,16 @@ class Trainer:
                 data = self.inputs
                 with torch.no_grad():
                     self._frozen_depth = torch.cat([self._depth(chunk, data.images[chunk], data.prior[chunk])
-                                                    for chunk in torch.arange(data.frames).split(cfg.window)])
+                                                    for chunk in torch.arange(data.frames).split(cfg.schedule.window)])
             elif not warmup:
                 self._frozen_depth = None
-            factor = lr_factor(self.step, cfg.warmup_steps, total, cfg.final_lr_fraction)
+            factor = lr_factor(self.step, cfg.warmup_steps, total, cfg.schedule.final_lr_fraction)
             for optimizer in (self.mlp_optimizer, self.depth_optimizer):
                 for group in optimizer.param_groups:
                     group["lr"] = group["base_lr"] * factor
             start, pair = self._draw()
-            values = self.window_losses(start, train_depth=not warmup, beta=0.0 if warmup else cfg.beta, pair=pair)
+            beta = 0.0 if warmup else cfg.losses.beta
+            values = self.window_losses(start, train_depth=not warmup, beta=beta, pair=pair)
             self.mlp_optimizer.zero_grad(set_to_none=True)
             self.depth_optimizer.zero_grad(set_to_none=True)
             if values["total"].requires_grad:
@@ -425,7 +427,7 @@ class Trainer:
                        {k[:4]: f"{record[k]:.3g}" for k in TERMS})
             if callback is not None and self.step % every == 0:
                 callback(self)
-            if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.checkpoint_minutes:
+            if checkpoint is not None and time.monotonic() - last_save > 60 * cfg.runtime.checkpoint_minutes:
                 self.save(checkpoint)
                 last_save = time.monotonic()
         last = self.history[-1] if self.history else None
@@ -437,11 +439,11 @@ class Trainer:
     def _draw(self) -> tuple[int, tuple[int, int] | None]:
         """A random window start, or with ``one_pair_per_step`` a random pair (i, i + k)."""
         n = self.inputs.frames
-        if not self.config.one_pair_per_step:
-            last = max(n - self.config.window, 0)
-            if not self.config.even_windows:
+        if not self.config.schedule.one_pair_per_step:
+            last = max(n - self.config.schedule.window, 0)
+            if not self.config.schedule.even_windows:
                 return int(torch.randint(0, last + 1, (1,), generator=self.generator)), None
-            start = int(torch.randint(1 - self.config.window, n, (1,), generator=self.generator))
+            start = int(torch.randint(1 - self.config.schedule.window, n, (1,), generator=self.generator))
             return min(max(start, 0), last), None
         pairs = sorted(self.inputs.flows)
         i, j = pairs[int(torch.randint(0, len(pairs), (1,), generator=self.generator))]
@@ -468,8 +470,8 @@ class Trainer:
             changed = sorted(k for k, v in self.config.identity().items() if saved.get(k) != v)
             raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
                              "rerun without --resume or delete the checkpoint")
-        moved = {k: (saved.get(k), getattr(self.config, k)) for k in RUNTIME_FIELDS if saved.get(k) != getattr(
-            self.config, k)}
+        now = self.config.to_dict()
+        moved = {k: (saved.get(k), now[k]) for k in RUNTIME_FIELDS if saved.get(k) != now[k]}
         if moved:
             log.info("continuing %s with other run settings: %s", path,
                      ", ".join(f"{k} {a} -> {b}" for k, (a, b) in moved.items()))

@@ -18,12 +18,34 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from dynadepth.geometry import resize_intrinsics
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
 from dynadepth.io.errors import FormatError
-from dynadepth.io.sintel import read_cam
+from dynadepth.io.sintel import frame_name, read_cam
 
 log = logging.getLogger(__name__)
 
+
+
+COLMAP_PIXEL_OFFSET = 0.5
+"""COLMAP puts the centre of the top-left pixel at (0.5, 0.5), dynadepth at (0, 0): COLMAP = ours + this."""
+
+
+def to_colmap(uv):
+    """Pixel coordinates (or a principal point) in COLMAP's convention."""
+    return np.asarray(uv, float) + COLMAP_PIXEL_OFFSET
+
+
+def from_colmap(xy) -> np.ndarray:
+    """COLMAP pixel coordinates (or a principal point) in dynadepth's convention."""
+    return np.asarray(xy, float) - COLMAP_PIXEL_OFFSET
+
+
+def K_from_colmap(camera) -> np.ndarray:
+    """The 3x3 intrinsics of a pycolmap camera in dynadepth's pixel convention."""
+    K = np.array(camera.calibration_matrix(), float)
+    K[:2, 2] = from_colmap(K[:2, 2])
+    return K
 
 @dataclass
 class Cameras:
@@ -64,12 +86,7 @@ class Cameras:
 
     def resized(self, height: int, width: int) -> Cameras:
         """Intrinsics for another resolution of the same images (pixel-centre convention)."""
-        sx, sy = width / self.width, height / self.height
-        K = self.K.copy()
-        K[:, 0, 0] *= sx
-        K[:, 1, 1] *= sy
-        K[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
-        K[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
+        K = resize_intrinsics(self.K, width / self.width, height / self.height)
         return Cameras(K, self.world_from_cam.copy(), list(self.names), width, height, self.registered.copy(),
                        self.source, self.scale, dict(self.extra))
 
@@ -112,7 +129,7 @@ def load_json(path: Path) -> Cameras:
         K = np.array([f["K"] for f in frames], float)
         extra = {k: v for k, v in data.items() if k not in ("width", "height", "frames", "source", "scale")}
         return Cameras(K, np.array([f["world_from_cam"] for f in frames], float),
-                       [f.get("name", f"frame_{i + 1:04d}") for i, f in enumerate(frames)], int(data["width"]),
+                       [f.get("name", frame_name(i)) for i, f in enumerate(frames)], int(data["width"]),
                        int(data["height"]), np.array([f.get("registered", True) for f in frames], bool),
                        data.get("source", str(path)), float(data.get("scale", 1.0)), extra)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
@@ -197,8 +214,7 @@ def colmap_lens(path: Path) -> Lens | None:
         coefficients = np.zeros(8 if model == "FULL_OPENCV" else 4)
         for value, slot in zip(extra, COLMAP_TO_OPENCV[model], strict=True):
             coefficients[slot] = value
-        K = np.array(camera.calibration_matrix(), float)
-        K[:2, 2] -= 0.5  # COLMAP's pixel-corner convention to ours
+        K = K_from_colmap(camera)
         lenses.append(Lens(K, coefficients, (camera.width, camera.height), model))
     lenses = [lens for lens in lenses if np.any(lens.distortion != 0)]
     if not lenses:
@@ -235,8 +251,7 @@ def from_reconstruction(recon, names: list[str], source: str, source_stems: list
             continue
         camera = recon.cameras[image.camera_id]
         width, height = camera.width, camera.height
-        Kc = np.array(camera.calibration_matrix(), float)
-        Kc[:2, 2] -= 0.5  # COLMAP puts the top-left pixel's centre at (0.5, 0.5)
+        Kc = K_from_colmap(camera)
         cam_from_world = np.eye(4)
         cam_from_world[:3] = np.array(image.cam_from_world().matrix())
         K[i], poses[i], registered[i] = Kc, np.linalg.inv(cam_from_world), True
@@ -321,7 +336,7 @@ def write_colmap_text(cams: Cameras, folder: Path) -> None:
     cam_lines = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[] (written by dynadepth)"]
     img_lines = ["# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME / POINTS2D (none)"]
     for i in range(len(cams)):
-        fx, fy, cx, cy = cams.K[i, 0, 0], cams.K[i, 1, 1], cams.K[i, 0, 2] + 0.5, cams.K[i, 1, 2] + 0.5
+        (fx, fy), (cx, cy) = (cams.K[i, 0, 0], cams.K[i, 1, 1]), to_colmap(cams.K[i, :2, 2])
         cam_lines.append(f"{i + 1} PINHOLE {cams.width} {cams.height} {fx:.9f} {fy:.9f} {cx:.9f} {cy:.9f}")
         cam_from_world = np.linalg.inv(cams.world_from_cam[i])
         qx, qy, qz, qw = Rotation.from_matrix(cam_from_world[:3, :3]).as_quat()

@@ -36,10 +36,6 @@ from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
 
-VERSION = 3
-"""Bumped when an estimator's settings change, so that workspaces recompute their flow."""
-
-
 FB_THRESHOLD = 1.0
 """Forward-backward disagreement (pixels) above which a pixel counts as occluded."""
 

@@ -18,9 +18,11 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
+from dynadepth.geometry import resize_intrinsics
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_image, write_image
+from dynadepth.io.sintel import frame_name
 
 log = logging.getLogger(__name__)
 
@@ -61,11 +63,7 @@ class Selection:
             if abs((width / w0) / (height / h0) - 1) > 0.01:
                 raise ValueError(f"the lens to undistort with is for {w0}x{h0} images, the input is {width}x{height}, "
                                  "a different aspect ratio: give the model made from these frames")
-            K = K.copy()
-            K[0] *= width / w0
-            K[1] *= height / h0
-            K[0, 2] += 0.5 * width / w0 - 0.5
-            K[1, 2] += 0.5 * height / h0 - 0.5
+            K = resize_intrinsics(K, width / w0, height / h0)
         return K, coefficients
 
 
@@ -241,7 +239,7 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     (height, width), (h, w) = first["size"], first["working"]
     records = []
     for k, (image, index, t) in enumerate(zip(images, kept, times, strict=True)):
-        name = f"frame_{k + 1:04d}"
+        name = frame_name(k)
         write_image(out / f"{name}.png", image)
         records.append({"index": k, "name": name, "source_index": index, "time": t,
                         "source_file": str(files[k]) if files else None})

@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dynadepth.geometry import np_pixel_rays
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
 from dynadepth.prepare.flow import load_flow
@@ -122,7 +123,7 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
         t = t.ravel()
     else:
         R, t = pose
-    rays = np.linalg.inv(K) @ np.concatenate([p, np.ones((len(p), 1))], axis=1).T  # (3, HW), z = 1
+    rays = np_pixel_rays(p, K).T  # (3, HW), z = 1
     rotated = R @ rays
     z = depth.reshape(-1).astype(np.float64)
 

@@ -228,10 +228,6 @@ def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str]
 SPARSE_OUTLIER_RATIO = 20.0
 """Sparse SfM depths more than this factor from the frame's median depth are dropped before densifying."""
 
-PRIOR_VERSION = 2
-"""Bumped when a prior's computation changes, so that workspaces recompute their prior stage."""
-
-
 def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.ndarray | None,
             downscale: int = 2, smooth: float = 1.0, sigma: float = 0.06,
             outlier_ratio: float = SPARSE_OUTLIER_RATIO) -> np.ndarray:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.prepare.cameras import Cameras, from_reconstruction
+from dynadepth.prepare.cameras import Cameras, K_from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.sfm import colmap_log, write_sparse_depth
 
@@ -140,8 +140,7 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
         return None
     camera = next(iter(recon.cameras.values()))
     size = (camera.height, camera.width)
-    K = np.array(camera.calibration_matrix(), float)
-    K[:2, 2] -= 0.5  # COLMAP's pixel centres are at +0.5
+    K = K_from_colmap(camera)
     cam_from_world = np.repeat(np.eye(4)[None], len(names), axis=0)
     for i, name in enumerate(names):
         if usable[i]:
@@ -174,7 +173,7 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
         elements = []
         for m in np.flatnonzero(frames[t] >= 0):
             i = int(frames[t, m])
-            keypoints[i].append(xy[t, m].astype(float) + 0.5)
+            keypoints[i].append(to_colmap(xy[t, m]))
             elements.append((i, len(keypoints[i]) - 1))
         tracks.append((X[t], elements, False))
     image_ids = {}

@@ -18,6 +18,8 @@ import logging
 
 import numpy as np
 
+from dynadepth.geometry import np_pixel_rays, np_project
+
 log = logging.getLogger(__name__)
 
 
@@ -34,8 +36,8 @@ def triangulate_from_flow(flow: np.ndarray, valid: np.ndarray, K_i: np.ndarray, 
     ys, xs = np.divmod(idx, w)
     p = np.stack([xs, ys], axis=1).astype(np.float64)
     q = p + flow.reshape(-1, 2)[idx].astype(np.float64)
-    ray_i = T_i[:3, :3] @ (np.linalg.inv(K_i) @ np.c_[p, np.ones(len(p))].T)  # world directions
-    ray_j = T_j[:3, :3] @ (np.linalg.inv(K_j) @ np.c_[q, np.ones(len(q))].T)
+    ray_i = T_i[:3, :3] @ np_pixel_rays(p, K_i).T  # world directions (3, N)
+    ray_j = T_j[:3, :3] @ np_pixel_rays(q, K_j).T
     ci, cj = T_i[:3, 3], T_j[:3, 3]
     # Closest points of the two rays: solve [ri, -rj] [a, b]^T = cj - ci per point.
     d = cj - ci
@@ -51,9 +53,7 @@ def triangulate_from_flow(flow: np.ndarray, valid: np.ndarray, K_i: np.ndarray, 
     cos = np.sum(ray_i * ray_j, 0) / np.sqrt(a11 * a22)
     angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
     # ray_i has unit camera-z, so a is the depth in frame i.
-    cam_j = np.linalg.inv(T_j) @ np.vstack([X, np.ones(X.shape[1])])
-    proj = K_j @ cam_j[:3]
-    err = np.linalg.norm(proj[:2] / np.maximum(proj[2], 1e-9) - q.T, axis=0)
+    err = np.linalg.norm(np_project(X.T, K_j, T_j)[0] - q, axis=1)
     keep = ok & (a > 0) & (b > 0) & (angle > min_angle_deg) & (err < max_error_px)
     return p[keep].astype(np.float32), a[keep].astype(np.float32)
 

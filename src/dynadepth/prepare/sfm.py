@@ -26,7 +26,7 @@ import numpy as np
 
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.images import write_image
-from dynadepth.prepare.cameras import Cameras, from_reconstruction
+from dynadepth.prepare.cameras import Cameras, from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
@@ -139,20 +139,21 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     image_names = [f"{n}.png" for n in names]
     pycolmap.set_random_seed(0)
     reader = pycolmap.ImageReaderOptions()
+    centre = ((width - 1) / 2, (height - 1) / 2)  # a guessed principal point: the image centre
     if K is not None:
         reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
+        reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], *to_colmap(K[:2, 2])))
     else:
         reader.camera_model = "SIMPLE_PINHOLE"
         if focal is not None:  # a self-calibrated start; bundle adjustment refines it
-            reader.camera_params = f"{focal:.6f},{(width - 1) / 2 + 0.5:.6f},{(height - 1) / 2 + 0.5:.6f}"
+            reader.camera_params = ",".join(f"{v:.6f}" for v in (focal, *to_colmap(centre)))
     database = work / "database.db"
     shutil.copyfile(_feature_database(frames_dir, image_names, masks, work, reader, threads), database)
     if K is None and focal is not None:  # this try's focal start, on the features and matches of the first
         db = pycolmap.Database.open(str(database))
         try:
             for camera in db.read_all_cameras():
-                camera.params = [focal, (width - 1) / 2 + 0.5, (height - 1) / 2 + 0.5]
+                camera.params = [focal, *to_colmap(centre)]
                 camera.has_prior_focal_length = True
                 db.update_camera(camera)
         finally:
@@ -373,7 +374,7 @@ def write_sparse_depth(recon, names: list[str], folder: Path, keep: set[int] | N
                 X = recon.points3D[p.point3D_id].xyz
                 z = T[2, :3] @ X + T[2, 3]
                 if z > 0:
-                    uv.append(np.asarray(p.xy) - 0.5)
+                    uv.append(from_colmap(p.xy))
                     depth.append(z)
         save_npz(folder / f"{name}.npz", uv=np.array(uv, np.float32).reshape(-1, 2),
                  depth=np.array(depth, np.float32))

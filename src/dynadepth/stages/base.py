@@ -96,12 +96,12 @@ class Run:
     @cached_property
     def gaps(self) -> tuple[int, ...]:
         """The flow gaps computed: the training's and the masks'."""
-        return tuple(sorted(set(self.config.gaps) | set(MASK_GAPS)))
+        return tuple(sorted(set(self.config.schedule.gaps) | set(MASK_GAPS)))
 
     @cached_property
     def device(self) -> str:
         """Flow, prior and training networks run on one device."""
-        return str(resolve_device(self.config.device))
+        return str(resolve_device(self.config.runtime.device))
 
     @property
     def prior_after_cameras(self) -> bool:
@@ -127,5 +127,9 @@ class Stage:
     settings: Callable[[Run], dict]
     after: Callable[[Run], tuple[str, ...]]
     compute: Callable[[Run], None]
+    version: int | None = None  # bumped when what the stage computes changes: workspaces then recompute it
     notes: Callable[[Run], dict] | None = None  # recorded beside the settings, not fingerprinted
-    skipped: Callable[[Run], None] | None = None  # called when the stage is up to date
+
+    def fingerprinted(self, run: Run) -> dict:
+        """The settings recorded and fingerprinted in WS/stages.json: the stage's own, and its version."""
+        return self.settings(run) | ({"version": self.version} if self.version is not None else {})

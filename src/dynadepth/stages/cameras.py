@@ -24,15 +24,11 @@ from dynadepth.stages.masks import camera_motion_record, self_calibrated
 
 log = logging.getLogger(__name__)
 
-REFINE_VERSION = "flow tracks 2"
-"""The cameras stage's pose refinement, recorded in its settings: a change reruns the stage."""
-
-
 def settings(run: Run) -> dict:
     options = run.options
     out = {"cameras": options.cameras, "intrinsics": options.intrinsics}
     if options.cameras == "sfm":
-        out["refine"] = REFINE_VERSION if options.refine_cameras else None
+        out["refine"] = options.refine_cameras  # with the flow's tracks (prepare/refine.py)
     if options.cameras not in ("sfm", "gt") and Path(options.cameras).exists():
         out["content"] = content_digest(Path(options.cameras))
     return out
@@ -158,4 +154,4 @@ def _refine_masks(run: Run, masks: np.ndarray, cams: cam_io.Cameras) -> np.ndarr
     return refined
 
 
-STAGE = Stage("cameras", settings, after, compute)
+STAGE = Stage("cameras", settings, after, compute, version=2)  # 2: the flow-track refinement's second form

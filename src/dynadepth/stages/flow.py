@@ -12,7 +12,7 @@ from dynadepth.stages.base import Run, Stage
 
 def settings(run: Run) -> dict:
     options = run.options
-    out = {"estimator": options.flow, "gaps": list(run.gaps), "version": flow_io.VERSION}
+    out = {"estimator": options.flow, "gaps": list(run.gaps)}
     if options.flow == "gt":
         out["ground_truth_pairs"] = "source_index"  # earlier versions paired workspace indices
     weights = options.flow.partition(":")[2]
@@ -31,4 +31,4 @@ def compute(run: Run) -> None:
                              run.options.flow_size)
 
 
-STAGE = Stage("flow", settings, after=lambda run: ("frames",), compute=compute)
+STAGE = Stage("flow", settings, after=lambda run: ("frames",), compute=compute, version=3)

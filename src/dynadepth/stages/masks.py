@@ -21,9 +21,6 @@ from dynadepth.stages.base import Run, Stage
 
 log = logging.getLogger(__name__)
 
-MASKS_VERSION = 2
-"""The masks stage's own version: 2 added the overlays and the camera-motion classification."""
-
 CAMERA_MOTION_FILE = "camera_motion.json"
 """WS/masks/camera_motion.json: the camera-motion class with its evidence, and how overlays were found."""
 
@@ -32,7 +29,7 @@ def settings(run: Run) -> dict:
     options = run.options
     out = {"masks": str(Path(options.masks).resolve()) if options.masks else "auto",
            "intrinsics": options.intrinsics, "overlay": options.overlay_mask,
-           "camera_motion": options.camera_motion, "version": MASKS_VERSION}
+           "camera_motion": options.camera_motion}
     if options.masks and Path(options.masks).is_dir():
         out["content"] = content_digest(Path(options.masks))
     if options.overlay_mask not in ("auto", "none") and Path(options.overlay_mask).is_file():
@@ -97,4 +94,4 @@ def self_calibrated(ws: Workspace, names: list[str], size: tuple[int, int], gaps
     return cam_io.intrinsics_matrix(focal, focal, (size[1] - 1) / 2, (size[0] - 1) / 2)
 
 
-STAGE = Stage("masks", settings, after, compute)
+STAGE = Stage("masks", settings, after, compute, version=2)  # 2: overlays and the camera-motion class

@@ -54,7 +54,7 @@ def adjusted_for_cameras(ws: Workspace, config: TrainConfig, fields_set: tuple[s
 
 def compute(run: Run) -> None:
     ws, config, options = run.ws, run.config, run.options
-    inputs = load_workspace(ws, config.gaps, options.gt)
+    inputs = load_workspace(ws, config.schedule.gaps, options.gt)
     trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior))
     runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
     atomic_write_json(ws.path("runtime.json"), runtime)
@@ -85,22 +85,23 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     """The configured depth model. ``finetune`` fine-tunes the prior's own network when the prior is one
     (hf:MODEL, midas:CHECKPOINT: step 0 reproduces the prior); otherwise (simulated, folder, sfm priors)
     a :class:`SmallDepthNet` first fitted to the prior stands in for it (cached in
-    ws/checkpoints/prior_network.pt). Seeded with ``config.seed``, so that a run's result depends on its
+    ws/checkpoints/prior_network.pt). Seeded with ``config.schedule.seed``, so that a run's result depends on its
     settings only, not on what drew random numbers before it."""
-    torch.manual_seed(config.seed)
-    if config.depth_model == "residual":
+    torch.manual_seed(config.schedule.seed)
+    if config.depth.model == "residual":
         return residual_depth_model(inputs.frames, config)
-    if config.depth_model != "finetune":
-        raise ValueError(f"unknown depth model {config.depth_model!r}; use residual or finetune")
+    if config.depth.model != "finetune":
+        raise ValueError(f"unknown depth model {config.depth.model!r}; use residual or finetune")
     kind, arg = priors.parse_spec(prior)
     if kind in ("hf", "midas"):
         return FinetuneDepth(load_network(kind, arg))
-    network = SmallDepthNet(width=config.residual_width)
+    network = SmallDepthNet(width=config.depth.residual_width)
     cache = ws / "checkpoints" / "prior_network.pt"
     if cache.is_file():
         network.load_state_dict(torch.load(cache, map_location="cpu"))
     else:
-        error = fit_to_prior(network, inputs.images, inputs.prior, steps=config.prior_fit_steps, seed=config.seed)
+        error = fit_to_prior(network, inputs.images, inputs.prior, steps=config.depth.prior_fit_steps,
+                             seed=config.schedule.seed)
         log.info("fitted the stand-in network to the prior: mean |log error| %.3f", error)
         with atomic_path(cache) as tmp:
             torch.save(network.state_dict(), tmp)

@@ -18,7 +18,7 @@ from dynadepth.stages.base import Run, Stage
 def settings(run: Run) -> dict:
     options = run.options
     kind, arg = priors.parse_spec(options.prior)
-    out = {"spec": options.prior, "kind": options.prior_kind or "depth", "version": priors.PRIOR_VERSION}
+    out = {"spec": options.prior, "kind": options.prior_kind or "depth"}
     folder = _folder(run, kind, arg)
     if folder is not None and folder.is_dir():  # recomputed priors in the same folder are noticed
         out["content"] = content_digest(folder)
@@ -72,4 +72,4 @@ def _fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarra
     return depth
 
 
-STAGE = Stage("prior", settings, after, compute)
+STAGE = Stage("prior", settings, after, compute, version=2)

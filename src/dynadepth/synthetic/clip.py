@@ -14,7 +14,15 @@ from tqdm import tqdm
 from dynadepth.io.atomic import atomic_write_json, save_npy, save_npz
 from dynadepth.io.colormap import colorize_depth, colorize_flow
 from dynadepth.io.images import to_uint8, write_image
-from dynadepth.io.sintel import EXACT_FLOW_DIR, EXACT_SCENE_FLOW_DIR, pair_file, write_cam, write_dpt, write_flo
+from dynadepth.io.sintel import (
+    EXACT_FLOW_DIR,
+    EXACT_SCENE_FLOW_DIR,
+    frame_name,
+    pair_file,
+    write_cam,
+    write_dpt,
+    write_flo,
+)
 from dynadepth.io.video import write_video
 from dynadepth.synthetic.prior import PriorConfig, simulate_prior
 from dynadepth.synthetic.scene import Scene, logo_overlay
@@ -28,11 +36,6 @@ training's and the motion masks' gaps at stride 1."""
 
 SCENE_FLOW_GAPS = (1, 8)
 """Frame gaps of the exact scene flow a synthetic folder holds (the runs score their scene flow there)."""
-
-
-def frame_name(i: int) -> str:
-    """Sintel file stem of 0-based frame i: frame_0001 is frame 0."""
-    return f"frame_{i + 1:04d}"
 
 
 @dataclass

@@ -1,0 +1,40 @@
+"""The nested training config: five sections, fields named flat or as section.field, the runtime section
+outside the run's identity."""
+
+import pytest
+
+from dynadepth.config import PRESETS, SECTIONS, TrainConfig, locate, make_config
+
+
+def test_every_field_has_one_home_and_one_flat_name():
+    config = TrainConfig()
+    flat = config.to_dict()
+    assert len(flat) == sum(len(vars(getattr(config, s))) for s in SECTIONS)  # no name shared by two sections
+    for name in flat:
+        section, leaf = locate(name)
+        assert getattr(getattr(config, section), leaf) == (tuple(flat[name]) if isinstance(flat[name], list)
+                                                           else flat[name])
+    assert locate("motion") == ("motion", "model") and locate("depth_model") == ("depth", "model")
+    for preset in PRESETS.values():  # every preset names real fields
+        assert all(locate(k) for k in preset)
+
+
+def test_set_takes_flat_and_dotted_names_and_refuses_others():
+    config = make_config("fast", ["alpha=0.5", "schedule.pixels=64", "motion=static"])
+    assert config.losses.alpha == 0.5 and config.schedule.pixels == 64 and config.motion.model == "static"
+    assert config.losses.beta == PRESETS["fast"]["beta"]  # the preset's value where nothing was set
+    with pytest.raises(ValueError, match="--set 'nonsense=1'"):
+        make_config("fast", ["nonsense=1"])
+    with pytest.raises(ValueError, match="--set 'losses.pixels=1'"):
+        make_config("fast", ["losses.pixels=1"])  # a real field, but not in that section
+    with pytest.raises(ValueError, match="motion='spline'"):
+        make_config("fast", motion="spline")
+
+
+def test_the_identity_is_every_section_but_runtime():
+    config = make_config("fast")
+    moved = config.replace(device="cpu:0", checkpoint_minutes=0.5, bf16="false")
+    assert moved.identity() == config.identity() and moved.to_dict() != config.to_dict()
+    changed = config.replace(alpha=0.2)
+    assert changed.identity() != config.identity() and changed.losses.alpha == 0.2 and config.losses.alpha == 0.1
+    assert set(config.to_dict()) - set(config.identity()) == {"bf16", "bf16_depth", "device", "checkpoint_minutes"}
