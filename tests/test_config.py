@@ -25,7 +25,7 @@ def test_set_takes_flat_and_dotted_names_and_refuses_others():
     assert config.losses.beta == PRESETS["fast"]["beta"]  # the preset's value where nothing was set
     with pytest.raises(ValueError, match="--set 'nonsense=1'"):
         make_config("fast", ["nonsense=1"])
-    with pytest.raises(ValueError, match="--set 'losses.pixels=1'"):
+    with pytest.raises(ValueError, match=r"--set 'losses\.pixels=1'"):
         make_config("fast", ["losses.pixels=1"])  # a real field, but not in that section
     with pytest.raises(ValueError, match="motion='spline'"):
         make_config("fast", motion="spline")

@@ -19,6 +19,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -136,6 +137,35 @@ def _sample_map(image: Tensor, uv: Tensor) -> tuple[Tensor, Tensor]:
     return sampled[0, :, 0].T, inside[0, 0]
 
 
+@dataclass
+class Window:
+    """One window of frames as a training step scores it."""
+
+    gaps: tuple[int, ...]  # the gaps scored
+    idx: Tensor  # (F,) frame indices
+    local: dict[int, int]  # frame index -> row of depth
+    depth: Tensor  # (F, 1, H, W)
+    anchors: list[int]  # frames with a pair inside the window
+    pix: Tensor  # (A, P) sampled pixel indices of each anchor
+    uv: Tensor  # (A, P, 2) their pixel coordinates
+    points: Tensor  # (A, P, 3) their world points
+    steps: list[Tensor]  # the motion model's unrolling: steps[s] is S_{a->a+s+1}, [] when it has none
+
+
+@dataclass
+class Pairs:
+    """A window's pairs at one gap k: anchors[sel] -> anchors[sel] + k, over the anchors' sampled pixels."""
+
+    sel: list[int]  # rows of Window.anchors
+    pix: Tensor  # (S, P)
+    target_uv: Tensor  # (S, P, 2) x + v_ij(x)
+    target_depth: Tensor  # (S, P) D_j at the flow target
+    valid: Tensor  # (S, P) bool: not occluded, inside frame j, in front of camera j
+    flow3d: Tensor  # (S, P, 3) S_{i->j}
+    projected: Tensor  # (S, P, 2) the moved points in camera j
+    z: Tensor  # (S, P) their depth there
+
+
 class Trainer:
     """Owns the models, optimisers, sampling RNG and step counter; checkpointable and resumable."""
 
@@ -226,6 +256,38 @@ class Trainer:
         Each term is the mean over every (pair, sampled pixel) where it is defined, an estimate of the
         paper's sum over pairs and pixels up to a constant factor.
         """
+        cfg = self.config
+        win = self._window(start, train_depth, pair)
+        radius = self.normalizer.radius
+        sums = {t: win.points.new_zeros(()) for t in TERMS}
+        counts = {t: win.points.new_zeros(()) for t in TERMS}
+        for k in win.gaps:
+            pairs = self._pairs(win, k)
+            if pairs is None:
+                continue
+            valid, z, depth_j = pairs.valid, pairs.z, pairs.target_depth
+            n_valid = valid.sum()  # the pure losses are means over valid pixels: back to sums for pooling
+            sums["flow_2d"] = sums["flow_2d"] + losses.flow_2d(pairs.projected, pairs.target_uv, valid) * n_valid
+            if cfg.losses.disparity_form == "log":
+                l_disp = losses.log_depth(z, depth_j, radius / self.median_depth, valid)
+            else:
+                l_disp = losses.disparity(z, depth_j, radius, valid)
+            sums["disparity"] = sums["disparity"] + l_disp * n_valid
+            counts["flow_2d"] = counts["flow_2d"] + n_valid
+            counts["disparity"] = counts["disparity"] + n_valid
+            if k == 1:
+                self._first_step_terms(sums, counts, win, pairs, beta)
+        if cfg.losses.anchor > 0 and train_depth:
+            sums["anchor"], counts["anchor"] = self._anchor_term(win.idx, win.depth)
+        out = {t: sums[t] / counts[t].clamp_min(1.0) for t in TERMS[1:]}
+        w = cfg.losses  # the weights
+        out["total"] = (out["flow_2d"] + w.alpha * out["disparity"] + beta * out["prior"]
+                        + (w.gamma * out["static"] if w.static_mask else 0.0) + w.anchor * out["anchor"])
+        return out
+
+    def _window(self, start: int, train_depth: bool, pair: tuple[int, int] | None) -> Window:
+        """The window's frames and depth, its anchors' sampled pixels and world points, and the motion
+        model's unrolling from them (one per anchor, as far as its longest pair)."""
         cfg, data = self.config, self.inputs
         frames = list(pair) if pair else list(range(start, min(start + cfg.schedule.window, data.frames)))
         gaps = (pair[1] - pair[0],) if pair else cfg.schedule.gaps
@@ -237,7 +299,6 @@ class Trainer:
                 depth = self._depth(idx, data.images[idx], data.prior[idx])  # (F, 1, H, W)
         local = {f: n for n, f in enumerate(frames)}
         anchors = [a for a in frames if any((a, a + k) in data.flows and a + k in local for k in gaps)]
-        radius = self.normalizer.radius
         n_pixels = self.grid.shape[0]
         count = cfg.schedule.pixels or n_pixels
         if cfg.schedule.pixels:
@@ -251,50 +312,36 @@ class Trainer:
         points = unproject_points(uv, depth_a, data.K[anchors], data.world_from_cam[anchors])  # (A, P, 3)
         anchor_t = torch.tensor(anchors, dtype=points.dtype, device=self.device)[:, None]  # (A, 1)
         steps = self.motion.unrolled(points, anchor_t, unroll_lengths(anchors, local, gaps)) or []
+        return Window(gaps, idx, local, depth, anchors, pix, uv, points, steps)
 
-        sums = {t: points.new_zeros(()) for t in TERMS}
-        counts = {t: points.new_zeros(()) for t in TERMS}
-        for k in gaps:
-            sel = [n for n, a in enumerate(anchors) if a + k in local and (a, a + k) in data.flows]
-            if not sel:
-                continue
-            targets = [anchors[n] + k for n in sel]
-            sel_t = torch.tensor(sel)
-            flow = torch.stack([data.flows[(anchors[n], anchors[n] + k)] for n in sel]).flatten(1, 2)  # (S, HW, 2)
-            target_uv = uv[sel_t] + flow.gather(1, pix[sel_t, :, None].expand(-1, -1, 2))
-            valid = torch.stack([data.valid[(anchors[n], anchors[n] + k)] for n in sel]).flatten(1)
-            valid = valid.gather(1, pix[sel_t])
-            sampled, inside = backward_warp(depth[[local[j] for j in targets]], target_uv[:, None])
-            depth_j = sampled[:, 0, 0]  # (S, P)
-            valid = valid & inside[:, 0]
-            K_j, pose_j = data.K[targets], data.world_from_cam[targets]
-            if steps:
-                flow3d = steps[k - 1][sel_t]
-            else:
-                target_points = unproject_points(target_uv, depth_j, K_j, pose_j)  # X_j(p_ij(x))
-                # analytic and static motion depend only on the points, not on the frame indices
-                flow3d = self.motion.scene_flow(points[sel_t], anchors[0], anchors[0] + k, target_points)
-            projected, z = project(points[sel_t] + flow3d, K_j, pose_j)
-            valid = valid & (z > self.near)  # on (or behind) the camera plane: no finite loss to score
-            n_valid = valid.sum()  # the pure losses are means over valid pixels: back to sums for pooling
-            sums["flow_2d"] = sums["flow_2d"] + losses.flow_2d(projected, target_uv, valid) * n_valid
-            if cfg.losses.disparity_form == "log":
-                l_disp = losses.log_depth(z, depth_j, radius / self.median_depth, valid)
-            else:
-                l_disp = losses.disparity(z, depth_j, radius, valid)
-            sums["disparity"] = sums["disparity"] + l_disp * n_valid
-            counts["flow_2d"] = counts["flow_2d"] + n_valid
-            counts["disparity"] = counts["disparity"] + n_valid
-            if k == 1:
-                self._first_step_terms(sums, counts, points[sel_t], flow3d, sel, anchors, local, depth,
-                                       pix[sel_t], target_uv, beta, steps)
-        if cfg.losses.anchor > 0 and train_depth:
-            sums["anchor"], counts["anchor"] = self._anchor_term(idx, depth)
-        out = {t: sums[t] / counts[t].clamp_min(1.0) for t in TERMS[1:]}
-        w = cfg.losses  # the weights
-        out["total"] = (out["flow_2d"] + w.alpha * out["disparity"] + beta * out["prior"]
-                        + (w.gamma * out["static"] if w.static_mask else 0.0) + w.anchor * out["anchor"])
-        return out
+    def _pairs(self, win: Window, k: int) -> Pairs | None:
+        """The window's pairs at gap k: flow targets, the target frame's depth there, the scene flow and
+        the anchors' points moved by it into the target cameras; None when the window has none."""
+        data = self.inputs
+        sel = [n for n, a in enumerate(win.anchors) if a + k in win.local and (a, a + k) in data.flows]
+        if not sel:
+            return None
+        targets = [win.anchors[n] + k for n in sel]
+        sel_t = torch.tensor(sel)
+        pix = win.pix[sel_t]
+        flow = torch.stack([data.flows[(win.anchors[n], win.anchors[n] + k)] for n in sel]).flatten(1, 2)  # (S, HW, 2)
+        target_uv = win.uv[sel_t] + flow.gather(1, pix[:, :, None].expand(-1, -1, 2))
+        valid = torch.stack([data.valid[(win.anchors[n], win.anchors[n] + k)] for n in sel]).flatten(1)
+        valid = valid.gather(1, pix)
+        sampled, inside = backward_warp(win.depth[[win.local[j] for j in targets]], target_uv[:, None])
+        depth_j = sampled[:, 0, 0]  # (S, P)
+        valid = valid & inside[:, 0]
+        K_j, pose_j = data.K[targets], data.world_from_cam[targets]
+        points = win.points[sel_t]
+        if win.steps:
+            flow3d = win.steps[k - 1][sel_t]
+        else:
+            target_points = unproject_points(target_uv, depth_j, K_j, pose_j)  # X_j(p_ij(x))
+            # analytic and static motion depend only on the points, not on the frame indices
+            flow3d = self.motion.scene_flow(points, win.anchors[0], win.anchors[0] + k, target_points)
+        projected, z = project(points + flow3d, K_j, pose_j)
+        valid = valid & (z > self.near)  # on (or behind) the camera plane: no finite loss to score
+        return Pairs(sel, pix, target_uv, depth_j, valid, flow3d, projected, z)
 
     def _anchor_term(self, idx: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
         """(sum, count) of L_anchor over the window's moving pixels: rho(c(x) - m_i), c = log(D / prior) the
@@ -326,44 +373,46 @@ class Trainer:
             count = count + deviation.numel()
         return total, count
 
-    def _first_step_terms(self, sums, counts, points, now, sel, anchors, local, depth, pix, target_uv, beta, steps):
+    def _first_step_terms(self, sums: dict, counts: dict, win: Window, pairs: Pairs, beta: float) -> None:
         """L_prior (constant velocity over steps i->i+1->i+2) and L_static, on the gap-1 pairs."""
         cfg, data = self.config, self.inputs
         radius = self.normalizer.radius
+        now, sel = pairs.flow3d, pairs.sel
         if beta > 0:
-            if steps:  # the unrolling's second step is G(X_i + S_{i,i+1}, i+1)
-                nxt, ok = steps[1][sel] - steps[0][sel], torch.ones(len(sel), dtype=torch.bool, device=self.device)
+            if win.steps:  # the unrolling's second step is G(X_i + S_{i,i+1}, i+1)
+                nxt = win.steps[1][sel] - win.steps[0][sel]
+                ok = torch.ones(len(sel), dtype=torch.bool, device=self.device)
             else:
-                nxt, ok = self._analytic_next(anchors, sel, local, depth, target_uv)
+                nxt, ok = self._analytic_next(win, pairs)
             if nxt is not None and ok.any():
                 per_pixel = losses.constant_velocity_per_pixel(now, nxt, radius)[ok]
                 sums["prior"] = sums["prior"] + per_pixel.sum()
                 counts["prior"] = counts["prior"] + per_pixel.numel()
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
         if cfg.losses.static_mask and moving is not None:
-            static = torch.stack([~moving[anchors[n]] for n in sel]).flatten(1).gather(1, pix)
+            static = torch.stack([~moving[win.anchors[n]] for n in sel]).flatten(1).gather(1, pairs.pix)
             mask = static.to(now.dtype)
             sums["static"] = sums["static"] + (losses.static_per_pixel(now, radius) * mask).sum()
             counts["static"] = counts["static"] + mask.sum()
 
-    def _analytic_next(self, anchors, sel, local, depth, target_uv):
+    def _analytic_next(self, win: Window, pairs: Pairs):
         """Analytic S_{i+1->i+2} at p_{i->i+1}(x), where frames i+1 and i+2 and their flow exist."""
-        data = self.inputs
-        ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows for n in sel],
-                          device=self.device)
+        data, anchors, local = self.inputs, win.anchors, win.local
+        ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows
+                           for n in pairs.sel], device=self.device)
         if not self.motion.reads_flow or not ok.any():
             return None, ok
         rows = []
-        for row, n in enumerate(sel):
+        for row, n in enumerate(pairs.sel):
             a = anchors[n]
             if not ok[row]:
-                rows.append(target_uv.new_zeros(target_uv.shape[1], 3))
+                rows.append(pairs.target_uv.new_zeros(pairs.target_uv.shape[1], 3))
                 continue
-            uv1 = target_uv[row]
+            uv1 = pairs.target_uv[row]
             flow_next, _ = _sample_map(data.flows[(a + 1, a + 2)].permute(2, 0, 1), uv1)
             uv2 = uv1 + flow_next
-            d1, _ = _sample_map(depth[local[a + 1]], uv1)
-            d2, _ = _sample_map(depth[local[a + 2]], uv2)
+            d1, _ = _sample_map(win.depth[local[a + 1]], uv1)
+            d2, _ = _sample_map(win.depth[local[a + 2]], uv2)
             x1 = unproject_points(uv1, d1[:, 0], data.K[a + 1], data.world_from_cam[a + 1])
             x2 = unproject_points(uv2, d2[:, 0], data.K[a + 2], data.world_from_cam[a + 2])
             rows.append(x2 - x1)
