@@ -38,3 +38,12 @@ def test_the_identity_is_every_section_but_runtime():
     changed = config.replace(alpha=0.2)
     assert changed.identity() != config.identity() and changed.losses.alpha == 0.2 and config.losses.alpha == 0.1
     assert set(config.to_dict()) - set(config.identity()) == {"bf16", "bf16_depth", "device", "checkpoint_minutes"}
+
+
+def test_run_names_what_a_prior_changes_in_the_preset(room_folder, tmp_path, capsys):
+    from dynadepth.cli import main
+
+    assert main(["run", str(room_folder), "-o", str(tmp_path / "ws"), "--prior", "sfm", "--set", "lr_depth=1e-5",
+                 "--until", "frames"]) == 0
+    line = next(li for li in capsys.readouterr().out.splitlines() if li.startswith("preset fast with --prior sfm"))
+    assert "static_mask=True" in line and "lr_depth=1e-05" in line  # the value the run uses, --set included

@@ -8,7 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
-from dynadepth.extras import MissingExtra, require
+from dynadepth.extras import MissingExtra
 
 log = logging.getLogger("dynadepth")
 
@@ -324,10 +324,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.static_mask:
         fields["static_mask"] = True
     config = make_config(args.preset, args.set, prior=args.prior, **fields)
-    adjusted = prior_adjustment(args.preset, args.prior)
+    adjusted, values = prior_adjustment(args.preset, args.prior), config.to_dict()
     if adjusted:
         print(f"preset {args.preset} with --prior {args.prior}: " + ", ".join(
-            f"{k}={getattr(config, k)}" for k in adjusted) + " (README, Presets; --set KEY=VALUE overrides)")
+            f"{k}={values[k]}" for k in adjusted) + " (README, Presets; --set KEY=VALUE overrides)")
     options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
                          flow_size=args.flow_size,
                          prior=args.prior, prior_kind=args.prior_kind, prior_size=args.prior_size,
@@ -425,15 +425,6 @@ def _keyframes(args: argparse.Namespace) -> list[dict]:
     return [{"frame": 0, "position": _vector(args.position, "position")}]
 
 
-def _write_frames(folder: Path, names: list[str], frames, fps: float = 24.0) -> None:
-    from dynadepth.io.images import write_image
-    from dynadepth.io.video import write_video
-
-    for name, frame in zip(names, frames, strict=True):
-        write_image(folder / f"{name}.png", frame)
-    write_video(folder / f"{folder.name}.mp4", frames, fps=fps)
-
-
 def cmd_viz(args: argparse.Namespace) -> int:
     from dynadepth.viz.outputs import write_viz
     from dynadepth.viz.report import write_report
@@ -495,59 +486,39 @@ def cmd_apps(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dynadepth.export import clean_results, load_results
-    from dynadepth.io.atomic import atomic_write_bytes, save_npz
 
     results = load_results(args.workspace)
     if args.clean_edges:
         results = clean_results(results)
     out = args.output or args.workspace / "out" / args.app
     if args.app == "insert":
-        from dynadepth.apps.insert import InsertedObject, insert
+        from dynadepth.apps.insert import InsertedObject, write_insert
 
         size = _vector(args.size, "size", None)
         kind, mesh = (args.object, None) if args.object in ("box", "sphere") else ("mesh", args.object)
         if kind == "box" and len(size) == 1:
             size = size * 3
         obj = InsertedObject(kind, tuple(size), _keyframes(args), tuple(_vector(args.color, "color")), mesh)
-        rendered = insert(results, obj)
-        _write_frames(out, results.names, rendered["frames"])
-        save_npz(out / "visibility.npz", coverage=rendered["coverage"], visible=rendered["visible"])
+        visible = write_insert(results, obj, out)
         print(f"wrote {out}/ ({len(results.names)} frames, insert.mp4); the object is visible on "
-              f"{rendered['visible'].sum() / max(rendered['coverage'].sum(), 1):.0%} of the pixels it covers")
+              f"{visible:.0%} of the pixels it covers")
     elif args.app == "light":
-        from dynadepth.apps.light import PointLight, relight
+        from dynadepth.apps.light import PointLight, write_light
 
         light = PointLight(_keyframes(args), tuple(_vector(args.color, "color")), args.intensity)
-        frames = np.stack([relight(results.images[i], results.depth[i], results.K[i], results.world_from_cam[i],
-                                   light, i, args.ambient, args.shadows) for i in range(len(results.names))])
-        _write_frames(out, results.names, frames)
+        write_light(results, light, out, args.ambient, args.shadows)
         print(f"wrote {out}/ ({len(results.names)} frames, light.mp4)")
     else:
-        from dynadepth.apps.segment import (
-            fit_box_proxies,
-            load_proxies,
-            overlay,
-            proxies_to_spec,
-            read_keyframe_masks,
-            segment,
-        )
+        from dynadepth.apps.segment import fit_and_save_proxies, load_proxies, write_segment
 
         if args.proxies is not None:
             proxies = load_proxies(args.proxies)
         else:
-            yaml = require("yaml", "writing proxies.yaml")
-            masks = read_keyframe_masks(args.keyframe_masks, results.names, results.depth.shape[1:])
-            proxies = fit_box_proxies(results, masks, margin=args.margin, depth_margin=args.depth_margin)
-            out.mkdir(parents=True, exist_ok=True)
-            spec = yaml.safe_dump(proxies_to_spec(proxies), sort_keys=False)
-            atomic_write_bytes(out / "proxies.yaml", spec.encode())
+            proxies = fit_and_save_proxies(results, args.keyframe_masks, out, args.margin, args.depth_margin)
             keys = ", ".join(f"{p.name} {len(p.keyframes)}" for p in proxies)
             print(f"fitted {len(proxies)} box proxies (keyframes: {keys}) -> {out / 'proxies.yaml'} "
                   "(edit it and re-run with --proxies)")
-        labels = segment(results, proxies)
-        frames = np.stack([overlay(results.images[i], labels[i], proxies) for i in range(len(labels))])
-        _write_frames(out, results.names, frames)
-        save_npz(out / "labels.npz", labels=labels, names=np.array([p.name for p in proxies]))
+        labels = write_segment(results, proxies, out)
         shares = ", ".join(f"{p.name} {np.mean(labels == k):.1%}" for k, p in enumerate(proxies))
         print(f"wrote {out}/ ({len(results.names)} frames, segment.mp4, labels.npz); pixels: {shares}")
     return 0

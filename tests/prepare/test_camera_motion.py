@@ -146,7 +146,7 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
     assert cams["source"] == "rotation" and cams["camera_motion"]["kind"] == "rotating"
     assert all(f["registered"] for f in cams["frames"]) and len(cams["frames"]) == pan.frames
     assert json.loads((ws / "scale.json").read_text())["scale"] == 1.0
-    assert not (ws / "sfm" / "database.db").exists()  # SfM never ran
+    assert not (ws / "sfm" / "features.db").exists() and not (ws / "sfm" / "model").exists()  # SfM never ran
     overlay = read_mask(ws / "masks" / "overlay.png")
     assert (overlay & pan.overlay_mask).sum() >= 0.9 * pan.overlay_mask.sum()
     assert all(read_mask(ws / "masks" / f"frame_{i + 1:04d}.png")[pan.overlay_mask].all() for i in range(pan.frames))

@@ -67,11 +67,11 @@ def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed
     assert len(calls) == 1, calls  # one extraction for both starts
     # the second start ran on the reused database with its own focal start: it maps as a fresh try does
     reused = json.loads((tmp_path / "sfm" / "features.json").read_text())["key"]
-    fresh, _ = sfm._run_sfm_once(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "fresh", size, None,
-                                 1.2 * true_focal, 1)
+    fresh, _ = sfm._run_sfm_once(sfm.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "fresh", size),
+                                 None, 1.2 * true_focal)
     assert len(calls) == 2 and json.loads((tmp_path / "fresh" / "features.json").read_text())["key"] == reused
-    again, _ = sfm._run_sfm_once(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size, None,
-                                 1.2 * true_focal, 1)
+    again, _ = sfm._run_sfm_once(sfm.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size),
+                                 None, 1.2 * true_focal)
     assert len(calls) == 2  # reused again
     db = pycolmap.Database.open(str(tmp_path / "sfm" / "database.db"))  # the try's own copy, with its own start
     try:

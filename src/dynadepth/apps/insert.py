@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.apps.keyframes import pose
+from dynadepth.apps.keyframes import pose, write_frames
 from dynadepth.extras import require
 from dynadepth.geometry import np_pixel_rays
+from dynadepth.io.atomic import save_npz
 from dynadepth.synthetic.scene import Primitive, Trajectory
 from dynadepth.synthetic.texture import SolidTexture
 
@@ -141,3 +142,13 @@ def flicker(visible: np.ndarray, reference: np.ndarray, coverage: np.ndarray) ->
     flips = visible[:-1] != visible[1:]
     reference_flips = reference[:-1] != reference[1:]
     return float((flips & ~reference_flips)[both].mean())
+
+
+def write_insert(results, obj: InsertedObject, out: Path) -> float:
+    """Insert ``obj`` into every frame of ``results``: OUT/<name>.png, insert.mp4 and visibility.npz
+    (``coverage``: pixels the object covers, ``visible``: those in front of the scene). Returns the share of
+    covered pixels where it is visible."""
+    rendered = insert(results, obj)
+    write_frames(out, results.names, rendered["frames"])
+    save_npz(out / "visibility.npz", coverage=rendered["coverage"], visible=rendered["visible"])
+    return float(rendered["visible"].sum() / max(rendered["coverage"].sum(), 1))

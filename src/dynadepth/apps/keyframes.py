@@ -15,6 +15,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from dynadepth.extras import MissingExtra, require
+from dynadepth.io.images import write_image
+from dynadepth.io.video import write_video
 
 
 def read_spec(path: str | Path, what: str):
@@ -65,3 +67,10 @@ def pose(keyframes: list[dict], t: float, what: str = "keyframes") -> np.ndarray
     out[:3, :3] = Rotation.from_rotvec(interpolate(keyframes, "rotation", t, (0, 0, 0), what)).as_matrix()
     out[:3, 3] = interpolate(keyframes, "position", t, what=what)
     return out
+
+
+def write_frames(folder: Path, names: list[str], frames: np.ndarray, fps: float = 24.0) -> None:
+    """An app's frames as FOLDER/<name>.png and FOLDER/<folder name>.mp4."""
+    for name, frame in zip(names, frames, strict=True):
+        write_image(folder / f"{name}.png", frame)
+    write_video(folder / f"{folder.name}.mp4", frames, fps=fps)

@@ -11,10 +11,11 @@ there (by more than 5%, relative; the march starts 6% of the way out) is occlude
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from dynadepth.apps.keyframes import interpolate
+from dynadepth.apps.keyframes import interpolate, write_frames
 from dynadepth.export import world_points
 from dynadepth.geometry import np_transform
 
@@ -86,3 +87,10 @@ def relight(image: np.ndarray, depth: np.ndarray, K: np.ndarray, world_from_cam:
         lit[shadowed(X, depth, K, world_from_cam, position)] = 0
     out = image.astype(np.float64) / 255.0 * (ambient + lit)
     return np.rint(np.clip(out, 0, 1) * 255).astype(np.uint8)
+
+
+def write_light(results, light: PointLight, out: Path, ambient: float, shadows: bool) -> None:
+    """Every frame of ``results`` relit by ``light``: OUT/<name>.png and light.mp4."""
+    frames = np.stack([relight(results.images[i], results.depth[i], results.K[i], results.world_from_cam[i], light, i,
+                               ambient, shadows) for i in range(len(results.names))])
+    write_frames(out, results.names, frames)

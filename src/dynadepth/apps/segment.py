@@ -32,8 +32,10 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dynadepth.apps.keyframes import interpolate, pose, read_spec
+from dynadepth.apps.keyframes import interpolate, pose, read_spec, write_frames
 from dynadepth.export import world_points
+from dynadepth.extras import require
+from dynadepth.io.atomic import atomic_write_bytes, save_npz
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import MASK_SUFFIXES, read_user_mask
 
@@ -209,3 +211,24 @@ def proxies_to_spec(proxies: list[Proxy]) -> dict:
             entry["thickness"] = p.thickness
         spec.append(entry)
     return {"proxies": spec}
+
+
+def fit_and_save_proxies(results, keyframe_masks: Path, out: Path, margin: float, depth_margin: float) -> list[Proxy]:
+    """Box proxies fitted to keyframe masks (:func:`fit_box_proxies`), written to OUT/proxies.yaml for
+    editing and reuse with --proxies."""
+    yaml = require("yaml", "writing proxies.yaml")
+    masks = read_keyframe_masks(keyframe_masks, results.names, results.depth.shape[1:])
+    proxies = fit_box_proxies(results, masks, margin=margin, depth_margin=depth_margin)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "proxies.yaml", yaml.safe_dump(proxies_to_spec(proxies), sort_keys=False).encode())
+    return proxies
+
+
+def write_segment(results, proxies: list[Proxy], out: Path) -> np.ndarray:
+    """Every pixel labelled by the proxy it lies in: OUT/<name>.png overlays, segment.mp4 and labels.npz
+    (``labels`` per frame, -1 none, and the proxies' ``names``). Returns the labels."""
+    labels = segment(results, proxies)
+    frames = np.stack([overlay(results.images[i], labels[i], proxies) for i in range(len(labels))])
+    write_frames(out, results.names, frames)
+    save_npz(out / "labels.npz", labels=labels, names=np.array([p.name for p in proxies]))
+    return labels

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import av
@@ -73,18 +75,62 @@ def set_display_rotation(path: str | Path, rotation: int) -> None:
     Path(path).write_bytes(bytes(data))
 
 
-def read_video(path: str | Path) -> np.ndarray:
-    """Decode every frame of a video file as (N, H, W, 3) uint8 RGB."""
+@dataclass
+class VideoFrame:
+    """One decoded frame: its index in the file, the image upright (display matrix applied) as (H, W, 3)
+    uint8 RGB, and its time in seconds."""
+
+    index: int
+    image: np.ndarray
+    time: float
+
+
+def decode_frames(path: str | Path) -> Iterator[VideoFrame]:
+    """Every frame of a video file, one at a time (memory holds one frame), turned upright.
+
+    A file FFmpeg cannot open, without a video stream or whose first frame cannot be decoded raises a
+    FormatError naming it; decoding that fails later stops with a warning, the frames read so far kept.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such video file")
     try:
-        with av.open(str(path)) as container:
-            if not container.streams.video:
-                raise FormatError(path, "the file has no video stream", "is it an audio file?")
-            frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
-    except av.error.FFmpegError as exc:
-        raise FormatError(path, f"FFmpeg cannot decode it ({exc})", "the file is corrupt or truncated") from exc
+        container = av.open(str(path))
+    except (av.error.FFmpegError, UnicodeDecodeError) as exc:
+        raise FormatError(path, f"FFmpeg cannot open it ({exc})",
+                          "is it a video file? try re-encoding it with ffmpeg -i IN -c:v libx264 OUT.mp4") from exc
+    with container:
+        if not container.streams.video:
+            raise FormatError(path, "the file has no video stream", "is it an audio file?")
+        stream = container.streams.video[0]
+        fps = float(stream.average_rate) if stream.average_rate else 0.0
+        index = 0
+        try:
+            for frame in container.decode(stream):
+                image = frame.to_ndarray(format="rgb24")
+                rotation = int(frame.rotation or 0) % 360  # the display matrix (PyAV >= 14.1)
+                if rotation:
+                    # The display matrix's angle is counter-clockwise; np.rot90 turns counter-clockwise.
+                    image = np.ascontiguousarray(np.rot90(image, k=rotation // 90))
+                time = float(frame.time) if frame.time is not None else index / max(fps, 1e-9)
+                yield VideoFrame(index, image, time)
+                index += 1
+        except av.error.FFmpegError as exc:
+            if not index:
+                raise FormatError(path, f"FFmpeg cannot decode it ({exc})", "the file is corrupt or truncated") from exc
+            log.warning("%s: decoding stopped at frame %d (%s); keeping the %d frames read", path, index, exc, index)
+
+
+def frame_rate(path: str | Path) -> float:
+    """The video stream's average frame rate (0 when the file does not say)."""
+    with av.open(str(path)) as container:
+        rate = container.streams.video[0].average_rate if container.streams.video else None
+    return float(rate) if rate else 0.0
+
+
+def read_video(path: str | Path) -> np.ndarray:
+    """Decode every frame of a video file as (N, H, W, 3) uint8 RGB, upright."""
+    frames = [frame.image for frame in decode_frames(path)]
     if not frames:
-        raise FormatError(path, "the video has no frames", "the file is empty or truncated")
+        raise FormatError(Path(path), "the video has no frames", "the file is empty or truncated")
     return np.stack(frames)

@@ -13,7 +13,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 from PIL import Image, ImageOps
@@ -23,6 +22,7 @@ from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_image, write_image
 from dynadepth.io.sintel import frame_name
+from dynadepth.io.video import decode_frames, frame_rate
 
 log = logging.getLogger(__name__)
 
@@ -144,45 +144,24 @@ def _array_to_rgb8(image: np.ndarray) -> np.ndarray:
 def _decode_video(path: Path, selection: Selection,
                   to_working: Callable[[np.ndarray, str], np.ndarray]) -> tuple[list[np.ndarray], list[int],
                                                                                list[float], float]:
-    """The selected frames, each turned upright and brought to the working size by ``to_working`` as it is
-    decoded: memory holds working-size frames only (30 s of 4K at full size would be about 22 GB)."""
-    try:
-        container = av.open(str(path))
-    except (av.error.FFmpegError, UnicodeDecodeError) as exc:
-        raise FormatError(path, f"FFmpeg cannot open it ({exc})",
-                          "is it a video file? try re-encoding it with ffmpeg -i IN -c:v libx264 OUT.mp4") from exc
+    """The selected frames, each brought to the working size by ``to_working`` as it is decoded: memory
+    holds working-size frames only (30 s of 4K at full size would be about 22 GB)."""
     frames, kept, times = [], [], []
-    with container:
-        if not container.streams.video:
-            raise FormatError(path, "the file has no video stream", "is it an audio file?")
-        stream = container.streams.video[0]
-        fps = float(stream.average_rate) if stream.average_rate else 0.0
-        try:
-            for index, frame in enumerate(container.decode(stream)):
-                if selection.end is not None and index >= selection.end:
-                    break
-                if index < selection.start or (index - selection.start) % selection.stride:
-                    continue
-                image = frame.to_ndarray(format="rgb24")
-                rotation = int(frame.rotation or 0) % 360  # the display matrix (PyAV >= 14.1)
-                if rotation:
-                    # The display matrix's angle is counter-clockwise; np.rot90 turns counter-clockwise.
-                    image = np.ascontiguousarray(np.rot90(image, k=rotation // 90))
-                frames.append(to_working(image, f"frame {index}"))
-                kept.append(index)
-                times.append(float(frame.time) if frame.time is not None else index / max(fps, 1e-9))
-        except av.error.FFmpegError as exc:
-            if not frames:
-                raise FormatError(path, f"FFmpeg cannot decode it ({exc})",
-                                  "the file is corrupt or truncated") from exc
-            log.warning("%s: decoding stopped at frame %d (%s); keeping the %d frames read", path,
-                        len(kept), exc, len(frames))
+    for frame in decode_frames(path):
+        index = frame.index
+        if selection.end is not None and index >= selection.end:
+            break
+        if index < selection.start or (index - selection.start) % selection.stride:
+            continue
+        frames.append(to_working(frame.image, f"frame {index}"))
+        kept.append(index)
+        times.append(frame.time)
     if len(times) > 2:
         steps = np.diff(times)
         if steps.size and steps.max() > 1.5 * np.median(steps) + 1e-6:
             log.warning("%s: variable frame rate (frame intervals %.4f-%.4f s); frames are used in order and "
                         "their timestamps kept in frames.json", path, steps.min(), steps.max())
-    return frames, kept, times, fps
+    return frames, kept, times, frame_rate(path)
 
 
 def _list_images(folder: Path) -> list[Path]:

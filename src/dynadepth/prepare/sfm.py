@@ -20,6 +20,7 @@ import os
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -84,71 +85,71 @@ def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: 
     from run to run (the synthetic room, 2 cores); on one thread runs repeat exactly, for 10% more time
     (35 s vs 32 s).
     """
+    job = SfMJob(frames_dir, names, masks, work, size, threads)
     if K is not None:
-        return _run_sfm_once(frames_dir, names, masks, work, size, K, None, threads)[0]
+        return _run_sfm_once(job, K, None)[0]
     starts = [focal * m for m in FOCAL_TRIES] if focal else [None]
-    best, best_key, best_error = None, None, None
-
-    def attempt(start: float | None, refine: bool):
-        nonlocal best, best_key
-        cams, reproj = _run_sfm_once(frames_dir, names, masks, work, size, None, start, threads, refine)
-        key = (int(cams.registered.sum()), -reproj)
-        log.info("sfm: focal start %s%s: %d of %d registered, %.3f px, focal %.1f",
-                 f"{start:.1f}" if start else "auto", "" if refine else " (held until the final adjustment)",
-                 key[0], len(names), reproj, cams.K[0, 0, 0])
-        if best_key is None or key > best_key:
-            best, best_key = cams, key
-            for name, target in (("model", "best_model"), ("sparse", "best_sparse")):
-                shutil.rmtree(work / target, ignore_errors=True)
-                if (work / name).is_dir():
-                    shutil.copytree(work / name, work / target)
-        return cams
-
-    for start in starts:
+    attempts: list[tuple[tuple[int, float], Cameras, Path]] = []  # (registered, -error), cameras, folder
+    first_error = None
+    for n, start in enumerate(starts):
         try:
-            cams = attempt(start, True)
-            if start is not None and abs(cams.K[0, 0, 0] / start - 1) > FOCAL_DRIFT:
+            for refine in (True, False):
+                folder = work / "attempts" / f"{n}{'' if refine else '_held'}"
+                cams, reproj = _run_sfm_once(job, None, start, refine, folder)
+                attempts.append(((int(cams.registered.sum()), -reproj), cams, folder))
+                log.info("sfm: focal start %s%s: %d of %d registered, %.3f px, focal %.1f",
+                         f"{start:.1f}" if start else "auto", "" if refine else " (held until the final adjustment)",
+                         attempts[-1][0][0], len(names), reproj, cams.K[0, 0, 0])
+                if not refine or start is None or abs(cams.K[0, 0, 0] / start - 1) <= FOCAL_DRIFT:
+                    break
                 log.info("sfm: the focal length drifted from %.1f to %.1f px; mapping again with it held",
                          start, cams.K[0, 0, 0])
-                attempt(start, False)
         except SfMError as exc:
-            best_error = best_error or exc
+            first_error = first_error or exc
             log.info("sfm: focal start %s failed: %s", f"{start:.1f}" if start else "auto", str(exc).split(" (")[0])
             continue
+        best = max(attempts, key=lambda attempt: attempt[0])[1]  # the first of equals
         if best.registered.mean() >= enough:
             break
         log.info("sfm: best so far registers %d of %d frames; trying another focal start",
                  int(best.registered.sum()), len(names))
-    if best is None:
-        raise best_error
-    for name, target in (("best_model", "model"), ("best_sparse", "sparse")):  # keep the best attempt's files
-        if (work / name).is_dir():
-            shutil.rmtree(work / target, ignore_errors=True)
-            shutil.move(work / name, work / target)
+    if not attempts:
+        raise first_error
+    _, best, folder = max(attempts, key=lambda attempt: attempt[0])
+    for name in ("model", "sparse"):  # the best attempt's files, where the later stages read them
+        shutil.rmtree(work / name, ignore_errors=True)
+        shutil.move(folder / name, work / name)
+    shutil.rmtree(work / "attempts", ignore_errors=True)
     return best
 
 
-def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
-                  K: np.ndarray | None, focal: float | None, threads: int,
-                  refine_focal: bool = True) -> tuple[Cameras, float]:
-    """One reconstruction; returns the cameras and the mean reprojection error (px)."""
+@dataclass(frozen=True)
+class SfMJob:
+    """What every reconstruction of one clip shares: its frames, their masks, the working folder (the
+    feature database, COLMAP's log), the frame size and COLMAP's threads."""
+
+    frames_dir: Path
+    names: list[str]
+    masks: np.ndarray | None
+    work: Path
+    size: tuple[int, int]
+    threads: int = 1
+
+
+def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine_focal: bool = True,
+                  out: Path | None = None) -> tuple[Cameras, float]:
+    """One reconstruction into ``out`` (default the working folder): model/ and sparse/, and the try's own
+    copy of the feature database; returns the cameras and the mean reprojection error (px)."""
     import pycolmap
 
-    height, width = size
-    work.mkdir(parents=True, exist_ok=True)
-    image_names = [f"{n}.png" for n in names]
+    out = out or job.work
+    out.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(0)
-    reader = pycolmap.ImageReaderOptions()
-    centre = ((width - 1) / 2, (height - 1) / 2)  # a guessed principal point: the image centre
-    if K is not None:
-        reader.camera_model = "PINHOLE"
-        reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], *to_colmap(K[:2, 2])))
-    else:
-        reader.camera_model = "SIMPLE_PINHOLE"
-        if focal is not None:  # a self-calibrated start; bundle adjustment refines it
-            reader.camera_params = ",".join(f"{v:.6f}" for v in (focal, *to_colmap(centre)))
-    database = work / "database.db"
-    shutil.copyfile(_feature_database(frames_dir, image_names, masks, work, reader, threads), database)
+    centre = ((job.size[1] - 1) / 2, (job.size[0] - 1) / 2)  # a guessed principal point: the image centre
+    reader = _reader_options(K, focal, centre)
+    database = out / "database.db"
+    shutil.copyfile(_feature_database(job.frames_dir, [f"{n}.png" for n in job.names], job.masks, job.work, reader,
+                                      job.threads), database)
     if K is None and focal is not None:  # this try's focal start, on the features and matches of the first
         db = pycolmap.Database.open(str(database))
         try:
@@ -158,8 +159,56 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
                 db.update_camera(camera)
         finally:
             db.close()
+    options = _mapper_options(job, refine_focal=K is None and refine_focal)
+    recon = _best_mapping(database, job.frames_dir, out, options, len(job.names), job.work / "colmap.log")
+    if recon is None:
+        raise SfMError(f"{job.work}: COLMAP reconstructed nothing from {len(job.names)} frames ({SFM_HELP})")
+    if K is None and not refine_focal:  # the focal held during mapping is refined once, at the end
+        adjustment = pycolmap.BundleAdjustmentOptions()
+        adjustment.refine_focal_length = True
+        adjustment.print_summary = False
+        with colmap_log(job.work / "colmap.log"):
+            pycolmap.bundle_adjustment(recon, adjustment)
+    model_dir = out / "model"
+    shutil.rmtree(model_dir, ignore_errors=True)
+    model_dir.mkdir(parents=True)
+    recon.write_text(str(model_dir))
+    cams = cameras_from_reconstruction(recon, job.names)
+    shutil.rmtree(out / "sparse", ignore_errors=True)
+    write_sparse_depth(recon, job.names, out / "sparse")
+    count, n = int(cams.registered.sum()), len(job.names)
+    log.info("sfm: %d of %d frames registered, %d points, mean reprojection error %.2f px", count, n,
+             recon.num_points3D(), recon.compute_mean_reprojection_error())
+    if count < n / 2:
+        raise SfMError(f"{job.work}: COLMAP registered only {count} of {n} frames (fewer than half), too few "
+                       f"to trust the poses ({SFM_HELP})")
+    return cams, float(recon.compute_mean_reprojection_error())
+
+
+def _reader_options(K: np.ndarray | None, focal: float | None, centre: tuple[float, float]):
+    """The camera model COLMAP reads the frames with: PINHOLE with ``K`` held, else SIMPLE_PINHOLE with the
+    focal start (when given) and the principal point at ``centre``."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    if K is not None:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = ",".join(f"{v:.6f}" for v in (K[0, 0], K[1, 1], *to_colmap(K[:2, 2])))
+    else:
+        reader.camera_model = "SIMPLE_PINHOLE"
+        if focal is not None:  # a self-calibrated start; bundle adjustment refines it
+            reader.camera_params = ",".join(f"{v:.6f}" for v in (focal, *to_colmap(centre)))
+    return reader
+
+
+def _mapper_options(job: SfMJob, refine_focal: bool):
+    """COLMAP's incremental mapper as dynadepth runs it: repeatable (one seed), several models tried, pixel
+    thresholds scaled to the frame size; the intrinsics held unless ``refine_focal``."""
+    import pycolmap
+
+    height, width = job.size
     options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = threads
+    options.num_threads = job.threads
     options.multiple_models = True  # when a first model stops growing, later ones start from other pairs
     options.min_model_size = 3
     options.random_seed = 0
@@ -172,33 +221,11 @@ def _run_sfm_once(frames_dir: Path, names: list[str], masks: np.ndarray | None, 
     options.mapper.filter_max_reproj_error = max(1.5, 4.0 * side)
     options.triangulation.merge_max_reproj_error = max(1.5, 4.0 * side)
     options.triangulation.complete_max_reproj_error = max(1.5, 4.0 * side)
-    if K is not None or not refine_focal:
+    if not refine_focal:
         options.ba_refine_focal_length = False
         options.ba_refine_extra_params = False
         options.ba_refine_principal_point = False
-    recon = _best_mapping(database, frames_dir, work, options, len(names))
-    if recon is None:
-        raise SfMError(f"{work}: COLMAP reconstructed nothing from {len(names)} frames ({SFM_HELP})")
-    if K is None and not refine_focal:  # the focal held during mapping is refined once, at the end
-        adjustment = pycolmap.BundleAdjustmentOptions()
-        adjustment.refine_focal_length = True
-        adjustment.print_summary = False
-        with colmap_log(work / "colmap.log"):
-            pycolmap.bundle_adjustment(recon, adjustment)
-    model_dir = work / "model"
-    shutil.rmtree(model_dir, ignore_errors=True)
-    model_dir.mkdir(parents=True)
-    recon.write_text(str(model_dir))
-    cams = cameras_from_reconstruction(recon, names)
-    shutil.rmtree(work / "sparse", ignore_errors=True)
-    write_sparse_depth(recon, names, work / "sparse")
-    count = int(cams.registered.sum())
-    log.info("sfm: %d of %d frames registered, %d points, mean reprojection error %.2f px", count, len(names),
-             recon.num_points3D(), recon.compute_mean_reprojection_error())
-    if count < len(names) / 2:
-        raise SfMError(f"{work}: COLMAP registered only {count} of {len(names)} frames (fewer than half), too few "
-                       f"to trust the poses ({SFM_HELP})")
-    return cams, float(recon.compute_mean_reprojection_error())
+    return options
 
 
 FEATURES_VERSION = 1
@@ -274,7 +301,7 @@ def init_pairs(n: int, overlap: int = 10) -> list[tuple[int, int] | None]:
     return pairs
 
 
-def _best_mapping(database: Path, frames_dir: Path, work: Path, options, n: int):
+def _best_mapping(database: Path, frames_dir: Path, work: Path, options, n: int, log_path: Path):
     import pycolmap
 
     best, best_key = None, None
@@ -285,7 +312,7 @@ def _best_mapping(database: Path, frames_dir: Path, work: Path, options, n: int)
         if pair is not None:
             options.init_image_id1, options.init_image_id2 = pair
         try:
-            with colmap_log(work / "colmap.log"):
+            with colmap_log(log_path):
                 recons = pycolmap.incremental_mapping(database, frames_dir, out, options)
         except Exception as exc:  # a forced pair COLMAP cannot initialise from
             log.debug("sfm: mapping from pair %s failed: %s", pair, exc)
