@@ -38,6 +38,16 @@ def test_exported_cameras_read_back_equal(tmp_path, fmt):
     np.testing.assert_allclose(back.K, cams.K, atol=1e-7)
 
 
+def test_colmap_files_carry_colmap_s_pixel_convention(tmp_path):
+    """COLMAP puts the image centre of a W x H image at (W / 2, H / 2), dynadepth at ((W - 1) / 2, (H - 1) / 2):
+    the exported principal point is the image centre in COLMAP's terms, and reads back as ours."""
+    cams = _trajectory(2)  # 128 x 96, principal point (63.5, 47.5): the centre
+    out = export(cams, "colmap", tmp_path / "colmap")
+    line = next(li for li in (out / "cameras.txt").read_text().splitlines() if li and not li.startswith("#"))
+    fx, fy, cx, cy = (float(v) for v in line.split()[4:8])
+    assert (cx, cy) == (64.0, 48.0) and (fx, fy) == (200.0, 210.0)
+
+
 def test_resized_intrinsics_keep_the_pixel_centre_convention():
     cams = _trajectory(2)
     half = cams.resized(48, 64)

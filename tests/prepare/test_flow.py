@@ -125,3 +125,19 @@ def test_ground_truth_flow_follows_the_frame_selection(room_folder, room_clip, t
         truth, visible = room_clip.flow(a, b)
         np.testing.assert_allclose(flow, truth, atol=1e-2)  # stored as float16
         np.testing.assert_array_equal(valid, visible)
+
+
+def test_ground_truth_flow_the_folder_does_not_hold_is_named(room_folder, room_clip, tmp_path):
+    """At --stride 3 the workspace's gaps 1 and 2 are the input's 3 and 6: 6 was rendered, 3 was not
+    (exact_flow/ holds gaps 1, 2, 4, 6, 8): the run goes without those pairs and says which gaps are missing."""
+    from dynadepth.cli import main
+    from dynadepth.prepare.flow import load_flow
+
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--flow", "gt", "--stride", "3", "--until", "flow"]) == 0
+    assert "no exact flow at input gaps 3 (" in (ws / "run.log").read_text()
+    assert load_flow(ws / "flow", 0, 1) is None
+    flow, valid = load_flow(ws / "flow", 0, 2)  # input frames 0 and 6
+    truth, visible = room_clip.flow(0, 6)
+    np.testing.assert_allclose(flow, truth, atol=1e-4)
+    np.testing.assert_array_equal(valid, visible)

@@ -299,3 +299,25 @@ def test_scene_flow_is_scored_against_the_exact_one(room_folder, tmp_path):
     assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke"]) == 0
     flow = json.loads((ws / "metrics.json").read_text())["scene_flow"]
     assert flow["gap_1"]["static"] > 0 and np.isfinite(flow["gap_8"]["moving"])
+
+
+def test_a_stage_s_version_reruns_it_and_what_reads_it(room_folder, tmp_path, monkeypatch):
+    """A stage whose version is bumped (what it computes changed) recomputes, and so do the stages that read
+    it; the others stay up to date."""
+    import dataclasses
+
+    from dynadepth.stages import flow
+
+    ws = tmp_path / "ws"
+    args = ["run", str(room_folder), "-o", str(ws), "--until", "masks", "--end", "6"]
+    assert main(args) == 0
+    before = json.loads((ws / "stages.json").read_text())
+    assert before["flow"]["settings"]["version"] == flow.STAGE.version
+    monkeypatch.setattr(flow, "STAGE", dataclasses.replace(flow.STAGE, version=flow.STAGE.version + 1))
+    assert main(args) == 0
+    after = json.loads((ws / "stages.json").read_text())
+    assert after["frames"]["fingerprint"] == before["frames"]["fingerprint"]
+    assert after["flow"]["settings"]["version"] == flow.STAGE.version
+    assert after["flow"]["fingerprint"] != before["flow"]["fingerprint"]
+    assert after["masks"]["fingerprint"] != before["masks"]["fingerprint"]  # it reads the flow
+    assert after["prior"]["fingerprint"] == before["prior"]["fingerprint"]  # it reads the frames only
