@@ -256,27 +256,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     started = time.perf_counter()
     todo: list[tuple[str, str, Path, str]] = []  # (seq, method, prep, result key) still to run
     for seq, folder in sequences.items():
-        try:
-            prep = prepare(seq, folder, runs, settings)
-            prep_error = None
-        except Exception as exc:
-            log.error("eval: %s: pre-processing failed: %s", seq, exc)
-            log.debug("%s", traceback.format_exc())
-            prep, prep_error = None, f"pre-processing failed: {exc}"
-        seq_key = fingerprint([key, _prep_fingerprints(prep)]) if prep else None
-        for method in settings.methods:
-            entry = results["methods"][method]["sequences"]
-            done = _result_path(runs, seq, method)
-            if done.is_file() and seq_key:
-                cached = json.loads(done.read_text())
-                if cached.get("key") == seq_key:
-                    entry[seq] = cached["metrics"]
-                    log.info("eval: %s / %s: done before", seq, method)
-                    continue
-            if prep_error:
-                entry[seq] = {"error": prep_error}
-                continue
-            todo.append((seq, method, prep, seq_key))
+        todo += _sequence_tasks(seq, folder, runs, settings, key, results)
         if jobs == 1:  # one after the other, the table written after every sequence
             with _torch_threads(threads):
                 for task in todo:
@@ -289,6 +269,35 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     results["settings"]["seconds"] = time.perf_counter() - started
     write_tables(results, out)
     return results
+
+
+def _sequence_tasks(seq: str, folder: Path, runs: Path, settings: EvalSettings, key: str, results: dict) -> list:
+    """A sequence's pre-processing (shared by its methods), then its (seq, method, prep, result key) runs
+    still to do; runs finished with the same settings and pre-processing go into ``results`` from their
+    result.json, and a failed pre-processing is every method's error."""
+    try:
+        prep = prepare(seq, folder, runs, settings)
+        prep_error = None
+    except Exception as exc:
+        log.error("eval: %s: pre-processing failed: %s", seq, exc)
+        log.debug("%s", traceback.format_exc())
+        prep, prep_error = None, f"pre-processing failed: {exc}"
+    seq_key = fingerprint([key, _prep_fingerprints(prep)]) if prep else None
+    tasks = []
+    for method in settings.methods:
+        entry = results["methods"][method]["sequences"]
+        done = _result_path(runs, seq, method)
+        if done.is_file() and seq_key:
+            cached = json.loads(done.read_text())
+            if cached.get("key") == seq_key:
+                entry[seq] = cached["metrics"]
+                log.info("eval: %s / %s: done before", seq, method)
+                continue
+        if prep_error:
+            entry[seq] = {"error": prep_error}
+            continue
+        tasks.append((seq, method, prep, seq_key))
+    return tasks
 
 
 def _timed_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:

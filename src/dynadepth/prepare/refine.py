@@ -26,6 +26,7 @@ import contextlib
 import logging
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -134,28 +135,90 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     if recon.num_cameras() != 1:
         log.info("cameras: flow refinement skipped (the model has %d cameras)", recon.num_cameras())
         return None
-    by_name = {Path(im.name).stem: im for im in recon.images.values() if im.has_pose}
-    usable = np.array([name in by_name for name in names])
-    if usable.sum() < 3:
+    poses = _ModelPoses.read(recon, names)
+    if poses.usable.sum() < 3:
         return None
-    camera = next(iter(recon.cameras.values()))
-    size = (camera.height, camera.width)
-    K = K_from_colmap(camera)
-    cam_from_world = np.repeat(np.eye(4)[None], len(names), axis=0)
-    for i, name in enumerate(names):
-        if usable[i]:
-            cam_from_world[i, :3] = np.array(by_name[name].cam_from_world().matrix())
-    frames, xy = flow_tracks(flow_dir, len(names), size, gaps, masks, usable, grid_spacing(size))
-    if len(frames) == 0:
+    frames, xy, X = _good_flow_tracks(poses, flow_dir, names, gaps, masks)
+    if frames is None:
         log.info("cameras: flow refinement skipped (no static flow tracks)")
         return None
+    sift_error_before = recon.compute_mean_reprojection_error()
+    refined, image_ids, sift_ids = _joint_model(recon, poses, names, frames, xy, X)
+    summary = _bundle_adjust(refined, poses.camera, image_ids, refine_focal, log_path)
+    refined.update_point_3d_errors()
+    ordered = sorted(sift_ids)
+    lost, accepted, sift_error_after = judge_sift_points(
+        sift_error_before, np.array([refined.points3D[p].error for p in ordered]))
+    for pid in np.array(ordered)[lost]:
+        refined.delete_point3D(int(pid))
+        sift_ids.discard(int(pid))
+    flow_errors = np.array([p.error for pid, p in refined.points3D.items() if pid not in sift_ids])
+    # Flow tracks the adjustment could not fit (a few run off towards infinity) leave the written model.
+    for pid in [pid for pid, p in refined.points3D.items()
+                if pid not in sift_ids and not (np.isfinite(p.error) and p.error <= MAX_REPROJECTION)]:
+        refined.delete_point3D(pid)
+    focal = float(next(iter(refined.cameras.values())).params[0])
+    log.info("cameras: flow refinement with %d tracks (%.1f views each) and %d SIFT points in %.1f s (%s): "
+             "SIFT points %.3f -> %.3f px, flow tracks median %.3f px, focal %.1f -> %.1f", len(frames),
+             float((frames >= 0).sum(axis=1).mean()), len(sift_ids), time.perf_counter() - start,
+             summary.termination_type.name.lower(), sift_error_before, sift_error_after,
+             float(np.median(flow_errors)) if len(flow_errors) else float("nan"), float(poses.camera.params[0]),
+             focal)
+    if lost.any():
+        log.info("cameras: %d of %d SIFT points ran off in the adjustment (reprojection error over %.0f px) "
+                 "and leave the model", int(lost.sum()), len(lost), SIFT_RUNAWAY)
+    if not accepted:
+        log.warning("cameras: the flow refinement made COLMAP's points reproject worse (%.3f -> %.3f px, %d of %d "
+                    "lost); keeping the SfM cameras", sift_error_before, sift_error_after, int(lost.sum()), len(lost))
+        return None
+    return refined, sift_ids
+
+
+@dataclass
+class _ModelPoses:
+    """A one-camera COLMAP model's camera and the poses of the clip's frames (identity where unregistered)."""
+
+    camera: object
+    K: np.ndarray
+    cam_from_world: np.ndarray  # (N, 4, 4)
+    usable: np.ndarray  # (N,) bool: registered
+    images: dict  # frame name -> pycolmap image
+
+    @classmethod
+    def read(cls, recon, names: list[str]) -> _ModelPoses:
+        images = {Path(im.name).stem: im for im in recon.images.values() if im.has_pose}
+        usable = np.array([name in images for name in names])
+        camera = next(iter(recon.cameras.values()))
+        cam_from_world = np.repeat(np.eye(4)[None], len(names), axis=0)
+        for i, name in enumerate(names):
+            if usable[i]:
+                cam_from_world[i, :3] = np.array(images[name].cam_from_world().matrix())
+        return cls(camera, K_from_colmap(camera), cam_from_world, usable, images)
+
+
+def _good_flow_tracks(poses: _ModelPoses, flow_dir: Path, names: list[str], gaps: tuple[int, ...],
+                      masks: np.ndarray | None):
+    """The static flow tracks over the registered frames, triangulated with the model's poses, those
+    that reproject within MAX_REPROJECTION in every view and lie in front of every camera: (frames, xy, X),
+    or (None, None, None) when there are none."""
+    size = (poses.camera.height, poses.camera.width)
+    frames, xy = flow_tracks(flow_dir, len(names), size, gaps, masks, poses.usable, grid_spacing(size))
+    if len(frames) == 0:
+        return None, None, None
+    K, cam_from_world = poses.K, poses.cam_from_world
     X = triangulate(frames, xy, np.einsum("ij,njk->nik", K, cam_from_world[:, :3]))
     error, depth = reprojection_errors(X, frames, xy, K, cam_from_world)
     good = np.all(np.isfinite(X), axis=1) & (np.nanmax(error, axis=1) <= MAX_REPROJECTION) & \
         (np.nanmin(depth, axis=1) > 0)
-    frames, xy, X = frames[good], xy[good], X[good]
+    return frames[good], xy[good], X[good]
 
-    sift_error_before = recon.compute_mean_reprojection_error()
+
+def _joint_model(recon, poses: _ModelPoses, names: list[str], frames: np.ndarray, xy: np.ndarray, X: np.ndarray):
+    """A new reconstruction with the model's camera and poses, its SIFT tracks and the flow tracks:
+    (reconstruction, frame index -> image id, ids of the SIFT points)."""
+    import pycolmap
+
+    camera = poses.camera
     refined = pycolmap.Reconstruction()
     refined.add_camera_with_trivial_rig(camera)
     keypoints: list[list[np.ndarray]] = [[] for _ in names]
@@ -178,12 +241,13 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
         tracks.append((X[t], elements, False))
     image_ids = {}
     for i, name in enumerate(names):
-        if not usable[i]:
+        if not poses.usable[i]:
             continue
-        image = pycolmap.Image(name=by_name[name].name, keypoints=np.array(keypoints[i], float).reshape(-1, 2),
+        image = pycolmap.Image(name=poses.images[name].name,
+                               keypoints=np.array(keypoints[i], float).reshape(-1, 2),
                                camera_id=camera.camera_id, image_id=len(image_ids) + 1)
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[i, :3, :3]), cam_from_world[i, :3, 3])
-        refined.add_image_with_trivial_frame(image, pose)
+        T = poses.cam_from_world[i]
+        refined.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
         image_ids[i] = image.image_id
     sift_ids = set()
     for xyz, elements, is_sift in tracks:
@@ -193,6 +257,13 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
         point_id = refined.add_point3D(xyz, track)
         if is_sift:
             sift_ids.add(point_id)
+    return refined, image_ids, sift_ids
+
+
+def _bundle_adjust(refined, camera, image_ids: dict, refine_focal: bool, log_path: Path | None):
+    """The joint model bundle-adjusted in place (Cauchy loss, two cameras fixed for the gauge, the focal
+    refined or held); Ceres' summary."""
+    import pycolmap
 
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = refine_focal
@@ -213,33 +284,7 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     if not refine_focal:
         config.set_constant_cam_intrinsics(camera.camera_id)
     with colmap_log(log_path) if log_path is not None else contextlib.nullcontext():
-        summary = pycolmap.create_default_bundle_adjuster(options, config, refined).solve()
-    refined.update_point_3d_errors()
-    ordered = sorted(sift_ids)
-    lost, accepted, sift_error_after = judge_sift_points(
-        sift_error_before, np.array([refined.points3D[p].error for p in ordered]))
-    for pid in np.array(ordered)[lost]:
-        refined.delete_point3D(int(pid))
-        sift_ids.discard(int(pid))
-    flow_errors = np.array([p.error for pid, p in refined.points3D.items() if pid not in sift_ids])
-    # Flow tracks the adjustment could not fit (a few run off towards infinity) leave the written model.
-    for pid in [pid for pid, p in refined.points3D.items()
-                if pid not in sift_ids and not (np.isfinite(p.error) and p.error <= MAX_REPROJECTION)]:
-        refined.delete_point3D(pid)
-    focal = float(next(iter(refined.cameras.values())).params[0])
-    log.info("cameras: flow refinement with %d tracks (%.1f views each) and %d SIFT points in %.1f s (%s): "
-             "SIFT points %.3f -> %.3f px, flow tracks median %.3f px, focal %.1f -> %.1f", len(frames),
-             float((frames >= 0).sum(axis=1).mean()), len(sift_ids), time.perf_counter() - start,
-             summary.termination_type.name.lower(), sift_error_before, sift_error_after,
-             float(np.median(flow_errors)) if len(flow_errors) else float("nan"), float(camera.params[0]), focal)
-    if lost.any():
-        log.info("cameras: %d of %d SIFT points ran off in the adjustment (reprojection error over %.0f px) "
-                 "and leave the model", int(lost.sum()), len(lost), SIFT_RUNAWAY)
-    if not accepted:
-        log.warning("cameras: the flow refinement made COLMAP's points reproject worse (%.3f -> %.3f px, %d of %d "
-                    "lost); keeping the SfM cameras", sift_error_before, sift_error_after, int(lost.sum()), len(lost))
-        return None
-    return refined, sift_ids
+        return pycolmap.create_default_bundle_adjuster(options, config, refined).solve()
 
 
 def judge_sift_points(error_before: float, errors_after: np.ndarray) -> tuple[np.ndarray, bool, float]:
