@@ -171,3 +171,7 @@ def test_resized_intrinsics_keep_pixel_centres_aligned():
     np.testing.assert_allclose(np_pixel_rays(np.array([0.0, 0.0]), half), np_pixel_rays(np.array([0.5, 0.5]), K))
     np.testing.assert_allclose(half[[0, 1], [0, 1]], [50.0, 50.0])
     np.testing.assert_allclose(resize_intrinsics(half, 2, 2), K)
+    from dynadepth.geometry import resize_pixels
+
+    uv = np.array([[10.0, 7.0], [0.5, 0.5]])  # a pixel maps onto the same ray at the other resolution
+    np.testing.assert_allclose(np_pixel_rays(resize_pixels(uv, 0.5, 0.5), half), np_pixel_rays(uv, K))

@@ -180,3 +180,9 @@ def resize_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     K[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
     K[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
     return K
+
+
+def resize_pixels(uv: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """(..., 2) pixel coordinates in the same images resized by (sx, sy), pixel centres kept aligned:
+    u' = (u + 0.5) s - 0.5 (as :func:`resize_intrinsics`)."""
+    return (uv + 0.5) * np.array([sx, sy]) - 0.5

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from dynadepth.extras import require
+from dynadepth.geometry import resize_pixels
 from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import FormatError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
@@ -257,8 +258,7 @@ def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.nda
         rows += [a, b, a, b]
         cols += [a, b, b, a]
         vals += [wgt, wgt, -wgt, -wgt]
-    scale = np.array([w / W, h / H])
-    p = np.clip(np.rint((uv + 0.5) * scale - 0.5).astype(int), 0, [w - 1, h - 1])
+    p = np.clip(np.rint(resize_pixels(uv, w / W, h / H)).astype(int), 0, [w - 1, h - 1])
     keep = depth > 0
     if keep.any():
         median = float(np.median(depth[keep]))
