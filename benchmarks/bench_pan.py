@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 import time
@@ -42,8 +41,9 @@ from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare import sfm
 from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
-from dynadepth.runtime import machine_info, set_threads
+from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+from shared_options import add_common_options, emit_json, print_checks, set_up
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -184,13 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--skip", nargs="*", default=[], choices=["pan", "nearpan", "translating", "timing"])
-    parser.add_argument("--workdir", type=Path)
-    parser.add_argument("--json", type=Path)
-    parser.add_argument("--threads", type=int, help="threads for torch, OpenCV and COLMAP (default: as dynadepth run)")
-    parser.add_argument("--data", type=Path, default=DATA, help=f"the shared real footage (default {DATA})")
+    add_common_options(parser, data=DATA)
     args = parser.parse_args(argv)
-    set_threads(args.threads)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    set_up(args)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -202,10 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             result["translating"] = bench_translating(root, args.seeds[0], args.data)
         if "timing" not in args.skip:
             result["timing"] = bench_timing(root, args.seeds[0])
-    text = json.dumps(result, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
-    print(text)
-    if args.json:
-        args.json.write_text(text + "\n")
+    emit_json(result, args.json)
     print_tables(result)
     return 0
 
@@ -222,7 +215,7 @@ def print_tables(result: dict) -> None:
                   f"{100 * r['estimated_path_over_median_depth']:.2f}% | {100 * r['overlay']['logo_masked']:.1f}% | "
                   f"{100 * r['overlay']['other_masked']:.2f}% | {r['prior_l1_rel']['full']:.3f} / "
                   f"{r['l1_rel']['full']:.3f} | {r['prior_temporal']['full']:.4f} / {r['temporal']['full']:.4f} |")
-            _checks(r["checks"])
+            print_checks(r["checks"])
     if "translating" in result:
         print("\n### translating clips: the classifier\n")
         print("| clip | class | homography wins | parallax over the clip | overlay |\n|---|---|---|---|---|")
@@ -231,7 +224,7 @@ def print_tables(result: dict) -> None:
                 continue
             print(f"| {label} | {r['kind']} | {r['homography_wins']}/{r['judged_pairs']} | "
                   f"{r['parallax_deg']:.1f} deg | {100 * r['overlay_fraction']:.2f}% |")
-        _checks(result["translating"]["checks"])
+        print_checks(result["translating"]["checks"])
     if "timing" in result:
         t = result["timing"]
         print(f"\n### time to the cameras, {t['clip']}\n")
@@ -244,12 +237,6 @@ def print_tables(result: dict) -> None:
             print(f"| {label} | {r['cameras_seconds']:.0f} s | {sum(before.values()):.0f} s ("
                   + ", ".join(f"{k} {v:.0f}" for k, v in before.items()) + f") | {r['registered'] or 'none'} | "
                   f"{'stopped: ' + r['error'].split(': ', 1)[-1] if r['error'] else ''} |")
-
-
-def _checks(checks: dict) -> None:
-    print()
-    for name, ok in checks.items():
-        print(f"- [{'x' if ok else ' '}] {name}")
 
 
 if __name__ == "__main__":

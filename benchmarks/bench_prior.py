@@ -16,15 +16,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 from pathlib import Path
 
 from dynadepth.config import make_config
 from dynadepth.pipeline import RunOptions, run
-from dynadepth.runtime import describe_machine, machine_info, set_threads
+from dynadepth.runtime import describe_machine, machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+from shared_options import add_common_options, set_up
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -50,12 +50,9 @@ def main() -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[11, 12, 13])
     parser.add_argument("--prior", default=f"onnx:{SHARED / 'models' / 'fastdepth_7.onnx'}")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--threads", type=int)
-    parser.add_argument("--workdir", type=Path)
-    parser.add_argument("--json", type=Path)
+    add_common_options(parser)
     args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    set_threads(args.threads)
+    set_up(args, verbose=True)
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_prior_"))
     rows = [one(scene, seed, args, root) for scene in args.scenes for seed in args.seeds]
     result = {"benchmark": "prior", "machine": machine_info(), "prior": args.prior, "overrides": args.set,

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 from pathlib import Path
@@ -34,6 +33,7 @@ from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace
 from dynadepth.runtime import describe_machine, machine_info
+from shared_options import add_common_options, set_up
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 TUM_CAMERA = "520.9,521.0,325.1,249.7,0.2312,-0.7849,-0.0033,-0.0001,0.9172"
@@ -80,10 +80,9 @@ def main() -> int:
     parser.add_argument("--flow-size", type=int)
     parser.add_argument("--max-size", type=int, default=448)
     parser.add_argument("--preset", default="fast")
-    parser.add_argument("--workdir", type=Path)
-    parser.add_argument("--json", type=Path)
+    add_common_options(parser)
     args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    set_up(args, verbose=True)
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_real_"))
     result = {"benchmark": "real", "machine": machine_info(), "prior": args.prior, "flow": args.flow,
               "flow_size": args.flow_size, "max_size": args.max_size,

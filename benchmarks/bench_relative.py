@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 from pathlib import Path
@@ -27,8 +26,9 @@ from dynadepth.config import make_config
 from dynadepth.io.atomic import save_npy
 from dynadepth.metrics import evaluate_sequence
 from dynadepth.pipeline import RunOptions, run
-from dynadepth.runtime import describe_machine, machine_info, set_threads
+from dynadepth.runtime import describe_machine, machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+from shared_options import add_common_options, set_up
 
 REGIONS = ("full", "dynamic", "static")
 
@@ -66,12 +66,9 @@ def main() -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--alignments", nargs="+", default=["scale", "scale-shift"])
     parser.add_argument("--shift", nargs=2, type=float, default=[0.1, 0.3])
-    parser.add_argument("--threads", type=int)
-    parser.add_argument("--workdir", type=Path)
-    parser.add_argument("--json", type=Path)
+    add_common_options(parser)
     args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    set_threads(args.threads)
+    set_up(args, verbose=True)
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_relative_"))
     rows = [one(scene, seed, a, args, root) for scene in args.scenes for seed in args.seeds for a in args.alignments]
     result = {"benchmark": "relative prior", "machine": machine_info(), "shift": args.shift, "rows": rows}

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 import time
@@ -49,8 +48,9 @@ from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
-from dynadepth.runtime import machine_info, set_threads
+from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
+from shared_options import add_common_options, emit_json, print_checks, set_up
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 TUM_INTRINSICS = "520.9,521.0,325.1,249.7"
@@ -236,13 +236,9 @@ def main(argv: list[str] | None = None) -> int:
                         choices=["native", "upscaled", "portrait"], help="the phone benchmark's clips")
     parser.add_argument("--flow", default="dis", help="the room run's flow estimator: dis (default) | dis-medium | "
                         "raft | raft-small | raft:FILE | raft-small:FILE (as dynadepth run --flow)")
-    parser.add_argument("--workdir", type=Path)
-    parser.add_argument("--json", type=Path)
-    parser.add_argument("--threads", type=int, help="threads for torch, OpenCV and COLMAP (default: as dynadepth run)")
-    parser.add_argument("--data", type=Path, default=DATA, help=f"the shared real footage (default {DATA})")
+    add_common_options(parser, data=DATA)
     args = parser.parse_args(argv)
-    set_threads(args.threads)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    set_up(args)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -255,10 +251,7 @@ def main(argv: list[str] | None = None) -> int:
             result["tum"] = bench_tum(root, args.data)
         if "lady" not in args.skip:
             result["lady"] = bench_lady(root, args.preset, args.data)
-    text = json.dumps(result, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
-    print(text)
-    if args.json:
-        args.json.write_text(text + "\n")
+    emit_json(result, args.json)
     print_tables(result)
     return 0
 
@@ -273,7 +266,7 @@ def print_tables(result: dict) -> None:
               f"{c['rotation_error_deg_mean']:.2f} / {c['rotation_error_deg_max']:.2f} deg | {c['focal']:.1f} "
               f"({c['true_focal']:.1f}) | {r['prior']['full']:.3f} | {r['video']['full']:.3f} | "
               f"{r['gt_cameras_gt_flow']['full']:.3f} | {r['l1_ratio_video_over_gt']:.2f} |")
-        _checks(r["checks"])
+        print_checks(r["checks"])
     for seed, variants in result.get("phone", {}).items():
         print(f"\n### phone-like clips, room seed {seed} (rendered 270x480 / 480x270)\n")
         print("| clip | decoded (upright) | working | registered | focal error x / y | rotation err mean / max | "
@@ -289,7 +282,7 @@ def print_tables(result: dict) -> None:
                   + f" | {r['prior_l1_rel']['full']:.3f} | {ratio} |")
         for name, r in variants.items():
             print(f"\n{name}:", end="")
-            _checks(r["checks"])
+            print_checks(r["checks"])
     if "tum" in result:
         print("\n### TUM fr2/desk (20 real frames)\n")
         print("| intrinsics | registered | ATE / path | rotation err mean / max | relative rotation err | focal "
@@ -300,7 +293,7 @@ def print_tables(result: dict) -> None:
             print(f"| {label} | {t['registered']}/20 | {100 * t['ate_fraction_of_path']:.2f}% | "
                   f"{t['rotation_error_deg_mean']:.2f} / {t['rotation_error_deg_max']:.2f} deg | "
                   f"{t['relative_rotation_error_deg_mean']:.2f} deg | {t['focal']:.1f} | {t['seconds']:.0f} s |")
-        _checks(result["tum"]["checks"])
+        print_checks(result["tum"]["checks"])
     if "lady" in result:
         r = result["lady"]
         print("\n### lady-running (65 real frames), --flow dis --prior sfm\n")
@@ -318,13 +311,7 @@ def print_tables(result: dict) -> None:
         adjusted = ", ".join(f"{k}={v}" for k, v in r["adjustment_for_the_sfm_prior"].items())
         print(f"- final without the preset's adjustment for this prior ({adjusted} not applied): "
               f"{tr['median']:.4f} / {tr['mean']:.4f} / {tr['above_5pct']:.3f}")
-        _checks(r["checks"])
-
-
-def _checks(checks: dict) -> None:
-    print()
-    for name, ok in checks.items():
-        print(f"- [{'x' if ok else ' '}] {name}")
+        print_checks(r["checks"])
 
 
 if __name__ == "__main__":
