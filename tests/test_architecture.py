@@ -1,6 +1,6 @@
 """The shape of the package (docs/architecture.md): rooms depend on lower rooms only, the synthetic-scene
 generator is a producer of data that no stage, trainer or model imports, and imports sit at the top of
-modules (the CLI alone defers its subcommands' imports, so that `dynadepth --help` loads nothing heavy)."""
+modules (optional extras are imported where they are used, through dynadepth.extras.require)."""
 
 from __future__ import annotations
 
@@ -73,6 +73,6 @@ def test_nothing_that_runs_on_footage_imports_the_synthetic_scenes():
     assert not forbidden, forbidden
 
 
-def test_imports_are_at_the_top_outside_the_cli():
-    local = sorted({(a, b) for a, b, top in _imports() if not top and _room(a) != "cli"})
+def test_imports_are_at_the_top():
+    local = sorted({(a, b) for a, b, top in _imports() if not top})
     assert not local, f"function-local imports: {local}"

@@ -6,9 +6,33 @@ import argparse
 import json
 import logging
 import sys
+import tempfile
 from pathlib import Path
 
+import numpy as np
+
+from dynadepth.apps.insert import InsertedObject, write_insert
+from dynadepth.apps.keyframes import read_spec
+from dynadepth.apps.light import PointLight, write_light
+from dynadepth.apps.segment import fit_and_save_proxies, load_proxies, write_segment
+from dynadepth.batch import add_arguments, batch, summarize
+from dynadepth.config import make_config, prior_adjustment
+from dynadepth.doctor import collect, format_report
+from dynadepth.evaluate import bench
+from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
+from dynadepth.export import clean_results, export, load_results
 from dynadepth.extras import MissingExtra
+from dynadepth.pipeline import RunOptions, run
+from dynadepth.prepare.frames import Selection
+from dynadepth.prepare.workspace import STAGES, share_preprocessing
+from dynadepth.progress import HideProgressOnTerminal
+from dynadepth.runtime import describe_machine, machine_info, set_threads
+from dynadepth.synthetic import SCENES, PriorConfig, make_scene, render_clip, write_sintel_folder
+from dynadepth.synthetic.clip import EXACT_FLOW_GAPS
+from dynadepth.synthetic.suite import SUITE, SUITE_FRAMES, SUITE_SIZE, write_suite
+from dynadepth.viz.outputs import write_viz
+from dynadepth.viz.report import write_report
+from dynadepth.viz.viewer import serve, write_recording
 
 log = logging.getLogger("dynadepth")
 
@@ -34,9 +58,6 @@ def _add_synth_args(parser: argparse.ArgumentParser, default_out: str | None) ->
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dynadepth.prepare.workspace import STAGES
-    from dynadepth.synthetic import SCENES
-
     parser = argparse.ArgumentParser(prog="dynadepth", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -222,8 +243,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     batch = sub.add_parser("batch", help="many clips, each its own workspace OUT/<name>/, as Ray tasks: "
                            "dynadepth batch INPUT... -o OUT [-- options of dynadepth run]")
-    from dynadepth.batch import add_arguments
-
     add_arguments(batch)
 
     doctor = sub.add_parser("doctor", help="what this machine can run before a long run: versions, devices, the "
@@ -256,9 +275,6 @@ def _gaps(text: str) -> tuple[int, ...]:
 
 
 def _render(args: argparse.Namespace, scene_name: str, previews: bool):
-    from dynadepth.synthetic import PriorConfig, make_scene, render_clip, write_sintel_folder
-    from dynadepth.synthetic.clip import EXACT_FLOW_GAPS
-
     if args.frames < 2:
         raise ValueError(f"--frames must be at least 2, got {args.frames}")
     height, width = args.size
@@ -278,10 +294,6 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Render 'room', optimise it with the method and two baselines, print the comparison table."""
-    from dynadepth.config import make_config
-    from dynadepth.pipeline import run
-    from dynadepth.prepare.workspace import share_preprocessing
-
     scene_dir = Path(args.output) / "scene"
     clip = _render(argparse.Namespace(**vars(args) | {"output": scene_dir}), "room", previews=True)
     print(f"rendered 'room': {clip.frames} frames, {args.size[0]}x{args.size[1]}, seed {args.seed}, "
@@ -310,10 +322,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dynadepth.config import make_config, prior_adjustment
-    from dynadepth.pipeline import RunOptions, run
-    from dynadepth.prepare.frames import Selection
-
     fields = {}
     if args.motion:
         fields["motion"] = args.motion
@@ -357,8 +365,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_synth_suite(args: argparse.Namespace) -> int:
-    from dynadepth.synthetic.suite import SUITE, SUITE_FRAMES, SUITE_SIZE, write_suite
-
     scenes = tuple(args.scenes or SUITE)
     unknown = [s for s in scenes if s not in SUITE]
     if unknown:
@@ -370,8 +376,6 @@ def cmd_synth_suite(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
-
     methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else tuple(METHODS)
     settings = EvalSettings(methods=methods, flow=args.flow, cameras=args.cameras, preset=args.preset,
                             overrides=args.set, prior=args.prior, frames=args.frames, scale=args.scale,
@@ -386,8 +390,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from dynadepth.export import export
-
     target = list(args.target)
     if len(target) == 2 and target[0] == "cameras":
         target = target[1:]
@@ -413,8 +415,6 @@ def _vector(text: str, name: str, count: int | None = 3) -> list[float]:
 
 def _keyframes(args: argparse.Namespace) -> list[dict]:
     if args.trajectory:
-        from dynadepth.apps.keyframes import read_spec
-
         data = read_spec(args.trajectory, "trajectory")
         keys = data.get("keyframes") if isinstance(data, dict) else data
         if not isinstance(keys, list) or not keys:
@@ -426,9 +426,6 @@ def _keyframes(args: argparse.Namespace) -> list[dict]:
 
 
 def cmd_viz(args: argparse.Namespace) -> int:
-    from dynadepth.viz.outputs import write_viz
-    from dynadepth.viz.report import write_report
-
     outputs = write_viz(args.workspace, row=args.row, reference=args.reference)
     report = write_report(args.workspace, outputs)
     print(f"wrote {len(outputs)} outputs to {args.workspace / 'out' / 'viz'}/ and {report} (open it in a browser)")
@@ -436,8 +433,6 @@ def cmd_viz(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from dynadepth.viz.viewer import serve, write_recording
-
     path = write_recording(args.workspace, args.output, stride=args.stride)
     print(f"wrote {path}; open it with: rerun {path}")
     if args.serve:
@@ -447,8 +442,6 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def run_clip(clip: str, workspace: str, run_args: list[str]) -> dict:
     """One clip of `dynadepth batch`, as `dynadepth run CLIP -o WORKSPACE RUN_ARGS` (in a Ray worker); its summary."""
-    from dynadepth.batch import summarize
-
     cmd_run(build_parser().parse_args(["run", clip, "-o", workspace, *run_args]))
     return summarize(Path(workspace))
 
@@ -463,8 +456,6 @@ def check_run_args(run_args: list[str]) -> None:
 
 
 def cmd_batch(args: argparse.Namespace) -> int:
-    from dynadepth.batch import batch
-
     check_run_args(args.run_args)
     rows = batch(args.inputs, args.output, args.run_args, run_clip, args.address, args.cpus_per_video,
                  args.gpus_per_video, args.retries)
@@ -475,25 +466,17 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    from dynadepth.doctor import collect, format_report
-
     info = collect(args.output, args.weights, probe=not args.no_probe)
     print(json.dumps(info, indent=2) if args.json else format_report(info))
     return 0
 
 
 def cmd_apps(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from dynadepth.export import clean_results, load_results
-
     results = load_results(args.workspace)
     if args.clean_edges:
         results = clean_results(results)
     out = args.output or args.workspace / "out" / args.app
     if args.app == "insert":
-        from dynadepth.apps.insert import InsertedObject, write_insert
-
         size = _vector(args.size, "size", None)
         kind, mesh = (args.object, None) if args.object in ("box", "sphere") else ("mesh", args.object)
         if kind == "box" and len(size) == 1:
@@ -503,14 +486,10 @@ def cmd_apps(args: argparse.Namespace) -> int:
         print(f"wrote {out}/ ({len(results.names)} frames, insert.mp4); the object is visible on "
               f"{visible:.0%} of the pixels it covers")
     elif args.app == "light":
-        from dynadepth.apps.light import PointLight, write_light
-
         light = PointLight(_keyframes(args), tuple(_vector(args.color, "color")), args.intensity)
         write_light(results, light, out, args.ambient, args.shadows)
         print(f"wrote {out}/ ({len(results.names)} frames, light.mp4)")
     else:
-        from dynadepth.apps.segment import fit_and_save_proxies, load_proxies, write_segment
-
         if args.proxies is not None:
             proxies = load_proxies(args.proxies)
         else:
@@ -525,12 +504,6 @@ def cmd_apps(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    import tempfile
-
-    from dynadepth.config import make_config
-    from dynadepth.evaluate import bench
-    from dynadepth.runtime import describe_machine, machine_info
-
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         result: dict = {"benchmark": "method", "machine": machine_info(), "preset": args.preset,
@@ -599,14 +572,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     if sys.stderr.isatty():  # the bars show the progress; its log lines go to WS/run.log only
-        from dynadepth.progress import HideProgressOnTerminal
-
         for handler in logging.getLogger().handlers:
             handler.addFilter(HideProgressOnTerminal())
     try:
         if args.command in ("run", "bench", "demo"):
-            from dynadepth.runtime import describe_machine, set_threads
-
             set_threads(args.threads)
             log.info("machine: %s", describe_machine())
         return COMMANDS[args.command](args)
