@@ -72,9 +72,7 @@ def clip_inputs(tmp_path_factory):
     """clip_inputs(folder, gaps) -> ClipInputs of a Sintel-layout folder as every run trains on it: the
     pipeline's stages up to the scale stage, then the one workspace loader. Cached per (folder, gaps)."""
     from dynadepth.config import make_config
-    from dynadepth.optimize.inputs import load_workspace
-    from dynadepth.pipeline import RunOptions, run
-    from dynadepth.prepare.workspace import Workspace
+    from dynadepth.pipeline import training_inputs
 
     workspaces = {}
 
@@ -82,8 +80,7 @@ def clip_inputs(tmp_path_factory):
         key = (str(folder), tuple(gaps))
         if key not in workspaces:
             workspaces[key] = tmp_path_factory.mktemp("inputs")
-            run(folder, workspaces[key], make_config("smoke", gaps=tuple(gaps)), options=RunOptions(until="scale"))
-        return load_workspace(Workspace(workspaces[key]), tuple(gaps), gt=str(folder))
+        return training_inputs(folder, workspaces[key], make_config("smoke", gaps=tuple(gaps)), gt=str(folder))
 
     return load
 

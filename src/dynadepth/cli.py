@@ -274,19 +274,19 @@ def _gaps(text: str) -> tuple[int, ...]:
     return gaps
 
 
-def _render(args: argparse.Namespace, scene_name: str, previews: bool):
+def _render(args: argparse.Namespace, scene_name: str, previews: bool,
+            flow_gaps: tuple[int, ...] = EXACT_FLOW_GAPS):
     if args.frames < 2:
         raise ValueError(f"--frames must be at least 2, got {args.frames}")
     height, width = args.size
     scene = make_scene(scene_name, frames=args.frames, height=height, width=width, seed=args.seed)
     clip = render_clip(scene, PriorConfig(strength=args.prior_strength))
-    write_sintel_folder(clip, args.output, previews=previews,
-                        flow_gaps=getattr(args, "flow_gaps", None) or EXACT_FLOW_GAPS)
+    write_sintel_folder(clip, args.output, previews=previews, flow_gaps=flow_gaps)
     return clip
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    clip = _render(args, args.scene, args.previews)
+    clip = _render(args, args.scene, args.previews, args.flow_gaps or EXACT_FLOW_GAPS)
     print(f"wrote {args.output}: {clip.frames} frames of '{args.scene}' (seed {args.seed}) "
           f"in {clip.render_seconds:.1f} s")
     return 0

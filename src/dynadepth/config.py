@@ -151,7 +151,10 @@ class TrainConfig:
         """A config from flat names (or section.field), every other field at its default."""
         parts: dict[str, dict] = {section: {} for section in SECTIONS}
         for key, value in values.items():
-            section, leaf = locate(key)
+            try:
+                section, leaf = locate(key)
+            except KeyError:
+                raise TypeError(f"unknown config field {key!r}") from None
             parts[section][leaf] = value
         return cls(**{section: SECTIONS[section](**fields) for section, fields in parts.items()})
 
@@ -195,6 +198,7 @@ SECTIONS = {"depth": DepthSettings, "motion": MotionSettings, "losses": LossSett
 """TrainConfig's sections, by attribute name."""
 
 _FLAT_ALIASES = {"motion": ("motion", "model"), "depth_model": ("depth", "model")}
+_FLAT_NAMES = {place: name for name, place in _FLAT_ALIASES.items()}
 _LEAVES = {f.name: section for section, cls in SECTIONS.items() for f in dataclasses.fields(cls)
            if f.name != "model"}
 
@@ -215,7 +219,7 @@ def locate(key: str) -> tuple[str, str]:
 
 def flat_name(section: str, leaf: str) -> str:
     """The flat name of a field (``motion`` for motion.model, ``depth_model`` for depth.model)."""
-    return {value: key for key, value in _FLAT_ALIASES.items()}.get((section, leaf), leaf)
+    return _FLAT_NAMES.get((section, leaf), leaf)
 
 
 def _field(key: str) -> dataclasses.Field:
@@ -293,9 +297,6 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
             names = ", ".join(TrainConfig().to_dict())
             raise ValueError(f"--set {item!r}: expected key=value with key one of {names} (or section.field)") from None
         values[flat_name(*locate(key))] = _parse(key, text, spec)
-    unknown = [k for k in values if k not in _LEAVES and k not in _FLAT_ALIASES and "." not in k]
-    if unknown:
-        raise TypeError(f"unknown config fields {unknown}")
     return TrainConfig.from_flat(values)
 
 

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from dynadepth.config import TrainConfig
+from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.prepare import camera_motion, priors
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
@@ -24,7 +25,7 @@ from dynadepth.progress import log_to_file
 from dynadepth.stages import cameras, flow, frames, masks, optimize, prior, scale
 from dynadepth.stages.base import Run, RunOptions, Stage
 
-__all__ = ["RunOptions", "resolve_options", "run", "stage_order"]
+__all__ = ["RunOptions", "resolve_options", "run", "stage_order", "training_inputs"]
 
 log = logging.getLogger(__name__)
 
@@ -108,3 +109,11 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
         return state.metrics
     metrics_path = ws.path("metrics.json")  # the optimize stage was up to date
     return json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+
+
+def training_inputs(input_path: str | Path, workspace: str | Path, config: TrainConfig,
+                    gt: str | None = None) -> ClipInputs:
+    """The clip as a run trains on it: every stage up to the scale stage into ``workspace`` (reused while
+    its settings hold), then the one loader, :func:`dynadepth.optimize.inputs.load_workspace`."""
+    run(input_path, workspace, config, options=RunOptions(until="scale"))
+    return load_workspace(Workspace(workspace), config.schedule.gaps, gt=gt)

@@ -343,3 +343,8 @@ def _write_cache(key: str, choice: Precision) -> None:
 __all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads",
            "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info", "parse_precision",
            "resolve_device", "set_threads"]
+
+
+def bf16_autocast(device_type: str, enabled: bool):
+    """bf16 autocast on ``device_type`` when ``enabled`` (the precision chosen for a network), else nothing."""
+    return torch.autocast(device_type, dtype=torch.bfloat16) if enabled else contextlib.nullcontext()

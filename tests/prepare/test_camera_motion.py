@@ -152,7 +152,7 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
     assert all(read_mask(ws / "masks" / f"frame_{i + 1:04d}.png")[pan.overlay_mask].all() for i in range(pan.frames))
     # Without parallax the moving objects are held at the prior's depth (L_anchor), unless set by hand.
     from dynadepth.prepare.workspace import Workspace
-    from dynadepth.stages.optimize import adjusted_for_cameras
+    from dynadepth.stages.base import adjusted_for_cameras
 
     config = make_config("fast")
     assert config.losses.anchor == 0.0

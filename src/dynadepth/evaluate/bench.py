@@ -16,10 +16,9 @@ import torch
 
 from dynadepth.config import TrainConfig, make_config
 from dynadepth.metrics.errors import evaluate_sequence
-from dynadepth.optimize.inputs import ClipInputs, load_workspace
+from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.trainer import Trainer, unroll_lengths
-from dynadepth.pipeline import RunOptions, run
-from dynadepth.prepare.workspace import Workspace
+from dynadepth.pipeline import run, training_inputs
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 log = logging.getLogger(__name__)
@@ -70,11 +69,8 @@ def checks(result: dict) -> dict[str, bool]:
 
 
 def workspace_inputs(folder: Path, config: TrainConfig) -> ClipInputs:
-    """A synthetic folder's clip as every run trains on it: its stages up to the scale stage, in a
-    workspace beside it (reused while its settings hold), then :func:`load_workspace`."""
-    ws = folder.parent / f"ws_{folder.name}_inputs"
-    run(folder, ws, config, options=RunOptions(until="scale"))
-    return load_workspace(Workspace(ws), config.schedule.gaps, gt=str(folder))
+    """A synthetic folder's clip as every run trains on it (pipeline.training_inputs), in a workspace beside it."""
+    return training_inputs(folder, folder.parent / f"ws_{folder.name}_inputs", config, gt=str(folder))
 
 
 def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:

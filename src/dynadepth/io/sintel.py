@@ -116,7 +116,10 @@ keys ``flow`` (H, W, 2) float32 px from i to j and ``visible`` (H, W) bool (the 
 
 EXACT_SCENE_FLOW_DIR = "exact_scene_flow"
 """A synthetic folder's exact scene flow S_{i->j}: exact_scene_flow/IIII_JJJJ.npz, key ``scene_flow``
-(H, W, 3) float32 in world units, for frame i's pixels."""
+(H, W, 3) float32 in world units, for frame i's pixels, j = i + k for k in EXACT_SCENE_FLOW_GAPS."""
+
+EXACT_SCENE_FLOW_GAPS = (1, 8)
+"""Gaps of the exact scene flow a synthetic folder holds: where the runs score their scene flow."""
 
 
 def pair_file(folder: str | Path, i: int, j: int) -> Path:

@@ -78,11 +78,12 @@ def set_display_rotation(path: str | Path, rotation: int) -> None:
 @dataclass
 class VideoFrame:
     """One decoded frame: its index in the file, the image upright (display matrix applied) as (H, W, 3)
-    uint8 RGB, and its time in seconds."""
+    uint8 RGB, its time in seconds, and the stream's average frame rate (0 when the file does not say)."""
 
     index: int
     image: np.ndarray
     time: float
+    fps: float
 
 
 def decode_frames(path: str | Path) -> Iterator[VideoFrame]:
@@ -113,19 +114,12 @@ def decode_frames(path: str | Path) -> Iterator[VideoFrame]:
                     # The display matrix's angle is counter-clockwise; np.rot90 turns counter-clockwise.
                     image = np.ascontiguousarray(np.rot90(image, k=rotation // 90))
                 time = float(frame.time) if frame.time is not None else index / max(fps, 1e-9)
-                yield VideoFrame(index, image, time)
+                yield VideoFrame(index, image, time, fps)
                 index += 1
         except av.error.FFmpegError as exc:
             if not index:
                 raise FormatError(path, f"FFmpeg cannot decode it ({exc})", "the file is corrupt or truncated") from exc
             log.warning("%s: decoding stopped at frame %d (%s); keeping the %d frames read", path, index, exc, index)
-
-
-def frame_rate(path: str | Path) -> float:
-    """The video stream's average frame rate (0 when the file does not say)."""
-    with av.open(str(path)) as container:
-        rate = container.streams.video[0].average_rate if container.streams.video else None
-    return float(rate) if rate else 0.0
 
 
 def read_video(path: str | Path) -> np.ndarray:

@@ -13,7 +13,6 @@ target's points) and :meth:`MotionModel.step` / :meth:`MotionModel.carry` (dense
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 from abc import ABC, abstractmethod
 
@@ -21,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from dynadepth.model.scene_flow import SceneFlowMLP
+from dynadepth.runtime import bf16_autocast
 
 CHUNK = 65536
 """Points per MLP call in the dense outputs (bounds the memory of a full frame)."""
@@ -77,8 +77,7 @@ class MLPMotion(MotionModel):
         self.bf16 = False
 
     def _forward(self, points: Tensor, t: Tensor | float) -> Tensor:
-        device = points.device.type
-        with torch.autocast(device, dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext():
+        with bf16_autocast(points.device.type, self.bf16):
             return self.mlp(points, t).float()
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:

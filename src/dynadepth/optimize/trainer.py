@@ -35,7 +35,7 @@ from dynadepth.model.motion import make_motion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
 from dynadepth.progress import Progress
-from dynadepth.runtime import Precision, choose_precision, resolve_device
+from dynadepth.runtime import Precision, bf16_autocast, choose_precision, resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -241,7 +241,7 @@ class Trainer:
 
     # -- one window --------------------------------------------------------------------------------
     def _autocast(self, enabled: bool):
-        return torch.autocast(self.device.type, dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
+        return bf16_autocast(self.device.type, enabled)
 
     def _depth(self, idx: Tensor, images: Tensor, prior: Tensor) -> Tensor:
         """The depth model on frames ``idx``; the residual model under bf16 autocast when the precision

@@ -22,7 +22,7 @@ from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_image, write_image
 from dynadepth.io.sintel import frame_name
-from dynadepth.io.video import decode_frames, frame_rate
+from dynadepth.io.video import decode_frames
 
 log = logging.getLogger(__name__)
 
@@ -146,9 +146,9 @@ def _decode_video(path: Path, selection: Selection,
                                                                                list[float], float]:
     """The selected frames, each brought to the working size by ``to_working`` as it is decoded: memory
     holds working-size frames only (30 s of 4K at full size would be about 22 GB)."""
-    frames, kept, times = [], [], []
+    frames, kept, times, fps = [], [], [], 0.0
     for frame in decode_frames(path):
-        index = frame.index
+        index, fps = frame.index, frame.fps
         if selection.end is not None and index >= selection.end:
             break
         if index < selection.start or (index - selection.start) % selection.stride:
@@ -161,7 +161,7 @@ def _decode_video(path: Path, selection: Selection,
         if steps.size and steps.max() > 1.5 * np.median(steps) + 1e-6:
             log.warning("%s: variable frame rate (frame intervals %.4f-%.4f s); frames are used in order and "
                         "their timestamps kept in frames.json", path, steps.min(), steps.max())
-    return frames, kept, times, frame_rate(path)
+    return frames, kept, times, fps
 
 
 def _list_images(folder: Path) -> list[Path]:

@@ -10,6 +10,7 @@ and handles --until / --force; a stage decides everything else.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,11 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.config import TrainConfig
+from dynadepth.config import TrainConfig, camera_motion_adjustment
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare.frames import Selection, load_frames
 from dynadepth.prepare.workspace import Workspace
 from dynadepth.runtime import resolve_device
+
+log = logging.getLogger(__name__)
 
 MASK_GAPS = (1, 2, 4, 8)
 """Flow gaps the motion masks and the focal self-calibration read (computed whatever the training gaps)."""
@@ -103,6 +106,12 @@ class Run:
         """Flow, prior and training networks run on one device."""
         return str(resolve_device(self.config.runtime.device))
 
+    @cached_property
+    def train_config(self) -> TrainConfig:
+        """The config the optimize stage fingerprints and trains with: ``config`` with the adjustments for
+        cameras without parallax (stages.optimize.adjusted_for_cameras); read once the cameras exist."""
+        return adjusted_for_cameras(self.ws, self.config, self.options.fields_set)
+
     @property
     def prior_after_cameras(self) -> bool:
         """The sfm prior densifies the cameras' points, so its stage runs after the cameras stage."""
@@ -117,6 +126,20 @@ class Run:
         (H, W), (h, w) = self.meta["original_size"], self.meta["size"]
         probe = cam_io.Cameras(K[None], np.eye(4)[None], ["x"], W, H)
         return probe.resized(h, w).K[0]
+
+
+def adjusted_for_cameras(ws: Workspace, config: TrainConfig, fields_set: tuple[str, ...] = ()) -> TrainConfig:
+    """The config with config.CAMERA_MOTION_ADJUSTMENTS applied when the cameras come from the rotation
+    path (no parallax), except the fields set by hand."""
+    cams = cam_io.load_json(ws.path("cameras.json"))
+    if cams.source != "rotation":
+        return config
+    kind = cams.extra.get("camera_motion", {}).get("kind", "rotating")
+    config, changes = camera_motion_adjustment(config, kind, fields_set)
+    if changes:
+        log.info("optimize: a %s camera gives no parallax to place moving objects by: %s (--set overrides)", kind,
+                 ", ".join(f"{k}={v}" for k, v in changes.items()))
+    return config
 
 
 @dataclass(frozen=True)

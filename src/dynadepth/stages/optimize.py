@@ -12,19 +12,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dynadepth.config import TrainConfig, camera_motion_adjustment
+from dynadepth.config import TrainConfig
 from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
 from dynadepth.io.colormap import colorize_depth
 from dynadepth.io.images import read_mask, write_image, write_png16
-from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, pair_file
+from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file
 from dynadepth.metrics.errors import evaluate_sequence, scene_flow_errors
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.model.pretrained import load_network
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.optimize.trainer import Trainer, residual_depth_model
-from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import priors
-from dynadepth.prepare.workspace import Workspace
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
 
@@ -32,28 +30,13 @@ log = logging.getLogger(__name__)
 
 
 def settings(run: Run) -> dict:
-    """The training config, as adjusted for the cameras (:func:`adjusted_for_cameras`, once per run: the
-    run trains with the config it fingerprints), and the ground truth it is scored against."""
-    run.config = adjusted_for_cameras(run.ws, run.config, run.options.fields_set)
-    return {"config": run.config.identity(), "gt": run.options.gt}
-
-
-def adjusted_for_cameras(ws: Workspace, config: TrainConfig, fields_set: tuple[str, ...] = ()) -> TrainConfig:
-    """The config with config.CAMERA_MOTION_ADJUSTMENTS applied when the cameras come from the rotation
-    path (no parallax), except the fields set by hand."""
-    cams = cam_io.load_json(ws.path("cameras.json"))
-    if cams.source != "rotation":
-        return config
-    kind = cams.extra.get("camera_motion", {}).get("kind", "rotating")
-    config, changes = camera_motion_adjustment(config, kind, fields_set)
-    if changes:
-        log.info("optimize: a %s camera gives no parallax to place moving objects by: %s (--set overrides)", kind,
-                 ", ".join(f"{k}={v}" for k, v in changes.items()))
-    return config
+    """The training config (as adjusted for the cameras: Run.train_config) and the ground truth it is scored
+    against."""
+    return {"config": run.train_config.identity(), "gt": run.options.gt}
 
 
 def compute(run: Run) -> None:
-    ws, config, options = run.ws, run.config, run.options
+    ws, config, options = run.ws, run.train_config, run.options
     inputs = load_workspace(ws, config.schedule.gaps, options.gt)
     trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior))
     runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
@@ -121,20 +104,19 @@ def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
 def score_scene_flow(trainer: Trainer, depth: np.ndarray, truth_folder: Path, meta: dict,
                      inputs: ClipInputs, scale: float) -> dict:
     """3D end-point error of the motion model's scene flow S_{i->i+k} against a synthetic folder's exact
-    scene flow (exact_scene_flow/, moving pixels from dynamic_mask/; metrics.scene_flow_errors), at every
-    gap k it holds, over every frame i with a frame k later; {} when the truth folder has none at the
-    working size. In the scene's units: the run's cameras must be the ground truth's (--cameras gt), which
-    the scale stage multiplied by ``scale`` (scale.json) into the prior's units, so the prediction is
-    divided by it."""
+    scene flow (exact_scene_flow/, moving pixels from dynamic_mask/; metrics.scene_flow_errors), at the
+    gaps k it holds (io.sintel.EXACT_SCENE_FLOW_GAPS), over every frame i with a frame k later; {} when the
+    truth folder has none at the working size. In the scene's units: the run's cameras must be the ground
+    truth's (--cameras gt), which the scale stage multiplied by ``scale`` (scale.json) into the prior's
+    units, so the prediction is divided by it."""
     folder = truth_folder / EXACT_SCENE_FLOW_DIR
     masks = sorted((truth_folder / "dynamic_mask").glob("*.png"))
     if not folder.is_dir() or not masks:
         return {}
     source = {r["name"]: r["source_index"] for r in meta["frames"]}
     sources = [source[n] for n in inputs.names]
-    gaps = sorted({int(p.stem.split("_")[1]) - int(p.stem.split("_")[0]) for p in folder.glob("*.npz")})
     out = {}
-    for k in gaps:
+    for k in EXACT_SCENE_FLOW_GAPS:
         rows = list(range(inputs.frames - k))
         files = [pair_file(folder, sources[i], sources[i + k]) for i in rows]
         if not rows or not all(f.is_file() for f in files):

@@ -17,6 +17,7 @@ from dynadepth.io.images import to_uint8, write_image
 from dynadepth.io.sintel import (
     EXACT_FLOW_DIR,
     EXACT_SCENE_FLOW_DIR,
+    EXACT_SCENE_FLOW_GAPS,
     frame_name,
     pair_file,
     write_cam,
@@ -33,10 +34,6 @@ log = logging.getLogger(__name__)
 EXACT_FLOW_GAPS = (1, 2, 4, 6, 8)
 """Frame gaps of the exact flow a synthetic folder holds, both directions (``synth --flow-gaps``): the
 training's and the motion masks' gaps at stride 1."""
-
-SCENE_FLOW_GAPS = (1, 8)
-"""Frame gaps of the exact scene flow a synthetic folder holds (the runs score their scene flow there)."""
-
 
 @dataclass
 class SyntheticClip:
@@ -111,7 +108,7 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
     logo's pixels, 255, when the scene has one), and with ``previews``
     a preview/ folder of colour-mapped depth, prior and flow. Beyond MPI Sintel's layout, what runs with
     ``--flow gt`` and their scoring read: exact_flow/ (every pair i <-> i + k, k in ``flow_gaps``) and
-    exact_scene_flow/ (i -> i + k, k in SCENE_FLOW_GAPS), named by :func:`dynadepth.io.sintel.pair_file`.
+    exact_scene_flow/ (i -> i + k, k in EXACT_SCENE_FLOW_GAPS), named by :func:`dynadepth.io.sintel.pair_file`.
     """
     out = Path(out_dir)
     n = clip.frames
@@ -145,14 +142,14 @@ def write_sintel_folder(clip: SyntheticClip, out_dir: str | Path, previews: bool
 
 
 def write_exact_flow(clip: SyntheticClip, out: Path, gaps: tuple[int, ...]) -> None:
-    """exact_flow/ for every pair at ``gaps`` both ways and exact_scene_flow/ at SCENE_FLOW_GAPS (float32)."""
+    """exact_flow/ for every pair at ``gaps`` both ways and exact_scene_flow/ at EXACT_SCENE_FLOW_GAPS (float32)."""
     n = clip.frames
     pairs = [(i, i + k) for k in sorted(set(gaps)) for i in range(n - k)]
     for i, j in _progress(pairs, "exact flow", len(pairs)):
         for a, b in ((i, j), (j, i)):
             flow, visible = clip.flow(a, b)
             save_npz(pair_file(out / EXACT_FLOW_DIR, a, b), flow=flow.astype(np.float32), visible=visible)
-    for k in SCENE_FLOW_GAPS:
+    for k in EXACT_SCENE_FLOW_GAPS:
         for i in range(n - k):
             save_npz(pair_file(out / EXACT_SCENE_FLOW_DIR, i, i + k),
                      scene_flow=clip.scene_flow(i, i + k).astype(np.float32))
