@@ -37,7 +37,20 @@ def test_the_identity_is_every_section_but_runtime():
     assert moved.identity() == config.identity() and moved.to_dict() != config.to_dict()
     changed = config.replace(alpha=0.2)
     assert changed.identity() != config.identity() and changed.losses.alpha == 0.2 and config.losses.alpha == 0.1
-    assert set(config.to_dict()) - set(config.identity()) == {"bf16", "bf16_depth", "device", "checkpoint_minutes"}
+    assert set(config.to_dict()) - set(config.identity()) == {"bf16", "bf16_depth", "device", "checkpoint_minutes",
+                                                              "segment_overlap"}  # at 16: as before it existed
+
+
+def test_fields_added_later_leave_the_identity_of_the_runs_before_them_alone():
+    """A smoke run's identity has no trace of the schedule-per-frame and segment fields at their neutral
+    values (so its fingerprint and checkpoints stay valid), and has them once they change anything."""
+    smoke = make_config("smoke").identity()
+    assert not {"pairs_per_frame", "segment_frames", "segment_overlap"} & set(smoke)
+    segmented = make_config("smoke", segment_frames=100, segment_overlap=12).identity()
+    assert segmented["segment_frames"] == 100 and segmented["segment_overlap"] == 12
+    fast = make_config("fast")
+    assert fast.for_clip(48).identity() == fast.replace(pairs_per_frame=0.0, segment_frames=0).identity()
+    assert fast.for_clip(48).schedule.pairs_per_epoch == 600 and fast.for_clip(90).schedule.pairs_per_epoch == 900
 
 
 def test_run_names_what_a_prior_changes_in_the_preset(room_folder, tmp_path, capsys):

@@ -6,6 +6,7 @@ Every field is documented here; ``--set key=value`` on the command line override
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 from dynadepth.runtime import parse_precision
@@ -79,7 +80,20 @@ class ScheduleSettings:
     joint_epochs: int = 20
     """Epochs training both networks (paper: 20)."""
     pairs_per_epoch: int = 2000
-    """Frame pairs scored per epoch, whatever the clip length (as the paper's official code)."""
+    """Frame pairs scored per epoch (as the paper's official code, whatever the clip length, unless
+    ``pairs_per_frame`` asks for more)."""
+    pairs_per_frame: float = 0.0
+    """> 0: an epoch scores at least this many pairs per frame of the clip (or of a segment:
+    ``segment_frames``), pairs_per_epoch being the floor for short clips: every frame of a long clip is
+    visited as often as in a short one and the time grows linearly with the length; 0 = pairs_per_epoch
+    whatever the length."""
+    segment_frames: int = 0
+    """> 0: a clip longer than this is optimised in overlapping segments of about this many frames, each
+    with its own depth corrections and scene-flow MLP (whose time encoding then spans a segment, not the
+    whole clip), their depth and scene flow cross-faded over the overlap; 0 = one segment."""
+    segment_overlap: int = 16
+    """Frames two neighbouring segments share (at least the longest gap, so that pairs across the seam
+    are scored in both); the cross-fade runs over them."""
     gaps: tuple[int, ...] = (1, 2, 4, 6, 8)
     """Frame gaps k of the pairs (i, i + k)."""
     window: int = 9
@@ -178,6 +192,18 @@ class TrainConfig:
         pairs_per_window = sum(max(schedule.window - k, 0) for k in schedule.gaps)
         return max(1, round(schedule.pairs_per_epoch / max(pairs_per_window, 1)))
 
+    def for_clip(self, frames: int) -> TrainConfig:
+        """The config a clip (or segment) of ``frames`` frames trains with as one segment: ``pairs_per_frame``
+        turned into pairs_per_epoch (the larger of the two) and the segment fields, which change nothing
+        for it, at their neutral values. Self for a clip that runs in segments (each resolves its own).
+        Idempotent."""
+        schedule = self.schedule
+        if 0 < schedule.segment_frames < frames:
+            return self
+        pairs = max(schedule.pairs_per_epoch, math.ceil(schedule.pairs_per_frame * frames))
+        neutral = {k: v for k, v in NEUTRAL.items() if self.to_dict()[k] != v}
+        return self.replace(pairs_per_epoch=pairs, **neutral) if neutral or pairs != schedule.pairs_per_epoch else self
+
     def to_dict(self) -> dict:
         """Every field by its flat name (tuples as lists): what checkpoints and metrics.json record."""
         out = {}
@@ -190,7 +216,7 @@ class TrainConfig:
         """The fields that decide the result: to_dict() without the runtime section (where and how a run
         executes). The optimize stage's fingerprint and the checkpoint check use it, so a run moved to
         another device, saved more often or run in another precision continues instead of starting over."""
-        return {k: v for k, v in self.to_dict().items() if k not in RUNTIME_FIELDS}
+        return identity_of(self.to_dict())
 
 
 SECTIONS = {"depth": DepthSettings, "motion": MotionSettings, "losses": LossSettings, "schedule": ScheduleSettings,
@@ -201,6 +227,11 @@ _FLAT_ALIASES = {"motion": ("motion", "model"), "depth_model": ("depth", "model"
 _FLAT_NAMES = {place: name for name, place in _FLAT_ALIASES.items()}
 _LEAVES = {f.name: section for section, cls in SECTIONS.items() for f in dataclasses.fields(cls)
            if f.name != "model"}
+
+
+def identity_of(flat: dict) -> dict:
+    """The identity part of a flat config dict (TrainConfig.to_dict(), or a checkpoint's record of one)."""
+    return {k: v for k, v in flat.items() if k not in RUNTIME_FIELDS and not (k in NEUTRAL and v == NEUTRAL[k])}
 
 
 def locate(key: str) -> tuple[str, str]:
@@ -227,6 +258,10 @@ def _field(key: str) -> dataclasses.Field:
     return next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == leaf)
 
 
+NEUTRAL = {"pairs_per_frame": 0.0, "segment_frames": 0, "segment_overlap": 16}
+"""Fields left out of a config's identity at these values, where they change nothing: runs made before
+the fields existed keep their fingerprints and checkpoints."""
+
 RUNTIME_FIELDS = tuple(flat_name("runtime", f.name) for f in dataclasses.fields(RuntimeSettings))
 """Flat names of the runtime section's fields."""
 
@@ -241,7 +276,10 @@ PRESETS: dict[str, dict] = {
     # normalised scene) beta = 1 leaves L_prior at ~1e-4 of L_2D; 1000 measured best on room and cube;
     # L_disp in its scale-free log form (no pull of moving objects toward the far end), and the detail
     # filter gated off at the prior's depth edges (sharper outlines, same planes) (README, "Presets").
-    "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pixels": 768,
+    # An epoch scores 10 pairs per frame of the clip, at least 600 (clips up to 60 frames: as before),
+    # and a clip longer than 150 frames runs in segments of 150 sharing 16 (README, "Long videos").
+    "fast": {"warmup_epochs": 4, "joint_epochs": 24, "pairs_per_epoch": 600, "pairs_per_frame": 10.0,
+             "segment_frames": 150, "pixels": 768,
              "lr_depth": 6e-4, "lr_scale": 6e-3, "final_lr_fraction": 0.05,
              "beta": 1000.0, "disparity_form": "log", "detail_edge_sigma": 0.02},
     # CI: a few steps on a tiny clip, in fp32 (nothing measured at start-up).

@@ -224,7 +224,7 @@ def test_even_windows_visit_the_clip_ends_as_often_as_its_middle(inputs):
 
 
 def test_points_carried_onto_a_camera_plane_are_not_scored(room_folder, clip_inputs):
-    inputs = clip_inputs(room_folder, (1, 2, 4))  # its own copy: the test edits it
+    inputs = clip_inputs(room_folder, (1, 2, 4)).in_memory()  # its own copy: the test edits it
     trainer = Trainer(inputs, _config(pixels=0))
     with torch.no_grad():
         usual = float(trainer.window_losses(0, train_depth=False, beta=0.0)["disparity"])
@@ -249,7 +249,7 @@ def test_finetune_depth_model_trains_the_networks_own_weights(inputs):
     torch.manual_seed(0)
     network = SmallDepthNet(width=8)
     with torch.no_grad():
-        before = (network(inputs.images).log() - inputs.prior.log()).abs().mean().item()
+        before = (network(inputs.images[:]).log() - inputs.prior[:].log()).abs().mean().item()
     after = fit_to_prior(network, inputs.images, inputs.prior, steps=60, lr=3e-3)
     assert after < 0.5 * before  # the stand-in learned to reproduce the prior
     model = FinetuneDepth(network)

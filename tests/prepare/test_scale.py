@@ -122,3 +122,33 @@ def test_the_pipeline_aligns_a_disparity_prior_and_keeps_a_depth_prior_scale_onl
                  "-o", str(tmp_path / "ws_depth")]) == 0
     assert not (tmp_path / "ws_depth" / "prior_aligned").exists()
     assert "alignment" not in json.loads((tmp_path / "ws_depth" / "scale.json").read_text())
+
+
+def test_a_slow_camera_is_calibrated_through_chained_flow(tmp_path):
+    """A camera sliding 4 mm a frame past a wall 5 m away: the widest flow pair (8 frames, 0.37 degrees of
+    parallax) triangulates nothing above the 1 degree minimum, so the scale stage follows the pixels
+    through chained flow fields to a frame far enough away and recovers the wall's depth."""
+    from dynadepth.io.atomic import save_npz
+    from dynadepth.prepare import flow as flow_io
+    from dynadepth.prepare.cameras import Cameras
+    from dynadepth.prepare.workspace import Workspace
+    from dynadepth.stages.scale import MIN_POINTS, _triangulated
+
+    n, h, w, f, depth, speed = 40, 48, 80, 60.0, 5.0, 0.004
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    poses[:, 0, 3] = speed * np.arange(n)
+    ws = Workspace(tmp_path / "ws")
+    for i in range(n):
+        for k in (1, 2, 4, 8):
+            for j in (i + k, i - k):
+                if 0 <= j < n:  # the camera moves +x: the wall moves -x in the image, f b / Z pixels
+                    flow = np.zeros((h, w, 2), np.float32)
+                    flow[..., 0] = -f * speed * (j - i) / depth
+                    save_npz(flow_io.pair_path(ws.path("flow"), i, j), flow=flow.astype(np.float16),
+                             valid=np.ones((h, w), bool))
+    cams = Cameras(np.repeat(K[None], n, axis=0), poses, [f"{i:05d}" for i in range(n)], w, h)
+    sparse = _triangulated(ws, cams, None)
+    used = [entry for entry in sparse if entry is not None and len(entry[1]) >= MIN_POINTS]
+    assert len(used) >= n // 2  # every frame with a frame 8 x 3 = 24 later (or earlier) reachable
+    assert np.median(np.concatenate([d for _, d in used])) == pytest.approx(depth, rel=0.01)

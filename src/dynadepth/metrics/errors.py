@@ -91,12 +91,32 @@ def scene_flow_errors(pred: np.ndarray, truth: np.ndarray, moving: np.ndarray) -
     ``static``: mean |S| on static pixels (the truth there is 0); ``moving``: mean |S - S_true| on moving
     pixels, and ``moving_relative``, that mean over the mean true motion |S_true| (1 = an error as large
     as the motion itself; a zero prediction scores exactly 1)."""
-    error = np.linalg.norm(pred - truth, axis=-1)
-    ok = np.all(np.isfinite(truth), axis=-1) & np.all(np.isfinite(pred), axis=-1)
-    out: dict = {"static": float(error[ok & ~moving].mean()) if (ok & ~moving).any() else None}
-    sel = ok & moving
-    if sel.any():
-        magnitude = float(np.linalg.norm(truth, axis=-1)[sel].mean())
-        out |= {"moving": float(error[sel].mean()), "moving_relative": float(error[sel].mean()) / max(magnitude, 1e-12),
-                "true_motion": magnitude}
-    return out
+    score = SceneFlowScore()
+    score.add(pred, truth, moving)
+    return score.result()
+
+
+class SceneFlowScore:
+    """:func:`scene_flow_errors` over frames added one (or a batch) at a time: sums and counts, so that a
+    long clip is scored without holding its scene flow."""
+
+    def __init__(self) -> None:
+        self.static = self.moving = self.magnitude = 0.0
+        self.n_static = self.n_moving = 0
+
+    def add(self, pred: np.ndarray, truth: np.ndarray, moving: np.ndarray) -> None:
+        error = np.linalg.norm(pred - truth, axis=-1)
+        ok = np.all(np.isfinite(truth), axis=-1) & np.all(np.isfinite(pred), axis=-1)
+        static, sel = ok & ~moving, ok & moving
+        self.static += float(error[static].sum(dtype=np.float64))
+        self.n_static += int(static.sum())
+        self.moving += float(error[sel].sum(dtype=np.float64))
+        self.magnitude += float(np.linalg.norm(truth, axis=-1)[sel].sum(dtype=np.float64))
+        self.n_moving += int(sel.sum())
+
+    def result(self) -> dict:
+        out: dict = {"static": self.static / self.n_static if self.n_static else None}
+        if self.n_moving:
+            magnitude, error = self.magnitude / self.n_moving, self.moving / self.n_moving
+            out |= {"moving": error, "moving_relative": error / max(magnitude, 1e-12), "true_motion": magnitude}
+        return out

@@ -150,13 +150,13 @@ def fit_to_prior(network: nn.Module, images: Tensor, prior: Tensor, steps: int =
     final mean |log error| over all frames."""
     generator = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam(network.parameters(), lr=lr)
-    log_prior = prior.clamp_min(1e-6).log()
-    for _ in range(steps):
+    for _ in range(steps):  # images and prior indexed per batch: tensors or lazy frame stores alike
         pick = torch.randint(0, images.shape[0], (batch,), generator=generator)
-        loss = (network(images[pick]).log() - log_prior[pick]).abs().mean()
+        loss = (network(images[pick]).log() - prior[pick].clamp_min(1e-6).log()).abs().mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
     with torch.no_grad():
-        errors = [(network(images[i:i + 1]).log() - log_prior[i:i + 1]).abs().mean() for i in range(len(images))]
+        errors = [(network(images[i:i + 1]).log() - prior[i:i + 1].clamp_min(1e-6).log()).abs().mean()
+                  for i in range(len(images))]
     return float(torch.stack(errors).mean())

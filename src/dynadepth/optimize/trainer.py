@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from dynadepth import losses
-from dynadepth.config import RUNTIME_FIELDS, TrainConfig
+from dynadepth.config import RUNTIME_FIELDS, TrainConfig, identity_of
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
 from dynadepth.io.atomic import atomic_path
 from dynadepth.model import ResidualDepth, SceneFlowMLP, SceneNormalizer
@@ -172,6 +172,7 @@ class Trainer:
     def __init__(self, inputs: ClipInputs, config: TrainConfig, depth_model: torch.nn.Module | None = None) -> None:
         """``depth_model`` (frame indices, images, prior) -> depth; by default a fresh ResidualDepth."""
         self.device = resolve_device(config.runtime.device)
+        config = config.replace(segment_frames=0).for_clip(inputs.frames)  # one model: this clip's length
         self.inputs, self.config = inputs.to(self.device), config
         torch.manual_seed(config.schedule.seed)
         self.normalizer = scene_normalizer(self.inputs)
@@ -515,7 +516,7 @@ class Trainer:
         state = torch.load(path, map_location="cpu", weights_only=False)
         # a field added since the checkpoint was made counts as its default (what that run used)
         saved = TrainConfig().to_dict() | state["config"]
-        if {k: v for k, v in saved.items() if k not in RUNTIME_FIELDS} != self.config.identity():
+        if identity_of(saved) != self.config.identity():
             changed = sorted(k for k, v in self.config.identity().items() if saved.get(k) != v)
             raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
                              "rerun without --resume or delete the checkpoint")
@@ -555,12 +556,15 @@ class Trainer:
             return None
         return (carried - points).reshape(*data.size, 3).float().cpu().numpy()
 
-    @torch.no_grad()
     def predict_scene_flow(self, depth: np.ndarray) -> np.ndarray:
         """(N - 1, H, W, 3) dense S_{i->i+1} in world units, from the motion model."""
+        return np.stack(list(self.iter_scene_flow(depth)))
+
+    @torch.no_grad()
+    def iter_scene_flow(self, depth: np.ndarray):
+        """S_{i->i+1} (H, W, 3) for i = 0 .. N - 2 in turn, as :meth:`predict_scene_flow` (one frame in memory)."""
         data = self.inputs
         height, width = data.size
-        out = []
         for i in range(data.frames - 1):
             points = unproject(torch.from_numpy(depth[i]).to(self.device), data.K[i], data.world_from_cam[i])
             points = points.reshape(-1, 3)
@@ -571,5 +575,4 @@ class Trainer:
                 target_uv = self.grid + data.flows[(i, i + 1)].reshape(-1, 2)
                 d_next, _ = _sample_map(torch.from_numpy(depth[i + 1]).to(self.device)[None], target_uv)
                 flow3d = unproject_points(target_uv, d_next[:, 0], data.K[i + 1], data.world_from_cam[i + 1]) - points
-            out.append(flow3d.reshape(height, width, 3))
-        return torch.stack(out).float().cpu().numpy()
+            yield flow3d.reshape(height, width, 3).float().cpu().numpy()

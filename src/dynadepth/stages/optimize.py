@@ -17,11 +17,13 @@ from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
 from dynadepth.io.colormap import colorize_depth
 from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file
-from dynadepth.metrics.errors import evaluate_sequence, scene_flow_errors
+from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.model.pretrained import load_network
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
+from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import Trainer, residual_depth_model
+from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import priors
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
@@ -30,45 +32,86 @@ log = logging.getLogger(__name__)
 
 
 def settings(run: Run) -> dict:
-    """The training config (as adjusted for the cameras: Run.train_config) and the ground truth it is scored
-    against."""
-    return {"config": run.train_config.identity(), "gt": run.options.gt}
+    """The training config (as adjusted for the cameras, Run.train_config, and for the clip's length:
+    TrainConfig.for_clip) and the ground truth it is scored against."""
+    return {"config": run.train_config.for_clip(len(training_frames(run.ws))).identity(), "gt": run.options.gt}
+
+
+def training_frames(ws) -> range:
+    """The frames the training covers: the registered range of the cameras (cameras.json's trim)."""
+    cams = cam_io.load_json(ws.path("cameras.json"))
+    return range(*cams.extra.get("trim", [0, len(cams.K)]))
 
 
 def compute(run: Run) -> None:
     ws, config, options = run.ws, run.train_config, run.options
-    inputs = load_workspace(ws, config.schedule.gaps, options.gt)
-    trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior))
-    runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
-    atomic_write_json(ws.path("runtime.json"), runtime)
-    checkpoint = ws.path("checkpoints", "last.pt")
-    if run.require_checkpoint and not checkpoint.is_file():
-        raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
-    if checkpoint.is_file():
-        trainer.load(checkpoint)
-        log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, config.total_steps)
-    trainer.train(checkpoint=checkpoint)
-    depth = trainer.predict_depth()
-    scene_flow = trainer.predict_scene_flow(depth)
-    write_outputs(ws.root, inputs, depth, scene_flow, trainer.history)
+    schedule = config.schedule
+    clip = load_workspace(ws, schedule.gaps, options.gt)  # lazy: what the segments read, when they read it
+    ranges = segment_ranges(clip.frames, schedule.segment_frames, schedule.segment_overlap)
+    ramp = ramp_frames(schedule.segment_frames, schedule.segment_overlap)
+    depth_blend = Blend(blend_weights(ranges, clip.frames, ramp), log_space=True)
+    flow_weights = blend_weights(ranges, clip.frames, ramp, provides=lambda k, i: i + 1 in ranges[k])
+    flow_blend = Blend(flow_weights, log_space=False)
+    scoring = clip.gt_depth is not None and options.cameras == "gt"
+    flow_scores = None
+    if scoring:
+        scale = json.loads(ws.path("scale.json").read_text())["scale"]
+        flow_scores = SceneFlowScores(Path(options.gt), run.meta, clip, ranges, ramp, scale)
+    depth = np.empty((clip.frames, *clip.size), np.float32)
+    history: list[dict] = []
+    runtime: dict = {}
+    if len(ranges) > 1:
+        log.info("optimize: %d frames in %d segments of %d (overlap >= %d): %s", clip.frames, len(ranges),
+                 len(ranges[0]), ramp, ", ".join(f"{r.start}-{r.stop - 1}" for r in ranges))
+    for k, frames in enumerate(ranges):
+        single = len(ranges) == 1
+        inputs = clip if single else load_workspace(ws, schedule.gaps, frames=frames)
+        suffix = "" if single else f"_{k:03d}"
+        trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior,
+                                                                       f"prior_network{suffix}.pt"))
+        if not runtime:
+            runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
+            atomic_write_json(ws.path("runtime.json"), runtime)
+        checkpoint = ws.path("checkpoints", "last.pt" if single else f"segment{suffix}.pt")
+        if run.require_checkpoint and k == 0 and not checkpoint.is_file():
+            raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
+        if checkpoint.is_file():
+            trainer.load(checkpoint)
+            log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, trainer.config.total_steps)
+        if not single:
+            log.info("optimize: segment %d of %d, frames %d-%d", k + 1, len(ranges), frames.start, frames.stop - 1)
+        trainer.train(checkpoint=checkpoint)
+        history += trainer.history if single else [record | {"segment": k} for record in trainer.history]
+        segment_depth = trainer.predict_depth()
+        for j, value in enumerate(segment_depth):
+            blended = depth_blend.add(k, frames.start + j, value)
+            if blended is not None:
+                depth[frames.start + j] = blended
+        for j, value in enumerate(trainer.iter_scene_flow(segment_depth)):
+            blended = flow_blend.add(k, frames.start + j, value)
+            if blended is not None:
+                save_npz(ws.path("scene_flow", f"{clip.names[frames.start + j]}.npz"), scene_flow=blended)
+        if flow_scores is not None:
+            flow_scores.add(k, trainer, segment_depth)
+    write_outputs(ws.root, clip.names, depth, history)
     metrics = {}
-    if inputs.gt_depth is not None:
-        metrics = evaluate(inputs, depth)
-        if options.cameras == "gt":
-            scale = json.loads(ws.path("scale.json").read_text())["scale"]
-            metrics["scene_flow"] = score_scene_flow(trainer, depth, Path(options.gt), run.meta, inputs, scale)
+    if clip.gt_depth is not None:
+        metrics = evaluate(clip, depth)
+        if flow_scores is not None:
+            metrics["scene_flow"] = flow_scores.result()
         metrics |= {"seconds": time.perf_counter() - run.start, "stage_seconds": ws.seconds(), "preset": run.preset,
                     "config": config.to_dict(), "flow": options.flow, "cameras": options.cameras,
-                    "prior": options.prior} | runtime
+                    "prior": options.prior, "segments": [[r.start, r.stop] for r in ranges]} | runtime
         atomic_write_json(ws.path("metrics.json"), metrics)
     run.metrics = metrics
 
 
-def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: str = "simulated") -> torch.nn.Module:
+def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: str = "simulated",
+                      cache_name: str = "prior_network.pt") -> torch.nn.Module:
     """The configured depth model. ``finetune`` fine-tunes the prior's own network when the prior is one
     (hf:MODEL, midas:CHECKPOINT: step 0 reproduces the prior); otherwise (simulated, folder, sfm priors)
     a :class:`SmallDepthNet` first fitted to the prior stands in for it (cached in
-    ws/checkpoints/prior_network.pt). Seeded with ``config.schedule.seed``, so that a run's result depends on its
+    ws/checkpoints/``cache_name``). Seeded with ``config.schedule.seed``, so that a run's result depends on its
     settings only, not on what drew random numbers before it."""
     torch.manual_seed(config.schedule.seed)
     if config.depth.model == "residual":
@@ -79,7 +122,7 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     if kind in ("hf", "midas"):
         return FinetuneDepth(load_network(kind, arg))
     network = SmallDepthNet(width=config.depth.residual_width)
-    cache = ws / "checkpoints" / "prior_network.pt"
+    cache = ws / "checkpoints" / cache_name
     if cache.is_file():
         network.load_state_dict(torch.load(cache, map_location="cpu"))
     else:
@@ -101,49 +144,69 @@ def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
     return result
 
 
-def score_scene_flow(trainer: Trainer, depth: np.ndarray, truth_folder: Path, meta: dict,
-                     inputs: ClipInputs, scale: float) -> dict:
+class SceneFlowScores:
     """3D end-point error of the motion model's scene flow S_{i->i+k} against a synthetic folder's exact
-    scene flow (exact_scene_flow/, moving pixels from dynamic_mask/; metrics.scene_flow_errors), at the
-    gaps k it holds (io.sintel.EXACT_SCENE_FLOW_GAPS), over every frame i with a frame k later; {} when the
-    truth folder has none at the working size. In the scene's units: the run's cameras must be the ground
-    truth's (--cameras gt), which the scale stage multiplied by ``scale`` (scale.json) into the prior's
-    units, so the prediction is divided by it."""
-    folder = truth_folder / EXACT_SCENE_FLOW_DIR
-    masks = sorted((truth_folder / "dynamic_mask").glob("*.png"))
-    if not folder.is_dir() or not masks:
-        return {}
-    source = {r["name"]: r["source_index"] for r in meta["frames"]}
-    sources = [source[n] for n in inputs.names]
-    out = {}
-    for k in EXACT_SCENE_FLOW_GAPS:
-        rows = list(range(inputs.frames - k))
-        files = [pair_file(folder, sources[i], sources[i + k]) for i in rows]
-        if not rows or not all(f.is_file() for f in files):
-            continue  # a strided selection: its gap k is another gap of the input
-        truth = np.stack([np.load(f)["scene_flow"] for f in files])
-        if truth.shape[1:3] != tuple(inputs.size):
+    scene flow (exact_scene_flow/, moving pixels from dynamic_mask/; metrics.SceneFlowScore), at the gaps k
+    it holds (io.sintel.EXACT_SCENE_FLOW_GAPS), over every frame i with a frame k later, each scored by
+    the segment weighing most at frame i among those holding frame i + k; nothing when the truth folder
+    has none at the working size. In the scene's units: the run's cameras must be the ground truth's
+    (--cameras gt), which the scale stage multiplied by the scale of scale.json into the prior's units,
+    so the prediction is divided by it."""
+
+    def __init__(self, truth_folder: Path, meta: dict, clip: ClipInputs, ranges: list[range], ramp: int,
+                 scale: float) -> None:
+        self.folder, self.clip, self.ranges = truth_folder / EXACT_SCENE_FLOW_DIR, clip, ranges
+        self.masks = sorted((truth_folder / "dynamic_mask").glob("*.png"))
+        self.scale = scale
+        source = {r["name"]: r["source_index"] for r in meta["frames"]}
+        self.sources = [source[n] for n in clip.names]
+        self.scores: dict[int, SceneFlowScore] = {}
+        self.usable = self.folder.is_dir() and bool(self.masks)
+        self.owner: dict[int, list[int | None]] = {}
+        for k in EXACT_SCENE_FLOW_GAPS:
+            rows = range(clip.frames - k)
+            files = [pair_file(self.folder, self.sources[i], self.sources[i + k]) for i in rows]
+            if not rows or not all(f.is_file() for f in files):
+                continue  # a strided selection: its gap k is another gap of the input
+            weights = blend_weights(ranges, clip.frames, ramp, provides=lambda s, i, k=k: i + k in ranges[s])
+            self.owner[k] = [int(weights[:, i].argmax()) for i in rows]
+            self.scores[k] = SceneFlowScore()
+
+    def add(self, segment: int, trainer: Trainer, depth: np.ndarray) -> None:
+        """Score the rows ``segment`` owns, from its trainer and its own depth."""
+        if not self.usable:
+            return
+        start = self.ranges[segment].start
+        for k, owners in self.owner.items():
+            for i, owner in enumerate(owners):
+                if owner != segment:
+                    continue
+                truth = np.load(pair_file(self.folder, self.sources[i], self.sources[i + k]))["scene_flow"]
+                if truth.shape[:2] != tuple(self.clip.size):
+                    self.usable = False
+                    return
+                pred = trainer.predict_scene_flow_over(depth, i - start, k)
+                if pred is None:
+                    self.usable = False
+                    return
+                self.scores[k].add(pred / self.scale, truth, read_mask(self.masks[self.sources[i]]))
+
+    def result(self) -> dict:
+        if not self.usable:
             return {}
-        pred = [trainer.predict_scene_flow_over(depth, i, k) for i in rows]
-        if pred[0] is None:
-            return {}
-        moving = np.stack([read_mask(masks[sources[i]]) for i in rows])
-        out[f"gap_{k}"] = scene_flow_errors(np.stack(pred) / scale, truth, moving)
-    return out
+        return {f"gap_{k}": score.result() for k, score in self.scores.items()}
 
 
-def write_outputs(ws: Path, inputs: ClipInputs, depth: np.ndarray, scene_flow: np.ndarray,
-                  history: list[dict]) -> None:
-    """depth/*.npz (key depth), scene_flow/*.npz (key scene_flow, S_{i->i+1}), disparity/*.png (16-bit),
-    preview/*.png (colour-mapped depth, one colour scale for the whole clip), loss_curves.json."""
-    disparity = 1.0 / np.maximum(depth, 1e-6)
-    disparity_max = float(np.percentile(disparity, 99.9))
+def write_outputs(ws: Path, names: list[str], depth: np.ndarray, history: list[dict]) -> None:
+    """depth/*.npz (key depth), disparity/*.png (16-bit), preview/*.png (colour-mapped depth, one colour
+    scale for the whole clip), loss_curves.json; scene_flow/*.npz (key scene_flow, S_{i->i+1}) are written
+    by :func:`compute` as each frame's is known."""
+    disparity_max = float(np.percentile(1.0 / np.maximum(depth, 1e-6), 99.9))
     near, far = (float(np.percentile(depth, q)) for q in (1, 99))
-    for i, name in enumerate(inputs.names):
+    for i, name in enumerate(names):
         save_npz(ws / "depth" / f"{name}.npz", depth=depth[i])
-        if i < len(scene_flow):
-            save_npz(ws / "scene_flow" / f"{name}.npz", scene_flow=scene_flow[i])
-        levels = np.clip(disparity[i] / disparity_max, 0, 1) * 65535
+        disparity = 1.0 / np.maximum(depth[i], 1e-6)
+        levels = np.clip(disparity / disparity_max, 0, 1) * 65535
         write_png16(ws / "disparity" / f"{name}.png", np.rint(levels).astype(np.uint16))
         write_image(ws / "preview" / f"{name}.png", colorize_depth(depth[i], near, far))
     atomic_write_json(ws / "disparity" / "scale.json", {"disparity_at_65535": disparity_max,
