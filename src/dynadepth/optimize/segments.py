@@ -17,8 +17,9 @@ import numpy as np
 
 
 def segment_ranges(frames: int, length: int, overlap: int) -> list[range]:
-    """Ranges of ``length`` frames covering ``range(frames)``, spread evenly, neighbours sharing at least
-    ``overlap`` frames (:func:`ramp_frames`); one range when ``length`` is 0 or the clip is no longer.
+    """As few ranges of at most ``length`` frames as cover ``range(frames)`` with neighbours sharing at least
+    ``overlap`` frames (:func:`ramp_frames`), all of one length, spread evenly (so that hardly more than
+    the overlaps is optimised twice); one range when ``length`` is 0 or the clip is no longer.
 
     >>> segment_ranges(10, 0, 2), segment_ranges(100, 40, 10)
     ([range(0, 10)], [range(0, 40), range(30, 70), range(60, 100)])
@@ -27,6 +28,7 @@ def segment_ranges(frames: int, length: int, overlap: int) -> list[range]:
         return [range(frames)]
     overlap = ramp_frames(length, overlap)
     count = math.ceil((frames - overlap) / (length - overlap))
+    length = math.ceil((frames + (count - 1) * overlap) / count)  # as few frames twice as the overlap allows
     starts = [round(k * (frames - length) / (count - 1)) for k in range(count)]
     return [range(s, s + length) for s in starts]
 
