@@ -7,7 +7,8 @@ several lengths.
 
 For each length N, renders the scene with ``dynadepth synth --frames N`` (the same scene and motion,
 sampled N times) and runs ``dynadepth run`` on it (preset fast, its ground-truth cameras and flow and
-the simulated prior) as a child process whose peak resident memory (``ru_maxrss``) is measured. The
+the simulated prior; the scene flow not scored, 2 s a frame of evaluation) as a child process whose peak
+resident memory (``ru_maxrss``) is measured. The
 schedule is fast's per-frame one cut down (``--set``, default below) so that the longest clip runs in
 about a quarter of an hour; every length gets the same visits per frame, so seconds per frame and the
 error compare across lengths. Clips longer than ``segment_frames`` run in segments (fast: 150 frames,
@@ -38,8 +39,8 @@ from dynadepth.metrics.temporal import temporal_error
 from dynadepth.runtime import describe_machine, machine_info
 from shared_options import add_common_options, emit_json, print_checks
 
-SCHEDULE = ["warmup_epochs=1", "joint_epochs=2", "pairs_per_frame=7", "pairs_per_epoch=48"]
-"""fast's schedule cut down for the benchmark: 3 epochs of 7 pairs per frame (fast: 28 of 12.5)."""
+SCHEDULE = ["warmup_epochs=4", "joint_epochs=4", "pairs_per_frame=3", "pairs_per_epoch=0"]
+"""fast's schedule cut down for the benchmark: 8 epochs of 3 pairs per frame, no floor (fast: 28 of 10, >= 600)."""
 
 
 def _child(command: list[str], log: Path) -> tuple[float, float, int]:
@@ -102,6 +103,7 @@ def main() -> None:
         ws = root / f"ws_{name}"
         sets = [*overrides] + ([] if segment_frames is None else [f"segment_frames={segment_frames}"])
         command = _dynadepth("run", str(folder), "-o", str(ws), "--preset", "fast", "--threads", str(threads),
+                             "--no-scene-flow-score",
                              *[a for s in sets for a in ("--set", s)])
         seconds, rss, status = _child(command, root / f"run_{name}.log")
         row = {"frames": frames, "one_model": segment_frames == 0, "status": status, "seconds": seconds,

@@ -115,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="onnx: input values, RGB in [0, 1] as they are or ImageNet mean/std (default: the "
                      "model's metadata, else none)")
     run.add_argument("--gt", help="Sintel-layout folder to score against (writes WS/metrics.json)")
+    run.add_argument("--no-scene-flow-score", dest="score_scene_flow", action="store_false",
+                     help="with ground truth, do not score the scene flow against exact_scene_flow/ (on a CPU about "
+                     "2 s a frame at 128x224: the MLP carries every pixel 8 steps per frame)")
     run.add_argument("--start", type=int, default=0, help="first input frame (0-based, default 0)")
     run.add_argument("--end", type=int, help="stop before this input frame (default: the last)")
     run.add_argument("--stride", type=int, default=1, help="keep every n-th frame (default 1)")
@@ -340,6 +343,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                          flow_size=args.flow_size,
                          prior=args.prior, prior_kind=args.prior_kind, prior_size=args.prior_size,
                          prior_normalize=args.prior_normalize, prior_alignment=args.prior_alignment, gt=args.gt,
+                         score_scene_flow=args.score_scene_flow,
                          selection=Selection(args.start, args.end, args.stride, args.max_size),
                          refine_cameras=args.refine_cameras, camera_motion=args.camera_motion,
                          overlay_mask=args.overlay_mask, fields_set=tuple(k.partition("=")[0] for k in args.set or ()),

@@ -46,6 +46,7 @@ class RunOptions:
     prior_normalize: str | None = None  # onnx: none | imagenet (default: the model's metadata, else none)
     prior_alignment: str = "auto"  # auto | scale | scale-shift (prepare/scale.py): relative priors get scale-shift
     gt: str | None = None  # Sintel-layout folder to score against; default: the input when it has depth/
+    score_scene_flow: bool = True  # with gt and its cameras: the scene flow against exact_scene_flow/ too
     selection: Selection = field(default_factory=Selection)
     refine_cameras: bool = True  # bundle-adjust SfM poses with the flow's dense tracks (prepare/refine.py)
     camera_motion: str = "auto"  # auto | translating | rotating (prepare/camera_motion.py)

@@ -52,7 +52,7 @@ def compute(run: Run) -> None:
     depth_blend = Blend(blend_weights(ranges, clip.frames, ramp), log_space=True)
     flow_weights = blend_weights(ranges, clip.frames, ramp, provides=lambda k, i: i + 1 in ranges[k])
     flow_blend = Blend(flow_weights, log_space=False)
-    scoring = clip.gt_depth is not None and options.cameras == "gt"
+    scoring = clip.gt_depth is not None and options.cameras == "gt" and options.score_scene_flow
     flow_scores = None
     if scoring:
         scale = json.loads(ws.path("scale.json").read_text())["scale"]
