@@ -26,26 +26,56 @@ def _valid(pred: np.ndarray, gt: np.ndarray, max_depth: float) -> np.ndarray:
 
 def depth_errors(pred: np.ndarray, gt: np.ndarray) -> dict[str, float | int | None]:
     """Metrics over paired 1-D arrays of positive depths. Empty input gives None values, count 0."""
-    pred = np.asarray(pred, np.float64).ravel()
-    gt = np.asarray(gt, np.float64).ravel()
-    if pred.size == 0:
-        return {name: None for name in METRIC_NAMES} | {"count": 0}
-    ratio = np.maximum(pred / gt, gt / pred)
-    return {
-        "l1_rel": float(np.mean(np.abs(pred - gt) / gt)),
-        "log_rmse": float(math.sqrt(np.mean((np.log(pred) - np.log(gt)) ** 2))),
-        "rmse": float(math.sqrt(np.mean((pred - gt) ** 2))),
-        "delta1": float(np.mean(ratio < 1.25)),
-        "count": int(pred.size),
-    }
+    sums = ErrorSums()
+    sums.add(pred, gt)
+    return sums.result()
+
+
+class ErrorSums:
+    """:func:`depth_errors` over pixels added a batch at a time (float64 sums), so that a long clip is
+    scored without float64 copies of all of it."""
+
+    def __init__(self) -> None:
+        self.l1 = self.log_sq = self.sq = 0.0
+        self.within = self.count = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        pred = np.asarray(pred, np.float64).ravel()
+        gt = np.asarray(gt, np.float64).ravel()
+        if pred.size == 0:
+            return
+        self.l1 += float(np.sum(np.abs(pred - gt) / gt))
+        self.log_sq += float(np.sum((np.log(pred) - np.log(gt)) ** 2))
+        self.sq += float(np.sum((pred - gt) ** 2))
+        self.within += int(np.count_nonzero(np.maximum(pred / gt, gt / pred) < 1.25))
+        self.count += int(pred.size)
+
+    def result(self) -> dict[str, float | int | None]:
+        if not self.count:
+            return {name: None for name in METRIC_NAMES} | {"count": 0}
+        n = self.count
+        return {"l1_rel": self.l1 / n, "log_rmse": math.sqrt(self.log_sq / n), "rmse": math.sqrt(self.sq / n),
+                "delta1": self.within / n, "count": n}
+
+
+CHUNK_FRAMES = 16
+"""Frames scored at a time by :func:`evaluate_sequence`."""
 
 
 def sequence_scale(pred: np.ndarray, gt: np.ndarray, max_depth: float = 80.0) -> float:
     """The single scale s minimising the median error of s * pred against gt: median(gt / pred)."""
-    valid = _valid(pred, gt, max_depth)
-    if not np.any(valid):
+    ratios = [(g[v].astype(np.float64) / p[v]) for p, g in _chunks(pred, gt) for v in [_valid(p, g, max_depth)]]
+    ratios = np.concatenate(ratios) if ratios else np.empty(0)
+    if ratios.size == 0:
         raise ValueError("no valid pixels to fit a scale (all ground truth missing or beyond max_depth)")
-    return float(np.median(gt[valid] / pred[valid]))
+    return float(np.median(ratios))
+
+
+def _chunks(*arrays: np.ndarray):
+    """The arrays CHUNK_FRAMES frames (first axis) at a time."""
+    n = len(arrays[0])
+    for start in range(0, n, CHUNK_FRAMES):
+        yield tuple(a[start:start + CHUNK_FRAMES] for a in arrays)
 
 
 def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, dynamic_mask: np.ndarray | None = None,
@@ -63,23 +93,26 @@ def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, dynamic_mask: np.ndarray
         {"full": {...}, "dynamic": {...}, "static": {...}, "scale": s, "max_depth": ...}, each region
         {"l1_rel", "log_rmse", "rmse", "delta1", "count"}.
     """
-    pred = np.asarray(pred, np.float64)
-    gt = np.asarray(gt, np.float64)
+    pred, gt = np.asarray(pred), np.asarray(gt)
     if pred.shape != gt.shape:
         raise ValueError(f"prediction shape {pred.shape} differs from ground truth shape {gt.shape}")
-    s = sequence_scale(pred, gt, max_depth) if scale == "median" else float(scale)
-    scaled = pred * s
-    valid = _valid(scaled, gt, max_depth)
-    regions = {"full": valid}
     if dynamic_mask is not None:
         dynamic_mask = np.asarray(dynamic_mask, bool)
         if dynamic_mask.shape != gt.shape:
             raise ValueError(f"dynamic mask shape {dynamic_mask.shape} differs from depth shape {gt.shape}")
-        regions["dynamic"] = valid & dynamic_mask
-        regions["static"] = valid & ~dynamic_mask
-    result: dict = {name: depth_errors(scaled[mask], gt[mask]) for name, mask in regions.items()}
-    for name in REGIONS:
-        result.setdefault(name, depth_errors(np.empty(0), np.empty(0)))
+    s = sequence_scale(pred, gt, max_depth) if scale == "median" else float(scale)
+    sums = {name: ErrorSums() for name in (REGIONS if dynamic_mask is not None else ("full",))}
+    masks = dynamic_mask if dynamic_mask is not None else np.zeros(gt.shape[:1], bool)
+    for p, g, m in _chunks(pred, gt, masks):
+        scaled, g = p.astype(np.float64) * s, g.astype(np.float64)
+        valid = _valid(scaled, g, max_depth)
+        regions = {"full": valid}
+        if dynamic_mask is not None:
+            regions |= {"dynamic": valid & m, "static": valid & ~m}
+        for name, mask in regions.items():
+            sums[name].add(scaled[mask], g[mask])
+    result: dict = {name: sums[name].result() if name in sums else depth_errors(np.empty(0), np.empty(0))
+                    for name in REGIONS}
     result["scale"] = s
     result["max_depth"] = max_depth
     return result

@@ -4,6 +4,7 @@ truth, WS/metrics.json."""
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import time
@@ -93,6 +94,8 @@ def compute(run: Run) -> None:
                 save_npz(ws.path("scene_flow", f"{clip.names[frames.start + j]}.npz"), scene_flow=blended)
         if flow_scores is not None:
             flow_scores.add(k, trainer, segment_depth)
+        del trainer, inputs, segment_depth  # before the next segment's: one segment's caches in memory at a time
+        gc.collect()
     write_outputs(ws.root, clip.names, depth, history)
     metrics = {}
     if clip.gt_depth is not None:

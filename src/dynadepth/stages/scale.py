@@ -143,4 +143,5 @@ def _chained(ws: Workspace, cams: cam_io.Cameras, moving: np.ndarray | None, i: 
     return best
 
 
-STAGE = Stage("scale", settings, after=lambda run: ("cameras", "prior", "flow"), compute=compute)
+STAGE = Stage("scale", settings, after=lambda run: ("cameras", "prior", "flow"), compute=compute,
+              version=2)  # 2: frames with too little parallax calibrated through chained flow
