@@ -83,7 +83,8 @@ def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, dynamic_mask: np.ndarray
     """Evaluate a clip's depth against ground truth.
 
     Args:
-        pred: (N, H, W) predicted depth (any positive scale).
+        pred: (N, H, W) predicted depth (any positive scale): an array, or any object with a shape whose
+            slices along the first axis are arrays (read CHUNK_FRAMES frames at a time).
         gt: (N, H, W) ground-truth depth.
         dynamic_mask: (N, H, W) bool, True on moving surfaces; without it only "full" is filled.
         scale: one factor applied to every frame of ``pred``, or "median" (see module docstring).
@@ -93,8 +94,8 @@ def evaluate_sequence(pred: np.ndarray, gt: np.ndarray, dynamic_mask: np.ndarray
         {"full": {...}, "dynamic": {...}, "static": {...}, "scale": s, "max_depth": ...}, each region
         {"l1_rel", "log_rmse", "rmse", "delta1", "count"}.
     """
-    pred, gt = np.asarray(pred), np.asarray(gt)
-    if pred.shape != gt.shape:
+    pred, gt = (a if hasattr(a, "shape") else np.asarray(a) for a in (pred, gt))  # arrays, or read a slice at a time
+    if tuple(pred.shape) != tuple(gt.shape):
         raise ValueError(f"prediction shape {pred.shape} differs from ground truth shape {gt.shape}")
     if dynamic_mask is not None:
         dynamic_mask = np.asarray(dynamic_mask, bool)

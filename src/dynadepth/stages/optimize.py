@@ -140,11 +140,25 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
 def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
     """Initial (prior) and final depth against ground truth, one median scale per sequence."""
     dynamic = inputs.dynamic_mask.numpy() if inputs.dynamic_mask is not None else None
+    prior = inputs.prior[:, 0].numpy() if isinstance(inputs.prior, torch.Tensor) else _PriorFrames(inputs.prior)
     result = {}
-    for name, pred in (("init", inputs.prior[:, 0].numpy()), ("final", depth)):
+    for name, pred in (("init", prior), ("final", depth)):
         result[name] = evaluate_sequence(pred, inputs.gt_depth, dynamic, scale="median")
     result["scale_method"] = "median"  # named in the output; `dynadepth eval` defaults to the calibration scale
     return result
+
+
+class _PriorFrames:
+    """A lazy (N, 1, H, W) prior seen as the (N, H, W) array the metrics read a slice at a time."""
+
+    def __init__(self, store) -> None:
+        self.store, self.shape = store, (store.shape[0], *store.shape[2:])
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index) -> np.ndarray:
+        return self.store[index][:, 0].numpy()
 
 
 class SceneFlowScores:
@@ -204,8 +218,12 @@ def write_outputs(ws: Path, names: list[str], depth: np.ndarray, history: list[d
     """depth/*.npz (key depth), disparity/*.png (16-bit), preview/*.png (colour-mapped depth, one colour
     scale for the whole clip), loss_curves.json; scene_flow/*.npz (key scene_flow, S_{i->i+1}) are written
     by :func:`compute` as each frame's is known."""
-    disparity_max = float(np.percentile(1.0 / np.maximum(depth, 1e-6), 99.9))
-    near, far = (float(np.percentile(depth, q)) for q in (1, 99))
+    scratch = np.maximum(depth, 1e-6)  # one clip-sized buffer for the three percentiles
+    np.divide(1.0, scratch, out=scratch)
+    disparity_max = float(np.percentile(scratch, 99.9, overwrite_input=True))
+    np.copyto(scratch, depth)
+    near, far = (float(np.percentile(scratch, q, overwrite_input=True)) for q in (1, 99))
+    del scratch
     for i, name in enumerate(names):
         save_npz(ws / "depth" / f"{name}.npz", depth=depth[i])
         disparity = 1.0 / np.maximum(depth[i], 1e-6)
