@@ -201,6 +201,11 @@ def _reader_options(K: np.ndarray | None, focal: float | None, centre: tuple[flo
     return reader
 
 
+MAPPING_SECONDS, MAPPING_SECONDS_PER_FRAME = 30, 2
+"""The most one incremental mapping may run: this plus this per frame (a 20-frame clip maps in a few
+seconds, a 300-frame one in about 3 minutes)."""
+
+
 def _mapper_options(job: SfMJob, refine_focal: bool):
     """COLMAP's incremental mapper as dynadepth runs it: repeatable (one seed), several models tried, pixel
     thresholds scaled to the frame size; the intrinsics held unless ``refine_focal``."""
@@ -212,6 +217,10 @@ def _mapper_options(job: SfMJob, refine_focal: bool):
     options.multiple_models = True  # when a first model stops growing, later ones start from other pairs
     options.min_model_size = 3
     options.random_seed = 0
+    # COLMAP 4's structure-less registration fallback can cycle without end on a clip whose last frames
+    # will not register (a global adjustment after every failed round: seen on a 20-frame synthetic room,
+    # 700 adjustments in 6 minutes); a mapping that runs this long keeps what it has registered
+    options.max_runtime_seconds = MAPPING_SECONDS + MAPPING_SECONDS_PER_FRAME * len(job.names)
     options.mapper.init_min_tri_angle = 4.0
     options.mapper.init_min_num_inliers = 50
     # COLMAP's pixel thresholds suit photos of ~1000-3000 px; on video frames a few hundred px wide they
