@@ -109,9 +109,6 @@ class FrameStore:
             return self
         return FrameStore(self._load, self.frames, self.frame_shape, self._cache.budget / 2**20, device)
 
-    def materialize(self) -> Tensor:
-        return self[:]
-
 
 class PairStore:
     """The flow (H, W, 2) and validity (H, W) of frame pairs (i, j), read by ``load(i, j)`` when first used,
