@@ -213,8 +213,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     names = [record["name"] for record in meta["frames"]]
     height, width = meta["size"]
     cams = cam_io.load_json(ws.path("cameras.json"))
-    first, last = cams.extra.get("trim", [0, len(names)])
-    keep = list(range(first, last))
+    keep = list(trained_range(cams))
     if frames is not None:
         keep = keep[frames.start:frames.stop]
     kept_names = [names[i] for i in keep]
@@ -258,6 +257,11 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     if masks is not None:  # L_static trusts the masks the pipeline computed or was given, not --gt's
         inputs.motion_mask = torch.from_numpy(masks)
     return inputs
+
+
+def trained_range(cams: cam_io.Cameras) -> range:
+    """The frames a run trains on: the cameras' registered range (cameras.json's trim), else all of them."""
+    return range(*cams.extra.get("trim", [0, len(cams.K)]))
 
 
 def _lands_in(flow: np.ndarray, region: np.ndarray) -> np.ndarray:

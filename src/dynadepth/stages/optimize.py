@@ -21,7 +21,7 @@ from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pai
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.model.pretrained import load_network
-from dynadepth.optimize.inputs import ClipInputs, load_workspace
+from dynadepth.optimize.inputs import ClipInputs, load_workspace, trained_range
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import Trainer, residual_depth_model
 from dynadepth.prepare import cameras as cam_io
@@ -35,13 +35,8 @@ log = logging.getLogger(__name__)
 def settings(run: Run) -> dict:
     """The training config (as adjusted for the cameras, Run.train_config, and for the clip's length:
     TrainConfig.for_clip) and the ground truth it is scored against."""
-    return {"config": run.train_config.for_clip(len(training_frames(run.ws))).identity(), "gt": run.options.gt}
-
-
-def training_frames(ws) -> range:
-    """The frames the training covers: the registered range of the cameras (cameras.json's trim)."""
-    cams = cam_io.load_json(ws.path("cameras.json"))
-    return range(*cams.extra.get("trim", [0, len(cams.K)]))
+    frames = len(trained_range(cam_io.load_json(run.ws.path("cameras.json"))))
+    return {"config": run.train_config.for_clip(frames).identity(), "gt": run.options.gt}
 
 
 def compute(run: Run) -> None:
@@ -64,8 +59,8 @@ def compute(run: Run) -> None:
     if len(ranges) > 1:
         log.info("optimize: %d frames in %d segments of %d (overlap >= %d): %s", clip.frames, len(ranges),
                  len(ranges[0]), ramp, ", ".join(f"{r.start}-{r.stop - 1}" for r in ranges))
+    single = len(ranges) == 1
     for k, frames in enumerate(ranges):
-        single = len(ranges) == 1
         inputs = clip if single else load_workspace(ws, schedule.gaps, frames=frames)
         suffix = "" if single else f"_{k:03d}"
         trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior,
