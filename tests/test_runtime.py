@@ -28,12 +28,15 @@ class Timed:
     """A workload that takes ``fp32_ms`` (or ``bf16_ms``) per full batch, linear in the fraction; with
     ``slow_threads`` every thread count but 1 costs that factor more. Counts its calls."""
 
-    def __init__(self, fp32_ms: float, bf16_ms: float, slow_threads: float = 1.0) -> None:
+    def __init__(self, fp32_ms: float, bf16_ms: float, slow_threads: float = 1.0, cold: float = 1.0) -> None:
         self.fp32_ms, self.bf16_ms, self.slow_threads, self.calls = fp32_ms, bf16_ms, slow_threads, 0
+        self.cold = cold  # the first full-size call costs this factor more (kernels and buffers built)
 
     def __call__(self, bf16: bool, fraction: float) -> None:
         self.calls += 1
         factor = self.slow_threads if torch.get_num_threads() > 1 else 1.0
+        if fraction == 1.0 and self.cold != 1.0:
+            factor, self.cold = factor * self.cold, 1.0
         time.sleep((self.bf16_ms if bf16 else self.fp32_ms) * fraction * factor / 1000)
 
 
@@ -120,6 +123,19 @@ def test_threads_are_measured_unless_given(cache, monkeypatch):
     assert runtime.colmap_threads() == 2
     runtime.set_threads(None)
     assert runtime.colmap_threads() == 1  # COLMAP's runs repeat exactly on one thread
+
+
+def test_the_first_full_size_call_does_not_count_against_the_first_thread_count(cache, monkeypatch):
+    """Two threads 1.5x faster once warm; the first full-size call of a workload (timed at two threads
+    first) costs 3x: a measurement that timed it would keep one thread (seen on a 2-core EPYC with
+    bf16=false: 1 thread chosen and cached, the training steps then 1.65x slower)."""
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    runtime.set_threads(None)
+    torch.set_num_threads(2)
+    two_faster = Timed(fp32_ms=30, bf16_ms=600, slow_threads=1 / 1.5, cold=3.0)
+    choice = choose_precision({"mlp": "false"}, {"mlp": two_faster}, torch.device("cpu"), "cold")
+    assert choice.threads == 2 and torch.get_num_threads() == 2
+    assert choice.timings_ms["threads_1"] > 1.2 * choice.timings_ms["threads_2"]
 
 
 @pytest.fixture(scope="module")

@@ -49,6 +49,10 @@ PROBE_LOSS = 3.0
 WARM_FRACTION = 1 / 64
 """The untimed first call that builds a precision's kernels runs on this fraction of the batch."""
 
+CACHE_VERSION = 2
+"""Part of every cache key: bumped when the measurement changes (2: a warm call at full size before the
+thread counts are timed; choices measured before are measured again)."""
+
 _explicit_threads: int | None = None
 
 
@@ -238,7 +242,8 @@ def choose_precision(requested: dict[str, str], workloads: dict[str, Workload], 
         return Precision(requested.get("mlp") == "true", requested.get("depth") == "true", torch.get_num_threads(),
                          "cpu", "forced", {})
     info = machine_info("cpu")
-    key = " | ".join([info["cpu_model"], info["cpu_capability"], f"torch {info['torch']}", f"cores {info['cores']}",
+    key = " | ".join([f"v{CACHE_VERSION}", info["cpu_model"], info["cpu_capability"], f"torch {info['torch']}",
+                      f"cores {info['cores']}",
                       f"threads {explicit_threads() or 'auto'}", shape_key,
                       ",".join(f"{n}={requested[n]}" for n in names)])
     cached = _read_cache().get(key)
@@ -274,6 +279,8 @@ def _measure(requested: dict[str, str], workloads: dict[str, Workload], to_measu
     fp32: dict[str, float] = {}
     if not threads_fixed:
         candidates = sorted({available_cores(), 1}, reverse=True)
+        for workload in workloads.values():  # the first full-size call builds kernels and buffers (measured:
+            workload(False, 1.0)  # 1.5x a warm one): untimed, so that it does not count against one thread count
         per_count = {}
         for count in candidates:
             torch.set_num_threads(count)
