@@ -103,6 +103,12 @@ def colmap_threads() -> int:
     return _explicit_threads or 1
 
 
+def colmap_workers() -> int:
+    """How many COLMAP mappings run side by side: the available cores over COLMAP's threads (each
+    mapping repeats exactly on one thread, and side by side they give what they give one after another)."""
+    return max(1, available_cores() // colmap_threads())
+
+
 @functools.cache
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo`` on Linux), else what ``platform`` knows."""
@@ -347,7 +353,7 @@ def _write_cache(key: str, choice: Precision) -> None:
         log.warning("could not write the precision cache %s (%s); later runs will measure again", _cache_file(), exc)
 
 
-__all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads",
+__all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads", "colmap_workers",
            "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info", "parse_precision",
            "resolve_device", "set_threads"]
 

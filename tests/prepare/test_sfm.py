@@ -26,9 +26,10 @@ def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_cli
     truth = clip.depth[4][np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
     ratio = depth / truth  # SfM depth is true depth up to the reconstruction's one scale
     assert len(depth) > 50 and np.median(np.abs(ratio / np.median(ratio) - 1)) < 0.02
-    # The same frames give the same cameras (multi-threaded COLMAP did not: poses up to 0.03 apart).
+    # The same frames give the same cameras (multi-threaded COLMAP did not: poses up to 0.03 apart), and
+    # so do the initial pairs' mappings run side by side.
     again = run_sfm(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm_again", clip.depth.shape[1:],
-                    focal=0.9 * true_focal)
+                    focal=0.9 * true_focal, parallel=2)
     assert np.abs(again.world_from_cam - cams.world_from_cam).max() < 1e-6
     assert abs(again.K[0, 0, 0] / cams.K[0, 0, 0] - 1) < 1e-7
 

@@ -18,7 +18,7 @@ from dynadepth.prepare.refine import refine_cameras
 from dynadepth.prepare.rotation import rotation_cameras
 from dynadepth.prepare.sfm import run_sfm
 from dynadepth.prepare.workspace import content_digest
-from dynadepth.runtime import colmap_threads
+from dynadepth.runtime import colmap_threads, colmap_workers
 from dynadepth.stages.base import Run, Stage
 from dynadepth.stages.masks import camera_motion_record, self_calibrated
 
@@ -105,12 +105,13 @@ def _sfm_cameras(run: Run) -> cam_io.Cameras:
         K_guess = self_calibrated(ws, names, size, gaps, masks)
         focal = None if K_guess is None else float(K_guess[0, 0])
     cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, focal=focal,
-                   threads=colmap_threads())
+                   threads=colmap_threads(), parallel=colmap_workers())
     if not run.options.masks:
         masks = _refine_masks(run, masks, cams)
         log.info("sfm: second pass with the refined masks and the first pass's focal length")
         cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint,
-                       focal=None if K_hint is not None else float(cams.K[0, 0, 0]), threads=colmap_threads())
+                       focal=None if K_hint is not None else float(cams.K[0, 0, 0]), threads=colmap_threads(),
+                       parallel=colmap_workers())
     if run.options.refine_cameras:
         cams = refine_cameras(ws.path("sfm"), names, ws.path("flow"), masks, gaps, K_hint is None, cams)
     cams.extra["camera_motion"] = motion
