@@ -49,10 +49,10 @@ def save_npy(path: str | Path, array: np.ndarray) -> None:
         np.save(handle, array)
 
 
-def save_npz(path: str | Path, **arrays: np.ndarray) -> None:
-    """Save named arrays as a compressed .npz, atomically."""
+def save_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) -> None:
+    """Save named arrays as a .npz (compressed unless ``compressed=False``), atomically."""
     with atomic_path(path) as tmp, open(tmp, "wb") as handle:
-        np.savez_compressed(handle, **arrays)
+        (np.savez_compressed if compressed else np.savez)(handle, **arrays)
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:

@@ -262,10 +262,17 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
                 use = ~agree & consistency(chain, back, threshold=threshold / 2)
                 flow = np.where(use[..., None], chain, flow)
                 agree = agree | use
-            save_npz(path, flow=flow.astype(np.float16), valid=agree, chain_checked=np.array(True))
+            save_flow_npz(path, flow=flow.astype(np.float16), valid=agree, chain_checked=np.array(True))
         checked += 2
     if checked:
         log.info("flow: %d long-gap flows checked against chained gap-1 flows", checked)
+
+
+def save_flow_npz(path: Path, **arrays: np.ndarray) -> None:
+    """One flow file, uncompressed: flow files are written twice (the estimate, then the chain check) and
+    read thousands of times (masks, cameras, every training window); zlib saved 37% of their size
+    (float16 flow does not compress well) for 20x the time to write and 5x the time to read one."""
+    save_npz(path, compressed=False, **arrays)
 
 
 def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarray, dtype=np.float16,
@@ -276,8 +283,8 @@ def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarr
         valid_ij = consistency(forward, backward)
     if valid_ji is None:
         valid_ji = consistency(backward, forward)
-    save_npz(pair_path(out, j, i), flow=backward.astype(dtype), valid=valid_ji)
-    save_npz(pair_path(out, i, j), flow=forward.astype(dtype), valid=valid_ij)
+    save_flow_npz(pair_path(out, j, i), flow=backward.astype(dtype), valid=valid_ji)
+    save_flow_npz(pair_path(out, i, j), flow=forward.astype(dtype), valid=valid_ij)
 
 
 class GroundTruthFlow:
@@ -360,7 +367,7 @@ def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[i
             (fw, vf), (bw, vb) = forward, backward
             save_pair(out, i, j, fw, bw, np.float32, vf, vb)
         else:
-            save_npz(pair_path(out, i, j), flow=forward[0], valid=forward[1])
+            save_flow_npz(pair_path(out, i, j), flow=forward[0], valid=forward[1])
     if truth.every_pair:
         log.info("flow: exact ground truth for gaps %s from %s", gaps, truth.exact)
         if missing:
