@@ -1,14 +1,17 @@
 import json
+import logging
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from dynadepth.io.images import write_image
 from dynadepth.prepare.cameras import trajectory_errors
-from dynadepth.prepare.sfm import SfMError, run_sfm
+from dynadepth.prepare.sfm import SfMError, refit_sfm, run_sfm
 
 
-def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_clip, tmp_path, seed):
+def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_clip, tmp_path, seed, caplog):
+    caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
     clip = room_video_clip
     names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
     for name, image in zip(names, clip.rgb, strict=True):
@@ -32,6 +35,19 @@ def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_cli
                     focal=0.9 * true_focal, parallel=2)
     assert np.abs(again.world_from_cam - cams.world_from_cam).max() < 1e-6
     assert abs(again.K[0, 0, 0] / cams.K[0, 0, 0] - 1) < 1e-7
+    # The second pass (sharper masks: here the movers dilated by 2 px) triangulates again from these
+    # poses and adjusts: as accurate, every frame kept, and its points in the sparse depth.
+    wider = np.stack([ndimage.binary_dilation(m, iterations=2) for m in clip.dynamic_mask])
+    caplog.clear()
+    refit = refit_sfm(tmp_path / "frames", names, wider, tmp_path / "sfm", clip.depth.shape[1:])
+    assert "triangulated again" in caplog.text and "mapping again" not in caplog.text
+    assert refit.registered.all()
+    errors = trajectory_errors(refit.world_from_cam, clip.world_from_cam)
+    assert errors["ate_fraction_of_path"] < 0.02, f"seed {seed}: {errors}"
+    assert abs(refit.K[0, 0, 0] / true_focal - 1) < 0.05
+    sparse = np.load(tmp_path / "sfm" / "sparse" / "frame_0005.npz")
+    uv, depth = sparse["uv"], sparse["depth"]
+    assert len(depth) > 50 and not wider[4][np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)].any()
 
 
 def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):

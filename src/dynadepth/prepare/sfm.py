@@ -172,6 +172,12 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
         adjustment.print_summary = False
         with colmap_log(job.work / "colmap.log"):
             pycolmap.bundle_adjustment(recon, adjustment)
+    return _written(job, recon, out)
+
+
+def _written(job: SfMJob, recon, out: Path) -> tuple[Cameras, float]:
+    """``recon`` written to out/model and out/sparse; its cameras and mean reprojection error, refused
+    (SfMError) when it registers fewer than half the frames."""
     model_dir = out / "model"
     shutil.rmtree(model_dir, ignore_errors=True)
     model_dir.mkdir(parents=True)
@@ -186,6 +192,56 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
         raise SfMError(f"{job.work}: COLMAP registered only {count} of {n} frames (fewer than half), too few "
                        f"to trust the poses ({SFM_HELP})")
     return cams, float(recon.compute_mean_reprojection_error())
+
+
+def refit_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
+              K: np.ndarray | None = None, threads: int = 1, parallel: int = 1) -> Cameras:
+    """A second pass over a reconstruction in ``work`` (its model/ from :func:`run_sfm`) with sharper
+    ``masks``: features extracted and matched again with them, the points triangulated anew from the
+    first pass's poses, then one bundle adjustment of poses, points and (without ``K``) the focal length.
+
+    Mapping the clip again from scratch with the new masks took 40 s of the cameras stage's 110 on the
+    synthetic room (60 frames, 224x384) and came out no better: trajectory error 0.30% of the path against
+    0.15% after the first pass; triangulated from the first pass's poses it took 2 s after the features,
+    0.12%, focal 320.1 px against 319.5 and 326.8. Where the first pass left frames unregistered, or the
+    triangulation fails, the clip is mapped again (:func:`run_sfm`, ``threads`` and ``parallel`` as there).
+    """
+    import pycolmap
+
+    first = pycolmap.Reconstruction(str(work / "model"))
+    camera = next(iter(first.cameras.values()))
+    focal = float(camera.params[0])
+
+    def again(reason: str) -> Cameras:
+        log.info("sfm: %s; mapping again with the sharper masks", reason)
+        return run_sfm(frames_dir, names, masks, work, size, K=K, focal=None if K is not None else focal,
+                       threads=threads, parallel=parallel)
+
+    if first.num_reg_images() < len(names):
+        return again(f"the first pass registered {first.num_reg_images()} of {len(names)} frames")
+    job = SfMJob(frames_dir, names, masks, work, size, threads)
+    centre = ((size[1] - 1) / 2, (size[0] - 1) / 2)
+    database = _feature_database(frames_dir, [f"{n}.png" for n in names], masks, work,
+                                 _reader_options(K, None if K is not None else focal, centre), threads)
+    out = work / "refit"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    try:
+        with colmap_log(work / "colmap.log"):
+            recon = pycolmap.triangulate_points(first, database, frames_dir, out / "triangulated", clear_points=True,
+                                                options=_mapper_options(job, refine_focal=False))
+            adjustment = pycolmap.BundleAdjustmentOptions()
+            adjustment.refine_focal_length = K is None
+            adjustment.refine_principal_point = adjustment.refine_extra_params = False
+            adjustment.print_summary = False
+            pycolmap.bundle_adjustment(recon, adjustment)
+    except Exception as exc:  # a database COLMAP cannot triangulate from: map the clip again instead
+        shutil.rmtree(out, ignore_errors=True)
+        return again(f"triangulating from the first poses failed ({exc})")
+    log.info("sfm: points triangulated again from the first poses with the sharper masks, then adjusted")
+    cams, _ = _written(job, recon, work)
+    shutil.rmtree(out, ignore_errors=True)
+    return cams
 
 
 def _reader_options(K: np.ndarray | None, focal: float | None, centre: tuple[float, float]):

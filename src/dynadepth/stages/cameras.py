@@ -1,5 +1,6 @@
 """The cameras stage (WS/cameras.json, WS/sfm/): a translating camera's poses and intrinsics from SfM
-(two passes with automatic masks, then refined with the flow's tracks), a turning or standing camera's
+(with automatic masks a second pass triangulating again with sharper masks, then refined with the flow's
+tracks), a turning or standing camera's
 from the flow's homographies (no SfM), or imported (the input's ground truth, a cameras.json, a COLMAP
 model, a TUM trajectory). Frames not registered at the ends of the clip are trimmed."""
 
@@ -16,7 +17,7 @@ from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.refine import refine_cameras
 from dynadepth.prepare.rotation import rotation_cameras
-from dynadepth.prepare.sfm import run_sfm
+from dynadepth.prepare.sfm import refit_sfm, run_sfm
 from dynadepth.prepare.workspace import content_digest
 from dynadepth.runtime import colmap_threads, colmap_workers
 from dynadepth.stages.base import Run, Stage
@@ -93,7 +94,8 @@ def _timestamp(record: dict) -> float:
 
 def _sfm_cameras(run: Run) -> cam_io.Cameras:
     """Translating cameras: two passes when the masks are automatic: SfM with the first masks, masks
-    refined with those poses, SfM again with the refined masks; then the poses refined with the flow's
+    refined with those poses, the points triangulated again with the refined masks from those poses and
+    adjusted (prepare/sfm.py: refit_sfm); then the poses refined with the flow's
     tracks (prepare/refine.py). Rotating or static cameras: prepare/rotation.py (no SfM)."""
     ws, names, size, gaps, K_hint = run.ws, run.names, run.size, run.gaps, run.K_hint
     masks = mask_io.read_masks(ws.path("masks"), names)
@@ -108,10 +110,9 @@ def _sfm_cameras(run: Run) -> cam_io.Cameras:
                    threads=colmap_threads(), parallel=colmap_workers())
     if not run.options.masks:
         masks = _refine_masks(run, masks, cams)
-        log.info("sfm: second pass with the refined masks and the first pass's focal length")
-        cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint,
-                       focal=None if K_hint is not None else float(cams.K[0, 0, 0]), threads=colmap_threads(),
-                       parallel=colmap_workers())
+        log.info("sfm: second pass with the refined masks, from the first pass's poses")
+        cams = refit_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, threads=colmap_threads(),
+                         parallel=colmap_workers())
     if run.options.refine_cameras:
         cams = refine_cameras(ws.path("sfm"), names, ws.path("flow"), masks, gaps, K_hint is None, cams)
     cams.extra["camera_motion"] = motion
@@ -155,4 +156,4 @@ def _refine_masks(run: Run, masks: np.ndarray, cams: cam_io.Cameras) -> np.ndarr
     return refined
 
 
-STAGE = Stage("cameras", settings, after, compute, version=2)  # 2: the flow-track refinement's second form
+STAGE = Stage("cameras", settings, after, compute, version=3)  # 3: the second pass triangulates from the first's poses
