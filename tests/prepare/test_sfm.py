@@ -2,10 +2,12 @@ import json
 import logging
 
 import numpy as np
+import pycolmap
 import pytest
 from scipy import ndimage
 
 from dynadepth.io.images import write_image
+from dynadepth.prepare import sfm
 from dynadepth.prepare.cameras import trajectory_errors
 from dynadepth.prepare.sfm import SfMError, refit_sfm, run_sfm
 
@@ -109,3 +111,32 @@ def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed
     reader.camera_model = "SIMPLE_PINHOLE"
     sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], None, tmp_path / "sfm", reader, 1)
     assert len(calls) == 3
+
+
+def test_a_camera_coming_back_is_matched_across_the_loop(room_video_clip, tmp_path, monkeypatch):
+    """The clip played forward and back: frame i and frame 2N-1-i show the same view from the same place,
+    far apart in time; loop matching proposes such pairs (never one sequential matching already has) and
+    COLMAP verifies them with many inliers."""
+    clip = room_video_clip
+    order = list(range(clip.frames)) + list(range(clip.frames - 1, -1, -1))
+    names = [f"frame_{i + 1:04d}" for i in range(len(order))]
+    for name, source in zip(names, order, strict=True):
+        write_image(tmp_path / "frames" / f"{name}.png", clip.rgb[source])
+    masks = np.stack([clip.dynamic_mask[source] for source in order])
+    pairs = sfm.loop_pairs(tmp_path / "frames", [f"{n}.png" for n in names], masks)
+    offsets = sfm.sequential_offsets(len(order))
+    assert pairs and all(b - a > sfm.SEQUENTIAL_OVERLAP and b - a not in offsets for a, b in pairs)
+    keys = range(0, len(order), sfm.LOOP_STRIDE)
+    same_view = [(a, b) for a in keys for b in keys  # the views at most one frame apart, across the loop
+                 if b - a > sfm.SEQUENTIAL_OVERLAP and b - a not in offsets and abs(order[a] - order[b]) <= 1]
+    assert same_view and set(same_view) <= set(pairs), (same_view, pairs)
+    monkeypatch.setattr(sfm, "LOOP_MIN_FRAMES", 10)
+    database = sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], masks, tmp_path / "sfm",
+                                     sfm._reader_options(None, None, (0.0, 0.0)), 1)
+    db = pycolmap.Database.open(str(database))
+    try:
+        a, b = same_view[0]
+        inliers = len(db.read_two_view_geometry(a + 1, b + 1).inlier_matches)
+    finally:
+        db.close()
+    assert inliers > 50, f"pair {a}, {b}: {inliers} inliers"

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import save_npz
-from dynadepth.io.images import write_image
+from dynadepth.io.images import read_image, write_image
 from dynadepth.prepare.cameras import Cameras, from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.flow import load_flow
 
@@ -296,8 +296,16 @@ def _mapper_options(job: SfMJob, refine_focal: bool):
     return options
 
 
-FEATURES_VERSION = 1
-"""Part of the feature database's key: bumped when extraction or matching options change."""
+FEATURES_VERSION = 2
+"""Part of the feature database's key: bumped when extraction or matching options change (2: loop pairs)."""
+
+SEQUENTIAL_OVERLAP = 10
+"""Sequential matching: every frame against the next 10, and (quadratic overlap) those 16, 32, 64, ... on."""
+
+LOOP_MIN_FRAMES, LOOP_STRIDE, LOOP_CANDIDATES, LOOP_MIN_SIMILARITY = 100, 5, 3, 0.6
+"""Loop matching, on clips longer than LOOP_MIN_FRAMES (shorter ones are covered by the sequential
+offsets): every LOOP_STRIDE-th frame against the LOOP_CANDIDATES most similar others of those (beyond
+the sequential overlap, not already matched), when their thumbnails correlate this well."""
 
 
 def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarray | None, work: Path, reader,
@@ -337,20 +345,69 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     pairing = pycolmap.SequentialPairingOptions()
-    pairing.overlap = 10
+    pairing.overlap = SEQUENTIAL_OVERLAP
     pairing.quadratic_overlap = True
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = 0  # COLMAP's default (-1) seeds from the clock: runs would differ
     with colmap_log(work / "colmap.log"):
         pycolmap.match_sequential(partial, matching_options=matching, pairing_options=pairing,
                                   verification_options=verification, device=pycolmap.Device.cpu)
+    loops = loop_pairs(frames_dir, image_names, masks) if len(image_names) > LOOP_MIN_FRAMES else []
+    if loops:
+        pair_list = work / "loop_pairs.txt"
+        pair_list.write_text("".join(f"{image_names[a]} {image_names[b]}\n" for a, b in loops))
+        imported = pycolmap.ImportedPairingOptions()
+        imported.match_list_path = str(pair_list)
+        with colmap_log(work / "colmap.log"):
+            pycolmap.match_image_pairs(partial, matching_options=matching, pairing_options=imported,
+                                       verification_options=verification, device=pycolmap.Device.cpu)
+        log.info("sfm: %d loop pairs matched (frames far apart that look alike)", len(loops))
     os.replace(partial, cached)
     record.write_text(json.dumps({"key": key}))
     log.info("sfm: features extracted and matched in %.1f s", time.perf_counter() - start)
     return cached
 
 
-def init_pairs(n: int, overlap: int = 10) -> list[tuple[int, int] | None]:
+def sequential_offsets(n: int, overlap: int = SEQUENTIAL_OVERLAP) -> set[int]:
+    """Frame offsets sequential matching with quadratic overlap pairs: 1..overlap and the powers of two."""
+    return {k for k in range(1, n) if k <= overlap or (k & (k - 1)) == 0}
+
+
+def loop_pairs(frames_dir: Path, image_names: list[str], masks: np.ndarray | None) -> list[tuple[int, int]]:
+    """Loop-closure candidates: pairs of frames far apart in the clip that look alike (a camera coming back
+    to where it was), which sequential matching never pairs; COLMAP's verification then keeps those
+    whose features agree geometrically. Every LOOP_STRIDE-th frame is compared, by the correlation of a
+    40 x 24 grey thumbnail of its static pixels, with every other one more than the sequential overlap
+    away; each keeps its LOOP_CANDIDATES best above LOOP_MIN_SIMILARITY. COLMAP's own loop detection
+    needs a vocabulary-tree file; this needs nothing and costs a few milliseconds a frame."""
+    import cv2
+
+    n = len(image_names)
+    keys = list(range(0, n, LOOP_STRIDE))
+    if len(keys) < 3:
+        return []
+    thumbs = []
+    for k in keys:
+        grey = cv2.cvtColor(read_image(frames_dir / image_names[k]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        weight = np.ones_like(grey) if masks is None else (~np.asarray(masks[k], bool)).astype(np.float32)
+        small, small_weight = (cv2.resize(x, (40, 24), interpolation=cv2.INTER_AREA) for x in (grey, weight))
+        value = np.where(small_weight > 0.5, small / np.maximum(small_weight, 1e-6), np.nan)
+        value = np.nan_to_num(value - np.nanmean(value)) if np.isfinite(value).any() else np.zeros_like(value)
+        norm = np.linalg.norm(value)
+        thumbs.append(value.ravel() / norm if norm > 0 else value.ravel())
+    similarity = np.stack(thumbs) @ np.stack(thumbs).T
+    matched = sequential_offsets(n)
+    pairs = set()
+    for a, i in enumerate(keys):
+        far = [(similarity[a, b], j) for b, j in enumerate(keys)
+               if abs(j - i) > SEQUENTIAL_OVERLAP and abs(j - i) not in matched]
+        for value, j in sorted(far, reverse=True)[:LOOP_CANDIDATES]:
+            if value >= LOOP_MIN_SIMILARITY:
+                pairs.add((min(i, j), max(i, j)))
+    return sorted(pairs)
+
+
+def init_pairs(n: int, overlap: int = SEQUENTIAL_OVERLAP) -> list[tuple[int, int] | None]:
     """Initial image pairs to try (COLMAP ids, 1-based): COLMAP's own choice, then wide pairs.
 
     COLMAP's choice on short video can be a narrow pair that converges to a wrong solution (seen on the
@@ -358,7 +415,7 @@ def init_pairs(n: int, overlap: int = 10) -> list[tuple[int, int] | None]:
     reconstruction that registers most frames with the smallest reprojection error is kept. The offsets
     are ones sequential matching with quadratic overlap has matched (<= overlap, or a power of two).
     """
-    offsets = [k for k in range(1, n) if k <= overlap or (k & (k - 1)) == 0]
+    offsets = sorted(sequential_offsets(n, overlap))
     k = max(k for k in offsets if k <= 16) if offsets else 0
     pairs: list[tuple[int, int] | None] = [None]
     if k >= 4:
