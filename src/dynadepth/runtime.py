@@ -353,8 +353,8 @@ def _write_cache(key: str, choice: Precision) -> None:
         log.warning("could not write the precision cache %s (%s); later runs will measure again", _cache_file(), exc)
 
 
-__all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads", "colmap_workers",
-           "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info", "parse_precision",
+__all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads",
+           "colmap_workers", "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info", "parse_precision",
            "resolve_device", "set_threads"]
 
 
