@@ -354,8 +354,8 @@ def _write_cache(key: str, choice: Precision) -> None:
 
 
 __all__ = ["CACHE_ENV", "Precision", "available_cores", "cache_dir", "choose_precision", "colmap_threads",
-           "colmap_workers", "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info", "parse_precision",
-           "resolve_device", "set_threads"]
+           "colmap_workers", "cpu_has_bf16", "cpu_model", "describe_machine", "explicit_threads", "machine_info",
+           "parse_precision", "resolve_device", "set_threads"]
 
 
 def bf16_autocast(device_type: str, enabled: bool):
