@@ -140,9 +140,11 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
         static = project(rotated[:, idx] * (z[idx] * scale) + t[:, None])
         return np.linalg.norm(q[idx] - static, axis=1) / (np.linalg.norm(static - at_infinity[idx], axis=1) + 1.0)
 
-    # The prior's scale relative to the translation's: a robust 1-D fit.
+    # The prior's scale relative to the translation's: a robust 1-D fit, coarse (steps of 12% over six
+    # decades, on a quarter of the sample: it only finds the basin) then fine (steps of 1.1%, all of it).
     scales = np.geomspace(1e-3, 1e3, 121) * np.linalg.norm(t) / max(np.median(z), 1e-9)
-    best = scales[int(np.argmin([np.median(residual(s, keep)) for s in scales]))]
+    coarse = keep[:1000]
+    best = scales[int(np.argmin([np.median(residual(s, coarse)) for s in scales]))]
     fine = best * np.geomspace(0.8, 1.25, 41)
     scale = fine[int(np.argmin([np.median(residual(s, keep)) for s in fine]))]
     if not local_trend:
