@@ -94,4 +94,4 @@ def self_calibrated(ws: Workspace, names: list[str], size: tuple[int, int], gaps
     return cam_io.intrinsics_matrix(focal, focal, (size[1] - 1) / 2, (size[0] - 1) / 2)
 
 
-STAGE = Stage("masks", settings, after, compute, version=3)  # 3: the parallax fit's coarse scale search on a quarter of its sample
+STAGE = Stage("masks", settings, after, compute, version=3)  # 3: coarser parallax scale search
