@@ -438,8 +438,11 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
         options = _mapper_options(job, refine_focal)  # one per mapping: they may run side by side
-        if pair is not None:
+        if pair is not None:  # one model from this pair: COLMAP's own mapping looks for further models
             options.init_image_id1, options.init_image_id2 = pair
+            # (a pair COLMAP could not start a good model from went on to start model after model from
+            # others until the time bound: 156 s instead of 57 on a 60-frame clip)
+            options.multiple_models = False
         try:
             return pycolmap.incremental_mapping(database, job.frames_dir, out, options)
         except Exception as exc:  # a forced pair COLMAP cannot initialise from
