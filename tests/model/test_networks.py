@@ -1,3 +1,4 @@
+import copy
 import math
 
 import pytest
@@ -185,6 +186,34 @@ def test_residual_detail_edge_gate_keeps_depth_edges_and_still_smooths_planes():
     assert outputs[0.01][..., rows, edge].abs().mean() < 0.3 * smeared
     # on the plane the gated filter still removes most of the noise
     assert outputs[0.01][..., rows, plane].std() < 0.6 * noise[..., rows, plane].std()
+
+
+def test_residual_edge_gates_are_each_frames_own_whatever_the_batch():
+    # The gate of a frame is computed once and reused: every batch (frames in any order, repeated, new
+    # ones) must give the depth and gradients of a model computing every gate afresh.
+    torch.manual_seed(3)
+    frames, height, width = 4, 24, 40
+    images = torch.rand(frames, 3, height, width)
+    prior = (1.5 + torch.rand(frames, 1, height, width)).exp()
+    model = ResidualDepth(frames=frames, width=8, grid=(2, 3), detail_kernel=5, detail_edge_sigma=0.05)
+    with torch.no_grad():
+        model.detail.normal_(0, 0.3)
+    fresh_model = copy.deepcopy(model)
+    ungated = copy.deepcopy(model)
+    ungated.detail_edge_sigma = 0.0
+    seen: set[int] = set()
+    for batch in ([0, 2], [2, 1, 3], [3, 3, 0], [1]):
+        indices = torch.tensor(batch)
+        depth = model(indices, images[indices], prior[indices])
+        (grad,) = torch.autograd.grad(depth.log().sum(), model.detail)
+        fresh_model._gates.clear()
+        fresh = fresh_model(indices, images[indices], prior[indices])
+        (grad_fresh,) = torch.autograd.grad(fresh.log().sum(), fresh_model.detail)
+        assert torch.equal(depth, fresh)
+        assert torch.equal(grad, grad_fresh)
+        assert not torch.allclose(ungated(indices, images[indices], prior[indices]), depth)  # the gate acts
+        seen |= set(batch)
+        assert sorted(i for i, _ in model._gates) == sorted(seen)  # one gate a frame, kept
 
 
 def test_residual_depth_under_bf16_autocast(residual):

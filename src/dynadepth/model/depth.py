@@ -80,6 +80,9 @@ class ResidualDepth(nn.Module):
             raise ValueError(f"detail_kernel={detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
         self.detail = nn.Parameter(torch.zeros(1, 1, detail_kernel, detail_kernel)) if detail_kernel else None
         self.detail_edge_sigma = detail_edge_sigma
+        # the edge gate depends on a frame's prior only, which this model corrects and never changes: one
+        # per frame and device, computed on first use (27 ms of a 9-frame window's 96 ms forward at 224x384)
+        self._gates: dict[tuple[int, str], Tensor] = {}
         self.deformation = nn.Parameter(torch.zeros(frames, 1, *grid)) if min(grid) > 0 else None
         # channels-last convolutions: 1.3x faster forward + backward on a CPU (oneDNN), the same on tensor cores
         for block in (self.encoder, self.decoder, self.head, self.refine):
@@ -104,12 +107,23 @@ class ResidualDepth(nn.Module):
             kernel = self.detail - self.detail.mean()  # zero-sum: detail only, no change of scale or range
             detail = F.conv2d(F.pad(centred, (half,) * 4, mode="replicate"), kernel)
             if self.detail_edge_sigma > 0:
-                detail = detail * _edge_gate(centred, self.detail_edge_sigma)
+                detail = detail * self._edge_gates(frame_indices, centred)
             correction = correction + detail
         if self.deformation is not None:
             correction = correction + F.interpolate(self.deformation[frame_indices], size=prior.shape[-2:],
                                                     mode="bilinear", align_corners=True)
         return prior * torch.exp(correction)
+
+    def _edge_gates(self, frame_indices: Tensor, centred: Tensor) -> Tensor:
+        """The detail filter's edge gate of each frame in the batch (B, 1, H, W), from the cache where known."""
+        keys = [(int(i), str(centred.device)) for i in frame_indices.tolist()]
+        missing = [b for b, key in enumerate(keys) if key not in self._gates]
+        if missing:
+            with torch.no_grad(), torch.autocast(centred.device.type, enabled=False):
+                fresh = _edge_gate(centred[missing].detach().float(), self.detail_edge_sigma)
+            for b, gate in zip(missing, fresh, strict=True):
+                self._gates[keys[b]] = gate
+        return torch.stack([self._gates[key] for key in keys])
 
 
 class SmallDepthNet(nn.Module):
