@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from dynadepth.io import FormatError, atomic_path, atomic_write_json
+from dynadepth.io.atomic import save_npz
 from dynadepth.io.images import read_image, read_png16, write_image, write_png16
 from dynadepth.io.video import read_video, write_video
 
@@ -14,6 +15,23 @@ def test_atomic_write_failure_keeps_old_file(tmp_path):
         raise RuntimeError("interrupted")
     assert target.read_text().strip().startswith("{") and '"v": 1' in target.read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]  # no temp debris
+
+
+def test_npz_round_trip_compressed_and_stored(tmp_path):
+    # several arrays of different dtypes and shapes come back bit for bit; compressed, a smooth field
+    # takes far less room than stored, and nothing is left beside the file
+    rng = np.random.default_rng(0)
+    smooth = np.cumsum(rng.normal(size=(64, 96, 3)), axis=1).astype(np.float32).round(2)
+    arrays = {"scene_flow": smooth, "valid": rng.random((64, 96)) > 0.5, "index": np.arange(7, dtype=np.int64)}
+    for compressed in (True, False):
+        path = tmp_path / f"{compressed}.npz"
+        save_npz(path, compressed=compressed, **arrays)
+        with np.load(path) as loaded:
+            assert sorted(loaded.files) == sorted(arrays)
+            for key, value in arrays.items():
+                assert loaded[key].dtype == value.dtype and np.array_equal(loaded[key], value)
+    assert (tmp_path / "True.npz").stat().st_size < 0.7 * (tmp_path / "False.npz").stat().st_size
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["False.npz", "True.npz"]
 
 
 def test_png16_round_trip(tmp_path):

@@ -10,6 +10,7 @@ import contextlib
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -49,10 +50,22 @@ def save_npy(path: str | Path, array: np.ndarray) -> None:
         np.save(handle, array)
 
 
+NPZ_LEVEL = 1
+"""zlib level of a compressed .npz. numpy's own (6) took 170 ms for one 224x384 scene-flow field (float32,
+1 MB) and level 1 26 ms, for a file 4% larger (460 vs 480 KB); depth maps 19 vs 14 ms, the same size."""
+
+
 def save_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) -> None:
-    """Save named arrays as a .npz (compressed unless ``compressed=False``), atomically."""
+    """Save named arrays as a .npz (zlib level NPZ_LEVEL unless ``compressed=False``), atomically; np.load
+    reads it as any .npz."""
     with atomic_path(path) as tmp, open(tmp, "wb") as handle:
-        (np.savez_compressed if compressed else np.savez)(handle, **arrays)
+        if not compressed:
+            np.savez(handle, **arrays)
+            return
+        with zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as archive:
+            for key, value in arrays.items():
+                with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
