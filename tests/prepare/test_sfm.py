@@ -140,3 +140,33 @@ def test_a_camera_coming_back_is_matched_across_the_loop(room_video_clip, tmp_pa
     finally:
         db.close()
     assert inliers > 50, f"pair {a}, {b}: {inliers} inliers"
+
+
+def test_features_extracted_on_two_threads_are_one_threads_to_the_bit(room_video_clip, tmp_path):
+    """Extraction on several threads may finish the frames in any order: the database must still list
+    them in frame order (COLMAP ids 1..N) with the same keypoints, descriptors and verified pairs."""
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}.png" for i in range(clip.frames)]
+    for name, image in zip(names, clip.rgb, strict=True):
+        write_image(tmp_path / "frames" / name, image)
+    contents = []
+    for threads in (1, 2):
+        reader = sfm._reader_options(None, 200.0, (111.5, 63.5))
+        path = sfm._feature_database(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / f"sfm_{threads}", reader,
+                                     1, extraction_threads=threads)
+        db = pycolmap.Database.open(str(path))
+        try:
+            images = sorted((image.image_id, image.name) for image in db.read_all_images())
+            features = [(db.read_keypoints(i), db.read_descriptors(i).data) for i, _ in images]
+            pairs = {(a, b): db.read_two_view_geometry(a, b).inlier_matches
+                     for a in range(1, clip.frames + 1) for b in range(a + 1, clip.frames + 1)
+                     if db.exists_two_view_geometry(a, b)}
+        finally:
+            db.close()
+        assert images == list(enumerate(names, start=1))
+        contents.append((features, pairs))
+    (features_1, pairs_1), (features_2, pairs_2) = contents
+    assert all(np.array_equal(k1, k2) and np.array_equal(d1, d2)
+               for (k1, d1), (k2, d2) in zip(features_1, features_2, strict=True))
+    assert len(pairs_1) > clip.frames and pairs_1.keys() == pairs_2.keys()
+    assert all(np.array_equal(pairs_1[key], pairs_2[key]) for key in pairs_1)

@@ -153,7 +153,7 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
     reader = _reader_options(K, focal, centre)
     database = out / "database.db"
     shutil.copyfile(_feature_database(job.frames_dir, [f"{n}.png" for n in job.names], job.masks, job.work, reader,
-                                      job.threads), database)
+                                      job.threads, job.threads * job.parallel), database)
     if K is None and focal is not None:  # this try's focal start, on the features and matches of the first
         db = pycolmap.Database.open(str(database))
         try:
@@ -222,7 +222,8 @@ def refit_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work
     job = SfMJob(frames_dir, names, masks, work, size, threads)
     centre = ((size[1] - 1) / 2, (size[0] - 1) / 2)
     database = _feature_database(frames_dir, [f"{n}.png" for n in names], masks, work,
-                                 _reader_options(K, None if K is not None else focal, centre), threads)
+                                 _reader_options(K, None if K is not None else focal, centre), threads,
+                                 threads * parallel)
     out = work / "refit"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
@@ -309,11 +310,17 @@ the sequential overlap, not already matched), when their thumbnails correlate th
 
 
 def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarray | None, work: Path, reader,
-                      threads: int) -> Path:
+                      threads: int, extraction_threads: int = 1) -> Path:
     """WS/sfm/features.db: SIFT features (moving regions masked) and sequentially matched, verified pairs,
     computed once for these frames, masks and camera model and reused by every later try (focal starts,
     the held-focal mapping, initial pairs): each try copies it and sets its own focal start. Written
-    under another name and renamed when complete, so an interrupted extraction is redone, not reused."""
+    under another name and renamed when complete, so an interrupted extraction is redone, not reused.
+
+    The features are extracted on ``extraction_threads``, the matching runs on ``threads``. The frames
+    are entered into the database in order first, so that the ids do not depend on which thread finishes
+    first: the database is then the same to the last bit as one thread's (the 60-frame room at 224x384:
+    extraction 10.0 -> 5.3 s on 2 threads). Matching on several threads is not: its verified geometries
+    differed in 2 of 297 pairs."""
     import pycolmap
 
     digest = hashlib.blake2b(digest_size=12)
@@ -335,10 +342,13 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
             write_image(mask_dir / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
         reader.mask_path = str(mask_dir)
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = threads
+    extraction.num_threads = extraction_threads
     extraction.sift.max_num_features = 4096
     start = time.perf_counter()
+    pycolmap.Database.open(str(partial)).close()  # an empty database, for the frames to be entered in order
     with colmap_log(work / "colmap.log"):
+        pycolmap.import_images(partial, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names,
+                               options=reader)
         pycolmap.extract_features(partial, frames_dir, image_names=image_names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
