@@ -190,7 +190,8 @@ def test_residual_detail_edge_gate_keeps_depth_edges_and_still_smooths_planes():
 
 def test_residual_edge_gates_are_each_frames_own_whatever_the_batch():
     # The gate of a frame is computed once and reused: every batch (frames in any order, repeated, new
-    # ones) must give the depth and gradients of a model computing every gate afresh.
+    # ones, a frame cropped to its first rows as the precision measurement passes it) must give the depth
+    # and gradients of a model computing every gate afresh.
     torch.manual_seed(3)
     frames, height, width = 4, 24, 40
     images = torch.rand(frames, 3, height, width)
@@ -202,18 +203,18 @@ def test_residual_edge_gates_are_each_frames_own_whatever_the_batch():
     ungated = copy.deepcopy(model)
     ungated.detail_edge_sigma = 0.0
     seen: set[int] = set()
-    for batch in ([0, 2], [2, 1, 3], [3, 3, 0], [1]):
+    for batch, rows in (([0, 2], height), ([2, 1, 3], height), ([0], 16), ([3, 3, 0], height), ([1], height)):
         indices = torch.tensor(batch)
-        depth = model(indices, images[indices], prior[indices])
+        depth = model(indices, images[indices, :, :rows], prior[indices, :, :rows])
         (grad,) = torch.autograd.grad(depth.log().sum(), model.detail)
         fresh_model._gates.clear()
-        fresh = fresh_model(indices, images[indices], prior[indices])
+        fresh = fresh_model(indices, images[indices, :, :rows], prior[indices, :, :rows])
         (grad_fresh,) = torch.autograd.grad(fresh.log().sum(), fresh_model.detail)
         assert torch.equal(depth, fresh)
         assert torch.equal(grad, grad_fresh)
-        assert not torch.allclose(ungated(indices, images[indices], prior[indices]), depth)  # the gate acts
-        seen |= set(batch)
-        assert sorted(i for i, _ in model._gates) == sorted(seen)  # one gate a frame, kept
+        assert not torch.allclose(ungated(indices, images[indices, :, :rows], prior[indices, :, :rows]), depth)
+        seen |= {(i, rows) for i in batch}
+        assert sorted((i, h) for i, _, h, _ in model._gates) == sorted(seen)  # one gate a frame and size, kept
 
 
 def test_residual_depth_under_bf16_autocast(residual):

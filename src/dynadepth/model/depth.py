@@ -81,8 +81,9 @@ class ResidualDepth(nn.Module):
         self.detail = nn.Parameter(torch.zeros(1, 1, detail_kernel, detail_kernel)) if detail_kernel else None
         self.detail_edge_sigma = detail_edge_sigma
         # the edge gate depends on a frame's prior only, which this model corrects and never changes: one
-        # per frame and device, computed on first use (27 ms of a 9-frame window's 96 ms forward at 224x384)
-        self._gates: dict[tuple[int, str], Tensor] = {}
+        # per frame, device and size (a frame is passed whole, or cropped to its first rows by the precision
+        # measurement), computed on first use (27 ms of a 9-frame window's 96 ms forward at 224x384)
+        self._gates: dict[tuple[int, str, int, int], Tensor] = {}
         self.deformation = nn.Parameter(torch.zeros(frames, 1, *grid)) if min(grid) > 0 else None
         # channels-last convolutions: 1.3x faster forward + backward on a CPU (oneDNN), the same on tensor cores
         for block in (self.encoder, self.decoder, self.head, self.refine):
@@ -116,7 +117,7 @@ class ResidualDepth(nn.Module):
 
     def _edge_gates(self, frame_indices: Tensor, centred: Tensor) -> Tensor:
         """The detail filter's edge gate of each frame in the batch (B, 1, H, W), from the cache where known."""
-        keys = [(int(i), str(centred.device)) for i in frame_indices.tolist()]
+        keys = [(int(i), str(centred.device), *centred.shape[-2:]) for i in frame_indices.tolist()]
         missing = [b for b, key in enumerate(keys) if key not in self._gates]
         if missing:
             with torch.no_grad(), torch.autocast(centred.device.type, enabled=False):
