@@ -1,14 +1,16 @@
 """From a video file to consistent depth: the acceptance numbers of the pre-processing, measured.
 
-    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady phone] [--flow dis|raft|...]
+    python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady phone] [--flow dis|gmflow:FILE|...]
+                                     [--flow-size PX]
                                      [--phone native upscaled portrait] [--workdir DIR] [--json OUT]
 
 - room: a synthetic `room` clip handed over only as video.mp4 (plus --prior folder:DIR/prior, and --gt
   for scoring): registered frames, camera-centre RMSE after a similarity alignment as a fraction of the
   path length, rotation errors, the focal length found; final depth L1 rel against the same run with
   ground-truth cameras and flow. ``--flow`` picks the room run's flow estimator (default dis, the CPU
-  default; e.g. ``raft`` or ``raft:FILE`` where RAFT's pretrained weights can be had); a non-default
-  estimator gets its own workspace, ``ws_room_SEED_video_FLOW``.
+  default; e.g. ``gmflow:FILE``, or ``raft`` / ``raft:FILE`` where RAFT's pretrained weights can be had;
+  ``--flow-size`` the short side GMFlow runs at); a non-default estimator gets its own workspace,
+  ``ws_room_SEED_video_FLOW[_SIZE]``.
 - phone: footage as a phone gives it. The room rendered at 270x480 (16:9) is run from its own mp4
   ("native"), from the same frames upscaled to a 1920x1080 H.264 mp4 ("upscaled"), and rendered at
   480x270 and stored as a phone stores portrait video: 1920x1080 pixels turned, with a display rotation
@@ -75,7 +77,7 @@ def _sintel_poses(folder: Path) -> tuple[np.ndarray, float]:
     return np.array(poses), focal
 
 
-def bench_room(root: Path, seed: int, preset: str, flow: str = "dis") -> dict:
+def bench_room(root: Path, seed: int, preset: str, flow: str = "dis", flow_size: int | None = None) -> dict:
     folder = root / f"room_{seed}"
     if not (folder / "meta.json").is_file():
         write_sintel_folder(render_clip(make_scene("room", seed=seed)), folder)
@@ -83,15 +85,17 @@ def bench_room(root: Path, seed: int, preset: str, flow: str = "dis") -> dict:
     config = make_config(preset)
     start = time.perf_counter()
     suffix = "" if flow == "dis" else "_" + "".join(c if c.isalnum() or c in "-." else "_" for c in flow)
+    suffix += f"_{flow_size}" if flow_size else ""
     ws = root / f"ws_room_{seed}_video{suffix}"
     video = run(folder / "video.mp4", ws, config, preset,
-                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow))
+                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow, flow_size=flow_size))
     video_seconds = time.perf_counter() - start
     reference = run(folder, root / f"ws_room_{seed}_gt", config, preset)
     cams = _camera_errors(ws, truth)
     ratio = video["final"]["full"]["l1_rel"] / reference["final"]["full"]["l1_rel"]
     stage_seconds = Workspace(ws).seconds()
-    return {"flow": flow, "cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
+    return {"flow": flow, "flow_size": flow_size,
+            "cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
             "video": {r: video["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "prior": {r: video["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "gt_cameras_gt_flow": {r: reference["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
@@ -235,7 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phone", nargs="+", default=["native", "upscaled", "portrait"],
                         choices=["native", "upscaled", "portrait"], help="the phone benchmark's clips")
     parser.add_argument("--flow", default="dis", help="the room run's flow estimator: dis (default) | dis-medium | "
-                        "raft | raft-small | raft:FILE | raft-small:FILE (as dynadepth run --flow)")
+                        "raft | raft-small | raft:FILE | raft-small:FILE | gmflow:FILE (as dynadepth run --flow)")
+    parser.add_argument("--flow-size", type=int, metavar="PX",
+                        help="gmflow: the short side it runs at (as dynadepth run --flow-size; default 384)")
     add_common_options(parser, data=DATA)
     args = parser.parse_args(argv)
     set_up(args)
@@ -244,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         root.mkdir(parents=True, exist_ok=True)
         result: dict = {"benchmark": "video", "machine": machine_info(), "preset": args.preset}
         if "room" not in args.skip:
-            result["room"] = {str(s): bench_room(root, s, args.preset, args.flow) for s in args.seeds}
+            result["room"] = {str(s): bench_room(root, s, args.preset, args.flow, args.flow_size) for s in args.seeds}
         if "phone" not in args.skip:
             result["phone"] = {str(s): bench_phone(root, s, args.preset, args.phone) for s in args.seeds}
         if "tum" not in args.skip:
@@ -259,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
 def print_tables(result: dict) -> None:
     for seed, r in result.get("room", {}).items():
         c = r["cameras"]
-        print(f"\n### room from video.mp4, seed {seed}, --flow {r.get('flow', 'dis')}\n")
+        size = f" --flow-size {r['flow_size']}" if r.get("flow_size") else ""
+        print(f"\n### room from video.mp4, seed {seed}, --flow {r.get('flow', 'dis')}{size}\n")
         print("| registered | centre RMSE / path | rotation err mean / max | focal (true) | L1 rel prior | video | "
               "GT cameras + flow | ratio |\n|---|---|---|---|---|---|---|---|")
         print(f"| {c['registered']}/{c['frames']} | {100 * c['ate_fraction_of_path']:.2f}% | "
