@@ -1,17 +1,22 @@
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from dynadepth.io.errors import FormatError
 from dynadepth.prepare.flow import (
+    SCALE_CHECK_RANGE,
     DISFlow,
     RAFTFlow,
+    check_against_dis,
     compute_flow,
     consistency,
     frame_pairs,
     load_flow,
     make_estimator,
     pair_path,
+    save_pair,
 )
 
 
@@ -22,6 +27,27 @@ def test_dis_flow_matches_the_exact_flow(room_video_clip, seed):
     estimate = DISFlow()(frames[3], frames[4])
     error = np.linalg.norm(estimate - flow, axis=-1)[visible]
     assert np.median(error) < 0.5, f"seed {seed}: median endpoint error {np.median(error):.2f} px"
+
+
+def test_a_learned_flow_that_reads_motions_short_is_caught_against_dis(room_video_clip, tmp_path, caplog):
+    """The exact flow passes the check; the same flow at half its length (consistent forward and backward,
+    so its own check cannot see it) is reported with its ratio, and the record is written."""
+    clip = room_video_clip
+    frames = np.rint(clip.rgb * 255).astype(np.uint8)
+    ratios = {}
+    for factor in (1.0, 0.5):
+        out = tmp_path / f"flow_{factor}"
+        for i in range(clip.frames - 1):
+            (forward, _), (backward, _) = clip.flow(i, i + 1), clip.flow(i + 1, i)
+            save_pair(out, i, i + 1, factor * forward, factor * backward)
+        caplog.clear()
+        ratios[factor] = check_against_dis(frames, out, f"scaled-{factor}")
+        warned = "reads motions short" in caplog.text
+        assert warned == (factor == 0.5), caplog.text
+        record = json.loads((out / "dis_check.json").read_text())
+        assert record["median_length_ratio"] == pytest.approx(ratios[factor]) and len(record["pairs"]) >= 3
+    assert SCALE_CHECK_RANGE[0] < ratios[1.0] < SCALE_CHECK_RANGE[1] and abs(ratios[1.0] - 1) < 0.1
+    assert abs(ratios[0.5] - 0.5) < 0.05
 
 
 def test_forward_backward_check_finds_the_occlusions(room_video_clip, seed):

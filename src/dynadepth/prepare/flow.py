@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 import torch
 
-from dynadepth.io.atomic import save_npz
+from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_mask, resize_nearest
 from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
@@ -198,7 +198,51 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
                 save_pair(out, i, j, forward, backward, np.float16)
             bar.update(len(chunk))
         bar.close(f"both directions, gaps {', '.join(map(str, gaps))}")
+    if not spec.startswith("dis"):
+        check_against_dis(frames, out, spec)
     chain_check(out, len(frames), gaps)
+
+
+SCALE_CHECK_PAIRS, SCALE_CHECK_MIN_PX, SCALE_CHECK_RANGE = 5, 0.5, (0.8, 1.25)
+"""A learned flow's sanity check: on this many gap-1 pairs spread over the clip, the median ratio of its
+length to DIS's, where DIS moves at least SCALE_CHECK_MIN_PX and both flows pass their forward-backward
+checks, is to lie in SCALE_CHECK_RANGE."""
+
+
+def check_against_dis(frames: np.ndarray, out: Path, spec: str) -> float | None:
+    """How long the written gap-1 flows are against DIS's on the same frames (WS/flow/dis_check.json); a
+    warning when the ratio leaves SCALE_CHECK_RANGE. DIS is near exact on textured static pixels at gap 1
+    (0.04 px median on the synthetic room); a network that reads motions short or long shows here, not in
+    its own forward-backward check (the GMFlow weights of the GMFSS package read a 1-pixel shift as
+    0.15 px, forward and backward alike). None when no pair has enough motion to tell."""
+    n = len(frames)
+    spread = max(SCALE_CHECK_PAIRS - 1, 1)
+    starts = sorted({round(k * (n - 2) / spread) for k in range(SCALE_CHECK_PAIRS)}) if n > 1 else []
+    dis, ratios = DISFlow(), {}
+    for i in starts:
+        pair = load_flow(out, i, i + 1)
+        if pair is None:
+            continue
+        learned, valid = pair
+        forward, backward = dis(frames[i], frames[i + 1]), dis(frames[i + 1], frames[i])
+        length = np.linalg.norm(forward, axis=-1)
+        use = valid & consistency(forward, backward) & (length >= SCALE_CHECK_MIN_PX)
+        if use.sum() >= 100:
+            ratios[i] = float(np.median(np.linalg.norm(learned, axis=-1)[use] / length[use]))
+    ratio = float(np.median(list(ratios.values()))) if ratios else None
+    atomic_write_json(out / "dis_check.json", {"estimator": spec, "median_length_ratio": ratio,
+                                               "pairs": {f"{i}-{i + 1}": r for i, r in ratios.items()},
+                                               "expected": list(SCALE_CHECK_RANGE)})
+    if ratio is None:
+        log.info("flow: too little motion at gap 1 to compare %s with DIS", spec)
+    elif not SCALE_CHECK_RANGE[0] <= ratio <= SCALE_CHECK_RANGE[1]:
+        log.warning("flow: %s's motions are %.2fx as long as DIS's on the same frames (median of %d gap-1 pairs, "
+                    "%s): the network %s; check its weights, or run with --flow dis (%s)", spec, ratio, len(ratios),
+                    ", ".join(f"{r:.2f}" for r in ratios.values()),
+                    "reads motions short" if ratio < 1 else "reads motions long", out / "dis_check.json")
+    else:
+        log.info("flow: %s's motions %.2fx as long as DIS's (median of %d gap-1 pairs)", spec, ratio, len(ratios))
+    return ratio
 
 
 def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:
