@@ -1,7 +1,8 @@
 """Real clips end to end with real networks: a depth network's prior (ONNX) and learned flow (GMFlow).
 
     python benchmarks/bench_real.py [--clips tum lady] [--prior onnx:FILE] [--flow gmflow:FILE]
-                                    [--flow-size 384] [--max-size 448] [--workdir DIR] [--json OUT]
+                                    [--flow-size 384] [--flow-refine auto|dis|none] [--max-size 448]
+                                    [--workdir DIR] [--json OUT]
 
 - tum: the TUM fr2/desk frames (static scene, motion-capture ground truth) with the published intrinsics
   and distortion: the cameras' ATE / path length and rotation errors, and the temporal consistency of the
@@ -54,7 +55,7 @@ def consistency(ws: Path, masks: np.ndarray | None) -> dict:
 def bench(clip: str, root: Path, args) -> dict:
     ws = root / f"ws_{clip}"
     folder = SHARED / "data" / ("tum-fr2-desk/rgb" if clip == "tum" else "lady-running")
-    options = RunOptions(prior=args.prior, flow=args.flow, flow_size=args.flow_size,
+    options = RunOptions(prior=args.prior, flow=args.flow, flow_size=args.flow_size, flow_refine=args.flow_refine,
                          intrinsics=TUM_CAMERA if clip == "tum" else None)
     options.selection.max_size = args.max_size
     run(folder, ws, make_config(args.preset, prior=args.prior), args.preset, options=options)
@@ -78,6 +79,7 @@ def main() -> int:
     parser.add_argument("--prior", default=f"onnx:{SHARED / 'models' / 'fastdepth_7.onnx'}")
     parser.add_argument("--flow", default=f"gmflow:{SHARED / 'models' / 'gmflow-with-refine.pkl'}")
     parser.add_argument("--flow-size", type=int)
+    parser.add_argument("--flow-refine", choices=["auto", "dis", "none"], default="auto")
     parser.add_argument("--max-size", type=int, default=448)
     parser.add_argument("--preset", default="fast")
     add_common_options(parser)
@@ -85,7 +87,7 @@ def main() -> int:
     set_up(args, verbose=True)
     root = args.workdir or Path(tempfile.mkdtemp(prefix="bench_real_"))
     result = {"benchmark": "real", "machine": machine_info(), "prior": args.prior, "flow": args.flow,
-              "flow_size": args.flow_size, "max_size": args.max_size,
+              "flow_size": args.flow_size, "flow_refine": args.flow_refine, "max_size": args.max_size,
               "clips": {clip: bench(clip, root, args) for clip in args.clips}}
     text = json.dumps(result, indent=1)
     print(text)

@@ -1,7 +1,7 @@
 """From a video file to consistent depth: the acceptance numbers of the pre-processing, measured.
 
     python benchmarks/bench_video.py [--seeds 0 1] [--skip room tum lady phone] [--flow dis|gmflow:FILE|...]
-                                     [--flow-size PX]
+                                     [--flow-size PX] [--flow-refine auto|dis|none]
                                      [--phone native upscaled portrait] [--workdir DIR] [--json OUT]
 
 - room: a synthetic `room` clip handed over only as video.mp4 (plus --prior folder:DIR/prior, and --gt
@@ -9,8 +9,8 @@
   path length, rotation errors, the focal length found; final depth L1 rel against the same run with
   ground-truth cameras and flow. ``--flow`` picks the room run's flow estimator (default dis, the CPU
   default; e.g. ``gmflow:FILE``, or ``raft`` / ``raft:FILE`` where RAFT's pretrained weights can be had;
-  ``--flow-size`` the short side GMFlow runs at); a non-default estimator gets its own workspace,
-  ``ws_room_SEED_video_FLOW[_SIZE]``.
+  ``--flow-size`` the short side GMFlow runs at, ``--flow-refine`` what refines a learned flow); a
+  non-default estimator gets its own workspace, ``ws_room_SEED_video_FLOW[_SIZE][_refine-R]``.
 - phone: footage as a phone gives it. The room rendered at 270x480 (16:9) is run from its own mp4
   ("native"), from the same frames upscaled to a 1920x1080 H.264 mp4 ("upscaled"), and rendered at
   480x270 and stored as a phone stores portrait video: 1920x1080 pixels turned, with a display rotation
@@ -47,7 +47,7 @@ from dynadepth.io.video import write_video
 from dynadepth.metrics.temporal import temporal_consistency
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
-from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.flow import load_flow, refinement
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
 from dynadepth.runtime import machine_info
@@ -77,7 +77,8 @@ def _sintel_poses(folder: Path) -> tuple[np.ndarray, float]:
     return np.array(poses), focal
 
 
-def bench_room(root: Path, seed: int, preset: str, flow: str = "dis", flow_size: int | None = None) -> dict:
+def bench_room(root: Path, seed: int, preset: str, flow: str = "dis", flow_size: int | None = None,
+               flow_refine: str = "auto") -> dict:
     folder = root / f"room_{seed}"
     if not (folder / "meta.json").is_file():
         write_sintel_folder(render_clip(make_scene("room", seed=seed)), folder)
@@ -86,15 +87,17 @@ def bench_room(root: Path, seed: int, preset: str, flow: str = "dis", flow_size:
     start = time.perf_counter()
     suffix = "" if flow == "dis" else "_" + "".join(c if c.isalnum() or c in "-." else "_" for c in flow)
     suffix += f"_{flow_size}" if flow_size else ""
+    suffix += f"_refine-{flow_refine}" if flow_refine != "auto" else ""
     ws = root / f"ws_room_{seed}_video{suffix}"
     video = run(folder / "video.mp4", ws, config, preset,
-                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow, flow_size=flow_size))
+                options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow, flow_size=flow_size,
+                                       flow_refine=flow_refine))
     video_seconds = time.perf_counter() - start
     reference = run(folder, root / f"ws_room_{seed}_gt", config, preset)
     cams = _camera_errors(ws, truth)
     ratio = video["final"]["full"]["l1_rel"] / reference["final"]["full"]["l1_rel"]
     stage_seconds = Workspace(ws).seconds()
-    return {"flow": flow, "flow_size": flow_size,
+    return {"flow": flow, "flow_size": flow_size, "flow_refine": refinement(flow, flow_refine),
             "cameras": cams | {"true_focal": focal, "focal_error": cams["focal"] / focal - 1},
             "video": {r: video["final"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
             "prior": {r: video["init"][r]["l1_rel"] for r in ("full", "dynamic", "static")},
@@ -242,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                         "raft | raft-small | raft:FILE | raft-small:FILE | gmflow:FILE (as dynadepth run --flow)")
     parser.add_argument("--flow-size", type=int, metavar="PX",
                         help="gmflow: the short side it runs at (as dynadepth run --flow-size; default 384)")
+    parser.add_argument("--flow-refine", choices=["auto", "dis", "none"], default="auto",
+                        help="what refines a learned flow (as dynadepth run --flow-refine)")
     add_common_options(parser, data=DATA)
     args = parser.parse_args(argv)
     set_up(args)
@@ -250,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         root.mkdir(parents=True, exist_ok=True)
         result: dict = {"benchmark": "video", "machine": machine_info(), "preset": args.preset}
         if "room" not in args.skip:
-            result["room"] = {str(s): bench_room(root, s, args.preset, args.flow, args.flow_size) for s in args.seeds}
+            result["room"] = {str(s): bench_room(root, s, args.preset, args.flow, args.flow_size, args.flow_refine)
+                              for s in args.seeds}
         if "phone" not in args.skip:
             result["phone"] = {str(s): bench_phone(root, s, args.preset, args.phone) for s in args.seeds}
         if "tum" not in args.skip:
@@ -266,6 +272,7 @@ def print_tables(result: dict) -> None:
     for seed, r in result.get("room", {}).items():
         c = r["cameras"]
         size = f" --flow-size {r['flow_size']}" if r.get("flow_size") else ""
+        size += f" (refined by {r['flow_refine']})" if r.get("flow_refine", "none") != "none" else ""
         print(f"\n### room from video.mp4, seed {seed}, --flow {r.get('flow', 'dis')}{size}\n")
         print("| registered | centre RMSE / path | rotation err mean / max | focal (true) | L1 rel prior | video | "
               "GT cameras + flow | ratio |\n|---|---|---|---|---|---|---|---|")

@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--flow-size", type=int, metavar="PX",
                      help="gmflow: short side it runs at; smaller frames are upsampled for it (default 384: "
                      "sub-pixel precision; 256 is about 2x faster)")
+    run.add_argument("--flow-refine", choices=["auto", "dis", "none"], default="auto",
+                     help="what refines a learned flow (raft, gmflow): dis (DIS started from the network's flow: "
+                     "its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis after a "
+                     "learned flow, nothing after dis or gt")
     run.add_argument("--prior", help="hf:MODEL | midas:CHECKPOINT | onnx:FILE | folder:DIR | sfm | simulated "
                      "(default simulated for synthetic input, else hf:depth-anything/Depth-Anything-V2-Small-hf)")
     run.add_argument("--prior-kind", choices=["depth", "disparity"],
@@ -340,7 +344,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"preset {args.preset} with --prior {args.prior}: " + ", ".join(
             f"{k}={values[k]}" for k in adjusted) + " (README, Presets; --set KEY=VALUE overrides)")
     options = RunOptions(cameras=args.cameras, intrinsics=args.intrinsics, masks=args.masks, flow=args.flow,
-                         flow_size=args.flow_size,
+                         flow_size=args.flow_size, flow_refine=args.flow_refine,
                          prior=args.prior, prior_kind=args.prior_kind, prior_size=args.prior_size,
                          prior_normalize=args.prior_normalize, prior_alignment=args.prior_alignment, gt=args.gt,
                          score_scene_flow=args.score_scene_flow,

@@ -59,6 +59,7 @@ def resolve_options(options: RunOptions, source: Path) -> RunOptions:
                          "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
     if out.until != "frames":  # nothing is computed for a flow or prior that cannot run
         flow_io.check_available(out.flow)
+        flow_io.refinement(out.flow, out.flow_refine)
     if out.until not in ("frames", "flow"):
         priors.check_available(out.prior)
     return out

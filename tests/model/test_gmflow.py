@@ -150,3 +150,22 @@ def test_real_gmflow_against_exact_flow_and_its_own_backward_flow(gmflow_estimat
     assert float(consistency(forward, backward)[visible].mean()) > 0.6
     single = gmflow_estimator(a, b)  # the one-direction path gives the same forward flow
     np.testing.assert_allclose(single, forward, atol=1e-2)
+
+
+def test_real_gmflow_refined_by_dis_through_the_flow_stage(gmflow_estimator, real_model, tmp_path):
+    """--flow gmflow:FILE as a run computes it (refined by DIS by default): these weights read motions short
+    (a 1-pixel shift as 0.15 px); the written flow is sub-pixel on static pixels, where the network's own is not."""
+    from dynadepth.io.images import to_uint8
+    from dynadepth.prepare.flow import compute_flow, load_flow
+    from dynadepth.synthetic import make_scene
+
+    scene = make_scene("room", frames=8, height=128, width=224, seed=5)
+    frames = np.stack([to_uint8(scene.render_rgb(k)) for k in (2, 3)])
+    truth, visible = scene.flow(2, 3)
+    static = visible & ~scene.dynamic_mask(2)
+    raw = gmflow_estimator.both([frames[0]], [frames[1]])[0][0]
+    compute_flow(frames, tmp_path, f"gmflow:{real_model('gmflow-with-refine.pkl')}", (1,), size=256)
+    written = load_flow(tmp_path, 0, 1)[0]
+    raw_error = float(np.median(np.linalg.norm(raw - truth, axis=-1)[static]))
+    refined_error = float(np.median(np.linalg.norm(written - truth, axis=-1)[static]))
+    assert refined_error < min(0.2, 0.6 * raw_error), (raw_error, refined_error)

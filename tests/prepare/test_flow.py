@@ -1,13 +1,16 @@
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from dynadepth.io.errors import FormatError
+from dynadepth.pipeline import RunOptions
 from dynadepth.prepare.flow import (
     SCALE_CHECK_RANGE,
     DISFlow,
+    DISRefiner,
     RAFTFlow,
     check_against_dis,
     compute_flow,
@@ -16,8 +19,10 @@ from dynadepth.prepare.flow import (
     load_flow,
     make_estimator,
     pair_path,
+    refinement,
     save_pair,
 )
+from dynadepth.stages import flow as flow_stage
 
 
 def test_dis_flow_matches_the_exact_flow(room_video_clip, seed):
@@ -48,6 +53,54 @@ def test_a_learned_flow_that_reads_motions_short_is_caught_against_dis(room_vide
         assert record["median_length_ratio"] == pytest.approx(ratios[factor]) and len(record["pairs"]) >= 3
     assert SCALE_CHECK_RANGE[0] < ratios[1.0] < SCALE_CHECK_RANGE[1] and abs(ratios[1.0] - 1) < 0.1
     assert abs(ratios[0.5] - 0.5) < 0.05
+
+
+def test_dis_refinement_keeps_a_learned_flows_long_matches_and_adds_dis_precision(room_video_clip, seed):
+    """Gap 8 of the room, where DIS alone loses the fast moving objects. A network's flow that reads every
+    motion 25% short (as the tested GMFlow weights do) comes out sub-pixel on the static scene and keeps the
+    objects it matched; the exact flow comes out near exact: the refinement does not undo long matches."""
+    clip = room_video_clip
+    frames = np.rint(clip.rgb * 255).astype(np.uint8)
+    refine, dis = DISRefiner(), DISFlow()
+    errors = {k: {"static": [], "moving": []} for k in ("short", "refined short", "refined exact", "dis")}
+    for i in (2, 6, 10):
+        j = i + 8
+        flow, visible = clip.flow(i, j)
+        flow = flow.astype(np.float32)
+        moving = visible & clip.dynamic_mask[i]
+        static = visible & ~clip.dynamic_mask[i]
+        short = 0.75 * flow
+        for name, estimate in (("short", short), ("refined short", refine(frames[i], frames[j], short)),
+                               ("refined exact", refine(frames[i], frames[j], flow)),
+                               ("dis", dis(frames[i], frames[j]))):
+            error = np.linalg.norm(estimate - flow, axis=-1)
+            errors[name]["static"].append(error[static])
+            errors[name]["moving"].append(error[moving])
+    e = {k: {r: np.concatenate(v) for r, v in d.items()} for k, d in errors.items()}
+    report = f"seed {seed}: " + ", ".join(f"{k} static median {np.median(v['static']):.2f} moving mean "
+                                          f"{v['moving'].mean():.2f} px" for k, v in e.items())
+    assert np.median(e["refined short"]["static"]) < min(0.3, 0.25 * np.median(e["short"]["static"])), report
+    assert (e["refined short"]["moving"] > 3).mean() < (e["short"]["moving"] > 3).mean(), report
+    assert e["dis"]["moving"].mean() > 5, report  # the case for a learned flow: DIS alone loses the objects
+    assert e["refined short"]["moving"].mean() < 0.5 * e["dis"]["moving"].mean(), report
+    assert e["refined exact"]["moving"].mean() < 1.5 and np.median(e["refined exact"]["static"]) < 0.15, report
+
+
+def test_learned_flows_are_refined_by_default_and_the_choice_is_part_of_the_flow_stage(tmp_path):
+    assert refinement("gmflow:weights.pkl") == refinement("raft") == refinement("raft-small:w.pth") == "dis"
+    assert refinement("dis") == refinement("dis-medium") == refinement("gt") == "none"
+    assert refinement("gmflow:weights.pkl", "none") == "none"
+    with pytest.raises(ValueError, match="--flow-refine dis refines a learned flow"):
+        refinement("dis", "dis")
+    with pytest.raises(ValueError, match="--flow-refine bogus"):
+        refinement("raft", "bogus")
+
+    def settings(**options):
+        return flow_stage.settings(SimpleNamespace(options=RunOptions(**options), gaps=(1, 2)))
+
+    assert "refine" not in settings(flow="dis")  # DIS workspaces keep their fingerprints
+    assert settings(flow="raft")["refine"] == "dis"
+    assert "refine" not in settings(flow="raft", flow_refine="none")
 
 
 def test_forward_backward_check_finds_the_occlusions(room_video_clip, seed):

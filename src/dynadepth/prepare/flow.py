@@ -14,6 +14,10 @@ OpenCV's MEDIUM preset), ``raft`` / ``raft-small``
 weights file on disk), ``gmflow:FILE`` (GMFlow with refinement, :mod:`dynadepth.model.gmflow`, both
 directions of a pair in one pass), ``gt`` (a Sintel-layout input: a synthetic folder's exact flow,
 exact_flow/, otherwise its gap-1 .flo files).
+
+A learned estimator's flow is refined by DIS by default (``--flow-refine``, :func:`refinement`,
+:class:`DISRefiner`): DIS measures what motion the network's flow leaves, so the network's long-range
+matches (moving objects, long gaps) are kept and DIS's sub-pixel patch fit on texture is added.
 """
 
 from __future__ import annotations
@@ -93,6 +97,54 @@ class DISFlow:
     def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
         return self.dis.calc(ga, gb, None)
+
+
+class DISRefiner:
+    """``--flow-refine dis``: another estimator's flow a -> b corrected by DIS on what it leaves. Frame b is
+    warped onto a by the flow (bicubic), DIS measures the residual motion r between a and the warped b,
+    and the result is r(x) + flow(x + r(x)). The residual is small wherever the flow is about right, so
+    DIS's coarse-to-fine search stays local: long-range matches the network made (a fast object, a long
+    gap) are kept and DIS's sub-pixel patch fit corrects them. Starting DIS itself from the flow instead
+    (OpenCV's initial-flow input) re-searches at its coarse scales and loses fast objects again: from the
+    exact flow at gap 8 on the synthetic room, 9 px mean error on moving pixels against 0.4 px here."""
+
+    def __init__(self) -> None:
+        self.dis = DISFlow()
+
+    def __call__(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        h, w = a.shape[:2]
+        if flow.shape != (h, w, 2):
+            raise ValueError(f"a flow of shape {flow.shape} to refine for frames of {w}x{h}")
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        flow = flow.astype(np.float32)
+        warped = cv2.remap(b, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        residual = self.dis(a, warped)
+        return residual + sample(flow, xs + residual[..., 0], ys + residual[..., 1])
+
+
+REFINEMENTS = ("auto", "dis", "none")
+LEARNED = ("raft", "raft-large", "raft-small", "gmflow")
+
+
+def refinement(spec: str, refine: str = "auto") -> str:
+    """What refines an estimator's flow: ``dis`` or ``none``. ``auto``: DIS after a learned estimator
+    (``--flow raft`` or ``gmflow``), nothing after DIS or ground truth.
+
+    Why by default, measured on the synthetic room from its mp4 (seed 0, 128x224, against the exact flow,
+    forward-backward-consistent pixels): the GMFlow weights of the GMFSS package read motions short (static
+    median error 0.49 px at gap 1, 2.5 px at gap 8); refined, 0.09 / 0.15 px, as DIS alone. On moving
+    pixels at gap 8 the mean error is 3.19 px with DIS (it loses fast objects), 2.37 px with GMFlow and
+    0.64 px refined, with more pixels passing the forward-backward check than DIS's (73% vs 70%).
+    """
+    if refine not in REFINEMENTS:
+        raise ValueError(f"--flow-refine {refine}: use one of {', '.join(REFINEMENTS)}")
+    name = spec.partition(":")[0]
+    if refine == "auto":
+        return "dis" if name in LEARNED else "none"
+    if refine == "dis" and name not in LEARNED:
+        raise ValueError(f"--flow-refine dis refines a learned flow (--flow {' or '.join(LEARNED)}); "
+                         f"--flow {spec} is not one: leave --flow-refine out")
+    return refine
 
 
 RAFT_WEIGHTS_HELP = ("download the torchvision RAFT weights once where there is internet "
@@ -179,11 +231,12 @@ def make_estimator(spec: str, device: str = "cpu",
 
 
 def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...], device: str = "cpu",
-                 size: int | None = None) -> None:
+                 size: int | None = None, refine: str = "auto") -> None:
     """Estimate flow for every forward pair and its backward pair; skips pairs already written (an
     interrupted stage continues where it stopped). Estimators that give both directions at once
-    (GMFlow) get the pairs in batches."""
+    (GMFlow) get the pairs in batches; ``refine`` (:func:`refinement`) says what refines each flow."""
     estimator = make_estimator(spec, device, size)
+    refiner = DISRefiner() if refinement(spec, refine) == "dis" else None
     pairs = [p for p in frame_pairs(len(frames), gaps)
              if not (pair_path(out, *p).is_file() and pair_path(out, p[1], p[0]).is_file())]
     batch = getattr(estimator, "batch", 1) if getattr(estimator, "bidirectional", False) else 1
@@ -195,9 +248,11 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
             else:
                 both = [(estimator(frames[i], frames[j]), estimator(frames[j], frames[i])) for i, j in chunk]
             for (i, j), (forward, backward) in zip(chunk, both, strict=True):
+                if refiner is not None:
+                    forward, backward = refiner(frames[i], frames[j], forward), refiner(frames[j], frames[i], backward)
                 save_pair(out, i, j, forward, backward, np.float16)
             bar.update(len(chunk))
-        bar.close(f"both directions, gaps {', '.join(map(str, gaps))}")
+        bar.close(f"both directions, gaps {', '.join(map(str, gaps))}" + (", refined by DIS" if refiner else ""))
     if not spec.startswith("dis"):
         check_against_dis(frames, out, spec)
     chain_check(out, len(frames), gaps)

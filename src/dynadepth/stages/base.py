@@ -40,6 +40,7 @@ class RunOptions:
     masks: str | None = None  # a folder of masks, white = moving; default: automatic
     flow: str | None = None  # dis | raft[-small][:FILE] | gmflow:FILE | gt; default gt for Sintel-layout, else dis
     flow_size: int | None = None  # gmflow: short side it runs at (default dynadepth.model.gmflow.MIN_SIDE)
+    flow_refine: str = "auto"  # auto | dis | none: what refines a learned flow (prepare.flow.refinement)
     prior: str | None = None  # see dynadepth.prepare.priors; default simulated for Sintel-layout, else hf:...
     prior_kind: str | None = None  # depth | disparity: what folder:DIR files or an onnx model give (default depth)
     prior_size: int | None = None  # onnx: short side of a model with dynamic input size

@@ -20,6 +20,8 @@ def settings(run: Run) -> dict:
         out["weights"] = content_digest(Path(weights))
     if options.flow.startswith("gmflow"):
         out["network_short_side"] = options.flow_size or MIN_SIDE
+    if options.flow != "gt" and (refine := flow_io.refinement(options.flow, options.flow_refine)) != "none":
+        out["refine"] = refine
     return out
 
 
@@ -28,7 +30,7 @@ def compute(run: Run) -> None:
         flow_io.ground_truth_flow(run.source, run.ws.path("flow"), run.sources, run.gaps, run.frames.shape[1:3])
     else:
         flow_io.compute_flow(run.frames, run.ws.path("flow"), run.options.flow, run.gaps, run.device,
-                             run.options.flow_size)
+                             run.options.flow_size, run.options.flow_refine)
 
 
 STAGE = Stage("flow", settings, after=lambda run: ("frames",), compute=compute, version=3)
