@@ -6,9 +6,12 @@ flow (DIS, gaps 1-8 both ways), prior, masks (automatic), cameras (pycolmap SfM,
 scale, optimize (fast preset, precision chosen per machine), dense outputs.
 
 Target: <= 600 s on 2 CPU cores, either kind of CPU; <= 120 s on one H100 (benchmarks/gpu_check.sh).
+``--flow gmflow:FILE`` (with ``--flow-size``) runs the flow stage with GMFlow, refined by DIS, instead;
+the target is DIS's.
 Prints JSON (with the machine and the precision chosen) and a Markdown table; ``--json PATH`` writes it.
 
-    python benchmarks/bench_clip.py [--frames 60] [--size 224x384] [--workdir DIR] [--json OUT]
+    python benchmarks/bench_clip.py [--frames 60] [--size 224x384] [--flow dis|gmflow:FILE] [--flow-size PX]
+                                    [--workdir DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 CPU_TARGET_S, GPU_TARGET_S = 600.0, 120.0
 
 
-def measure(root: Path, frames: int, size: tuple[int, int], preset: str, seed: int) -> dict:
+def measure(root: Path, frames: int, size: tuple[int, int], preset: str, seed: int, flow: str = "dis",
+            flow_size: int | None = None) -> dict:
     folder = root / f"room_{frames}_{size[0]}x{size[1]}_{seed}"
     if not (folder / "meta.json").is_file():
         write_sintel_folder(render_clip(make_scene("room", frames=frames, height=size[0], width=size[1], seed=seed)),
@@ -37,7 +41,8 @@ def measure(root: Path, frames: int, size: tuple[int, int], preset: str, seed: i
     ws = root / "ws"
     start = time.perf_counter()
     metrics = run(folder / "video.mp4", ws, make_config(preset), preset, resume=False,
-                  options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow="dis"))
+                  options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow,
+                                       flow_size=flow_size))
     seconds = time.perf_counter() - start
     runtime = json.loads((ws / "runtime.json").read_text())
     return {"seconds": seconds, "stage_seconds": Workspace(ws).seconds(), "precision": runtime["precision"],
@@ -51,6 +56,8 @@ def main() -> None:
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workdir", type=Path, help="keep the clip and workspace here (default: a temp folder)")
+    parser.add_argument("--flow", default="dis", help="dis (default) | gmflow:FILE | raft[:FILE] (as dynadepth run)")
+    parser.add_argument("--flow-size", type=int, metavar="PX", help="gmflow: the short side it runs at")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -58,13 +65,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        result = measure(root, args.frames, size, args.preset, args.seed)
+        result = measure(root, args.frames, size, args.preset, args.seed, args.flow, args.flow_size)
     machine = machine_info()
     target = GPU_TARGET_S if machine.get("gpu") else CPU_TARGET_S
     result = {"benchmark": "clip", "machine": machine, "frames": args.frames, "size": list(size),
-              "preset": args.preset, **result, "target_s": target, "meets_target": result["seconds"] <= target}
+              "preset": args.preset, "flow": args.flow, "flow_size": args.flow_size, **result, "target_s": target,
+              "meets_target": result["seconds"] <= target}
     print(json.dumps(result, indent=2))
-    print(f"\n{args.frames} frames {size[0]}x{size[1]} from video.mp4 on {describe_machine(machine)}\n")
+    print(f"\n{args.frames} frames {size[0]}x{size[1]} from video.mp4, --flow {args.flow}, "
+          f"on {describe_machine(machine)}\n")
     print("| stage | seconds |\n|---|---|")
     for stage, seconds in result["stage_seconds"].items():
         print(f"| {stage} | {seconds:.1f} |")

@@ -12,6 +12,8 @@
 - cost: seconds per pair (both directions) on this machine at 128x224 and 256x448, median of 3.
 
 GMFlow runs at each of ``--gmflow-sizes`` (the short side frames are upsampled to; default 256 and 384).
+Each learned estimator also gets a row refined by DIS (``+ dis``, as ``--flow-refine dis`` does in a run;
+``--no-refined`` leaves those rows out).
 
 GMFlow's weights default to ../shared/models/gmflow-with-refine.pkl beside the checkout when present.
 Prints JSON, then a Markdown table.
@@ -20,6 +22,7 @@ Prints JSON, then a Markdown table.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import sys
@@ -30,12 +33,43 @@ import cv2
 import numpy as np
 
 from dynadepth.io.images import to_uint8
-from dynadepth.prepare.flow import make_estimator, sample
+from dynadepth.prepare.flow import DISRefiner, make_estimator, refinement, sample
 from dynadepth.runtime import describe_machine, machine_info, set_threads
 from dynadepth.synthetic import make_scene
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 GMFLOW = SHARED / "models" / "gmflow-with-refine.pkl"
+
+
+class Memo:
+    """A learned estimator whose flows are kept by the frames' content, so that its refined row (Refined)
+    does not run the network again; ``reuse`` off (the cost rows) runs it every time."""
+
+    bidirectional = True
+
+    def __init__(self, estimator) -> None:
+        self.estimator, self.reuse, self.seen = estimator, True, {}
+
+    def both(self, firsts: list[np.ndarray], seconds: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        a, b = firsts[0], seconds[0]
+        key = hashlib.blake2b(a.tobytes() + b.tobytes(), digest_size=16).digest()
+        if not self.reuse or key not in self.seen:
+            self.seen[key] = both(self.estimator, a, b)
+        return [self.seen[key]]
+
+
+class Refined:
+    """A learned estimator's flow (both directions) refined by DIS, as ``--flow-refine dis`` does in a run."""
+
+    bidirectional = True
+
+    def __init__(self, estimator: Memo) -> None:
+        self.estimator, self.refine = estimator, DISRefiner()
+
+    def both(self, firsts: list[np.ndarray], seconds: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        a, b = firsts[0], seconds[0]
+        forward, backward = both(self.estimator, a, b)
+        return [(self.refine(a, b, forward), self.refine(b, a, backward))]
 
 
 def both(estimator, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -86,8 +120,8 @@ def real(estimators: dict) -> list[dict]:
     if not folder.is_dir():
         logging.warning("%s not found: real-frame rows skipped", folder)
         return []
-    read = [cv2.resize(cv2.imread(str(folder / f"{i:05d}.jpg"))[..., ::-1], (448, 252), interpolation=cv2.INTER_AREA)
-            for i in (10, 11, 18)]
+    read = [np.ascontiguousarray(cv2.resize(cv2.imread(str(folder / f"{i:05d}.jpg"))[..., ::-1], (448, 252),
+                                            interpolation=cv2.INTER_AREA)) for i in (10, 11, 18)]
     rows = []
     for (a, b), gap in (((0, 1), 1), ((0, 2), 8)):
         for label, estimator in estimators.items():
@@ -105,6 +139,8 @@ def cost(estimators: dict) -> list[dict]:
         a = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (5, 5), 1.5)
         b = np.roll(a, 3, axis=1)
         for label, estimator in estimators.items():
+            if isinstance(estimator, Memo):
+                estimator.reuse = False  # the network's time (and the refinement's) every time
             both(estimator, a, b)  # warm-up
             times = []
             for _ in range(3):
@@ -127,6 +163,8 @@ def main() -> int:
     parser.add_argument("--threads", type=int)
     parser.add_argument("--device", default="cpu", help="where learned flow runs (cpu, cuda)")
     parser.add_argument("--skip", nargs="*", default=[], choices=["synthetic", "real", "cost"])
+    parser.add_argument("--no-refined", dest="refined", action="store_false",
+                        help="leave out the rows of learned flows refined by DIS")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -135,7 +173,11 @@ def main() -> int:
     for spec in args.estimators:
         name = spec.partition(":")[0]
         for size in args.gmflow_sizes if name == "gmflow" else [None]:
-            estimators[name if size is None else f"{name} @{size}"] = make_estimator(spec, args.device, size)
+            label = name if size is None else f"{name} @{size}"
+            estimators[label] = make_estimator(spec, args.device, size)
+            if args.refined and refinement(spec) == "dis":
+                estimators[label] = Memo(estimators[label])
+                estimators[f"{label} + dis"] = Refined(estimators[label])
     result = {"benchmark": "flow", "machine": machine_info(args.device),
               "synthetic": [] if "synthetic" in args.skip else synthetic(estimators, args.scenes, args.seed,
                                                                           args.pairs),

@@ -106,7 +106,7 @@ class DISRefiner:
     DIS's coarse-to-fine search stays local: long-range matches the network made (a fast object, a long
     gap) are kept and DIS's sub-pixel patch fit corrects them. Starting DIS itself from the flow instead
     (OpenCV's initial-flow input) re-searches at its coarse scales and loses fast objects again: from the
-    exact flow at gap 8 on the synthetic room, 9 px mean error on moving pixels against 0.4 px here."""
+    exact flow at gap 8 on the synthetic room, 8.9 px mean error on moving pixels against 0.4 px here."""
 
     def __init__(self) -> None:
         self.dis = DISFlow()
@@ -130,11 +130,11 @@ def refinement(spec: str, refine: str = "auto") -> str:
     """What refines an estimator's flow: ``dis`` or ``none``. ``auto``: DIS after a learned estimator
     (``--flow raft`` or ``gmflow``), nothing after DIS or ground truth.
 
-    Why by default, measured on the synthetic room from its mp4 (seed 0, 128x224, against the exact flow,
-    forward-backward-consistent pixels): the GMFlow weights of the GMFSS package read motions short (static
-    median error 0.49 px at gap 1, 2.5 px at gap 8); refined, 0.09 / 0.15 px, as DIS alone. On moving
-    pixels at gap 8 the mean error is 3.19 px with DIS (it loses fast objects), 2.37 px with GMFlow and
-    0.64 px refined, with more pixels passing the forward-backward check than DIS's (73% vs 70%).
+    Why by default, measured on the synthetic room from its mp4 (seed 0, 128x224, against the exact flow):
+    the GMFlow weights of the GMFSS package read motions short (median error on static pixels 0.50 px at
+    gap 1, 2.4 px at gap 8); refined, 0.10 / 0.21 px (DIS alone 0.09 / 0.15). On moving pixels at gap 8
+    the mean error is 8.6 px with DIS (it loses fast objects), 3.4 px with GMFlow and 2.2 px refined
+    (docs/experiments.md, "Refining a learned flow by DIS").
     """
     if refine not in REFINEMENTS:
         raise ValueError(f"--flow-refine {refine}: use one of {', '.join(REFINEMENTS)}")
@@ -269,7 +269,9 @@ def check_against_dis(frames: np.ndarray, out: Path, spec: str) -> float | None:
     warning when the ratio leaves SCALE_CHECK_RANGE. DIS is near exact on textured static pixels at gap 1
     (0.04 px median on the synthetic room); a network that reads motions short or long shows here, not in
     its own forward-backward check (the GMFlow weights of the GMFSS package read a 1-pixel shift as
-    0.15 px, forward and backward alike). None when no pair has enough motion to tell."""
+    0.15 px, forward and backward alike). After the DIS refinement (the default for learned flows) the
+    ratio is about 1 whatever the network; with ``--flow-refine none`` it is the network's own. None when
+    no pair has enough motion to tell."""
     n = len(frames)
     spread = max(SCALE_CHECK_PAIRS - 1, 1)
     starts = sorted({round(k * (n - 2) / spread) for k in range(SCALE_CHECK_PAIRS)}) if n > 1 else []
