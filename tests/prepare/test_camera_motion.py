@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.images import read_mask, to_uint8
@@ -126,6 +127,22 @@ def test_the_logo_is_found_from_the_video_and_a_dolly_has_none(pan, room_video_c
     compute_flow(room, tmp_path / "room", "dis", GAPS)
     overlay, _ = detect_overlay(room, tmp_path / "room", GAPS)
     assert not overlay.any()
+
+
+def test_black_borders_on_every_side_are_an_overlay_and_the_picture_inside_is_not(room_video_clip, tmp_path):
+    """An undistorted frame's black border (a ring on all four sides) is kept out like letterbox bars; the
+    picture it encloses is not filled in as a hole of the overlay."""
+    frames = to_uint8(room_video_clip.rgb).copy()
+    h, w = frames.shape[1:3]
+    ys, xs = np.mgrid[0:h, 0:w]
+    r = np.hypot((xs - (w - 1) / 2) / (w / 2), (ys - (h - 1) / 2) / (h / 2))
+    ring = (r > 1.12) | (ys < 3) | (ys >= h - 3) | (xs < 3) | (xs >= w - 3)  # curved corners, thin sides
+    frames[:, ring] = 0
+    compute_flow(frames, tmp_path, "dis", GAPS)
+    overlay, record = detect_overlay(frames, tmp_path, GAPS)
+    assert (overlay & ring).sum() >= 0.9 * ring.sum(), record
+    inside = ~ndimage.binary_dilation(ring, iterations=3)  # the overlay grows by 2 px on purpose
+    assert (overlay & inside).sum() <= 0.01 * inside.sum(), record
 
 
 @pytest.fixture(scope="module")

@@ -109,12 +109,21 @@ def detect_overlay(frames: np.ndarray, flow_dir: Path, gaps: tuple[int, ...]) ->
     return overlay, record
 
 
+OVERLAY_HOLE = 0.02
+"""Largest hole (share of the frame) inside an overlay that is filled as part of it: the inside of a
+letter or a logo's frame, not the picture inside black bars on all four sides (an undistorted frame's
+border)."""
+
+
 def _clean_overlay(mask: np.ndarray) -> np.ndarray:
-    """Close the gaps between letters, fill enclosed holes, drop specks, grow by 2 px (compression halos
-    and the flow's smearing across the overlay's edges)."""
+    """Close the gaps between letters, fill enclosed holes up to OVERLAY_HOLE of the frame, drop specks,
+    grow by 2 px (compression halos and the flow's smearing across the overlay's edges)."""
     h, w = mask.shape
     m = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)).astype(bool)
-    m = ndimage.binary_fill_holes(m)
+    holes, count = ndimage.label(ndimage.binary_fill_holes(m) & ~m)
+    if count:
+        sizes = ndimage.sum(np.ones_like(m), holes, np.arange(1, count + 1))
+        m |= np.isin(holes, 1 + np.flatnonzero(sizes <= OVERLAY_HOLE * h * w))
     labels, count = ndimage.label(m)
     if count:
         areas = ndimage.sum(m, labels, np.arange(1, count + 1))
