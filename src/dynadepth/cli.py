@@ -100,9 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="gmflow: short side it runs at; smaller frames are upsampled for it (default 384: "
                      "sub-pixel precision; 256 is about 2x faster)")
     run.add_argument("--flow-refine", choices=["auto", "dis", "none"], default="auto",
-                     help="what refines a learned flow (raft, gmflow): dis (DIS started from the network's flow: "
-                     "its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis after a "
-                     "learned flow, nothing after dis or gt")
+                     help="what refines a learned flow (raft, gmflow): dis (DIS on the motion the network's flow "
+                     "leaves: its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis "
+                     "after a learned flow, nothing after dis or gt")
     run.add_argument("--prior", help="hf:MODEL | midas:CHECKPOINT | onnx:FILE | folder:DIR | sfm | simulated "
                      "(default simulated for synthetic input, else hf:depth-anything/Depth-Anything-V2-Small-hf)")
     run.add_argument("--prior-kind", choices=["depth", "disparity"],

@@ -122,8 +122,7 @@ def _clean_overlay(mask: np.ndarray) -> np.ndarray:
     m = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)).astype(bool)
     holes, count = ndimage.label(ndimage.binary_fill_holes(m) & ~m)
     if count:
-        sizes = ndimage.sum(np.ones_like(m), holes, np.arange(1, count + 1))
-        m |= np.isin(holes, 1 + np.flatnonzero(sizes <= OVERLAY_HOLE * h * w))
+        m |= np.isin(holes, 1 + np.flatnonzero(np.bincount(holes.ravel())[1:] <= OVERLAY_HOLE * h * w))
     labels, count = ndimage.label(m)
     if count:
         areas = ndimage.sum(m, labels, np.arange(1, count + 1))
