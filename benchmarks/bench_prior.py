@@ -9,7 +9,11 @@ checkout: trained on NYU, metric, blurry, with a domain gap), ``fast`` preset: L
 Static of the prior and of the final depth (one median scale per sequence), the relative change, and
 the scene flow's 3D end-point error against the exact one (gaps 1 and 8, static pixels in scene units,
 moving pixels relative to the true motion). Targets: ours at least 30% better than the prior on Full,
-and on Dynamic never worse than it. Prints JSON, then a Markdown table.
+and on Dynamic never worse than it. Beside the prior's own Dynamic score, the same prior at the static
+scene's scale (median truth / prior over the static pixels): what moving objects held exactly where the
+prior put them score once the static scene is right, the reference a run that corrects the static scene
+starts from (the prior's own score fits its one scale to the objects' pixels too). Prints JSON, then a
+Markdown table.
 """
 
 from __future__ import annotations
@@ -20,13 +24,28 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from dynadepth.config import make_config
+from dynadepth.io.images import read_mask
+from dynadepth.io.sintel import read_dpt
+from dynadepth.metrics import evaluate_sequence
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.runtime import describe_machine, machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 from shared_options import add_common_options, set_up
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
+
+
+def prior_at_static_scale(folder: Path, ws: Path) -> float:
+    """Dynamic L1 rel of the workspace's prior scaled by median(truth / prior) over the static pixels."""
+    truth = np.stack([read_dpt(f) for f in sorted((folder / "depth").glob("*.dpt"))])
+    moving = np.stack([read_mask(f) for f in sorted((folder / "dynamic_mask").glob("*.png"))])
+    prior = np.stack([np.load(f) for f in sorted((ws / "prior").glob("*.npy"))]).reshape(truth.shape)
+    static = ~moving & np.isfinite(truth) & (truth > 0) & (truth <= 80.0) & (prior > 0)  # the metrics' valid pixels
+    scale = float(np.median(truth[static] / prior[static]))
+    return evaluate_sequence(prior, truth, moving, scale=scale)["dynamic"]["l1_rel"]
 
 
 def one(scene: str, seed: int, args, root: Path) -> dict:
@@ -39,6 +58,7 @@ def one(scene: str, seed: int, args, root: Path) -> dict:
     for key in ("init", "final"):
         row[key] = {region: metrics[key][region]["l1_rel"] for region in ("full", "dynamic", "static")}
     row["change"] = {r: row["final"][r] / row["init"][r] - 1 for r in row["init"] if row["init"][r]}
+    row["prior_dynamic_at_static_scale"] = prior_at_static_scale(folder, ws)
     row["scene_flow"] = metrics.get("scene_flow", {})
     row["seconds"] = metrics.get("seconds")
     return row
@@ -62,14 +82,16 @@ def main() -> int:
     if args.json:
         args.json.write_text(text)
     print(f"\n{args.prior} {' '.join(args.set)} on {describe_machine(result['machine'])}\n")
-    print("| scene | seed | prior Full / Dynamic / Static | ours Full / Dynamic / Static | change Full / Dynamic | "
-          "scene flow gap 1: static, moving (of motion) | gap 8 |\n|---|---|---|---|---|---|---|")
+    print("| scene | seed | prior Full / Dynamic / Static | prior Dynamic at the static scale | ours Full / Dynamic / "
+          "Static | change Full / Dynamic | scene flow gap 1: static, moving (of motion) | gap 8 |\n"
+          "|---|---|---|---|---|---|---|---|")
     for r in rows:
         a, b, c = r["init"], r["final"], r["change"]
         flow = [f"{g['static']:.4f}, {g['moving_relative']:.2f}" if g.get("moving") is not None else "-"
                 for g in (r["scene_flow"].get("gap_1", {}), r["scene_flow"].get("gap_8", {}))]
         print(f"| {r['scene']} | {r['seed']} | {a['full']:.3f} / {a['dynamic']:.3f} / {a['static']:.3f} | "
-              f"{b['full']:.3f} / {b['dynamic']:.3f} / {b['static']:.3f} | {c['full']:+.0%} / {c['dynamic']:+.0%} | "
+              f"{r['prior_dynamic_at_static_scale']:.3f} | {b['full']:.3f} / {b['dynamic']:.3f} / {b['static']:.3f} | "
+              f"{c['full']:+.0%} / {c['dynamic']:+.0%} | "
               f"{flow[0]} | {flow[1]} |")
     return 0
 

@@ -312,7 +312,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
             share_preprocessing(first, workspace)  # the same frames, exact flow, prior and scale: linked, not redone
         first = first or workspace
         print(f"optimising with {label} -> {workspace}/ ...", flush=True)
-        metrics = run(scene_dir, workspace, make_config(args.preset, motion=motion), preset=args.preset)
+        # the table is depth alone: scoring the scene flow against the exact one (carried 8 frames for every
+        # frame) would add a minute on a 2-core CPU; `dynadepth run` and the benchmarks score it
+        metrics = run(scene_dir, workspace, make_config(args.preset, motion=motion), preset=args.preset,
+                      options=RunOptions(score_scene_flow=False))
         rows.setdefault("prior (simulated)", metrics["init"])
         rows[label] = metrics["final"] | {"seconds": metrics["seconds"]}
     print(f"\nL1 rel / log RMSE against exact ground truth, '{args.preset}' preset, GT cameras and flow, "
