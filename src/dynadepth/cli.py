@@ -514,6 +514,13 @@ def cmd_apps(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scene_flow_cell(score: dict) -> str:
+    """'static, moving relative' of one gap's scene-flow score, or '-' where it was not scored."""
+    if score.get("moving") is None:
+        return "-"
+    return f"{score['static']:.4f}, {score['moving_relative']:.2f}"
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
@@ -536,11 +543,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     for seed, entry in result["seeds"].items():
         print(f"\n### seed {seed}: L1 rel (Full / Dynamic / Static)\n")
-        print("| scene | method | Full | Dynamic | Static | time |\n|---|---|---|---|---|---|")
+        print("| scene | method | Full | Dynamic | Static | scene flow static, moving / true motion: gap 1 | gap 8 "
+              "| time |\n|---|---|---|---|---|---|---|---|")
         for scene, methods in entry["accuracy"].items():
             for method, m in methods.items():
                 cells = " | ".join(f"{m[r]['l1_rel']:.4f}" for r in ("full", "dynamic", "static"))
-                print(f"| {scene} | {method} | {cells} | {m.get('seconds', 0):.0f} s |")
+                flow = " | ".join(_scene_flow_cell(m.get("scene_flow", {}).get(g, {})) for g in ("gap_1", "gap_8"))
+                print(f"| {scene} | {method} | {cells} | {flow} | {m.get('seconds', 0):.0f} s |")
         print()
         for name, ok in entry["checks"].items():
             print(f"- [{'x' if ok else ' '}] {name}")

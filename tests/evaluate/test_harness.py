@@ -56,6 +56,34 @@ def test_table_numbers_are_the_metrics_of_the_written_depth(evaluated, room_fold
         results["methods"]["prior"]["sequences"][seq]["full"]["l1_rel"]
 
 
+def test_the_scene_flow_is_scored_against_the_exact_one_from_the_written_scene_flow(evaluated, room_folder):
+    out, _, results = evaluated
+    seq = room_folder.name
+    ws = out / "runs" / seq / "ours"
+    s = json.loads((ws / "scale.json").read_text())["scale"]  # the run's world is the prior's units
+    _, moving = _truth(room_folder)
+    static_err, moving_err, magnitude = [], [], []
+    for i, path in enumerate(sorted((ws / "scene_flow").glob("*.npz"))):  # S_{i->i+1}, the gap-1 output
+        pred = np.load(path)["scene_flow"].astype(np.float64) / s
+        truth = np.load(room_folder / "exact_scene_flow" / f"{i:04d}_{i + 1:04d}.npz")["scene_flow"]
+        error = np.linalg.norm(pred - truth, axis=-1)
+        static_err.append(error[~moving[i]])
+        moving_err.append(error[moving[i]])
+        magnitude.append(np.linalg.norm(truth, axis=-1)[moving[i]])
+    got = results["methods"]["ours"]["sequences"][seq]["scene_flow"]
+    assert got["gap_1"]["static"] == pytest.approx(np.concatenate(static_err).mean(), rel=1e-4)
+    assert got["gap_1"]["moving"] == pytest.approx(np.concatenate(moving_err).mean(), rel=1e-4)
+    assert got["gap_1"]["moving_relative"] == pytest.approx(
+        np.concatenate(moving_err).mean() / np.concatenate(magnitude).mean(), rel=1e-4)
+    assert got["gap_8"]["moving"] is not None  # the MLP carried 8 steps, scored too
+    assert "scene_flow" not in results["methods"]["prior"]["sequences"][seq]  # a prior has no scene flow
+    table = (out / "table.md").read_text().split("## Scene flow")[1]
+    assert f"{got['gap_1']['moving_relative']:.4f}" in table and f"{got['gap_8']['static']:.4f}" in table
+    with open(out / "table.csv") as handle:
+        rows = {(r["sequence"], r["method"]): r for r in csv.DictReader(handle)}
+    assert float(rows[(seq, "ours")]["scene_flow_gap_8_moving"]) == pytest.approx(got["gap_8"]["moving"])
+
+
 def test_a_failed_sequence_is_reported_and_the_mean_is_over_the_others(evaluated, room_folder):
     out, broken, results = evaluated
     seq = room_folder.name

@@ -34,7 +34,8 @@ def _scene_folder(root: Path, name: str, seed: int, frames: int, size: tuple[int
 
 def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, int],
              overrides: list[str]) -> dict:
-    """Final-depth metrics of every method on cube and room at one seed."""
+    """Final-depth metrics of every method on cube and room at one seed, and each run's scene flow scored
+    against the exact one (``scene_flow``: gap_1 and gap_8, as `dynadepth run` writes them)."""
     out: dict = {}
     runs = {"cube": {"ours": {}, "analytic": {"motion": "analytic"}},
             "room": {"ours": {}, "ours-noprior": {"beta": 0.0}, "static": {"motion": "static"}}}
@@ -45,7 +46,8 @@ def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, i
             metrics = run(folder, root / f"ws_{scene}_{seed}_{method}", make_config(preset, overrides, **fields),
                           preset=preset, resume=False)
             out[scene].setdefault("prior", metrics["init"])
-            out[scene][method] = metrics["final"] | {"seconds": metrics["seconds"]}
+            out[scene][method] = metrics["final"] | {"seconds": metrics["seconds"],
+                                                     "scene_flow": metrics.get("scene_flow", {})}
             log.info("%s seed %d %s: L1 rel %.4f", scene, seed, method, metrics["final"]["full"]["l1_rel"])
     return out
 

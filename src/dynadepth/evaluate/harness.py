@@ -37,7 +37,7 @@ import numpy as np
 from dynadepth import engine
 from dynadepth.config import make_config
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
-from dynadepth.io.sintel import frame_name
+from dynadepth.io.sintel import EXACT_SCENE_FLOW_GAPS, frame_name
 from dynadepth.metrics.errors import REGIONS, evaluate_sequence
 from dynadepth.metrics.temporal import temporal_error
 from dynadepth.optimize.inputs import load_ground_truth
@@ -215,6 +215,11 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
         out[region] = {k: result[region][k] for k in ("l1_rel", "log_rmse", "rmse", "delta1", "count")}
         out[region]["temporal"] = temporal.get(region)
     out["scale"] = result["scale"]
+    metrics_file = ws / "metrics.json"
+    if not prior_only and metrics_file.is_file():  # the run's own score of its scene flow (--cameras gt)
+        scene_flow = json.loads(metrics_file.read_text()).get("scene_flow")
+        if scene_flow:
+            out["scene_flow"] = scene_flow
     return out
 
 
@@ -407,6 +412,27 @@ def _row(metrics: dict) -> list[str]:
     return [_fmt(metrics.get(r, {}).get(m)) for r in REGIONS for m in METRICS]
 
 
+SCENE_FLOW_GAPS = tuple(f"gap_{k}" for k in EXACT_SCENE_FLOW_GAPS)
+
+
+def _scene_flow_table(methods: dict, sequences: list[str]) -> list[str]:
+    """table.md's scene-flow section: each run's 3D end-point error against the exact scene flow (static
+    pixels, and moving pixels in scene units and relative to the true motion), where it was scored."""
+    rows = [[seq, name, *[_fmt(m["scene_flow"].get(g, {}).get(k)) for g in SCENE_FLOW_GAPS
+                          for k in ("static", "moving", "moving_relative")]]
+            for seq in sequences for name, v in methods.items()
+            if (m := v["sequences"].get(seq, {})).get("scene_flow")]
+    if not rows:
+        return []
+    header = ["sequence", "method"] + [f"{g.replace('_', ' ')} {k}" for g in SCENE_FLOW_GAPS
+                                       for k in ("static", "moving", "moving / true motion")]
+    return ["## Scene flow", "", "3D end-point error of S_{i->i+k} against the exact scene flow, in scene units "
+            "(static: |S| on static pixels; moving: |S - S_true| on moving pixels, and that over the mean true "
+            "motion: 1 = as large as the motion, what zero scene flow scores).", "",
+            "| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
+        ["| " + " | ".join(r) + " |" for r in rows] + [""]
+
+
 def write_tables(results: dict, out: Path) -> None:
     """OUT/table.md (the mean, then each sequence), OUT/table.csv (one row per sequence|mean and method),
     OUT/results.json."""
@@ -436,6 +462,7 @@ def write_tables(results: dict, out: Path) -> None:
     for seq in settings["sequences"]:
         lines += [f"## {seq}", ""]
         lines += table([[name, *_row(v["sequences"].get(seq, {"error": "not run"}))] for name, v in methods.items()])
+    lines += _scene_flow_table(methods, settings["sequences"])
     atomic_write_bytes(out / "table.md", "\n".join(lines).encode())
     rows = []
     for name, v in methods.items():
@@ -444,6 +471,9 @@ def write_tables(results: dict, out: Path) -> None:
             for r in REGIONS:
                 for m in METRICS:
                     row[f"{r}_{m}"] = "" if "error" in metrics else metrics.get(r, {}).get(m)
+            for gap in SCENE_FLOW_GAPS:
+                for key in ("static", "moving", "moving_relative"):
+                    row[f"scene_flow_{gap}_{key}"] = metrics.get("scene_flow", {}).get(gap, {}).get(key, "")
             rows.append(row)
     with open(out / "table.csv.tmp", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["sequence", "method"])
