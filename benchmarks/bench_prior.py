@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.config import make_config
-from dynadepth.io.images import read_mask
-from dynadepth.io.sintel import read_dpt
 from dynadepth.metrics import evaluate_sequence
+from dynadepth.metrics.errors import scene_flow_cell
+from dynadepth.optimize.inputs import load_ground_truth
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.runtime import describe_machine, machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
@@ -40,9 +40,10 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 
 def prior_at_static_scale(folder: Path, ws: Path) -> float:
     """Dynamic L1 rel of the workspace's prior scaled by median(truth / prior) over the static pixels."""
-    truth = np.stack([read_dpt(f) for f in sorted((folder / "depth").glob("*.dpt"))])
-    moving = np.stack([read_mask(f) for f in sorted((folder / "dynamic_mask").glob("*.png"))])
-    prior = np.stack([np.load(f) for f in sorted((ws / "prior").glob("*.npy"))]).reshape(truth.shape)
+    meta = json.loads((ws / "frames" / "frames.json").read_text())
+    names = [record["name"] for record in meta["frames"]]
+    truth, moving = load_ground_truth(folder, meta, list(range(len(names))), tuple(meta["size"]))
+    prior = np.stack([np.load(ws / "prior" / f"{name}.npy") for name in names]).reshape(truth.shape)
     static = ~moving & np.isfinite(truth) & (truth > 0) & (truth <= 80.0) & (prior > 0)  # the metrics' valid pixels
     scale = float(np.median(truth[static] / prior[static]))
     return evaluate_sequence(prior, truth, moving, scale=scale)["dynamic"]["l1_rel"]
@@ -87,8 +88,7 @@ def main() -> int:
           "|---|---|---|---|---|---|---|---|")
     for r in rows:
         a, b, c = r["init"], r["final"], r["change"]
-        flow = [f"{g['static']:.4f}, {g['moving_relative']:.2f}" if g.get("moving") is not None else "-"
-                for g in (r["scene_flow"].get("gap_1", {}), r["scene_flow"].get("gap_8", {}))]
+        flow = [scene_flow_cell(r["scene_flow"].get(g, {})) for g in ("gap_1", "gap_8")]
         print(f"| {r['scene']} | {r['seed']} | {a['full']:.3f} / {a['dynamic']:.3f} / {a['static']:.3f} | "
               f"{r['prior_dynamic_at_static_scale']:.3f} | {b['full']:.3f} / {b['dynamic']:.3f} / {b['static']:.3f} | "
               f"{c['full']:+.0%} / {c['dynamic']:+.0%} | "

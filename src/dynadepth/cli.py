@@ -22,6 +22,7 @@ from dynadepth.evaluate import bench
 from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
 from dynadepth.export import clean_results, export, load_results
 from dynadepth.extras import MissingExtra
+from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import STAGES, share_preprocessing
@@ -514,13 +515,6 @@ def cmd_apps(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scene_flow_cell(score: dict) -> str:
-    """'static, moving relative' of one gap's scene-flow score, or '-' where it was not scored."""
-    if score.get("moving") is None:
-        return "-"
-    return f"{score['static']:.4f}, {score['moving_relative']:.2f}"
-
-
 def cmd_bench(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
@@ -548,7 +542,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for scene, methods in entry["accuracy"].items():
             for method, m in methods.items():
                 cells = " | ".join(f"{m[r]['l1_rel']:.4f}" for r in ("full", "dynamic", "static"))
-                flow = " | ".join(_scene_flow_cell(m.get("scene_flow", {}).get(g, {})) for g in ("gap_1", "gap_8"))
+                flow = " | ".join(scene_flow_cell(m.get("scene_flow", {}).get(g, {})) for g in ("gap_1", "gap_8"))
                 print(f"| {scene} | {method} | {cells} | {flow} | {m.get('seconds', 0):.0f} s |")
         print()
         for name, ok in entry["checks"].items():

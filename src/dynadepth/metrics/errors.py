@@ -130,6 +130,14 @@ def scene_flow_errors(pred: np.ndarray, truth: np.ndarray, moving: np.ndarray) -
     return score.result()
 
 
+def scene_flow_cell(score: dict) -> str:
+    """One gap's scene-flow score as a table cell, 'static, moving / true motion', or '-' where moving
+    pixels were not scored."""
+    if score.get("moving") is None:
+        return "-"
+    return f"{score['static']:.4f}, {score['moving_relative']:.2f}"
+
+
 class SceneFlowScore:
     """:func:`scene_flow_errors` over frames added one (or a batch) at a time: sums and counts, so that a
     long clip is scored without holding its scene flow."""
