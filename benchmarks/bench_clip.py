@@ -26,7 +26,7 @@ from pathlib import Path
 from dynadepth.config import make_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.workspace import Workspace
-from dynadepth.runtime import describe_machine, machine_info
+from dynadepth.runtime import cpu_times, describe_machine, machine_info, steal_share
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 CPU_TARGET_S, GPU_TARGET_S = 600.0, 120.0
@@ -65,7 +65,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
+        before = cpu_times()
         result = measure(root, args.frames, size, args.preset, args.seed, args.flow, args.flow_size)
+        result["cpu_steal"] = steal_share(before)
     machine = machine_info()
     target = GPU_TARGET_S if machine.get("gpu") else CPU_TARGET_S
     result = {"benchmark": "clip", "machine": machine, "frames": args.frames, "size": list(size),
@@ -79,6 +81,8 @@ def main() -> None:
         print(f"| {stage} | {seconds:.1f} |")
     print(f"| **total** (target {target:.0f}) | **{result['seconds']:.1f}** |")
     print(f"\nL1 rel prior {result['l1_rel']['init']:.4f} -> ours {result['l1_rel']['final']:.4f}")
+    if result["cpu_steal"] is not None:  # a shared virtual machine's CPU time taken by other guests
+        print(f"CPU steal during the run: {100 * result['cpu_steal']:.1f}% of the machine's CPU time")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 

@@ -88,6 +88,20 @@ def test_busy_means_load_beyond_the_runs_own_cores(monkeypatch):
     assert runtime.machine_busy() == pytest.approx(3.1)
 
 
+def test_steal_is_the_share_of_the_machines_cpu_time_between_two_readings(tmp_path):
+    stat = tmp_path / "stat"
+    # user nice system idle iowait irq softirq steal guest guest_nice (guest is inside user: not added)
+    stat.write_text("cpu  100 0 50 800 10 0 0 40 7 0\ncpu0 50 0 25 400 5 0 0 20 0 0\n")
+    before = runtime.cpu_times(stat)
+    assert before == (40, 1000)
+    stat.write_text("cpu  160 0 80 1000 10 0 0 90 9 0\n")
+    after = runtime.cpu_times(stat)
+    assert after == (90, 1340)
+    assert runtime.steal_share(before, after) == pytest.approx(50 / 340)
+    assert runtime.steal_share(None, after) is None and runtime.steal_share(after, before) is None
+    assert runtime.cpu_times(tmp_path / "missing") is None
+
+
 def test_forced_settings_measure_nothing_where_the_cpu_has_bf16(cache, monkeypatch):
     runtime.set_threads(1)
     monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: True)

@@ -27,7 +27,7 @@ from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import STAGES, share_preprocessing
 from dynadepth.progress import HideProgressOnTerminal
-from dynadepth.runtime import describe_machine, machine_info, set_threads
+from dynadepth.runtime import cpu_times, describe_machine, machine_info, set_threads, steal_share
 from dynadepth.synthetic import SCENES, PriorConfig, make_scene, render_clip, write_sintel_folder
 from dynadepth.synthetic.clip import EXACT_FLOW_GAPS
 from dynadepth.synthetic.suite import SUITE, SUITE_FRAMES, SUITE_SIZE, write_suite
@@ -516,6 +516,7 @@ def cmd_apps(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    before = cpu_times()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.workdir or Path(tmp)
         result: dict = {"benchmark": "method", "machine": machine_info(), "preset": args.preset,
@@ -532,6 +533,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             if args.paper_pairs:
                 paper["pairs_per_epoch"] = args.paper_pairs
             result["batching"] = bench.batching(room, args.preset, args.set, paper)
+    result["cpu_steal"] = steal_share(before)  # other guests' share of a shared virtual machine's CPU time
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
@@ -548,6 +550,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for name, ok in entry["checks"].items():
             print(f"- [{'x' if ok else ' '}] {name}")
     print(f"\nmachine: {describe_machine(result['machine'])}")
+    if result["cpu_steal"] is not None:
+        print(f"CPU steal during the benchmark: {100 * result['cpu_steal']:.1f}% of the machine's CPU time")
     if "step_cost" in result:
         c = result["step_cost"]
         p = c["precision"]

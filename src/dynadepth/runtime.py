@@ -331,6 +331,26 @@ def machine_busy() -> float:
     return load if load > available_cores() + BUSY_LOAD else 0.0
 
 
+def cpu_times(stat: Path = Path("/proc/stat")) -> tuple[int, int] | None:
+    """(steal, total) CPU time of the whole machine so far, in clock ticks (Linux's /proc/stat), or None."""
+    try:
+        fields = [int(x) for x in stat.read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    # user nice system idle iowait irq softirq steal guest guest_nice: guest time is counted in user already
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
+def steal_share(since: tuple[int, int] | None, now: tuple[int, int] | None = None) -> float | None:
+    """The share of the machine's CPU time between ``since`` and ``now`` (default: now; :func:`cpu_times`)
+    that the hypervisor gave to other guests (steal): on a shared virtual machine, what makes one run's
+    timings slower than another's."""
+    now = now or cpu_times()
+    if since is None or now is None or now[1] <= since[1]:
+        return None
+    return (now[0] - since[0]) / (now[1] - since[1])
+
+
 def _cache_file() -> Path:
     return cache_dir() / "precision.json"
 

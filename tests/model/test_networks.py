@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dynadepth.model import MLPMotion, ResidualDepth, SceneFlowMLP, SceneNormalizer, StaticMotion, positional_encoding
+from dynadepth.model.depth import bilinear_resize, shifted_filter
 
 
 def test_positional_encoding_values():
@@ -233,3 +234,37 @@ def test_residual_depth_under_bf16_autocast(residual):
     with torch.autocast("cpu", dtype=torch.bfloat16):
         depth = model(indices, images, prior)
     assert ((depth - reference).abs() / reference).max() < 0.005
+
+
+@pytest.mark.parametrize("align_corners", [False, True])
+@pytest.mark.parametrize(("shape", "size"), [((3, 2, 7, 9), (24, 40)), ((2, 1, 6, 10), (224, 384)),
+                                             ((1, 1, 20, 30), (9, 13))])
+def test_bilinear_resize_is_torchs_bilinear_interpolation_forward_and_backward(shape, size, align_corners):
+    x = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+    reference = torch.nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=align_corners)
+    weights = torch.randn_like(reference)
+    (grad_reference,) = torch.autograd.grad((reference * weights).sum(), x)
+    resized = bilinear_resize(x, size, align_corners=align_corners)
+    (grad,) = torch.autograd.grad((resized * weights).sum(), x)
+    torch.testing.assert_close(resized, reference, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(grad, grad_reference, rtol=1e-12, atol=1e-12)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # fp32 whatever the autocast around it
+        assert bilinear_resize(x.detach().to(torch.bfloat16), size, align_corners=align_corners).dtype == torch.float32
+
+
+def test_shifted_filter_is_a_one_channel_correlation_forward_and_backward():
+    torch.manual_seed(3)
+    padded = torch.randn(3, 1, 20, 27)
+    kernel = torch.randn(5, 5, requires_grad=True)
+    reference = torch.nn.functional.conv2d(padded, kernel[None, None])  # conv2d correlates (no flip)
+    weights = torch.randn_like(reference)
+    (grad_reference,) = torch.autograd.grad((reference * weights).sum(), kernel)
+    out = shifted_filter(padded, kernel)
+    (grad,) = torch.autograd.grad((out * weights).sum(), kernel)
+    assert out.shape == (3, 1, 16, 23)
+    torch.testing.assert_close(out, reference, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(grad, grad_reference, rtol=1e-4, atol=1e-4)
+    # an asymmetric kernel tells correlation from convolution: one off-centre tap picks a shifted pixel
+    one = torch.zeros(5, 5)
+    one[0, 4] = 1.0
+    assert torch.equal(shifted_filter(padded, one)[0, 0], padded[0, 0, 0:16, 4:27])

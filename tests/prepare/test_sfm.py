@@ -170,3 +170,32 @@ def test_features_extracted_on_two_threads_are_one_threads_to_the_bit(room_video
                for (k1, d1), (k2, d2) in zip(features_1, features_2, strict=True))
     assert len(pairs_1) > clip.frames and pairs_1.keys() == pairs_2.keys()
     assert all(np.array_equal(pairs_1[key], pairs_2[key]) for key in pairs_1)
+
+
+def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(room_video_clip, tmp_path,
+                                                                              monkeypatch, caplog):
+    """With the bound at 0x COLMAP's own mapping, every forced pair's mapping is stopped as soon as it runs
+    (through COLMAP's cancellation token): what is kept is COLMAP's own model, and the log names the pairs."""
+    caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
+    for name, image in zip(names, clip.rgb, strict=True):
+        write_image(tmp_path / "frames" / f"{name}.png", image)
+    job = sfm.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", clip.depth.shape[1:])
+    database = sfm._feature_database(job.frames_dir, [f"{n}.png" for n in names], clip.dynamic_mask, job.work,
+                                     sfm._reader_options(clip.K[0], None, (0.0, 0.0)), 1)
+    pairs = sfm.init_pairs(clip.frames)
+    assert len(pairs) == 3 and pairs[0] is None
+    sfm._best_mapping(job, database, tmp_path / "all", refine_focal=False)
+    assert "stopped after" not in caplog.text  # the default bound leaves this clip's mappings alone
+    monkeypatch.setattr(sfm, "FORCED_PAIR_FACTOR", 0.0)
+    monkeypatch.setattr(sfm, "FORCED_PAIR_MIN_SECONDS", 0.0)
+    kept = sfm._best_mapping(job, database, tmp_path / "stopped", refine_focal=False)
+    stopped = [line for line in caplog.text.splitlines() if "stopped after" in line]
+    assert len(stopped) == 2 and all(str(pair) in line for pair, line in zip(pairs[1:], stopped, strict=True))
+    monkeypatch.setattr(sfm, "init_pairs", lambda n: [None])  # COLMAP's own mapping alone
+    own = sfm._best_mapping(job, database, tmp_path / "own", refine_focal=False)
+    assert kept.num_reg_images() == own.num_reg_images() == clip.frames
+    kept_poses = {i.name: i.cam_from_world().matrix() for i in kept.images.values()}
+    own_poses = {i.name: i.cam_from_world().matrix() for i in own.images.values()}
+    assert all(np.allclose(kept_poses[name], own_poses[name], atol=1e-9) for name in own_poses)

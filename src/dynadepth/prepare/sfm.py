@@ -20,7 +20,7 @@ import os
 import shutil
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -436,14 +436,29 @@ def init_pairs(n: int, overlap: int = SEQUENTIAL_OVERLAP) -> list[tuple[int, int
     return pairs
 
 
+FORCED_PAIR_FACTOR, FORCED_PAIR_MIN_SECONDS, FORCED_PAIR_COVERAGE = 3.0, 20.0, 0.95
+"""A mapping from a forced initial pair is stopped (and counts as finding nothing) once it has run
+FORCED_PAIR_FACTOR times as long as COLMAP's own mapping took, and at least FORCED_PAIR_MIN_SECONDS, when
+COLMAP's own registered at least FORCED_PAIR_COVERAGE of the frames. A forced pair that good mappings take
+1.5-1.8x as long from (the synthetic room's 60 frames at 224x384: 8 s COLMAP's own, 12-15 s the forced
+pairs) is not stopped; one that COLMAP finds unsuitable and starts from anyway, with relaxed thresholds,
+grows its model through failing bundle adjustments and ended with no model after 79 s there. Only a
+stopped mapping depends on the machine's speed: what it would have found is not looked at."""
+
+
 def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
     """The reconstruction, among those mapped from each of :func:`init_pairs`, that registers the most
-    frames with the smallest reprojection error (the first of equals); ``job.parallel`` mappings at once."""
+    frames with the smallest reprojection error (the first of equals); ``job.parallel`` mappings at once,
+    a forced pair's stopped when it runs far longer than COLMAP's own (FORCED_PAIR_FACTOR)."""
     import pycolmap
 
     pairs = init_pairs(len(job.names))
+    tokens = [pycolmap.CancellationToken() for _ in pairs]
+    started: dict[int, float] = {}
+    finished: dict[int, float] = {}
 
     def mapping(k: int, pair: tuple[int, int] | None) -> dict:
+        started[k] = time.monotonic()
         out = work / f"mapping_{k}"
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
@@ -454,13 +469,32 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
             # others until the time bound: 156 s instead of 57 on a 60-frame clip)
             options.multiple_models = False
         try:
-            return pycolmap.incremental_mapping(database, job.frames_dir, out, options)
-        except Exception as exc:  # a forced pair COLMAP cannot initialise from
-            log.debug("sfm: mapping from pair %s failed: %s", pair, exc)
+            return pycolmap.incremental_mapping(database, job.frames_dir, out, options, cancellation_token=tokens[k])
+        except Exception:  # a forced pair COLMAP cannot initialise from, or one stopped
             return {}
+        finally:
+            finished[k] = time.monotonic()
 
+    stopped: dict[int, float] = {}
     with colmap_log(job.work / "colmap.log"), ThreadPoolExecutor(max(1, job.parallel)) as pool:
-        results = list(pool.map(mapping, range(len(pairs)), pairs))  # COLMAP releases the GIL
+        futures = [pool.submit(mapping, k, pair) for k, pair in enumerate(pairs)]  # COLMAP releases the GIL
+        bound = None
+        while not all(future.done() for future in futures):
+            wait([future for future in futures if not future.done()], timeout=0.25, return_when=FIRST_COMPLETED)
+            if bound is None and futures[0].done():
+                own = max((recon.num_reg_images() for recon in futures[0].result().values()), default=0)
+                bound = (max(FORCED_PAIR_FACTOR * (finished[0] - started[0]), FORCED_PAIR_MIN_SECONDS)
+                         if own >= FORCED_PAIR_COVERAGE * len(job.names) else float("inf"))
+            for k in range(1, len(pairs)):
+                if (bound is not None and k in started and not futures[k].done() and k not in stopped
+                        and time.monotonic() - started[k] > bound):
+                    tokens[k].cancel()
+                    stopped[k] = bound
+        results = [future.result() for future in futures]
+    for k, seconds in stopped.items():
+        if not results[k]:  # (not one that finished as it was stopped)
+            log.info("sfm: the mapping from initial pair %s stopped after %.0f s (%gx COLMAP's own, %.1f s)", pairs[k],
+                     seconds, FORCED_PAIR_FACTOR, finished[0] - started[0])
     best, best_key = None, None
     for k, (pair, recons) in enumerate(zip(pairs, results, strict=True)):
         shutil.rmtree(work / f"mapping_{k}", ignore_errors=True)
