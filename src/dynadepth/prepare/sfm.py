@@ -439,11 +439,12 @@ def init_pairs(n: int, overlap: int = SEQUENTIAL_OVERLAP) -> list[tuple[int, int
 FORCED_PAIR_FACTOR, FORCED_PAIR_MIN_SECONDS, FORCED_PAIR_COVERAGE = 3.0, 20.0, 0.95
 """A mapping from a forced initial pair is stopped (and counts as finding nothing) once it has run
 FORCED_PAIR_FACTOR times as long as COLMAP's own mapping took, and at least FORCED_PAIR_MIN_SECONDS, when
-COLMAP's own registered at least FORCED_PAIR_COVERAGE of the frames. A forced pair that good mappings take
-1.5-1.8x as long from (the synthetic room's 60 frames at 224x384: 8 s COLMAP's own, 12-15 s the forced
-pairs) is not stopped; one that COLMAP finds unsuitable and starts from anyway, with relaxed thresholds,
-grows its model through failing bundle adjustments and ended with no model after 79 s there. Only a
-stopped mapping depends on the machine's speed: what it would have found is not looked at."""
+COLMAP's own registered at least FORCED_PAIR_COVERAGE of the frames. Good mappings from forced pairs take
+1.5-1.8x as long as COLMAP's own (the synthetic room's 60 frames at 224x384: 8 s COLMAP's own, 12-15 s
+the forced pairs') and are not stopped; a pair that COLMAP finds unsuitable and starts from anyway, with
+relaxed thresholds, grows its model through failing bundle adjustments and ended with no model after
+79 s there. Only a stopped mapping depends on the machine's speed: what it would have found is not
+looked at."""
 
 
 def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
@@ -479,17 +480,23 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
     with colmap_log(job.work / "colmap.log"), ThreadPoolExecutor(max(1, job.parallel)) as pool:
         futures = [pool.submit(mapping, k, pair) for k, pair in enumerate(pairs)]  # COLMAP releases the GIL
         bound = None
-        while not all(future.done() for future in futures):
-            wait([future for future in futures if not future.done()], timeout=0.25, return_when=FIRST_COMPLETED)
-            if bound is None and futures[0].done():
-                own = max((recon.num_reg_images() for recon in futures[0].result().values()), default=0)
-                bound = (max(FORCED_PAIR_FACTOR * (finished[0] - started[0]), FORCED_PAIR_MIN_SECONDS)
-                         if own >= FORCED_PAIR_COVERAGE * len(job.names) else float("inf"))
-            for k in range(1, len(pairs)):
-                if (bound is not None and k in started and not futures[k].done() and k not in stopped
-                        and time.monotonic() - started[k] > bound):
-                    tokens[k].cancel()
-                    stopped[k] = bound
+        try:
+            while not all(future.done() for future in futures):
+                wait([f for f in futures if not f.done()], timeout=0.25, return_when=FIRST_COMPLETED)
+                if bound is None and futures[0].done():
+                    own = max((recon.num_reg_images() for recon in futures[0].result().values()), default=0)
+                    bound = (max(FORCED_PAIR_FACTOR * (finished[0] - started[0]), FORCED_PAIR_MIN_SECONDS)
+                             if own >= FORCED_PAIR_COVERAGE * len(job.names) else float("inf"))
+                for k in range(1, len(pairs)):
+                    if (bound is not None and k in started and not futures[k].done() and k not in stopped
+                            and time.monotonic() - started[k] > bound):
+                        tokens[k].cancel()
+                        stopped[k] = bound
+        except BaseException:  # Ctrl-C: stop COLMAP now rather than after its mappings end
+            for future, token in zip(futures, tokens, strict=True):
+                future.cancel()
+                token.cancel()
+            raise
         results = [future.result() for future in futures]
     for k, seconds in stopped.items():
         if not results[k]:  # (not one that finished as it was stopped)
