@@ -28,15 +28,19 @@ class Timed:
     """A workload that takes ``fp32_ms`` (or ``bf16_ms``) per full batch, linear in the fraction; with
     ``slow_threads`` every thread count but 1 costs that factor more. Counts its calls."""
 
-    def __init__(self, fp32_ms: float, bf16_ms: float, slow_threads: float = 1.0, cold: float = 1.0) -> None:
+    def __init__(self, fp32_ms: float, bf16_ms: float, slow_threads: float = 1.0, cold: float = 1.0,
+                 spike: float = 1.0) -> None:
         self.fp32_ms, self.bf16_ms, self.slow_threads, self.calls = fp32_ms, bf16_ms, slow_threads, 0
         self.cold = cold  # the first full-size call costs this factor more (kernels and buffers built)
+        self.spike = spike  # and the second this factor (a slow moment of a shared machine)
+        self.full_calls = 0
 
     def __call__(self, bf16: bool, fraction: float) -> None:
         self.calls += 1
         factor = self.slow_threads if torch.get_num_threads() > 1 else 1.0
-        if fraction == 1.0 and self.cold != 1.0:
-            factor, self.cold = factor * self.cold, 1.0
+        if fraction == 1.0:
+            self.full_calls += 1
+            factor *= self.cold if self.full_calls == 1 else self.spike if self.full_calls == 2 else 1.0
         time.sleep((self.bf16_ms if bf16 else self.fp32_ms) * fraction * factor / 1000)
 
 
@@ -78,6 +82,28 @@ def test_a_choice_measured_on_a_busy_machine_is_not_cached(cache, monkeypatch):
     monkeypatch.setattr(runtime, "machine_busy", lambda: 0.0)
     choose_precision({"mlp": "auto"}, work, torch.device("cpu"), "shape A")
     assert cache.is_file()
+
+
+def test_a_choice_measured_while_the_hypervisor_takes_the_cpu_is_not_cached(cache, monkeypatch):
+    work = {"mlp": Timed(fp32_ms=20, bf16_ms=360)}
+    monkeypatch.setattr(runtime, "steal_share", lambda since, now=None: 0.3)
+    assert choose_precision({"mlp": "auto"}, work, torch.device("cpu"), "shape S").source == "measured"
+    assert not cache.is_file()
+    monkeypatch.setattr(runtime, "steal_share", lambda since, now=None: 0.02)
+    choose_precision({"mlp": "auto"}, work, torch.device("cpu"), "shape S")
+    assert cache.is_file()
+
+
+def test_one_slow_moment_does_not_decide_the_thread_count(cache, monkeypatch):
+    """Two threads 1.5x faster; the first timed call (two threads, first round) hit a slow moment that
+    made it 3x: timed once each, one thread would be kept; the fastest of the alternating rounds keeps two."""
+    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
+    runtime.set_threads(None)
+    torch.set_num_threads(2)
+    noisy = Timed(fp32_ms=30, bf16_ms=600, slow_threads=1 / 1.5, spike=3.0)
+    choice = choose_precision({"mlp": "false"}, {"mlp": noisy}, torch.device("cpu"), "noisy")
+    assert choice.threads == 2 and torch.get_num_threads() == 2
+    assert choice.timings_ms["threads_1"] > 1.2 * choice.timings_ms["threads_2"]
 
 
 def test_busy_means_load_beyond_the_runs_own_cores(monkeypatch):

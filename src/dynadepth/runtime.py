@@ -49,9 +49,20 @@ PROBE_LOSS = 3.0
 WARM_FRACTION = 1 / 64
 """The untimed first call that builds a precision's kernels runs on this fraction of the batch."""
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 """Part of every cache key: bumped when the measurement changes (2: a warm call at full size before the
-thread counts are timed; choices measured before are measured again)."""
+thread counts are timed; 3: the thread counts timed in THREAD_ROUNDS alternating rounds; choices
+measured before are measured again)."""
+
+THREAD_ROUNDS = 3
+"""The thread counts are timed in turn this many times, the order reversed each round, each count's
+time the fastest of its rounds: a single timing each let one slow moment of a shared virtual machine
+decide (a 2-core EPYC timed 2 threads at 735 ms against 610 ms for 1 and kept 1 thread, where 2 run
+its steps about 1.5x faster)."""
+
+STEAL_LIMIT = 0.1
+"""A choice measured while the hypervisor gave more than this share of the CPU time to other guests
+(:func:`steal_share`) serves that run only and is not cached."""
 
 _explicit_threads: int | None = None
 
@@ -259,12 +270,16 @@ def choose_precision(requested: dict[str, str], workloads: dict[str, Workload], 
         torch.set_num_threads(choice.threads)
         log.info("precision: %s (measured earlier on this machine; cache %s)", choice.describe(), _cache_file())
     else:
-        busy = machine_busy()
+        busy, before = machine_busy(), cpu_times()
         choice = _measure(requested, workloads, to_measure, threads_fixed)
+        steal = steal_share(before) or 0.0
         if busy:  # timings taken beside other work (e.g. fewer threads looking faster) are not kept
             log.info("precision: %s (measured now on %s; not cached: the machine was busy, load average %.1f "
                      "on %d cores)", choice.describe(), describe_machine(machine_info("cpu")), busy,
                      available_cores())
+        elif steal > STEAL_LIMIT:
+            log.info("precision: %s (measured now on %s; not cached: the hypervisor took %.0f%% of the CPU time "
+                     "meanwhile)", choice.describe(), describe_machine(machine_info("cpu")), 100 * steal)
         else:
             _write_cache(key, choice)
             log.info("precision: %s (measured now on %s)", choice.describe(), describe_machine(machine_info("cpu")))
@@ -287,10 +302,14 @@ def _measure(requested: dict[str, str], workloads: dict[str, Workload], to_measu
         candidates = sorted({available_cores(), 1}, reverse=True)
         for workload in workloads.values():  # the first full-size call builds kernels and buffers (measured:
             workload(False, 1.0)  # 1.5x a warm one): untimed, so that it does not count against one thread count
-        per_count = {}
+        per_count: dict[int, dict[str, float]] = {count: {} for count in candidates}
+        for round_ in range(THREAD_ROUNDS):
+            for count in candidates if round_ % 2 == 0 else candidates[::-1]:
+                torch.set_num_threads(count)
+                for name, w in workloads.items():
+                    seconds = _time(w, False, repeats=1)
+                    per_count[count][name] = min(per_count[count].get(name, seconds), seconds)
         for count in candidates:
-            torch.set_num_threads(count)
-            per_count[count] = {name: _time(w, False, repeats=1) for name, w in workloads.items()}
             timings[f"threads_{count}"] = 1000 * sum(per_count[count].values())
         threads = min(per_count, key=lambda c: (sum(per_count[c].values()), -c))  # ties: the more threads
         torch.set_num_threads(threads)
