@@ -94,18 +94,6 @@ def test_a_choice_measured_while_the_hypervisor_takes_the_cpu_is_not_cached(cach
     assert cache.is_file()
 
 
-def test_one_slow_moment_does_not_decide_the_thread_count(cache, monkeypatch):
-    """Two threads 1.5x faster; the first timed call (two threads, first round) hit a slow moment that
-    made it 3x: timed once each, one thread would be kept; the fastest of the alternating rounds keeps two."""
-    monkeypatch.setattr(runtime, "available_cores", lambda: 2)
-    runtime.set_threads(None)
-    torch.set_num_threads(2)
-    noisy = Timed(fp32_ms=30, bf16_ms=600, slow_threads=1 / 1.5, spike=3.0)
-    choice = choose_precision({"mlp": "false"}, {"mlp": noisy}, torch.device("cpu"), "noisy")
-    assert choice.threads == 2 and torch.get_num_threads() == 2
-    assert choice.timings_ms["threads_1"] > 1.2 * choice.timings_ms["threads_2"]
-
-
 def test_busy_means_load_beyond_the_runs_own_cores(monkeypatch):
     monkeypatch.setattr(runtime, "available_cores", lambda: 2)
     monkeypatch.setattr(runtime.os, "getloadavg", lambda: (2.4, 0.0, 0.0))
@@ -165,15 +153,18 @@ def test_threads_are_measured_unless_given(cache, monkeypatch):
     assert runtime.colmap_threads() == 1  # COLMAP's runs repeat exactly on one thread
 
 
-def test_the_first_full_size_call_does_not_count_against_the_first_thread_count(cache, monkeypatch):
-    """Two threads 1.5x faster once warm; the first full-size call of a workload (timed at two threads
-    first) costs 3x: a measurement that timed it would keep one thread (seen on a 2-core EPYC with
-    bf16=false: 1 thread chosen and cached, the training steps then 1.65x slower)."""
+@pytest.mark.parametrize("slow", [{"cold": 3.0}, {"spike": 3.0}], ids=["first-full-size-call", "one-slow-moment"])
+def test_a_slow_call_does_not_decide_the_thread_count(cache, monkeypatch, slow):
+    """Two threads 1.5x faster once warm. ``cold``: the first full-size call of a workload (timed at two
+    threads first) costs 3x; a measurement that timed it would keep one thread (seen on a 2-core EPYC with
+    bf16=false: 1 thread chosen and cached, the training steps then 1.65x slower). ``spike``: the first
+    timed call (two threads, first round) hit a slow moment that made it 3x; timed once each, one thread
+    would be kept; the fastest of the alternating rounds keeps two."""
     monkeypatch.setattr(runtime, "available_cores", lambda: 2)
     runtime.set_threads(None)
     torch.set_num_threads(2)
-    two_faster = Timed(fp32_ms=30, bf16_ms=600, slow_threads=1 / 1.5, cold=3.0)
-    choice = choose_precision({"mlp": "false"}, {"mlp": two_faster}, torch.device("cpu"), "cold")
+    two_faster = Timed(fp32_ms=30, bf16_ms=600, slow_threads=1 / 1.5, **slow)
+    choice = choose_precision({"mlp": "false"}, {"mlp": two_faster}, torch.device("cpu"), "slow")
     assert choice.threads == 2 and torch.get_num_threads() == 2
     assert choice.timings_ms["threads_1"] > 1.2 * choice.timings_ms["threads_2"]
 
