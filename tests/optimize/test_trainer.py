@@ -72,7 +72,7 @@ def _assert_resumes_to(straight, checkpoint, step):
     assert [h["total"] for h in straight.history] == [h["total"] for h in resumed.history]
 
 
-@pytest.mark.parametrize("how", ["ctrl-c", "sigterm", "request"])
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm", "sigterm, SIGINT ignored", "request"])
 def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs, tmp_path, how):
     import signal
 
@@ -82,24 +82,54 @@ def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs
     straight = Trainer(inputs, config)
     straight.train()
 
-    def interrupt(trainer):  # runs after step 3, mid-loop, as a user's Ctrl-C or the eval's SIGTERM would
+    def interrupt(trainer):  # runs after step 3, mid-loop, as a user's Ctrl-C or a scheduler's SIGTERM would
         if how == "ctrl-c":
             signal.raise_signal(signal.SIGINT)
-        elif how == "sigterm":  # a job scheduler's; never sent while its default (kill the process) stands
+        elif how.startswith("sigterm"):  # never sent while its default (kill the process) stands
             assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None)
+            if how.endswith("ignored"):  # the inherited SIG_IGN of `nohup ... &` is kept: Ctrl-C is not ours
+                assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
             signal.raise_signal(signal.SIGTERM)
         else:
             trainer_module.request_stop()
 
+    # as started from a terminal, or (nohup, `&` in a script) with SIGINT ignored by inheritance
+    sigint = signal.SIG_IGN if how.endswith("ignored") else signal.default_int_handler
+    before = signal.signal(signal.SIGINT, sigint)
     stopped = Trainer(inputs, config)
     try:
         with pytest.raises(KeyboardInterrupt, match="stopped at step 3 of"):
             stopped.train(checkpoint=tmp_path / "last.pt", callback=interrupt, every=3)
+        assert signal.getsignal(signal.SIGINT) is sigint  # the handlers as they were before are back
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     finally:
         trainer_module._STOP.clear()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handlers are back
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        signal.signal(signal.SIGINT, before)
     _assert_resumes_to(straight, tmp_path / "last.pt", step=3)
+
+
+def test_signal_handlers_installed_by_others_are_left_alone(inputs, tmp_path):
+    """As in a Ray worker (its own SIGTERM handler exits) with SIGINT ignored: neither is replaced, so the
+    worker's SIGTERM still ends it (not a stop at the next step)."""
+    import signal
+
+    def theirs(signum, frame):
+        raise SystemExit("their handler")
+
+    before_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    before_term = signal.signal(signal.SIGTERM, theirs)
+    try:
+        seen = []
+        trainer = Trainer(inputs, _config())
+        trainer.train(callback=lambda t: seen.append((signal.getsignal(signal.SIGINT),
+                                                      signal.getsignal(signal.SIGTERM))), every=2)
+        assert seen and all(s == (signal.SIG_IGN, theirs) for s in seen)
+        with pytest.raises(SystemExit, match="their handler"):
+            Trainer(inputs, _config()).train(callback=lambda t: signal.raise_signal(signal.SIGTERM), every=2)
+        assert signal.getsignal(signal.SIGTERM) is theirs
+    finally:
+        signal.signal(signal.SIGINT, before_int)
+        signal.signal(signal.SIGTERM, before_term)
 
 
 def test_checkpoint_of_another_config_is_refused(inputs, tmp_path):

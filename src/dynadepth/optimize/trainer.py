@@ -5,9 +5,9 @@ every pair (i, i + k) inside it is scored from it (design idea 3). For each anch
 unrolled once, as far as its longest pair in the window, and S_{i->i+k} is read off at every k on the
 way; L_prior uses its first two steps. Losses use ``pixels`` random pixels per anchor (0 = dense); outputs are dense.
 
-A first Ctrl-C during training stops it at the next step boundary with a checkpoint (so that a rerun
-continues bit-for-bit, losing nothing); a second stops at once. :func:`request_stop` does the same from
-elsewhere (the evaluation's worker processes call it on SIGTERM).
+A first Ctrl-C (or SIGTERM) during training stops it at the next step boundary with a checkpoint (so that a
+rerun continues bit-for-bit, losing nothing); a second Ctrl-C stops at once. :func:`request_stop` does the
+same from elsewhere (another thread).
 """
 
 from __future__ import annotations
@@ -97,32 +97,40 @@ def stop_requested() -> bool:
 
 @contextlib.contextmanager
 def _stop_on_first_interrupt():
-    """While training in the main thread with Python's own SIGINT handling: a first Ctrl-C (or a
-    SIGTERM, as a job scheduler sends) requests a stop (:func:`request_stop`), a second Ctrl-C raises
-    KeyboardInterrupt at once. Elsewhere (a worker thread, a process that ignores SIGINT, such as the
-    evaluation's workers) the signals are left as they are."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+    """While training in the main thread: a first Ctrl-C or SIGTERM (as a job scheduler sends) requests a
+    stop (:func:`request_stop`), a second Ctrl-C raises KeyboardInterrupt at once. Each signal is taken
+    over only from its default: SIGINT where Python's own handler stands, SIGTERM where nothing handles
+    it. So a run started with SIGINT ignored (``nohup ... &``) still stops cleanly on SIGTERM, and
+    handlers someone else installed (Ray's workers exit on SIGTERM) are left as they are, as in a worker
+    thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before_int, before_term = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    take_int, take_term = before_int is signal.default_int_handler, before_term is signal.SIG_DFL
+    if not (take_int or take_term):
         yield
         return
 
     def first(signum, frame):
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        log.warning("%s: stopping after this step with a checkpoint (Ctrl-C again to stop at once)",
-                    signal.Signals(signum).name)
+        if take_int:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        log.warning("%s: stopping after this step with a checkpoint%s", signal.Signals(signum).name,
+                    " (Ctrl-C again to stop at once)" if take_int else "")
         _STOP.set()
 
     _STOP.clear()
-    before_term = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGINT, first)
-    if before_term is signal.SIG_DFL:
+    if take_int:
+        signal.signal(signal.SIGINT, first)
+    if take_term:
         signal.signal(signal.SIGTERM, first)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        if before_term is signal.SIG_DFL:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if take_int:
+            signal.signal(signal.SIGINT, before_int)
+        if take_term:
+            signal.signal(signal.SIGTERM, before_term)
 
 
 def unroll_lengths(anchors: list[int], local: dict[int, int], gaps: tuple[int, ...]) -> list[int]:
