@@ -136,19 +136,22 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
     if len(keep) > 4000:
         keep = rng.choice(keep, size=4000, replace=False)
 
-    def residual(scale: float, idx: np.ndarray | slice) -> np.ndarray:
-        static = project(rotated[:, idx] * (z[idx] * scale) + t[:, None])
-        return np.linalg.norm(q[idx] - static, axis=1) / (np.linalg.norm(static - at_infinity[idx], axis=1) + 1.0)
+    def residual(scales: np.ndarray, idx: np.ndarray | slice) -> np.ndarray:
+        """(S, P) residuals of the pixels ``idx`` at each of the prior's ``scales``, all scales at once."""
+        X = rotated[:, idx][None] * (z[idx][None, None] * scales[:, None, None]) + t[:, None]  # (S, 3, P)
+        uvw = K @ X
+        static = uvw[:, :2] / np.maximum(uvw[:, 2:], 1e-9)  # (S, 2, P)
+        return _length(q[idx].T - static) / (_length(static - at_infinity[idx].T) + 1.0)
 
     # The prior's scale relative to the translation's: a robust 1-D fit, coarse (steps of 12% over six
     # decades, on a quarter of the sample: it only finds the basin) then fine (steps of 1.1%, all of it).
     scales = np.geomspace(1e-3, 1e3, 121) * np.linalg.norm(t) / max(np.median(z), 1e-9)
     coarse = keep[:1000]
-    best = scales[int(np.argmin([np.median(residual(s, coarse)) for s in scales]))]
+    best = scales[int(np.argmin(np.median(residual(scales, coarse), axis=1)))]
     fine = best * np.geomspace(0.8, 1.25, 41)
-    scale = fine[int(np.argmin([np.median(residual(s, keep)) for s in fine]))]
+    scale = fine[int(np.argmin(np.median(residual(fine, keep), axis=1)))]
     if not local_trend:
-        return residual(scale, slice(None)).reshape(h, w)
+        return residual(np.array([scale]), slice(None))[0].reshape(h, w)
     # The prior's errors are smooth; a mover is a compact region whose parallax ratio departs from its
     # surroundings'. Compare each pixel's log parallax ratio with a coarse robust trend of the ratio.
     static = project(rotated * (z * scale) + t[:, None])
@@ -162,6 +165,11 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
     trend = _robust_trend(np.where(usable, log_ratio, np.nan).reshape(h, w))
     departure = np.where(usable, np.abs(log_ratio - trend.ravel()), 0.0) * size / (size + 1.0)
     return np.maximum(departure / np.log(1.6), across / 0.5).reshape(h, w) * PARALLAX_THRESHOLD
+
+
+def _length(d: np.ndarray) -> np.ndarray:
+    """(..., 2, P) -> (..., P) Euclidean lengths, as np.linalg.norm over the 2 (the same sums, unstrided)."""
+    return np.sqrt(d[..., 0, :] * d[..., 0, :] + d[..., 1, :] * d[..., 1, :])
 
 
 def _robust_trend(field: np.ndarray, cells: int = 8) -> np.ndarray:
