@@ -164,6 +164,27 @@ def test_refinement_removes_pose_jitter_and_a_wrong_focal_length(room_video_clip
     assert abs(after.K[0, 0, 0] / clip.K[0, 0, 0] - 1) < 0.01  # from 4% off
 
 
+def test_stopping_at_the_function_tolerance_gives_the_adjustment_run_to_the_end(room_video_clip, flow_dir,
+                                                                                 tmp_path, monkeypatch):
+    """The adjustment stops once the cost falls by less than FUNCTION_TOLERANCE an iteration; run on until
+    it stops changing at all (COLMAP's 0), the same jittered model ends at the same cameras."""
+    from dynadepth.prepare import refine
+
+    clip = room_video_clip
+    names = _jittered_model(clip, tmp_path / "model", np.random.default_rng(1), focal_factor=1.04)
+    results = {}
+    for tolerance in (refine.FUNCTION_TOLERANCE, 0.0):
+        monkeypatch.setattr(refine, "FUNCTION_TOLERANCE", tolerance)
+        refined, _ = refine_with_flow(tmp_path / "model", names, flow_dir, clip.dynamic_mask, GAPS, refine_focal=True)
+        results[tolerance] = from_reconstruction(refined, names, source="sfm")
+    early, full = results.values()
+    centres = full.world_from_cam[:, :3, 3]
+    extent = np.linalg.norm(centres - centres.mean(axis=0), axis=1).max()
+    # (at 1e-6, Ceres' default, they were 7e-7 of the extent apart here, on the 60-frame room 4e-4)
+    assert np.abs(early.world_from_cam[:, :3, 3] - centres).max() < 1e-7 * extent
+    assert early.K[0, 0, 0] == pytest.approx(full.K[0, 0, 0], rel=1e-7)
+
+
 def test_refinement_keeps_given_intrinsics(room_video_clip, flow_dir, tmp_path):
     clip = room_video_clip
     names = _jittered_model(clip, tmp_path / "model", np.random.default_rng(2), focal_factor=1.02)

@@ -41,6 +41,12 @@ POINTS_PER_FRAME = 500  # grid points started in each frame (the grid's spacing 
 MAX_REPROJECTION = 2.0  # px: tracks whose triangulation with the SfM poses reprojects worse are dropped
 LOSS_SCALE = 1.0  # px: the Cauchy loss's scale
 MAX_ITERATIONS = 300
+FUNCTION_TOLERANCE = 1e-8
+"""The adjustment stops once an iteration lowers the cost by less than this fraction. COLMAP's own setting, 0,
+runs on until the cost stops changing at all: on the synthetic room's 60 frames at 224x384, 62 iterations
+in 25 s, against 20 in 9 s at 1e-8, with camera centres 1e-7 of the trajectory's extent apart, the
+focal length 1e-5 px apart and the same errors against the true cameras (1e-6, Ceres' default, stopped
+at 11 iterations with the centres 4e-4 apart: too early)."""
 SIFT_ERROR_GROWTH = 1.5
 SIFT_RUNAWAY = 4.0  # px: COLMAP's own mapper drops points reprojecting worse than this
 SIFT_RUNAWAY_SHARE = 0.01
@@ -273,6 +279,7 @@ def _bundle_adjust(refined, camera, image_ids: dict, refine_focal: bool, log_pat
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = LOSS_SCALE
     options.ceres.solver_options.max_num_iterations = MAX_ITERATIONS
+    options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
     # One thread, as COLMAP in the sfm stage: with several, Ceres sums in a varying order and the same
     # model gave poses 1e-8 apart from run to run, and once (test seed 362959) one run in three a point
     # sent off to infinity; on one thread runs repeat exactly, and were no slower (room: 11 s vs 13-14 s).
