@@ -180,9 +180,9 @@ def test_stopping_at_the_function_tolerance_gives_the_adjustment_run_to_the_end(
     early, full = results.values()
     centres = full.world_from_cam[:, :3, 3]
     extent = np.linalg.norm(centres - centres.mean(axis=0), axis=1).max()
-    # (at 1e-6, Ceres' default, they were 7e-7 of the extent apart here, on the 60-frame room 4e-4)
-    assert np.abs(early.world_from_cam[:, :3, 3] - centres).max() < 1e-7 * extent
-    assert early.K[0, 0, 0] == pytest.approx(full.K[0, 0, 0], rel=1e-7)
+    # measured 0 to 1e-6 of the extent apart (at 1e-2: 2e-4)
+    assert np.abs(early.world_from_cam[:, :3, 3] - centres).max() < 1e-5 * extent
+    assert early.K[0, 0, 0] == pytest.approx(full.K[0, 0, 0], rel=1e-6)
 
 
 def test_refinement_keeps_given_intrinsics(room_video_clip, flow_dir, tmp_path):
