@@ -22,8 +22,10 @@ from torch import Tensor, nn
 from dynadepth.model.scene_flow import SceneFlowMLP
 from dynadepth.runtime import bf16_autocast
 
-CHUNK = 65536
-"""Points per MLP call in the dense outputs (bounds the memory of a full frame)."""
+CHUNK = 4096
+"""Points per MLP call in the dense outputs: a chunk's 256-wide activations (4 MB in fp32) stay near the
+cores' caches; a 224x384 frame's scene flow took 1.3-1.5x as long in chunks of 65536 (AVX2 fp32, and
+AVX-512 bf16), the same values."""
 
 
 class MotionModel(nn.Module, ABC):
