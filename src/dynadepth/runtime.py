@@ -109,6 +109,12 @@ def explicit_threads() -> int | None:
     return _explicit_threads
 
 
+def cpu_workers() -> int:
+    """How many single-threaded jobs run side by side (DIS flow on frame pairs): ``--threads`` when given,
+    else every available core."""
+    return _explicit_threads or available_cores()
+
+
 def colmap_threads() -> int:
     """COLMAP's threads: ``--threads`` when given, else 1 (with several, its runs differ from run to run)."""
     return _explicit_threads or 1

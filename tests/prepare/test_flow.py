@@ -145,6 +145,52 @@ def test_long_gap_flow_is_checked_against_and_filled_from_the_chained_gap_1_flow
         assert (filled_error[filled_valid & static] > 3).mean() < 0.02, f"seed {seed}: {(i, j)}"
 
 
+def test_chains_compose_the_gap_1_flows_and_stop_at_a_missing_pair(tmp_path):
+    """A camera panning 1 px right and 0.5 px down a frame: the chain of gap-1 flows over k frames is
+    k times that step. Long-gap flows of zero disagree with it and are replaced by it (where the chain
+    stays inside the frame); pairs whose chain would cross the missing gap-1 pair 3 -> 4 are left as they are."""
+    from dynadepth.prepare.flow import chain_check, save_pair
+
+    n, (h, w), shift = 8, (20, 30), np.array([1.0, 0.5], np.float32)
+    for i in range(n - 1):
+        if i != 3:
+            save_pair(tmp_path, i, i + 1, np.broadcast_to(shift, (h, w, 2)), np.broadcast_to(-shift, (h, w, 2)))
+    long_pairs = [(i, i + k) for k in (2, 4) for i in range(n - k)]
+    zero = np.zeros((h, w, 2), np.float32)
+    for i, j in long_pairs:
+        save_pair(tmp_path, i, j, zero, zero)
+    chain_check(tmp_path, n, (1, 2, 4))
+    for i, j in long_pairs:
+        crosses = i <= 3 < j
+        for a, b in ((i, j), (j, i)):
+            with np.load(pair_path(tmp_path, a, b)) as data:
+                assert ("chain_checked" in data.files) == (not crosses), (a, b)
+            flow, valid = load_flow(tmp_path, a, b)
+            if crosses:
+                assert not flow.any() and valid.all()
+                continue
+            k = b - a  # signed: the backward chain moves the other way
+            ys, xs = np.mgrid[0:h, 0:w]
+            inside = (xs + k * shift[0] <= w - 1) & (xs + k * shift[0] >= 0) & \
+                (ys + k * shift[1] <= h - 1) & (ys + k * shift[1] >= 0)
+            assert np.array_equal(valid, inside), (a, b)
+            assert np.allclose(flow[inside], k * shift, atol=1e-2), (a, b)  # float16 storage
+
+
+def test_dis_pairs_side_by_side_give_the_flow_of_one_pair_after_another(room_video_clip, tmp_path, monkeypatch):
+    from dynadepth.prepare import flow as flow_module
+
+    frames = np.rint(room_video_clip.rgb[:7] * 255).astype(np.uint8)
+    for workers in (1, 3):
+        monkeypatch.setattr(flow_module, "cpu_workers", lambda workers=workers: workers)
+        compute_flow(frames, tmp_path / str(workers), "dis", gaps=(1, 2))
+    files = sorted(p.name for p in (tmp_path / "1").iterdir())
+    assert files == sorted(p.name for p in (tmp_path / "3").iterdir()) and len(files) == 2 * (6 + 5)
+    for name in files:
+        with np.load(tmp_path / "1" / name) as one, np.load(tmp_path / "3" / name) as side_by_side:
+            assert all(np.array_equal(one[k], side_by_side[k]) for k in ("flow", "valid")), name
+
+
 def test_flow_is_stored_as_float16_for_every_gap_and_direction(tmp_path):
     rng = np.random.default_rng(0)
     base = np.kron(rng.integers(0, 255, (12, 20, 3)), np.ones((4, 4, 1))).astype(np.uint8)

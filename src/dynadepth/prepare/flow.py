@@ -22,9 +22,12 @@ matches (moving objects, long gaps) are kept and DIS's sub-pixel patch fit on te
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -37,6 +40,7 @@ from dynadepth.io.images import read_mask, resize_nearest
 from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
 from dynadepth.model.gmflow import WEIGHTS_HELP, GMFlowEstimator
 from dynadepth.progress import Progress
+from dynadepth.runtime import cpu_workers
 
 log = logging.getLogger(__name__)
 
@@ -62,15 +66,28 @@ def sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
                      borderMode=cv2.BORDER_REPLICATE)
 
 
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ys, xs) float32 pixel coordinates of an h x w frame (read-only: shared by every call)."""
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    ys.flags.writeable = xs.flags.writeable = False
+    return ys, xs
+
+
+def vector_length(v: np.ndarray) -> np.ndarray:
+    """(..., 2) -> (...) lengths, as np.linalg.norm(v, axis=-1) computes them (the same sums, 3x faster)."""
+    return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
+
+
 def consistency(forward: np.ndarray, backward: np.ndarray, threshold: float = FB_THRESHOLD) -> np.ndarray:
     """(H, W) bool: the forward flow's target is inside the frame and the backward flow returns within
     ``threshold`` pixels."""
     h, w = forward.shape[:2]
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    ys, xs = _pixel_grid(h, w)
     tx, ty = xs + forward[..., 0], ys + forward[..., 1]
     inside = (tx >= 0) & (tx <= w - 1) & (ty >= 0) & (ty <= h - 1)
     back = sample(backward, tx, ty)
-    error = np.linalg.norm(forward + back, axis=-1)
+    error = vector_length(forward + back)
     return inside & (error <= threshold)
 
 
@@ -86,6 +103,7 @@ class DISFlow:
 
     def __init__(self, quality: str = "fine") -> None:
         self.name = "dis" if quality == "fine" else f"dis-{quality}"
+        self.quality = quality
         self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         if quality == "fine":
             self.dis.setFinestScale(0)
@@ -240,7 +258,11 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
     pairs = [p for p in frame_pairs(len(frames), gaps)
              if not (pair_path(out, *p).is_file() and pair_path(out, p[1], p[0]).is_file())]
     batch = getattr(estimator, "batch", 1) if getattr(estimator, "bidirectional", False) else 1
+    workers = cpu_workers()
     with Progress(f"flow ({spec})", len(pairs), "pairs", log) as bar:
+        if isinstance(estimator, DISFlow) and refiner is None and workers > 1:
+            _dis_side_by_side(frames, out, pairs, estimator.quality, workers, bar)
+            pairs = []
         for s in range(0, len(pairs), batch):
             chunk = pairs[s:s + batch]
             if batch > 1 or getattr(estimator, "bidirectional", False):
@@ -256,6 +278,31 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
     if not spec.startswith("dis"):
         check_against_dis(frames, out, spec)
     chain_check(out, len(frames), gaps)
+
+
+def _dis_side_by_side(frames: np.ndarray, out: Path, pairs: list[tuple[int, int]], quality: str, workers: int,
+                      bar: Progress) -> None:
+    """DIS on ``workers`` pairs at once, each on one OpenCV thread (with more, DIS alone ran no faster: it
+    parallelises little of its work; two pairs side by side on 2 cores took 0.5-0.65x the time), each pair
+    written as soon as it is done; the same flow as one pair after another (DIS is deterministic)."""
+    local = threading.local()
+
+    def both(pair: tuple[int, int]) -> tuple[int, int]:
+        if not hasattr(local, "dis"):
+            local.dis = DISFlow(quality)
+        i, j = pair
+        save_pair(out, i, j, local.dis(frames[i], frames[j]), local.dis(frames[j], frames[i]))
+        return pair
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    pool = ThreadPoolExecutor(workers)
+    try:
+        for _ in pool.map(both, pairs):
+            bar.update(1)
+    finally:  # an interrupt waits for the pairs under way only; those written are kept and skipped next time
+        pool.shutdown(wait=True, cancel_futures=True)
+        cv2.setNumThreads(before)
 
 
 SCALE_CHECK_PAIRS, SCALE_CHECK_MIN_PX, SCALE_CHECK_RANGE = 5, 0.5, (0.8, 1.25)
@@ -304,8 +351,7 @@ def check_against_dis(frames: np.ndarray, out: Path, spec: str) -> float | None:
 
 def compose(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """Flow i -> k from flows i -> j and j -> k: v_ik(x) = v_ij(x) + v_jk(x + v_ij(x)) (bilinear)."""
-    h, w = first.shape[:2]
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    ys, xs = _pixel_grid(*first.shape[:2])
     return first + sample(second, xs + first[..., 0], ys + first[..., 1])
 
 
@@ -333,38 +379,55 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
             if pair is not None:
                 step[(a, b)] = pair[0]
 
-    def chained(a: int, b: int) -> np.ndarray | None:
-        direction = 1 if b > a else -1
-        if any((m, m + direction) not in step for m in range(a, b, direction)):
-            return None  # a gap-1 pair is missing: nothing to chain
-        flow = step[(a, a + direction)]
-        for m in range(a + direction, b, direction):
-            flow = compose(flow, step[(m, m + direction)])
-        return flow
+    def chains_from(a: int, ends: list[int]) -> dict[int, np.ndarray]:
+        """The gap-1 flows chained from frame a to each of ``ends`` (all on one side of a), one composition
+        a frame: the chain to a far end passes through the nearer ones. An end past a missing gap-1
+        pair has none."""
+        direction = 1 if ends[0] > a else -1
+        chains, flow, m = {}, None, a
+        for end in sorted(ends, key=lambda e: abs(e - a)):
+            while m != end:
+                if (m, m + direction) not in step:
+                    return chains
+                flow = step[(m, m + direction)] if flow is None else compose(flow, step[(m, m + direction)])
+                m += direction
+            chains[end] = flow
+        return chains
 
-    checked = 0
-    for i, j in frame_pairs(n, gaps):
-        if j - i < 2:
-            continue
+    def todo(i: int, j: int) -> bool:
         paths = pair_path(out, i, j), pair_path(out, j, i)
         if not all(p.is_file() for p in paths):
-            continue
+            return False
         with np.load(paths[0]) as data:
-            if "chain_checked" in data.files:
-                continue
-        chains = chained(i, j), chained(j, i)
-        if chains[0] is None or chains[1] is None:
+            return "chain_checked" not in data.files
+
+    long_gaps = sorted(k for k in set(gaps) if k >= 2)
+    pending = {(i, i + k) for k in long_gaps for i in range(n - k) if todo(i, i + k)}
+    backward: dict[tuple[int, int], np.ndarray] = {}  # (j, i) -> chain j -> i, kept until pair (i, j) is done
+    checked = 0
+    for i in range(n):
+        targets = [i + k for k in long_gaps if (i, i + k) in pending]
+        if not targets:
             continue
-        for (a, b), path, chain, back in (((i, j), paths[0], chains[0], chains[1]),
-                                          ((j, i), paths[1], chains[1], chains[0])):
-            flow, valid = load_flow(out, a, b)
-            agree = valid & (np.linalg.norm(flow - chain, axis=-1) <= threshold)
-            if fill:  # where the direct flow fails, a chain that passes its own forward-backward check
-                use = ~agree & consistency(chain, back, threshold=threshold / 2)
-                flow = np.where(use[..., None], chain, flow)
-                agree = agree | use
-            save_flow_npz(path, flow=flow.astype(np.float16), valid=agree, chain_checked=np.array(True))
-        checked += 2
+        forward = chains_from(i, targets)
+        for j in targets:
+            if (j, i) not in backward and j not in {start for start, _ in backward}:
+                ends = [j - k for k in long_gaps if (j - k, j) in pending]
+                backward.update({(j, e): chain for e, chain in chains_from(j, ends).items()})
+            chains = forward.get(j), backward.pop((j, i), None)
+            if chains[0] is None or chains[1] is None:
+                continue
+            paths = pair_path(out, i, j), pair_path(out, j, i)
+            for (a, b), path, chain, back in (((i, j), paths[0], chains[0], chains[1]),
+                                              ((j, i), paths[1], chains[1], chains[0])):
+                flow, valid = load_flow(out, a, b)
+                agree = valid & (vector_length(flow - chain) <= threshold)
+                if fill:  # where the direct flow fails, a chain that passes its own forward-backward check
+                    use = ~agree & consistency(chain, back, threshold=threshold / 2)
+                    flow = np.where(use[..., None], chain, flow)
+                    agree = agree | use
+                save_flow_npz(path, flow=flow.astype(np.float16), valid=agree, chain_checked=np.array(True))
+            checked += 2
     if checked:
         log.info("flow: %d long-gap flows checked against chained gap-1 flows", checked)
 
