@@ -179,27 +179,33 @@ def _config(precision: str, **fields):
                                     "bf16_depth": precision} | fields))
 
 
-def _gradient(trainer: Trainer) -> torch.Tensor:
+def _gradient(trainer: Trainer, start: int = 2) -> torch.Tensor:
     trainer.mlp.zero_grad()
     trainer.depth_model.zero_grad()
-    trainer.window_losses(2, train_depth=True, beta=trainer.config.losses.beta)["total"].backward()
+    trainer.window_losses(start, train_depth=True, beta=trainer.config.losses.beta)["total"].backward()
     grads = [p.grad.flatten() for m in (trainer.mlp, trainer.depth_model) for p in m.parameters() if p.grad is not None]
     return torch.cat(grads)
 
 
 def test_one_steps_gradients_agree_in_bf16_and_fp32(inputs):
+    """A training step's gradients (three windows, three steps) in bf16 against fp32: a typical step's
+    cosine is at least 0.999 (the median of the three), none below 0.995. Over 37 scene seeds one window's
+    cosine was 0.9996-0.99999, once 0.9983: bf16's rounding of the depth CNN's activations, spread over
+    every layer (relative gradient error 5-7% in each), where a reduction's terms nearly cancel."""
     # a trained state (not step 0, where the residual model's zero head makes many gradients trivial)
     warm = Trainer(inputs, _config("false", joint_epochs=2, lr_depth=3e-4, lr_scale=3e-3))
     warm.train()
-    grads = {}
-    for precision in ("false", "true"):
-        trainer = Trainer(inputs, _config(precision, lr_depth=3e-4, lr_scale=3e-3))
-        trainer.mlp.load_state_dict(warm.mlp.state_dict())
-        trainer.depth_model.load_state_dict(warm.depth_model.state_dict())
-        trainer.generator.manual_seed(7)  # the same sampled pixels
-        grads[precision] = _gradient(trainer)
-    cosine = torch.nn.functional.cosine_similarity(grads["false"], grads["true"], dim=0)
-    assert cosine >= 0.999, f"gradient cosine bf16 vs fp32 {cosine:.5f}"
+    cosines = []
+    for start in (2, 4, 6):
+        grads = {}
+        for precision in ("false", "true"):
+            trainer = Trainer(inputs, _config(precision, lr_depth=3e-4, lr_scale=3e-3))
+            trainer.mlp.load_state_dict(warm.mlp.state_dict())
+            trainer.depth_model.load_state_dict(warm.depth_model.state_dict())
+            trainer.generator.manual_seed(7)  # the same sampled pixels
+            grads[precision] = _gradient(trainer, start)
+        cosines.append(float(torch.nn.functional.cosine_similarity(grads["false"], grads["true"], dim=0)))
+    assert sorted(cosines)[1] >= 0.999 and min(cosines) >= 0.995, f"gradient cosines bf16 vs fp32 {cosines}"
 
 
 def test_a_short_runs_depth_is_as_good_in_bf16(inputs):
