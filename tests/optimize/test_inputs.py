@@ -8,6 +8,15 @@ from dynadepth.optimize.inputs import FrameStore, PairStore
 from dynadepth.optimize.trainer import Trainer
 
 
+@pytest.fixture(autouse=True)
+def _one_thread_count():
+    """Trainers compared bit for bit run on the same thread count: measured per trainer (on a busy
+    machine the choice is not cached), two trainers could choose differently and sum in another order."""
+    from dynadepth.runtime import set_threads
+
+    set_threads(torch.get_num_threads())
+
+
 @pytest.fixture(scope="module")
 def inputs(room_folder, clip_inputs):
     return clip_inputs(room_folder, (1, 2, 4))
