@@ -61,7 +61,9 @@ def test_a_robust_line_fit_ignores_outliers(seed):
     y[bad] += rng.uniform(1, 5, bad.sum())
     a, b, kept = fit_scale_shift(x, y)
     assert a == pytest.approx(3.0, rel=0.01) and b == pytest.approx(0.7, abs=0.02), f"seed {seed}"
-    assert 0.75 < kept < 0.85
+    # it keeps the true points, at most a few of their noisiest (over 300 seeds 0-1.75% fewer): the bound
+    # follows this draw's share of outliers, itself 20% +- 2% (a fixed 0.75-0.85 failed at 0.855)
+    assert 1 - bad.mean() - 0.03 < kept <= 1 - bad.mean() + 1e-9, f"seed {seed}"
 
 
 def test_scale_and_shift_alignment_recovers_depth_that_a_scale_alone_cannot(room_clip, seed):
