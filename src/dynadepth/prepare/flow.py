@@ -133,7 +133,7 @@ class DISRefiner:
         h, w = a.shape[:2]
         if flow.shape != (h, w, 2):
             raise ValueError(f"a flow of shape {flow.shape} to refine for frames of {w}x{h}")
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        ys, xs = _pixel_grid(h, w)
         flow = flow.astype(np.float32)
         warped = cv2.remap(b, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         residual = self.dis(a, warped)
@@ -404,6 +404,7 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
     long_gaps = sorted(k for k in set(gaps) if k >= 2)
     pending = {(i, i + k) for k in long_gaps for i in range(n - k) if todo(i, i + k)}
     backward: dict[tuple[int, int], np.ndarray] = {}  # (j, i) -> chain j -> i, kept until pair (i, j) is done
+    chained_from: set[int] = set()  # the frames whose backward chains are in ``backward`` (or were)
     checked = 0
     for i in range(n):
         targets = [i + k for k in long_gaps if (i, i + k) in pending]
@@ -411,9 +412,10 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
             continue
         forward = chains_from(i, targets)
         for j in targets:
-            if (j, i) not in backward and j not in {start for start, _ in backward}:
+            if j not in chained_from:
                 ends = [j - k for k in long_gaps if (j - k, j) in pending]
                 backward.update({(j, e): chain for e, chain in chains_from(j, ends).items()})
+                chained_from.add(j)
             chains = forward.get(j), backward.pop((j, i), None)
             if chains[0] is None or chains[1] is None:
                 continue

@@ -21,7 +21,7 @@ import numpy as np
 from dynadepth.geometry import np_pixel_rays
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
-from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.flow import load_flow, vector_length
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,8 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
         X = rotated[:, idx][None] * (z[idx][None, None] * scales[:, None, None]) + t[:, None]  # (S, 3, P)
         uvw = K @ X
         static = uvw[:, :2] / np.maximum(uvw[:, 2:], 1e-9)  # (S, 2, P)
-        return _length(q[idx].T - static) / (_length(static - at_infinity[idx].T) + 1.0)
+        static = np.swapaxes(static, -2, -1)  # (S, P, 2)
+        return vector_length(q[idx] - static) / (vector_length(static - at_infinity[idx]) + 1.0)
 
     # The prior's scale relative to the translation's: a robust 1-D fit, coarse (steps of 12% over six
     # decades, on a quarter of the sample: it only finds the basin) then fine (steps of 1.1%, all of it).
@@ -165,11 +166,6 @@ def parallax_residual(flow: np.ndarray, valid: np.ndarray, depth: np.ndarray, K:
     trend = _robust_trend(np.where(usable, log_ratio, np.nan).reshape(h, w))
     departure = np.where(usable, np.abs(log_ratio - trend.ravel()), 0.0) * size / (size + 1.0)
     return np.maximum(departure / np.log(1.6), across / 0.5).reshape(h, w) * PARALLAX_THRESHOLD
-
-
-def _length(d: np.ndarray) -> np.ndarray:
-    """(..., 2, P) -> (..., P) Euclidean lengths, as np.linalg.norm over the 2 (the same sums, unstrided)."""
-    return np.sqrt(d[..., 0, :] * d[..., 0, :] + d[..., 1, :] * d[..., 1, :])
 
 
 def _robust_trend(field: np.ndarray, cells: int = 8) -> np.ndarray:
