@@ -1,5 +1,12 @@
+import dataclasses
 import json
 import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -172,11 +179,9 @@ def test_features_extracted_on_two_threads_are_one_threads_to_the_bit(room_video
     assert all(np.array_equal(pairs_1[key], pairs_2[key]) for key in pairs_1)
 
 
-def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(room_video_clip, tmp_path,
-                                                                              monkeypatch, caplog):
-    """With the bound at 0x COLMAP's own mapping, every forced pair's mapping is stopped as soon as it runs
-    (through COLMAP's cancellation token): what is kept is COLMAP's own model, and the log names the pairs."""
-    caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
+@pytest.fixture
+def room_mapping(room_video_clip, tmp_path):
+    """The room clip's frames and feature database, and the job that maps them."""
     clip = room_video_clip
     names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
     for name, image in zip(names, clip.rgb, strict=True):
@@ -184,7 +189,16 @@ def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(ro
     job = sfm.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", clip.depth.shape[1:])
     database = sfm._feature_database(job.frames_dir, [f"{n}.png" for n in names], clip.dynamic_mask, job.work,
                                      sfm._reader_options(clip.K[0], None, (0.0, 0.0)), 1)
-    pairs = sfm.init_pairs(clip.frames)
+    return job, database
+
+
+def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(room_mapping, tmp_path, monkeypatch,
+                                                                              caplog):
+    """With the bound at 0x COLMAP's own mapping, every forced pair's mapping is stopped as soon as it runs:
+    what is kept is COLMAP's own model, and the log names the pairs."""
+    caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
+    job, database = room_mapping
+    pairs = sfm.init_pairs(len(job.names))
     assert len(pairs) == 3 and pairs[0] is None
     sfm._best_mapping(job, database, tmp_path / "all", refine_focal=False)
     assert "stopped after" not in caplog.text  # the default bound leaves this clip's mappings alone
@@ -195,7 +209,76 @@ def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(ro
     assert len(stopped) == 2 and all(str(pair) in line for pair, line in zip(pairs[1:], stopped, strict=True))
     monkeypatch.setattr(sfm, "init_pairs", lambda n: [None])  # COLMAP's own mapping alone
     own = sfm._best_mapping(job, database, tmp_path / "own", refine_focal=False)
-    assert kept.num_reg_images() == own.num_reg_images() == clip.frames
+    assert kept.num_reg_images() == own.num_reg_images() == len(job.names)
     kept_poses = {i.name: i.cam_from_world().matrix() for i in kept.images.values()}
     own_poses = {i.name: i.cam_from_world().matrix() for i in own.images.values()}
     assert all(np.allclose(kept_poses[name], own_poses[name], atol=1e-9) for name in own_poses)
+
+
+def _mappings_that_never_end(monkeypatch) -> list:
+    """Forced pairs' mappings replaced by processes that would sleep for 10 minutes; returns them."""
+    started, start = [], sfm._start_mapping
+
+    def start_mapping(job, database, out, pair, refine_focal, colmap_output):
+        if pair is None:
+            process = start(job, database, out, pair, refine_focal, colmap_output)
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            process = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+        started.append(process)
+        return process
+
+    monkeypatch.setattr(sfm, "_start_mapping", start_mapping)
+    return started
+
+
+def test_a_stopped_mapping_ends_at_once_wherever_it_is(room_mapping, tmp_path, monkeypatch):
+    """A mapping is stopped by ending its process, not by a request it may not look at for a long time
+    (COLMAP checks its cancellation only between the mapper's steps)."""
+    job, database = room_mapping
+    started = _mappings_that_never_end(monkeypatch)
+    monkeypatch.setattr(sfm, "FORCED_PAIR_FACTOR", 0.0)
+    monkeypatch.setattr(sfm, "FORCED_PAIR_MIN_SECONDS", 0.0)
+    kept = sfm._best_mapping(job, database, tmp_path / "stopped", refine_focal=False)
+    assert kept.num_reg_images() == len(job.names)  # COLMAP's own model
+    assert len(started) == 3 and started[0].returncode == 0
+    assert [process.returncode for process in started[1:]] == [-signal.SIGKILL] * 2
+
+
+def test_an_interrupted_mapping_leaves_no_process_behind(room_mapping, tmp_path, monkeypatch):
+    job, database = room_mapping
+    job = dataclasses.replace(job, parallel=2)
+    started = _mappings_that_never_end(monkeypatch)
+    calls = []
+
+    def sleep(seconds):  # Ctrl-C once the mappings run
+        calls.append(seconds)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        time.sleep(seconds)
+
+    monkeypatch.setattr(sfm.time, "sleep", sleep)
+    with pytest.raises(KeyboardInterrupt):
+        sfm._best_mapping(job, database, tmp_path / "interrupted", refine_focal=False)
+    assert len(started) == 2 and all(process.returncode == -signal.SIGKILL for process in started)
+
+
+def test_a_mapping_process_ends_with_its_parent(tmp_path):
+    """A mapping process whose parent died (killed, so it could not end its children) ends too."""
+    parent = subprocess.run(
+        [sys.executable, "-c",
+         "import os, subprocess, sys\n"
+         "child = subprocess.Popen([sys.executable, '-c', 'import os, threading, time; "
+         "from dynadepth.prepare.colmap_mapping import _end_with; "
+         "threading.Thread(target=_end_with, args=(%d,), daemon=True).start(); time.sleep(600)' % os.getpid()])\n"
+         "print(child.pid)"],
+        capture_output=True, text=True, check=True)
+    child = int(parent.stdout.strip())
+    for _ in range(100):  # checked every 0.5 s; the child is left a zombie or reaped once it ends
+        status = Path(f"/proc/{child}/status")
+        if not status.is_file() or "State:\tZ" in status.read_text():
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the mapping process outlived its parent by 10 s")

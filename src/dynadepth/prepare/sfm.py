@@ -17,10 +17,11 @@ import hashlib
 import json
 import logging
 import os
+import pickle
 import shutil
+import subprocess
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -437,7 +438,7 @@ def init_pairs(n: int, overlap: int = SEQUENTIAL_OVERLAP) -> list[tuple[int, int
 
 
 FORCED_PAIR_FACTOR, FORCED_PAIR_MIN_SECONDS, FORCED_PAIR_COVERAGE = 3.0, 20.0, 0.95
-"""A mapping from a forced initial pair is stopped (and counts as finding nothing) once it has run
+"""A mapping from a forced initial pair is stopped (its process ended; it counts as finding nothing) once it has run
 FORCED_PAIR_FACTOR times as long as COLMAP's own mapping took, and at least FORCED_PAIR_MIN_SECONDS, when
 COLMAP's own registered at least FORCED_PAIR_COVERAGE of the frames. Good mappings from forced pairs take
 1.5-1.8x as long as COLMAP's own (the synthetic room's 60 frames at 224x384: 8 s COLMAP's own, 12-15 s
@@ -450,69 +451,92 @@ looked at."""
 def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
     """The reconstruction, among those mapped from each of :func:`init_pairs`, that registers the most
     frames with the smallest reprojection error (the first of equals); ``job.parallel`` mappings at once,
-    a forced pair's stopped when it runs far longer than COLMAP's own (FORCED_PAIR_FACTOR)."""
-    import pycolmap
-
+    each in a process of its own (:mod:`dynadepth.prepare.colmap_mapping`), a forced pair's stopped when it
+    runs far longer than COLMAP's own (FORCED_PAIR_FACTOR)."""
     pairs = init_pairs(len(job.names))
-    tokens = [pycolmap.CancellationToken() for _ in pairs]
-    started: dict[int, float] = {}
-    finished: dict[int, float] = {}
-
-    def mapping(k: int, pair: tuple[int, int] | None) -> dict:
-        started[k] = time.monotonic()
-        out = work / f"mapping_{k}"
-        shutil.rmtree(out, ignore_errors=True)
-        out.mkdir(parents=True)
-        options = _mapper_options(job, refine_focal)  # one per mapping: they may run side by side
-        if pair is not None:  # one model from this pair: COLMAP's own mapping looks for further models
-            options.init_image_id1, options.init_image_id2 = pair
-            # (a pair COLMAP could not start a good model from went on to start model after model from
-            # others until the time bound: 156 s instead of 57 on a 60-frame clip)
-            options.multiple_models = False
-        try:
-            return pycolmap.incremental_mapping(database, job.frames_dir, out, options, cancellation_token=tokens[k])
-        except Exception:  # a forced pair COLMAP cannot initialise from, or one stopped
-            return {}
-        finally:
-            finished[k] = time.monotonic()
-
+    waiting = list(enumerate(pairs))
+    running: dict[int, tuple[subprocess.Popen, float]] = {}
+    results: dict[int, dict] = {}
     stopped: dict[int, float] = {}
-    with colmap_log(job.work / "colmap.log"), ThreadPoolExecutor(max(1, job.parallel)) as pool:
-        futures = [pool.submit(mapping, k, pair) for k, pair in enumerate(pairs)]  # COLMAP releases the GIL
-        bound = None
+    own_seconds, bound = None, None
+    with open(job.work / "colmap.log", "a") as colmap_output:
         try:
-            while not all(future.done() for future in futures):
-                wait([f for f in futures if not f.done()], timeout=0.25, return_when=FIRST_COMPLETED)
-                if bound is None and futures[0].done():
-                    own = max((recon.num_reg_images() for recon in futures[0].result().values()), default=0)
-                    bound = (max(FORCED_PAIR_FACTOR * (finished[0] - started[0]), FORCED_PAIR_MIN_SECONDS)
-                             if own >= FORCED_PAIR_COVERAGE * len(job.names) else float("inf"))
-                for k in range(1, len(pairs)):
-                    if (bound is not None and k in started and not futures[k].done() and k not in stopped
-                            and time.monotonic() - started[k] > bound):
-                        tokens[k].cancel()
-                        stopped[k] = bound
-        except BaseException:  # Ctrl-C: stop COLMAP now rather than after its mappings end
-            for future, token in zip(futures, tokens, strict=True):
-                future.cancel()
-                token.cancel()
-            raise
-        results = [future.result() for future in futures]
+            while waiting or running:
+                while waiting and len(running) < max(1, job.parallel):
+                    k, pair = waiting.pop(0)
+                    running[k] = (_start_mapping(job, database, work / f"mapping_{k}", pair, refine_focal,
+                                                 colmap_output), time.monotonic())
+                time.sleep(0.05)
+                for k, (process, started) in list(running.items()):
+                    if process.poll() is None:
+                        if bound is not None and time.monotonic() - started > bound:
+                            process.kill()
+                            process.wait()
+                            stopped[k] = bound
+                            results[k] = {}
+                            del running[k]
+                        continue
+                    del running[k]
+                    results[k] = _mapped(work / f"mapping_{k}", pairs[k], process.returncode)
+                    if k == 0:
+                        own_seconds = time.monotonic() - started
+                        own = max((recon.num_reg_images() for recon in results[0].values()), default=0)
+                        bound = (max(FORCED_PAIR_FACTOR * own_seconds, FORCED_PAIR_MIN_SECONDS)
+                                 if own >= FORCED_PAIR_COVERAGE * len(job.names) else float("inf"))
+        finally:  # Ctrl-C or an error: no mapping outlives the run
+            for process, _ in running.values():
+                process.kill()
+                process.wait()
     for k, seconds in stopped.items():
-        if not results[k]:  # (not one that finished as it was stopped)
-            log.info("sfm: the mapping from initial pair %s stopped after %.0f s (%gx COLMAP's own, %.1f s)", pairs[k],
-                     seconds, FORCED_PAIR_FACTOR, finished[0] - started[0])
+        log.info("sfm: the mapping from initial pair %s stopped after %.0f s (%gx COLMAP's own, %.1f s)", pairs[k],
+                 seconds, FORCED_PAIR_FACTOR, own_seconds)
     best, best_key = None, None
-    for k, (pair, recons) in enumerate(zip(pairs, results, strict=True)):
+    for k, pair in enumerate(pairs):
         shutil.rmtree(work / f"mapping_{k}", ignore_errors=True)
-        if not recons:
+        if not results[k]:
             log.debug("sfm: mapping from pair %s found no model", pair)
-        for recon in recons.values():
+        for recon in results[k].values():
             key = (recon.num_reg_images(), -recon.compute_mean_reprojection_error())
             log.debug("sfm: init pair %s: %d registered, %.3f px", pair or "auto", key[0], -key[1])
             if best_key is None or key > best_key:
                 best, best_key = recon, key
     return best
+
+
+def _start_mapping(job: SfMJob, database: Path, out: Path, pair: tuple[int, int] | None, refine_focal: bool,
+                   colmap_output) -> subprocess.Popen:
+    """COLMAP's incremental mapping from ``pair`` (None: COLMAP's own choice) into ``out``, started in a
+    process of its own, its log appended to ``colmap_output``."""
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    options = _mapper_options(job, refine_focal)
+    if pair is not None:  # one model from this pair: COLMAP's own mapping looks for further models
+        options.init_image_id1, options.init_image_id2 = pair
+        # (a pair COLMAP could not start a good model from went on to start model after model from
+        # others until the time bound: 156 s instead of 57 on a 60-frame clip)
+        options.multiple_models = False
+    own_database = out / "database.db"  # SQLite locks a database that two processes open
+    shutil.copyfile(database, own_database)
+    task = out / "task.pkl"
+    task.write_bytes(pickle.dumps({"database": str(own_database), "images": str(job.frames_dir), "output": str(out),
+                                   "options": options, "parent": os.getpid()}))
+    package_root = str(Path(__file__).resolve().parents[2])  # where dynadepth is imported from, for the child
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+    return subprocess.Popen([sys.executable, "-m", "dynadepth.prepare.colmap_mapping", str(task)],
+                            stdin=subprocess.DEVNULL, stdout=colmap_output, stderr=colmap_output, env=env)
+
+
+def _mapped(out: Path, pair: tuple[int, int] | None, returncode: int) -> dict:
+    """The models a finished mapping process wrote to ``out`` (0, 1, ...), by their index."""
+    import pycolmap
+
+    error = out / "error.txt"
+    if returncode != 0:
+        log.debug("sfm: the mapping from pair %s ended with status %d: %s", pair or "auto", returncode,
+                  error.read_text().strip() if error.is_file() else "(no message)")
+        return {}
+    folders = sorted((d for d in out.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))
+    return {int(d.name): pycolmap.Reconstruction(str(d)) for d in folders}
 
 
 def estimate_focal(flow_dir: Path, n: int, size: tuple[int, int], masks: np.ndarray | None,
