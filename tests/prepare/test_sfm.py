@@ -282,3 +282,19 @@ def test_a_mapping_process_ends_with_its_parent(tmp_path):
     else:
         os.kill(child, signal.SIGKILL)
         pytest.fail("the mapping process outlived its parent by 10 s")
+
+
+def test_colmaps_own_mapping_failing_is_reported_with_colmaps_message(room_mapping, tmp_path, monkeypatch, caplog):
+    job, database = room_mapping
+    options = sfm._mapper_options
+
+    def invalid(job, refine_focal):  # options COLMAP refuses
+        broken = options(job, refine_focal)
+        broken.min_num_matches = 0
+        return broken
+
+    monkeypatch.setattr(sfm, "_mapper_options", invalid)
+    monkeypatch.setattr(sfm, "init_pairs", lambda n: [None])
+    assert sfm._best_mapping(job, database, tmp_path / "failed", refine_focal=False) is None
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "initial pair auto failed" in warnings[0] and "Check failed" in warnings[0]

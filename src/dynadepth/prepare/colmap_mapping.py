@@ -31,9 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     task = pickle.loads(Path((argv if argv is not None else sys.argv[1:])[0]).read_bytes())
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which ends this process
     threading.Thread(target=_end_with, args=(task["parent"],), daemon=True).start()
-    import pycolmap
-
     try:
+        import pycolmap
+
         pycolmap.incremental_mapping(task["database"], task["images"], task["output"], task["options"])
     except Exception as exc:  # a forced initial pair COLMAP cannot start from, among others
         (Path(task["output"]) / "error.txt").write_text(f"{type(exc).__name__}: {exc}\n")

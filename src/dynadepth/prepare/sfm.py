@@ -459,7 +459,8 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
     results: dict[int, dict] = {}
     stopped: dict[int, float] = {}
     own_seconds, bound = None, None
-    with open(job.work / "colmap.log", "a") as colmap_output:
+    colmap_log_path = job.work / "colmap.log"
+    with open(colmap_log_path, "a") as colmap_output:
         try:
             while waiting or running:
                 while waiting and len(running) < max(1, job.parallel):
@@ -477,7 +478,7 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
                             del running[k]
                         continue
                     del running[k]
-                    results[k] = _mapped(work / f"mapping_{k}", pairs[k], process.returncode)
+                    results[k] = _mapped(work / f"mapping_{k}", pairs[k], process.returncode, colmap_log_path)
                     if k == 0:
                         own_seconds = time.monotonic() - started
                         own = max((recon.num_reg_images() for recon in results[0].values()), default=0)
@@ -520,20 +521,21 @@ def _start_mapping(job: SfMJob, database: Path, out: Path, pair: tuple[int, int]
     task = out / "task.pkl"
     task.write_bytes(pickle.dumps({"database": str(own_database), "images": str(job.frames_dir), "output": str(out),
                                    "options": options, "parent": os.getpid()}))
-    package_root = str(Path(__file__).resolve().parents[2])  # where dynadepth is imported from, for the child
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+    # the child imports dynadepth and pycolmap from where this process did
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(path for path in sys.path if path and os.path.isdir(path)))
     return subprocess.Popen([sys.executable, "-m", "dynadepth.prepare.colmap_mapping", str(task)],
                             stdin=subprocess.DEVNULL, stdout=colmap_output, stderr=colmap_output, env=env)
 
 
-def _mapped(out: Path, pair: tuple[int, int] | None, returncode: int) -> dict:
+def _mapped(out: Path, pair: tuple[int, int] | None, returncode: int, colmap_log_path: Path) -> dict:
     """The models a finished mapping process wrote to ``out`` (0, 1, ...), by their index."""
     import pycolmap
 
     error = out / "error.txt"
-    if returncode != 0:
-        log.debug("sfm: the mapping from pair %s ended with status %d: %s", pair or "auto", returncode,
-                  error.read_text().strip() if error.is_file() else "(no message)")
+    if returncode != 0:  # expected of a forced pair COLMAP cannot start from, not of COLMAP's own mapping
+        log.log(logging.DEBUG if pair else logging.WARNING, "sfm: the mapping from initial pair %s failed (exit "
+                "status %d): %s", pair or "auto", returncode, error.read_text().strip() if error.is_file()
+                else f"see {colmap_log_path}")
         return {}
     folders = sorted((d for d in out.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name))
     return {int(d.name): pycolmap.Reconstruction(str(d)) for d in folders}
