@@ -457,7 +457,7 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
     waiting = list(enumerate(pairs))
     running: dict[int, tuple[subprocess.Popen, float]] = {}
     results: dict[int, dict] = {}
-    stopped: dict[int, float] = {}
+    stopped: list[int] = []  # the forced pairs' mappings ended at the bound
     own_seconds, bound = None, None
     colmap_log_path = job.work / "colmap.log"
     with open(colmap_log_path, "a") as colmap_output:
@@ -473,7 +473,7 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
                         if bound is not None and time.monotonic() - started > bound:
                             process.kill()
                             process.wait()
-                            stopped[k] = bound
+                            stopped.append(k)
                             results[k] = {}
                             del running[k]
                         continue
@@ -488,9 +488,9 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
             for process, _ in running.values():
                 process.kill()
                 process.wait()
-    for k, seconds in stopped.items():
+    for k in stopped:
         log.info("sfm: the mapping from initial pair %s stopped after %.0f s (%gx COLMAP's own, %.1f s)", pairs[k],
-                 seconds, FORCED_PAIR_FACTOR, own_seconds)
+                 bound, FORCED_PAIR_FACTOR, own_seconds)
     best, best_key = None, None
     for k, pair in enumerate(pairs):
         shutil.rmtree(work / f"mapping_{k}", ignore_errors=True)
