@@ -44,6 +44,8 @@ def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_cli
                     focal=0.9 * true_focal, parallel=2)
     assert np.abs(again.world_from_cam - cams.world_from_cam).max() < 1e-6
     assert abs(again.K[0, 0, 0] / cams.K[0, 0, 0] - 1) < 1e-7
+    # side by side in threads on one database, a mapping could fail on SQLite's lock at random
+    assert "database is locked" not in (tmp_path / "sfm_again" / "colmap.log").read_text()
     # The second pass (sharper masks: here the movers dilated by 2 px) triangulates again from these
     # poses and adjusts: as accurate, every frame kept, and its points in the sparse depth.
     wider = np.stack([ndimage.binary_dilation(m, iterations=2) for m in clip.dynamic_mask])
@@ -118,11 +120,94 @@ def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed
     assert abs(again.K[0, 0, 0] / fresh.K[0, 0, 0] - 1) < 5e-3, f"seed {seed}"
     apart = trajectory_errors(again.world_from_cam, fresh.world_from_cam)
     assert apart["ate_fraction_of_path"] < 0.005 and apart["rotation_error_deg_max"] < 0.1, f"seed {seed}: {apart}"
-    # other masks are other features
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "SIMPLE_PINHOLE"
-    sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], None, tmp_path / "sfm", reader, 1)
-    assert len(calls) == 3
+    # other masks are other features, taken from the same extraction
+    masked = pycolmap.Database.open(str(tmp_path / "sfm" / "features.db"))
+    try:
+        kept = masked.num_keypoints()
+    finally:
+        masked.close()
+    unmasked = sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], None, tmp_path / "sfm",
+                                     sfm._reader_options(None, true_focal, (0.0, 0.0)), 1)
+    assert len(calls) == 2
+    db = pycolmap.Database.open(str(unmasked))
+    try:
+        assert db.num_keypoints() > kept
+    finally:
+        db.close()
+
+
+def test_masked_features_are_those_colmap_keeps_with_the_masks(room_video_clip, tmp_path):
+    """The features of a masked pass are the unmasked extraction's less those on moving pixels: the same
+    keypoints and descriptors as COLMAP's own extraction with the masks as mask images."""
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}.png" for i in range(6)]
+    for name, image in zip(names, clip.rgb[:6], strict=True):
+        write_image(tmp_path / "frames" / name, image)
+    masks = clip.dynamic_mask[:6]
+    for name, mask in zip(names, masks, strict=True):  # COLMAP's mask images: black = no features
+        write_image(tmp_path / "colmap_masks" / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
+    reader = sfm._reader_options(None, 200.0, (111.5, 63.5))
+    reader.mask_path = str(tmp_path / "colmap_masks")
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = 1
+    extraction.sift.max_num_features = 4096
+    pycolmap.Database.open(str(tmp_path / "colmap.db")).close()
+    pycolmap.import_images(tmp_path / "colmap.db", tmp_path / "frames", camera_mode=pycolmap.CameraMode.SINGLE,
+                           image_names=names, options=reader)
+    pycolmap.extract_features(tmp_path / "colmap.db", tmp_path / "frames", image_names=names,
+                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    ours = sfm._feature_database(tmp_path / "frames", names, masks, tmp_path / "sfm",
+                                 sfm._reader_options(None, 200.0, (111.5, 63.5)), 1)
+    theirs, mine, whole = (pycolmap.Database.open(str(path)) for path in
+                           (tmp_path / "colmap.db", ours, tmp_path / "sfm" / "features_unmasked.db"))
+    try:
+        for image in theirs.read_all_images():
+            other = mine.read_image_with_name(image.name)
+            assert np.array_equal(theirs.read_keypoints(image.image_id), mine.read_keypoints(other.image_id))
+            assert np.array_equal(theirs.read_descriptors(image.image_id).data,
+                                  mine.read_descriptors(other.image_id).data)
+        assert mine.read_all_cameras()[0].params[0] == 200.0 and mine.read_all_cameras()[0].has_prior_focal_length
+        assert mine.num_keypoints() < 0.9 * whole.num_keypoints()  # the masks dropped some
+    finally:
+        for db in (theirs, mine, whole):
+            db.close()
+
+
+def test_frames_written_again_are_extracted_again(room_video_clip, tmp_path, monkeypatch):
+    """The unmasked features are reused for other masks of the same frame files, not for other frames
+    written under the same names (another video into the same folder)."""
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}.png" for i in range(4)]
+    for name, image in zip(names, clip.rgb[:4], strict=True):
+        write_image(tmp_path / "frames" / name, image)
+    calls = []
+    extract = pycolmap.extract_features
+    monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: (calls.append(a[0]), extract(*a, **k))[1])
+    reader = sfm._reader_options(None, 200.0, (111.5, 63.5))
+    sfm._feature_database(tmp_path / "frames", names, clip.dynamic_mask[:4], tmp_path / "sfm", reader, 1)
+    before = sfm._feature_database(tmp_path / "frames", names, None, tmp_path / "sfm", reader, 1)
+    assert len(calls) == 1  # other masks: the same extraction
+    db = pycolmap.Database.open(str(before))
+    try:
+        old = db.read_keypoints(db.read_image_with_name(names[0]).image_id)
+    finally:
+        db.close()
+    write_image(tmp_path / "frames" / names[0], clip.rgb[10])  # another image under the first name
+    database = sfm._feature_database(tmp_path / "frames", names, None, tmp_path / "sfm", reader, 1)
+    assert len(calls) == 2
+    db = pycolmap.Database.open(str(database))
+    try:  # the first frame's features are those of its new image
+        keypoints = db.read_keypoints(db.read_image_with_name(names[0]).image_id)
+    finally:
+        db.close()
+    fresh = sfm._feature_database(tmp_path / "frames", names, None, tmp_path / "fresh", reader, 1)
+    db = pycolmap.Database.open(str(fresh))
+    try:
+        assert np.array_equal(keypoints, db.read_keypoints(db.read_image_with_name(names[0]).image_id))
+    finally:
+        db.close()
+    assert keypoints.shape != old.shape or not np.array_equal(keypoints, old)
 
 
 def test_a_camera_coming_back_is_matched_across_the_loop(room_video_clip, tmp_path, monkeypatch):

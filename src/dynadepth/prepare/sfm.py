@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import save_npz
-from dynadepth.io.images import read_image, write_image
+from dynadepth.io.images import read_image
 from dynadepth.prepare.cameras import Cameras, from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.flow import load_flow
 
@@ -298,8 +298,9 @@ def _mapper_options(job: SfMJob, refine_focal: bool):
     return options
 
 
-FEATURES_VERSION = 2
-"""Part of the feature database's key: bumped when extraction or matching options change (2: loop pairs)."""
+FEATURES_VERSION = 3
+"""Part of the feature database's key: bumped when extraction or matching options change (2: loop pairs,
+3: masked from one unmasked extraction)."""
 
 SEQUENTIAL_OVERLAP = 10
 """Sequential matching: every frame against the next 10, and (quadratic overlap) those 16, 32, 64, ... on."""
@@ -317,15 +318,14 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
     the held-focal mapping, initial pairs): each try copies it and sets its own focal start. Written
     under another name and renamed when complete, so an interrupted extraction is redone, not reused.
 
-    The features are extracted on ``extraction_threads``, the matching runs on ``threads``. The frames
-    are entered into the database in order first, so that the ids do not depend on which thread finishes
-    first: the database is then the same to the last bit as one thread's (the 60-frame room at 224x384:
-    extraction 10.0 -> 5.3 s on 2 threads). Matching on several threads is not: its verified geometries
-    differed in 2 of 297 pairs."""
+    The features come from :func:`_unmasked_features`, those in moving regions dropped as COLMAP's own
+    masking drops them (the same keypoints and descriptors: COLMAP masks after extracting): a second SfM
+    pass with sharper masks extracts nothing again. The matching runs on ``threads``; on several it is
+    not repeatable (its verified geometries differed in 2 of 297 pairs)."""
     import pycolmap
 
     digest = hashlib.blake2b(digest_size=12)
-    digest.update(json.dumps([FEATURES_VERSION, image_names, reader.camera_model,
+    digest.update(json.dumps([FEATURES_VERSION, _frame_files(frames_dir, image_names), reader.camera_model,
                               reader.camera_params if reader.camera_model == "PINHOLE" else None]).encode())
     if masks is not None:
         digest.update(np.packbits(np.asarray(masks, bool)).tobytes())
@@ -334,25 +334,21 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
     if cached.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
         log.info("sfm: features and matches reused from %s", cached)
         return cached
-    partial = work / "features.partial.db"
-    partial.unlink(missing_ok=True)
-    if masks is not None:
-        mask_dir = work / "colmap_masks"
-        shutil.rmtree(mask_dir, ignore_errors=True)
-        for name, mask in zip(image_names, masks, strict=True):
-            write_image(mask_dir / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
-        reader.mask_path = str(mask_dir)
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = extraction_threads
-    extraction.sift.max_num_features = 4096
     start = time.perf_counter()
-    pycolmap.Database.open(str(partial)).close()  # an empty database, for the frames to be entered in order
-    with colmap_log(work / "colmap.log"):
-        pycolmap.import_images(partial, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names,
-                               options=reader)
-        pycolmap.extract_features(partial, frames_dir, image_names=image_names,
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+    unmasked = _unmasked_features(frames_dir, image_names, work, reader, extraction_threads)
+    partial = work / "features.partial.db"
+    shutil.copyfile(unmasked, partial)
+    db = pycolmap.Database.open(str(partial))
+    try:
+        if reader.camera_params:  # this camera, as COLMAP enters given parameters: a prior focal length
+            for camera in db.read_all_cameras():
+                camera.params = [float(v) for v in reader.camera_params.split(",")]
+                camera.has_prior_focal_length = True
+                db.update_camera(camera)
+        if masks is not None:
+            _drop_masked_features(db, image_names, masks)
+    finally:
+        db.close()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     pairing = pycolmap.SequentialPairingOptions()
@@ -377,6 +373,67 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
     record.write_text(json.dumps({"key": key}))
     log.info("sfm: features extracted and matched in %.1f s", time.perf_counter() - start)
     return cached
+
+
+def _frame_files(frames_dir: Path, image_names: list[str]) -> list:
+    """Each frame file's name, size and modification time: part of the feature databases' keys, so that
+    frames written again (another video in the same folder) are extracted again."""
+    stats = [(frames_dir / name).stat() for name in image_names]
+    return [(name, stat.st_size, stat.st_mtime_ns) for name, stat in zip(image_names, stats, strict=True)]
+
+
+def _unmasked_features(frames_dir: Path, image_names: list[str], work: Path, reader, extraction_threads: int) -> Path:
+    """WS/sfm/features_unmasked.db: the frames and their SIFT features over the whole frame, no matches;
+    extracted once for these frame files and camera model (its parameters are set per use). The features
+    are extracted on ``extraction_threads``; the frames are entered into the database in order first, so
+    that the ids do not depend on which thread finishes first: the database is then the same to the last
+    bit as one thread's (the 60-frame room at 224x384: extraction 10.0 -> 5.3 s on 2 threads)."""
+    import pycolmap
+
+    key = hashlib.blake2b(json.dumps([FEATURES_VERSION, _frame_files(frames_dir, image_names), reader.camera_model,
+                                      bool(reader.camera_params)]).encode(), digest_size=12).hexdigest()
+    cached, record = work / "features_unmasked.db", work / "features_unmasked.json"
+    if cached.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
+        return cached
+    work.mkdir(parents=True, exist_ok=True)
+    partial = work / "features_unmasked.partial.db"
+    partial.unlink(missing_ok=True)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = extraction_threads
+    extraction.sift.max_num_features = 4096
+    pycolmap.Database.open(str(partial)).close()  # an empty database, for the frames to be entered in order
+    with colmap_log(work / "colmap.log"):
+        pycolmap.import_images(partial, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names,
+                               options=reader)
+        pycolmap.extract_features(partial, frames_dir, image_names=image_names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+    os.replace(partial, cached)
+    record.write_text(json.dumps({"key": key}))
+    return cached
+
+
+def _drop_masked_features(db, image_names: list[str], masks: np.ndarray) -> None:
+    """Remove the keypoints (and descriptors) on moving pixels from an open database, as COLMAP's
+    ``mask_path`` does: a keypoint at (x, y) in COLMAP's pixel coordinates is dropped when the mask is
+    set at (int(y), int(x))."""
+    import pycolmap
+
+    moving = {name: np.asarray(mask, bool) for name, mask in zip(image_names, masks, strict=True)}
+    features = {}
+    for image in db.read_all_images():
+        keypoints, descriptors = db.read_keypoints(image.image_id), db.read_descriptors(image.image_id)
+        mask = moving[image.name]
+        x = np.clip(keypoints[:, 0].astype(int), 0, mask.shape[1] - 1)
+        y = np.clip(keypoints[:, 1].astype(int), 0, mask.shape[0] - 1)
+        keep = ~mask[y, x]
+        features[image.image_id] = (keypoints[keep],
+                                    pycolmap.FeatureDescriptors(descriptors.type, descriptors.data[keep]))
+    db.clear_keypoints()
+    db.clear_descriptors()
+    for image_id, (keypoints, descriptors) in features.items():
+        db.write_keypoints(image_id, keypoints)
+        db.write_descriptors(image_id, descriptors)
 
 
 def sequential_offsets(n: int, overlap: int = SEQUENTIAL_OVERLAP) -> set[int]:
