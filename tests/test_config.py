@@ -38,7 +38,8 @@ def test_the_identity_is_every_section_but_runtime():
     changed = config.replace(alpha=0.2)
     assert changed.identity() != config.identity() and changed.losses.alpha == 0.2 and config.losses.alpha == 0.1
     assert set(config.to_dict()) - set(config.identity()) == {"bf16", "bf16_depth", "device", "checkpoint_minutes",
-                                                              "segment_overlap"}  # at 16: as before it existed
+                                                              "segment_overlap",  # at 16: as before it existed
+                                                              "mlp_width"}  # at 256: likewise
 
 
 def test_fields_added_later_leave_the_identity_of_the_runs_before_them_alone():
@@ -51,6 +52,16 @@ def test_fields_added_later_leave_the_identity_of_the_runs_before_them_alone():
     fast = make_config("fast")
     assert fast.for_clip(48).identity() == fast.replace(pairs_per_frame=0.0, segment_frames=0).identity()
     assert fast.for_clip(48).schedule.pairs_per_epoch == 600 and fast.for_clip(90).schedule.pairs_per_epoch == 900
+    # the MLP's width, at the paper's 256 every run had before it could be set, is left out; set, it is kept
+    assert "mlp_width" not in fast.identity() and "mlp_width" not in fast.for_clip(48).identity()
+    narrow = make_config("fast", ["mlp_width=128"])
+    assert narrow.for_clip(48).identity()["mlp_width"] == 128 and narrow.for_clip(48).motion.mlp_width == 128
+
+
+@pytest.mark.parametrize("value", ["4", "0", "-256"])
+def test_an_mlp_too_narrow_is_refused_with_the_range(value):
+    with pytest.raises(ValueError, match=r"mlp_width.*at least 8"):
+        make_config("fast", [f"mlp_width={value}"])
 
 
 def test_run_names_what_a_prior_changes_in_the_preset(room_folder, tmp_path, capsys):

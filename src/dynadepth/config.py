@@ -44,6 +44,9 @@ class MotionSettings:
     """Motion model: mlp (the method), analytic (Sec. 5.1 baseline), static (zero scene flow, CVD-style)."""
     mlp_output_scale: float = 0.01
     """The MLP's output times this is scene flow in normalised scene units (official code: 1/100)."""
+    mlp_width: int = 256
+    """Width of the MLP's four hidden layers (paper: 256). The MLP is about half of a training step on a
+    CPU; 128 made the demo's method run 2.1x faster in fp32 on a CPU dispatching as AVX2 (docs/usage.md, "Speed")."""
     lr_mlp: float = 1e-3
     """Adam learning rate of the scene-flow MLP (paper: 1e-3)."""
 
@@ -151,6 +154,8 @@ class TrainConfig:
         runtime.bf16_depth = parse_precision(runtime.bf16_depth, "bf16_depth")
         if self.motion.model not in ("mlp", "analytic", "static"):
             raise ValueError(f"motion={self.motion.model!r}: use mlp, analytic or static")
+        if not (isinstance(self.motion.mlp_width, int) and self.motion.mlp_width >= 8):
+            raise ValueError(f"mlp_width={self.motion.mlp_width!r}: use a whole number of at least 8 (paper: 256)")
         if losses.anchor_form not in ("l1", "l2"):
             raise ValueError(f"anchor_form={losses.anchor_form!r}: use l1 or l2")
         if losses.disparity_form not in ("disparity", "log"):
@@ -231,7 +236,8 @@ _LEAVES = {f.name: section for section, cls in SECTIONS.items() for f in datacla
 
 def identity_of(flat: dict) -> dict:
     """The identity part of a flat config dict (TrainConfig.to_dict(), or a checkpoint's record of one)."""
-    return {k: v for k, v in flat.items() if k not in RUNTIME_FIELDS and not (k in NEUTRAL and v == NEUTRAL[k])}
+    left_out = NEUTRAL | UNCHANGED
+    return {k: v for k, v in flat.items() if k not in RUNTIME_FIELDS and not (k in left_out and v == left_out[k])}
 
 
 def locate(key: str) -> tuple[str, str]:
@@ -261,6 +267,10 @@ def _field(key: str) -> dataclasses.Field:
 NEUTRAL = {"pairs_per_frame": 0.0, "segment_frames": 0, "segment_overlap": 16}
 """Fields left out of a config's identity at these values, where they change nothing: runs made before
 the fields existed keep their fingerprints and checkpoints."""
+
+UNCHANGED = {"mlp_width": 256}
+"""Fields added later, left out of a config's identity at the value every run had before they existed,
+so that those runs keep their fingerprints (unlike NEUTRAL's, a clip's config keeps them as set)."""
 
 RUNTIME_FIELDS = tuple(flat_name("runtime", f.name) for f in dataclasses.fields(RuntimeSettings))
 """Flat names of the runtime section's fields."""

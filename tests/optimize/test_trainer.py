@@ -159,6 +159,24 @@ def test_a_checkpoint_from_before_a_new_field_loads_with_that_fields_default(inp
         Trainer(inputs, _config(anchor=0.5)).load(tmp_path / "old.pt")
 
 
+def test_the_mlp_has_the_width_set_and_its_checkpoints_keep_it(inputs, tmp_path):
+    narrow = Trainer(inputs, _config(mlp_width=16))
+    hidden = [layer for layer in narrow.mlp.net if isinstance(layer, torch.nn.Linear)][:-1]
+    assert len(hidden) == 4 and all(layer.out_features == 16 for layer in hidden)
+    narrow.train(checkpoint=tmp_path / "narrow.pt", stop_after=2)
+    with pytest.raises(ValueError, match="mlp_width differ"):
+        Trainer(inputs, _config()).load(tmp_path / "narrow.pt")
+    straight = Trainer(inputs, _config(mlp_width=16))
+    straight.train()
+    _assert_resumes_to(straight, tmp_path / "narrow.pt", step=2)
+    state = Trainer(inputs, _config()).state()
+    del state["config"]["mlp_width"]  # as a checkpoint made before the width could be set: 256 wide
+    torch.save(state, tmp_path / "old.pt")
+    Trainer(inputs, _config()).load(tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="mlp_width differ"):
+        Trainer(inputs, _config(mlp_width=128)).load(tmp_path / "old.pt")
+
+
 def _plain_reference(trainer, start):
     """The paper's losses written plainly: every pair of the window on its own, every pixel, summed."""
     data, cfg = trainer.inputs, trainer.config

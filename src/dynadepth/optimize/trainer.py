@@ -188,7 +188,8 @@ class Trainer:
         self.median_depth = float(prior_depth_sample(self.inputs).median())  # log L_disp's unit: radius / this
         depth_model = depth_model or residual_depth_model(inputs.frames, config)
         self.depth_model = depth_model.to(self.device)
-        self.mlp = SceneFlowMLP(self.normalizer, output_scale=config.motion.mlp_output_scale).to(self.device)
+        self.mlp = SceneFlowMLP(self.normalizer, width=config.motion.mlp_width,
+                                output_scale=config.motion.mlp_output_scale).to(self.device)
         self.motion = make_motion(config.motion.model, self.mlp)
         direct = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
@@ -242,7 +243,8 @@ class Trainer:
             workloads["mlp"], requested["mlp"] = mlp, cfg.runtime.bf16
         if isinstance(self.depth_model, ResidualDepth):
             workloads["depth"], requested["depth"] = depth, cfg.runtime.bf16_depth
-        shape = f"mlp {anchors}x{pixels} | depth {type(self.depth_model).__name__} {window}x{height}x{width}"
+        shape = (f"mlp {anchors}x{pixels} width {cfg.motion.mlp_width} | depth {type(self.depth_model).__name__} "
+                 f"{window}x{height}x{width}")
         choice = choose_precision(requested, workloads, self.device, shape)
         self.mlp.zero_grad(set_to_none=True)
         self.depth_model.zero_grad(set_to_none=True)
@@ -524,8 +526,10 @@ class Trainer:
         state = torch.load(path, map_location="cpu", weights_only=False)
         # a field added since the checkpoint was made counts as its default (what that run used)
         saved = TrainConfig().to_dict() | state["config"]
-        if identity_of(saved) != self.config.identity():
-            changed = sorted(k for k, v in self.config.identity().items() if saved.get(k) != v)
+        then, now = identity_of(saved), self.config.identity()
+        if then != now:  # a field left out of one identity (at its usual value) counts as that value
+            usual = TrainConfig().to_dict()
+            changed = sorted(k for k in then.keys() | now.keys() if then.get(k, usual[k]) != now.get(k, usual[k]))
             raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
                              "rerun without --resume or delete the checkpoint")
         now = self.config.to_dict()
