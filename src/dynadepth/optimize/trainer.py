@@ -525,10 +525,10 @@ class Trainer:
     def load(self, path: Path) -> None:
         state = torch.load(path, map_location="cpu", weights_only=False)
         # a field added since the checkpoint was made counts as its default (what that run used)
-        saved = TrainConfig().to_dict() | state["config"]
+        usual = TrainConfig().to_dict()
+        saved = usual | state["config"]
         then, now = identity_of(saved), self.config.identity()
         if then != now:  # a field left out of one identity (at its usual value) counts as that value
-            usual = TrainConfig().to_dict()
             changed = sorted(k for k in then.keys() | now.keys() if then.get(k, usual[k]) != now.get(k, usual[k]))
             raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
                              "rerun without --resume or delete the checkpoint")

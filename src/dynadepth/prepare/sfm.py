@@ -158,10 +158,7 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
     if K is None and focal is not None:  # this try's focal start, on the features and matches of the first
         db = pycolmap.Database.open(str(database))
         try:
-            for camera in db.read_all_cameras():
-                camera.params = [focal, *to_colmap(centre)]
-                camera.has_prior_focal_length = True
-                db.update_camera(camera)
+            _set_camera(db, [focal, *to_colmap(centre)])
         finally:
             db.close()
     recon = _best_mapping(job, database, out, refine_focal=K is None and refine_focal)
@@ -324,8 +321,9 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
     not repeatable (its verified geometries differed in 2 of 297 pairs)."""
     import pycolmap
 
+    frame_files = _frame_files(frames_dir, image_names)
     digest = hashlib.blake2b(digest_size=12)
-    digest.update(json.dumps([FEATURES_VERSION, _frame_files(frames_dir, image_names), reader.camera_model,
+    digest.update(json.dumps([FEATURES_VERSION, frame_files, reader.camera_model,
                               reader.camera_params if reader.camera_model == "PINHOLE" else None]).encode())
     if masks is not None:
         digest.update(np.packbits(np.asarray(masks, bool)).tobytes())
@@ -335,16 +333,13 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
         log.info("sfm: features and matches reused from %s", cached)
         return cached
     start = time.perf_counter()
-    unmasked = _unmasked_features(frames_dir, image_names, work, reader, extraction_threads)
+    unmasked = _unmasked_features(frames_dir, frame_files, work, reader, extraction_threads)
     partial = work / "features.partial.db"
     shutil.copyfile(unmasked, partial)
     db = pycolmap.Database.open(str(partial))
     try:
         if reader.camera_params:  # this camera, as COLMAP enters given parameters: a prior focal length
-            for camera in db.read_all_cameras():
-                camera.params = [float(v) for v in reader.camera_params.split(",")]
-                camera.has_prior_focal_length = True
-                db.update_camera(camera)
+            _set_camera(db, [float(v) for v in reader.camera_params.split(",")])
         if masks is not None:
             _drop_masked_features(db, image_names, masks)
     finally:
@@ -382,16 +377,26 @@ def _frame_files(frames_dir: Path, image_names: list[str]) -> list:
     return [(name, stat.st_size, stat.st_mtime_ns) for name, stat in zip(image_names, stats, strict=True)]
 
 
-def _unmasked_features(frames_dir: Path, image_names: list[str], work: Path, reader, extraction_threads: int) -> Path:
-    """WS/sfm/features_unmasked.db: the frames and their SIFT features over the whole frame, no matches;
-    extracted once for these frame files and camera model (its parameters are set per use). The features
-    are extracted on ``extraction_threads``; the frames are entered into the database in order first, so
-    that the ids do not depend on which thread finishes first: the database is then the same to the last
-    bit as one thread's (the 60-frame room at 224x384: extraction 10.0 -> 5.3 s on 2 threads)."""
+def _set_camera(db, params: list[float]) -> None:
+    """Every camera of an open database given ``params`` as a prior (COLMAP's own entry of given parameters)."""
+    for camera in db.read_all_cameras():
+        camera.params = params
+        camera.has_prior_focal_length = True
+        db.update_camera(camera)
+
+
+def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, extraction_threads: int) -> Path:
+    """WS/sfm/features_unmasked.db: the frames (``frame_files``: :func:`_frame_files`) and their SIFT
+    features over the whole frame, no matches; extracted once for these frame files and camera model
+    (its parameters are set per use). The features are extracted on ``extraction_threads``; the frames
+    are entered into the database in order first, so that the ids do not depend on which thread
+    finishes first: the database is then the same to the last bit as one thread's (the 60-frame room at
+    224x384: extraction 10.0 -> 5.3 s on 2 threads)."""
     import pycolmap
 
-    key = hashlib.blake2b(json.dumps([FEATURES_VERSION, _frame_files(frames_dir, image_names), reader.camera_model,
+    key = hashlib.blake2b(json.dumps([FEATURES_VERSION, frame_files, reader.camera_model,
                                       bool(reader.camera_params)]).encode(), digest_size=12).hexdigest()
+    image_names = [name for name, *_ in frame_files]
     cached, record = work / "features_unmasked.db", work / "features_unmasked.json"
     if cached.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
         return cached
