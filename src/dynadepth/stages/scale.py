@@ -3,6 +3,7 @@ prior first aligned in scale and shift per frame (WS/prior_aligned/)."""
 
 from __future__ import annotations
 
+import json
 import logging
 
 import cv2
@@ -61,11 +62,30 @@ def compute(run: Run) -> None:
         prior, alignment_record = align_disparity(prior, sparse, moving)
         for name, depth in zip(names, prior, strict=True):
             save_npy(ws.path("prior_aligned", f"{name}.npy"), depth)
-    result = calibrate(prior, sparse, moving) | {"points": origin}
+    try:
+        result = calibrate(prior, sparse, moving) | {"points": origin}
+    except ValueError:
+        still = _camera_class(ws, cams) in ("static", "rotating")
+        if not still:
+            raise
+        # Given cameras that hardly translate (a tripod, a pan): no parallax fixes a scale, and none is
+        # needed, since their translation moves no pixel; the prior's depth keeps its own units.
+        log.warning("scale: the given cameras barely translate (a %s camera), so no scale can be triangulated; "
+                    "they are kept in their units and the prior's depth in its own", _camera_class(ws, cams))
+        result = {"scale": 1.0, "points": f"none: a {_camera_class(ws, cams)} camera, too little parallax to "
+                  "triangulate", "frames_used": 0}
     if alignment_record is not None:
         result["alignment"] = {"method": "scale and shift of each frame's disparity", "per_frame": alignment_record}
     cams.scaled(result["scale"]).save(ws.path("cameras.json"))
     atomic_write_json(ws.path("scale.json"), result)
+
+
+def _camera_class(ws: Workspace, cams: cam_io.Cameras) -> str:
+    """What the camera does: the cameras' own record, else the masks stage's classification of the flow."""
+    kind = cams.extra.get("camera_motion", {}).get("kind")
+    if kind is None and ws.path("masks", "camera_motion.json").is_file():
+        kind = json.loads(ws.path("masks", "camera_motion.json").read_text()).get("camera_motion", {}).get("kind")
+    return kind or "translating"
 
 
 CHAIN_HOPS = 8
