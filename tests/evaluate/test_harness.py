@@ -180,3 +180,42 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
     assert order == ["mean", room_folder.name, "twin"]
     with pytest.raises(ValueError, match="--jobs 0"):
         evaluate_all([room_folder], tmp_path / "three", settings, jobs=0)
+
+
+def test_the_fields_metrics_are_those_of_the_written_depth(evaluated, room_folder, seed):
+    """Scale and shift in disparity fitted here with numpy's own least squares, TAE from the .cam and
+    exact-flow files with scipy's sampling: the table's values."""
+    from scipy.ndimage import map_coordinates
+
+    from dynadepth.io.sintel import read_cam
+
+    out, _, results = evaluated
+    seq = room_folder.name
+    gt, moving = _truth(room_folder)
+    s = json.loads((out / "runs" / seq / "prep" / "scale.json").read_text())["scale"]
+    prior = np.stack([np.load(p) for p in sorted((room_folder / "prior").glob("*.npy"))]).astype(np.float64) / s
+    field = results["methods"]["prior"]["sequences"][seq]["field"]
+    valid = (gt > 0) & (gt <= 80)
+    slope, intercept = np.polyfit(1 / prior[valid], 1 / gt[valid], 1)
+    aligned = 1 / (slope / prior + intercept)
+    for region, mask in (("full", valid), ("dynamic", valid & moving), ("static", valid & ~moving)):
+        expected = np.mean(np.abs(aligned[mask] - gt[mask]) / gt[mask])
+        assert field["ssi"][region]["abs_rel"] == pytest.approx(expected, rel=1e-6), f"seed {seed}: {region}"
+    cams = [read_cam(p) for p in sorted((room_folder / "camdata_left").glob("*.cam"))]
+    per_pair = []
+    height, width = gt.shape[1:]
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    for i in range(len(gt) - 1):
+        for a, b in ((i, i + 1), (i + 1, i)):
+            exact = np.load(room_folder / "exact_flow" / f"{a:04d}_{b:04d}.npz")
+            use = exact["visible"] & ~moving[a]
+            (K_a, cw_a), (_, cw_b) = cams[a], cams[b]
+            rays = np.linalg.inv(K_a) @ np.stack([xs[use], ys[use], np.ones(use.sum())])
+            world = cw_a[:, :3].T @ (rays * prior[a][use] - cw_a[:, 3:])
+            z = (cw_b[:, :3] @ world + cw_b[:, 3:])[2]
+            tx, ty = xs[use] + exact["flow"][..., 0][use], ys[use] + exact["flow"][..., 1][use]
+            target = map_coordinates(prior[b], [ty, tx], order=1, mode="nearest")
+            per_pair.append(np.mean(np.abs(z - target) / target))
+    assert field["tae"] == pytest.approx(np.mean(per_pair), rel=1e-5), f"seed {seed}"
+    assert field["cameras"]["ate_rmse"] < 1e-6  # the data's own cameras, scaled and aligned back
+    assert "## The field's metrics" in (out / "table.md").read_text()

@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 
 from dynadepth.config import TrainConfig, make_config
+from dynadepth.evaluate.harness import score_workspace
 from dynadepth.metrics.errors import evaluate_sequence
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.trainer import Trainer, unroll_lengths
@@ -34,8 +35,9 @@ def _scene_folder(root: Path, name: str, seed: int, frames: int, size: tuple[int
 
 def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, int],
              overrides: list[str]) -> dict:
-    """Final-depth metrics of every method on cube and room at one seed, and each run's scene flow scored
-    against the exact one (``scene_flow``: gap_1 and gap_8, as `dynadepth run` writes them)."""
+    """Final-depth metrics of every method on cube and room at one seed, each run's scene flow scored
+    against the exact one (``scene_flow``: gap_1 and gap_8, as `dynadepth run` writes them), and the
+    literature's metrics (``field``: scale-and-shift Abs Rel and delta1, TAE; harness.field_metrics)."""
     out: dict = {}
     runs = {"cube": {"ours": {}, "analytic": {"motion": "analytic"}},
             "room": {"ours": {}, "ours-noprior": {"beta": 0.0}, "static": {"motion": "static"}}}
@@ -43,11 +45,14 @@ def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, i
         folder = _scene_folder(root, scene, seed, frames, size)
         out[scene] = {}
         for method, fields in methods.items():
-            metrics = run(folder, root / f"ws_{scene}_{seed}_{method}", make_config(preset, overrides, **fields),
-                          preset=preset, resume=False)
-            out[scene].setdefault("prior", metrics["init"])
+            ws = root / f"ws_{scene}_{seed}_{method}"
+            metrics = run(folder, ws, make_config(preset, overrides, **fields), preset=preset, resume=False)
+            if "prior" not in out[scene]:
+                out[scene]["prior"] = metrics["init"] | {
+                    "field": score_workspace(ws, folder, scale="median", prior_only=True)["field"]}
             out[scene][method] = metrics["final"] | {"seconds": metrics["seconds"],
-                                                     "scene_flow": metrics.get("scene_flow", {})}
+                                                     "scene_flow": metrics.get("scene_flow", {}),
+                                                     "field": score_workspace(ws, folder, scale="median")["field"]}
             log.info("%s seed %d %s: L1 rel %.4f", scene, seed, method, metrics["final"]["full"]["l1_rel"])
     return out
 

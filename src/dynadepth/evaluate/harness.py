@@ -39,10 +39,16 @@ from dynadepth.config import make_config
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_GAPS, frame_name
 from dynadepth.metrics.errors import REGIONS, evaluate_sequence
+from dynadepth.metrics.field import (
+    abs_rel_delta1,
+    align_scale_shift_disparity,
+    fit_scale_shift_disparity,
+    temporal_alignment_error,
+)
 from dynadepth.metrics.temporal import temporal_error
 from dynadepth.optimize.inputs import load_ground_truth
 from dynadepth.pipeline import RunOptions, run
-from dynadepth.prepare.cameras import load_json
+from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
 from dynadepth.prepare.flow import GroundTruthFlow
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import fingerprint, share_preprocessing
@@ -220,6 +226,39 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
         scene_flow = json.loads(metrics_file.read_text()).get("scene_flow")
         if scene_flow:
             out["scene_flow"] = scene_flow
+    out["field"] = field_metrics(depth * result["scale"], gt, dynamic, folder, meta, keep, size,
+                                 np.stack([cams.world_from_cam[i] for i in keep]))
+    return out
+
+
+def field_metrics(depth: np.ndarray, gt: np.ndarray, dynamic: np.ndarray | None, folder: Path, meta: dict,
+                  keep: list[int], size: tuple[int, int], world_from_cam: np.ndarray) -> dict:
+    """The literature's metrics (:mod:`dynadepth.metrics.field`) of depth already at the sequence's one scale:
+    Abs Rel and delta < 1.25 after a scale and shift in disparity per sequence, TAE along the data's exact
+    cameras and flow, and the cameras' ATE (Sim(3)) and RPE against the data's."""
+    a, b = fit_scale_shift_disparity(depth, gt)
+    aligned = align_scale_shift_disparity(depth, a, b)
+    regions = {"full": None} | ({"dynamic": dynamic, "static": ~dynamic} if dynamic is not None else {})
+    out: dict = {"ssi": {name: abs_rel_delta1(aligned, gt, mask) for name, mask in regions.items()},
+                 "ssi_fit": [a, b]}
+    sources = [meta["frames"][i]["source_index"] for i in keep]
+    stems = [Path(meta["frames"][i]["source_file"]).stem if meta["frames"][i].get("source_file")
+             else frame_name(s) for i, s in zip(keep, sources, strict=True)]
+    if not all((folder / "camdata_left" / f"{stem}.cam").is_file() for stem in stems):
+        return out
+    truth = load_sintel_cameras(folder, stems).resized(*size)
+    flows_source = GroundTruthFlow(folder, size, resize=True)
+    flows = {}
+    for k in range(len(keep) - 1):
+        if sources[k + 1] != sources[k] + 1:
+            continue
+        for x, y in ((k, k + 1), (k + 1, k)):
+            pair = flows_source.pair(sources[x], sources[y])
+            if pair is not None:
+                flows[(x, y)] = pair
+    out["tae"] = temporal_alignment_error(depth, truth.K, truth.world_from_cam, flows, dynamic)
+    out["cameras"] = {k: v for k, v in trajectory_errors(world_from_cam, truth.world_from_cam).items()
+                      if k in ("ate_rmse", "ate_fraction_of_path", "rpe_translation_rmse", "rpe_rotation_deg_rmse")}
     return out
 
 
@@ -433,6 +472,50 @@ def _scene_flow_table(methods: dict, sequences: list[str]) -> list[str]:
         ["| " + " | ".join(r) + " |" for r in rows] + [""]
 
 
+FIELD_COLUMNS = (
+    ("SSI Abs Rel Full", lambda m: m.get("field", {}).get("ssi", {}).get("full", {}).get("abs_rel")),
+    ("SSI Abs Rel Dynamic", lambda m: m.get("field", {}).get("ssi", {}).get("dynamic", {}).get("abs_rel")),
+    ("SSI Abs Rel Static", lambda m: m.get("field", {}).get("ssi", {}).get("static", {}).get("abs_rel")),
+    ("SSI δ<1.25", lambda m: m.get("field", {}).get("ssi", {}).get("full", {}).get("delta1")),
+    ("TAE", lambda m: m.get("field", {}).get("tae")),
+    ("EPE3D", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("epe3d")),
+    ("Acc3DS", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("acc3d_strict")),
+    ("Acc3DR", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("acc3d_relaxed")),
+    ("Outliers3D", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("outliers3d")),
+    ("ATE / path", lambda m: m.get("field", {}).get("cameras", {}).get("ate_fraction_of_path")),
+    ("RPE t", lambda m: m.get("field", {}).get("cameras", {}).get("rpe_translation_rmse")),
+    ("RPE r (deg)", lambda m: m.get("field", {}).get("cameras", {}).get("rpe_rotation_deg_rmse")),
+)
+"""table.md's columns of the literature's metrics: (header, the value of one sequence's result)."""
+
+
+def _field_table(methods: dict, sequences: list[str]) -> list[str]:
+    """table.md's section of the literature's metrics: each method's mean over the sequences, then each sequence."""
+    header = ["sequence", "method"] + [name for name, _ in FIELD_COLUMNS]
+    rows = []
+    for seq in ["mean", *sequences]:
+        for name, v in methods.items():
+            scored = [m for m in v["sequences"].values() if "error" not in m]
+            if seq == "mean":
+                cells = []
+                for _, get in FIELD_COLUMNS:
+                    values = [get(m) for m in scored if get(m) is not None]
+                    cells.append(_fmt(float(np.mean(values)) if values else None))
+            else:
+                metrics = v["sequences"].get(seq, {})
+                if "error" in metrics or not metrics:
+                    continue
+                cells = [_fmt(get(metrics)) for _, get in FIELD_COLUMNS]
+            rows.append([seq, name, *cells])
+    return ["## The field's metrics", "", "Depth after one scale and shift in disparity per sequence (SSI: Abs Rel, "
+            "δ<1.25); TAE: Abs Rel of each frame's depth moved into the next along the exact cameras and flow, both "
+            "ways, static pixels; scene flow S_{i->i+1} on moving pixels, in scene units (EPE3D; Acc3DS: error < 0.05 "
+            "or < 5%; Acc3DR: < 0.1 or < 10%; Outliers3D: > 0.3 or > 10%); cameras after a Sim(3) alignment (ATE as "
+            "a share of the path, RPE between neighbouring frames).", "",
+            "| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
+        ["| " + " | ".join(r) + " |" for r in rows] + [""]
+
+
 def write_tables(results: dict, out: Path) -> None:
     """OUT/table.md (the mean, then each sequence), OUT/table.csv (one row per sequence|mean and method),
     OUT/results.json."""
@@ -463,6 +546,7 @@ def write_tables(results: dict, out: Path) -> None:
         lines += [f"## {seq}", ""]
         lines += table([[name, *_row(v["sequences"].get(seq, {"error": "not run"}))] for name, v in methods.items()])
     lines += _scene_flow_table(methods, settings["sequences"])
+    lines += _field_table(methods, settings["sequences"])
     atomic_write_bytes(out / "table.md", "\n".join(lines).encode())
     rows = []
     for name, v in methods.items():
@@ -474,6 +558,10 @@ def write_tables(results: dict, out: Path) -> None:
             for gap in SCENE_FLOW_GAPS:
                 for key in ("static", "moving", "moving_relative"):
                     row[f"scene_flow_{gap}_{key}"] = metrics.get("scene_flow", {}).get(gap, {}).get(key, "")
+            for label, get in FIELD_COLUMNS:
+                value = None if seq == "mean" or "error" in metrics else get(metrics)
+                row[label.lower().replace(" ", "_").replace("<", "lt").replace("(", "").replace(")", "")] = \
+                    "" if value is None else value
             rows.append(row)
     with open(out / "table.csv.tmp", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["sequence", "method"])

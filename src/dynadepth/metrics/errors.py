@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from dynadepth.metrics.field import SceneFlowAccuracy
+
 METRIC_NAMES = ("l1_rel", "log_rmse", "rmse", "delta1")
 REGIONS = ("full", "dynamic", "static")
 
@@ -140,11 +142,14 @@ def scene_flow_cell(score: dict) -> str:
 
 class SceneFlowScore:
     """:func:`scene_flow_errors` over frames added one (or a batch) at a time: sums and counts, so that a
-    long clip is scored without holding its scene flow."""
+    long clip is scored without holding its scene flow; with the field's EPE3D, Acc3DS, Acc3DR and
+    Outliers3D on moving pixels beside them (:class:`~dynadepth.metrics.field.SceneFlowAccuracy`, its
+    scaled errors in units of ``scale``, the sequence's median true depth)."""
 
-    def __init__(self) -> None:
+    def __init__(self, scale: float = 1.0) -> None:
         self.static = self.moving = self.magnitude = 0.0
         self.n_static = self.n_moving = 0
+        self.accuracy = SceneFlowAccuracy(scale)
 
     def add(self, pred: np.ndarray, truth: np.ndarray, moving: np.ndarray) -> None:
         error = np.linalg.norm(pred - truth, axis=-1)
@@ -155,10 +160,12 @@ class SceneFlowScore:
         self.moving += float(error[sel].sum(dtype=np.float64))
         self.magnitude += float(np.linalg.norm(truth, axis=-1)[sel].sum(dtype=np.float64))
         self.n_moving += int(sel.sum())
+        self.accuracy.add(pred, truth, moving)
 
     def result(self) -> dict:
         out: dict = {"static": self.static / self.n_static if self.n_static else None}
         if self.n_moving:
             magnitude, error = self.magnitude / self.n_moving, self.moving / self.n_moving
             out |= {"moving": error, "moving_relative": error / max(magnitude, 1e-12), "true_motion": magnitude}
+            out |= {key: value for key, value in self.accuracy.result().items() if key != "count"}
         return out

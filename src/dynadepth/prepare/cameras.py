@@ -422,6 +422,24 @@ def trajectory_errors(estimate: np.ndarray, truth: np.ndarray) -> dict:
         d = de.T @ dg
         rel.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
     rmse = float(np.sqrt(np.mean(err ** 2)))
+    rpe_t, rpe_r = relative_pose_errors(estimate, truth, s)
     return {"ate_rmse": rmse, "path_length": path, "ate_fraction_of_path": rmse / max(path, 1e-12),
             "rotation_error_deg_mean": float(np.mean(rot)), "rotation_error_deg_max": float(np.max(rot)),
-            "relative_rotation_error_deg_mean": float(np.mean(rel)) if rel else 0.0, "scale": s}
+            "relative_rotation_error_deg_mean": float(np.mean(rel)) if rel else 0.0, "scale": s,
+            "rpe_translation_rmse": rpe_t, "rpe_rotation_deg_rmse": rpe_r}
+
+
+def relative_pose_errors(estimate: np.ndarray, truth: np.ndarray, scale: float = 1.0) -> tuple[float, float]:
+    """RPE between neighbouring frames: RMSE of the translation (in the truth's units, the estimate's
+    translations times ``scale``) and of the rotation angle (degrees) of E = (G_i^-1 G_i+1)^-1 (S_i^-1 S_i+1)
+    over (N, 4, 4) camera-to-world poses; a global rigid motion of either trajectory leaves it unchanged."""
+    trans, angles = [], []
+    for i in range(len(estimate) - 1):
+        step_est = np.linalg.inv(estimate[i]) @ estimate[i + 1]
+        step_est[:3, 3] *= scale
+        error = np.linalg.inv(np.linalg.inv(truth[i]) @ truth[i + 1]) @ step_est
+        trans.append(float(np.linalg.norm(error[:3, 3])))
+        angles.append(float(np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))))
+    if not trans:
+        return 0.0, 0.0
+    return float(np.sqrt(np.mean(np.square(trans)))), float(np.sqrt(np.mean(np.square(angles))))

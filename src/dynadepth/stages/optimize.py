@@ -17,7 +17,7 @@ from dynadepth.config import TrainConfig
 from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
 from dynadepth.io.colormap import colorize_depth
 from dynadepth.io.images import read_mask, write_image, write_png16
-from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file
+from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.model.pretrained import load_network
@@ -156,6 +156,15 @@ class _PriorFrames:
         return self.store[index][:, 0].numpy()
 
 
+def _median_true_depth(folder: Path, sources: list[int]) -> float:
+    """The median true depth (within 80 m) of the frames used: the sequence's scale for scale-free errors."""
+    files = sorted((folder / "depth").glob("*.dpt"))
+    depths = (read_dpt(files[i]) for i in sources if i < len(files))
+    values = [d[np.isfinite(d) & (d > 0) & (d <= 80.0)] for d in depths]
+    values = [v for v in values if v.size]
+    return float(np.median(np.concatenate(values))) if values else 1.0
+
+
 class SceneFlowScores:
     """3D end-point error of the motion model's scene flow S_{i->i+k} against a synthetic folder's exact
     scene flow (exact_scene_flow/, moving pixels from dynamic_mask/; metrics.SceneFlowScore), at the gaps k
@@ -174,6 +183,7 @@ class SceneFlowScores:
         self.sources = [source[n] for n in clip.names]
         self.scores: dict[int, SceneFlowScore] = {}
         self.usable = self.folder.is_dir() and bool(self.masks)
+        self.sequence_scale = _median_true_depth(truth_folder, self.sources) if self.usable else 1.0
         self.owner: dict[int, list[int | None]] = {}
         for k in EXACT_SCENE_FLOW_GAPS:
             rows = range(clip.frames - k)
@@ -182,7 +192,7 @@ class SceneFlowScores:
                 continue  # a strided selection: its gap k is another gap of the input
             weights = blend_weights(ranges, clip.frames, ramp, provides=lambda s, i, k=k: i + k in ranges[s])
             self.owner[k] = [int(weights[:, i].argmax()) for i in rows]
-            self.scores[k] = SceneFlowScore()
+            self.scores[k] = SceneFlowScore(self.sequence_scale)
 
     def add(self, segment: int, trainer: Trainer, depth: np.ndarray) -> None:
         """Score the rows ``segment`` owns, from its trainer and its own depth."""
