@@ -7,6 +7,7 @@ import json
 import logging
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +30,9 @@ from dynadepth.prepare.workspace import STAGES, share_preprocessing
 from dynadepth.progress import HideProgressOnTerminal
 from dynadepth.runtime import cpu_times, describe_machine, machine_info, set_threads, steal_share
 from dynadepth.synthetic import SCENES, PriorConfig, make_scene, render_clip, write_sintel_folder
-from dynadepth.synthetic.clip import EXACT_FLOW_GAPS
-from dynadepth.synthetic.suite import SUITE, SUITE_FRAMES, SUITE_SIZE, write_suite
+from dynadepth.synthetic.catalog import scene_kind
+from dynadepth.synthetic.clip import EXACT_FLOW_GAPS, PHOTOREAL_SPP
+from dynadepth.synthetic.suite import SUITES, write_suite
 from dynadepth.viz.outputs import write_viz
 from dynadepth.viz.report import write_report
 from dynadepth.viz.viewer import serve, write_recording
@@ -52,7 +54,8 @@ def _add_synth_args(parser: argparse.ArgumentParser, default_out: str | None) ->
     parser.add_argument("-o", "--output", type=Path, required=default_out is None, default=default_out,
                         help="output folder (Sintel layout)")
     parser.add_argument("--frames", type=int, default=48, help="number of frames (default 48)")
-    parser.add_argument("--size", type=_size, default=(128, 224), help="HxW in pixels (default 128x224)")
+    parser.add_argument("--size", type=_size, default=None,
+                        help="HxW in pixels (default 128x224 for the analytic scenes, 256x448 for the photoreal ones)")
     parser.add_argument("--seed", type=int, default=0, help="seed for textures, motion jitter and the prior")
     parser.add_argument("--prior-strength", type=float, default=1.0,
                         help="scale of every error of the simulated prior (default 1; 0 = ground truth)")
@@ -64,8 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     synth = sub.add_parser("synth", help="render a synthetic scene with exact ground truth (Sintel layout)")
-    synth.add_argument("scene", choices=sorted(SCENES), help="which scene")
+    synth.add_argument("scene", choices=sorted(SCENES), help="which scene: an analytic one (cube, room, walker, "
+                       "traffic, orbit, follow, pan, nearpan: ray-cast, seconds) or a photoreal one (living, kitchen, "
+                       "hallway, playroom, office, street, park, parking: Mitsuba, minutes; needs the render extra)")
     _add_synth_args(synth, default_out=None)
+    synth.add_argument("--spp", type=int, default=PHOTOREAL_SPP,
+                       help="path-tracing samples per pixel of a photoreal scene, then denoised "
+                       f"(default {PHOTOREAL_SPP})")
     synth.add_argument("--previews", action="store_true", help="also write colour-mapped previews")
     synth.add_argument("--flow-gaps", type=_gaps, default=None, metavar="K,K,...",
                        help="frame gaps of the exact flow written to exact_flow/ for --flow gt runs, both ways "
@@ -217,12 +225,18 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--paper-pairs", type=int,
                        help="pairs per epoch of the paper's schedule (default: the preset's)")
 
-    suite = sub.add_parser("synth-suite", help="render the evaluation suite: six synthetic sequences (Sintel layout)")
+    suite = sub.add_parser("synth-suite", help="render an evaluation suite (Sintel layout): six analytic sequences, "
+                           "or eight physically rendered ones (--kind photoreal)")
     suite.add_argument("-o", "--output", type=Path, required=True, help="output folder (one sub-folder per sequence)")
+    suite.add_argument("--kind", choices=sorted(SUITES), default="analytic",
+                       help="analytic (ray-cast, 32 frames 112x192, a minute) or photoreal (Mitsuba, 48 frames "
+                       "256x448, like MPI Sintel's clean pass; needs the render extra)")
     suite.add_argument("--seed", type=int, default=0, help="suite seed (default 0); any other gives a fresh suite")
-    suite.add_argument("--frames", type=int, default=None, help="frames per sequence (default 32)")
-    suite.add_argument("--size", type=_size, default=None, help="HxW (default 112x192)")
+    suite.add_argument("--frames", type=int, default=None, help="frames per sequence (default: the kind's)")
+    suite.add_argument("--size", type=_size, default=None, help="HxW (default: the kind's; 436x1024 is Sintel's)")
     suite.add_argument("--scenes", nargs="+", help="a subset of the suite's scenes")
+    suite.add_argument("--jobs", type=int, default=2, help="sequences rendered at once, each in its own process "
+                       "(default 2: the ray casting of one overlaps the other's rendering)")
 
     ev = sub.add_parser("eval", help="the paper's Table 1 protocol: every method on every sequence, tables and JSON")
     ev.add_argument("data", type=Path, nargs="+", help="Sintel-layout sequence folders (e.g. from synth-suite: "
@@ -286,23 +300,24 @@ def _render(args: argparse.Namespace, scene_name: str, previews: bool,
             flow_gaps: tuple[int, ...] = EXACT_FLOW_GAPS):
     if args.frames < 2:
         raise ValueError(f"--frames must be at least 2, got {args.frames}")
-    height, width = args.size
+    height, width = args.size or (None, None)
     scene = make_scene(scene_name, frames=args.frames, height=height, width=width, seed=args.seed)
-    clip = render_clip(scene, PriorConfig(strength=args.prior_strength))
+    clip = render_clip(scene, PriorConfig(strength=args.prior_strength), spp=getattr(args, "spp", PHOTOREAL_SPP))
     write_sintel_folder(clip, args.output, previews=previews, flow_gaps=flow_gaps)
     return clip
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     clip = _render(args, args.scene, args.previews, args.flow_gaps or EXACT_FLOW_GAPS)
-    print(f"wrote {args.output}: {clip.frames} frames of '{args.scene}' (seed {args.seed}) "
-          f"in {clip.render_seconds:.1f} s")
+    print(f"wrote {args.output}: {clip.frames} frames of the {scene_kind(args.scene)} scene '{args.scene}' "
+          f"(seed {args.seed}, {clip.scene.height}x{clip.scene.width}) in {clip.render_seconds:.1f} s")
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Render 'room', optimise it with the method and two baselines, print the comparison table."""
     scene_dir = Path(args.output) / "scene"
+    args.size = args.size or (128, 224)
     clip = _render(argparse.Namespace(**vars(args) | {"output": scene_dir}), "room", previews=True)
     print(f"rendered 'room': {clip.frames} frames, {args.size[0]}x{args.size[1]}, seed {args.seed}, "
           f"{clip.render_seconds:.1f} s -> {scene_dir}/", flush=True)
@@ -377,12 +392,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_synth_suite(args: argparse.Namespace) -> int:
-    scenes = tuple(args.scenes or SUITE)
-    unknown = [s for s in scenes if s not in SUITE]
+    names = SUITES[args.kind][0]
+    scenes = tuple(args.scenes or names)
+    unknown = [s for s in scenes if s not in names]
     if unknown:
-        raise ValueError(f"--scenes: {', '.join(unknown)} not in the suite ({', '.join(SUITE)})")
-    folders = write_suite(args.output, args.seed, args.frames or SUITE_FRAMES, args.size or SUITE_SIZE, scenes)
-    print(f"wrote {len(folders)} sequences (seed {args.seed}) to {args.output}/: {', '.join(f.name for f in folders)}")
+        raise ValueError(f"--scenes: {', '.join(unknown)} not in the {args.kind} suite ({', '.join(names)})")
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+    started = time.perf_counter()
+    folders = write_suite(args.output, args.seed, args.frames, args.size, scenes, kind=args.kind, jobs=args.jobs)
+    print(f"wrote {len(folders)} {args.kind} sequences (seed {args.seed}) to {args.output}/ in "
+          f"{time.perf_counter() - started:.0f} s: {', '.join(f.name for f in folders)}")
     print(f"evaluate them with: dynadepth eval {' '.join(str(f) for f in folders)} -o OUT")
     return 0
 
@@ -546,6 +566,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 cells = " | ".join(f"{m[r]['l1_rel']:.4f}" for r in ("full", "dynamic", "static"))
                 flow = " | ".join(scene_flow_cell(m.get("scene_flow", {}).get(g, {})) for g in ("gap_1", "gap_8"))
                 print(f"| {scene} | {method} | {cells} | {flow} | {m.get('seconds', 0):.0f} s |")
+        print("\nthe field's metrics: SSI Abs Rel Full / Dynamic / Static, SSI δ<1.25, TAE; scene flow gap 1 on "
+              "moving pixels: EPE3D, Acc3DS, Acc3DR, Outliers3D\n")
+        print("| scene | method | SSI Abs Rel | SSI δ<1.25 | TAE | EPE3D | Acc3DS | Acc3DR | Outliers3D |\n"
+              "|---|---|---|---|---|---|---|---|---|")
+        for scene, methods in entry["accuracy"].items():
+            for method, m in methods.items():
+                ssi, flow = m.get("field", {}).get("ssi", {}), m.get("scene_flow", {}).get("gap_1", {})
+
+                def cell(value, digits=4):
+                    return "–" if value is None else f"{value:.{digits}f}"
+
+                abs_rel = " / ".join(cell(ssi.get(r, {}).get("abs_rel")) for r in ("full", "dynamic", "static"))
+                print(f"| {scene} | {method} | {abs_rel} | {cell(ssi.get('full', {}).get('delta1'), 3)} | "
+                      f"{cell(m.get('field', {}).get('tae'))} | {cell(flow.get('epe3d'))} | "
+                      f"{cell(flow.get('acc3d_strict'), 3)} | {cell(flow.get('acc3d_relaxed'), 3)} | "
+                      f"{cell(flow.get('outliers3d'), 3)} |")
         print()
         for name, ok in entry["checks"].items():
             print(f"- [{'x' if ok else ' '}] {name}")

@@ -21,6 +21,8 @@ EXTRAS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "apps": (("trimesh", "trimesh", "mesh files for apps insert"),
              ("yaml", "pyyaml", "YAML proxy and trajectory files")),
     "batch": (("ray", "ray", "dynadepth batch and eval --jobs (Ray)"),),
+    "render": (("mitsuba", "mitsuba", "physically rendered scenes (dynadepth synth, synth-suite --kind photoreal)"),
+               ("pyoidn", "pyoidn", "denoising the physically rendered frames")),
 }
 
 

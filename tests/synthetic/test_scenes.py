@@ -88,8 +88,9 @@ def test_large_frames(name, seed):
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="known scenes: cube, follow, nearpan, orbit, pan, room, traffic, walker"):
-        make_scene("kitchen")
+    with pytest.raises(ValueError, match="known scenes: cube, follow, hallway, kitchen, living, nearpan, office, "
+                       "orbit, pan, park, parking, playroom, room, street, traffic, walker"):
+        make_scene("kitchen_sink")
     with pytest.raises(ValueError, match="at least 2 frames"):
         make_scene("room", frames=1)
 

@@ -5,10 +5,10 @@
 >>> flow, visible = clip.flow(0, 3)   # exact flow between any two frames
 """
 
+from dynadepth.synthetic.catalog import SCENES, make_scene
 from dynadepth.synthetic.clip import SyntheticClip, frame_name, render_clip, write_sintel_folder
 from dynadepth.synthetic.prior import PriorConfig, simulate_prior
 from dynadepth.synthetic.scene import Primitive, Scene, Trajectory
-from dynadepth.synthetic.scenes import SCENES, make_scene
 
 __all__ = [
            "SCENES",

@@ -25,7 +25,9 @@ from dynadepth.io.sintel import (
     write_flo,
 )
 from dynadepth.io.video import write_video
+from dynadepth.progress import Progress
 from dynadepth.synthetic.prior import PriorConfig, simulate_prior
+from dynadepth.synthetic.render import MitsubaRenderer
 from dynadepth.synthetic.scene import Scene, logo_overlay
 
 log = logging.getLogger(__name__)
@@ -53,32 +55,59 @@ class SyntheticClip:
     prior_info: dict = field(default_factory=dict)
     render_seconds: float = 0.0
     overlay_mask: np.ndarray | None = None  # (H, W) bool: pixels of a burnt-in logo (scene.logo), else None
+    render_info: dict = field(default_factory=dict)  # the renderer and its settings
+    _adjacent_flow: dict = field(default_factory=dict, repr=False)
 
     @property
     def frames(self) -> int:
         return len(self.rgb)
 
     def flow(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """Exact flow i -> j (H, W, 2) and target visibility (H, W) bool; see Scene.flow."""
-        return self.scene.flow(i, j)
+        """Exact flow i -> j (H, W, 2) and target visibility (H, W) bool; see Scene.flow (adjacent pairs,
+        written twice to a Sintel folder, are computed once)."""
+        if abs(i - j) != 1:
+            return self.scene.flow(i, j)
+        if (i, j) not in self._adjacent_flow:
+            self._adjacent_flow[(i, j)] = self.scene.flow(i, j)
+        return self._adjacent_flow[(i, j)]
 
     def scene_flow(self, i: int, j: int) -> np.ndarray:
         """Exact world-space scene flow S_{i->j} (H, W, 3) of frame i's pixels."""
         return self.scene.scene_flow(i, j)
 
     def meta(self) -> dict:
-        return self.scene.describe() | {"prior": self.prior_info}
+        return self.scene.describe() | {"prior": self.prior_info, "render": self.render_info}
 
 
 def _progress(iterable, desc: str, total: int):
     return tqdm(iterable, desc=desc, total=total, disable=not sys.stderr.isatty(), leave=False)
 
 
-def render_clip(scene: Scene, prior_config: PriorConfig | None = None) -> SyntheticClip:
-    """Render every frame of ``scene`` with ground truth and the simulated prior."""
+PHOTOREAL_SPP = 8
+"""Path-tracing samples per pixel of a physically rendered frame (then denoised)."""
+
+
+def render_clip(scene: Scene, prior_config: PriorConfig | None = None, spp: int = PHOTOREAL_SPP,
+                denoise: bool = True) -> SyntheticClip:
+    """Render every frame of ``scene`` with ground truth and the simulated prior: a scene whose objects all
+    have materials with Mitsuba (``spp`` samples per pixel, denoised), any other with the ray caster."""
     start = time.perf_counter()
     n = scene.frames
-    rgb = np.stack([scene.render_rgb(i) for i in _progress(range(n), f"render {scene.name}", n)])
+    if scene.photoreal:
+        renderer = MitsubaRenderer(scene, spp=spp, denoise=denoise)
+        paint = renderer.render
+        info = {"renderer": "mitsuba", "variant": renderer.mi.variant(), "spp": spp, "max_depth": renderer.max_depth,
+                "denoise": "oidn" if denoise else None}
+    else:
+        paint, info = scene.render_rgb, {"renderer": "raycast", "supersample": scene.supersample}
+    frames = []
+    with Progress(f"render {scene.name}", n, "frames", log) as bar:
+        for i in range(n):
+            frames.append(paint(i))
+            bar.update()
+    rgb = np.stack(frames)
+    if scene.photoreal:
+        info["exposure"] = renderer.exposure
     overlay = None
     if scene.logo:
         overlay, colour = logo_overlay(scene.height, scene.width)
@@ -88,12 +117,14 @@ def render_clip(scene: Scene, prior_config: PriorConfig | None = None) -> Synthe
     if np.any(object_index < 0):
         raise RuntimeError(f"scene {scene.name}: {int((object_index < 0).sum())} pixels see no surface")
     dynamic = np.stack([scene.dynamic_mask(i) for i in range(n)])
-    prior, prior_info = simulate_prior(depth, object_index, scene.moving_objects, scene.seed, prior_config)
+    # the prior errs per moving thing: the limbs of one figure together
+    prior, prior_info = simulate_prior(depth, scene.group_of[object_index], scene.moving_objects, scene.seed,
+                                       prior_config)
     clip = SyntheticClip(
         scene=scene, rgb=rgb, depth=depth.astype(np.float32), K=np.repeat(scene.K[None], n, axis=0),
         world_from_cam=np.stack([scene.world_from_cam(i) for i in range(n)]), dynamic_mask=dynamic,
         object_index=object_index, prior=prior, prior_info=prior_info,
-        render_seconds=time.perf_counter() - start, overlay_mask=overlay)
+        render_seconds=time.perf_counter() - start, overlay_mask=overlay, render_info=info)
     log.info("rendered %s: %d frames %dx%d in %.1f s", scene.name, n, scene.height, scene.width,
              clip.render_seconds)
     return clip
@@ -145,10 +176,12 @@ def write_exact_flow(clip: SyntheticClip, out: Path, gaps: tuple[int, ...]) -> N
     """exact_flow/ for every pair at ``gaps`` both ways and exact_scene_flow/ at EXACT_SCENE_FLOW_GAPS (float32)."""
     n = clip.frames
     pairs = [(i, i + k) for k in sorted(set(gaps)) for i in range(n - k)]
-    for i, j in _progress(pairs, "exact flow", len(pairs)):
-        for a, b in ((i, j), (j, i)):
-            flow, visible = clip.flow(a, b)
-            save_npz(pair_file(out / EXACT_FLOW_DIR, a, b), flow=flow.astype(np.float32), visible=visible)
+    with Progress(f"exact flow {clip.scene.name}", len(pairs), "pairs", log) as bar:
+        for i, j in pairs:
+            for a, b in ((i, j), (j, i)):
+                flow, visible = clip.flow(a, b)
+                save_npz(pair_file(out / EXACT_FLOW_DIR, a, b), flow=flow.astype(np.float32), visible=visible)
+            bar.update()
     for k in EXACT_SCENE_FLOW_GAPS:
         for i in range(n - k):
             save_npz(pair_file(out / EXACT_SCENE_FLOW_DIR, i, i + k),

@@ -11,12 +11,14 @@ along +z with x right and y down, pixel (u, v) integer coordinates are pixel cen
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from dynadepth.synthetic.materials import Material
 from dynadepth.synthetic.texture import SolidTexture
 
 log = logging.getLogger(__name__)
@@ -84,17 +86,36 @@ class Primitive:
     kind "plane": the z = 0 plane, |x| <= size[0], |y| <= size[1] (inf: unbounded), facing either way.
     kind "box": |x| <= size[0], |y| <= size[1], |z| <= size[2] (half-sizes).
     kind "sphere": radius size[0] about the origin.
+    kind "cylinder": radius size[0] about the y axis, |y| <= size[1], closed by its two caps.
+    kind "dome": the inside of a sphere of radius size[0] about the origin (a sky around the scene).
+
+    ``trajectory`` is a :class:`Trajectory` or any motion of :mod:`dynadepth.synthetic.motion`;
+    ``material`` is what a physically based renderer paints the surface with (the ray-cast colour
+    uses ``texture``); ``group`` names the figure a limb belongs to.
     """
 
     name: str
-    kind: Literal["plane", "box", "sphere"]
+    kind: Literal["plane", "box", "sphere", "cylinder", "dome"]
     size: tuple[float, ...]
     trajectory: Trajectory
     texture: SolidTexture
+    material: Material | None = None
+    group: str | None = None  # the figure a limb belongs to (a person, a dog, a car): one moving thing
 
     @property
     def moving(self) -> bool:
         return not self.trajectory.is_static
+
+    def hull_corners(self, pose: np.ndarray) -> np.ndarray | None:
+        """World corners (K, 3) of a box in the object's frame that holds all of it at ``pose``; None when
+        it is unbounded (an infinite plane, a dome)."""
+        if self.kind == "dome" or not all(math.isfinite(x) for x in self.size):
+            return None
+        size = self.size
+        half = {"plane": lambda: (size[0], size[1], 0.0), "box": lambda: size[:3],
+                "sphere": lambda: (size[0],) * 3, "cylinder": lambda: (size[0], size[1], size[0])}[self.kind]()
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+        return (signs * np.asarray(half, np.float64)) @ pose[:3, :3].T + pose[:3, 3]
 
     def intersect(self, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest positive ray parameter s (N,) (inf: no hit) and the object-frame normal (N, 3).
@@ -107,7 +128,9 @@ class Primitive:
                 return self._intersect_plane(origin, direction)
             if self.kind == "box":
                 return self._intersect_box(origin, direction)
-            return self._intersect_sphere(origin, direction)
+            if self.kind == "cylinder":
+                return self._intersect_cylinder(origin, direction)
+            return self._intersect_sphere(origin, direction, inside=self.kind == "dome")
 
     def _intersect_plane(self, origin, direction):
         s = -origin[2] / direction[:, 2]
@@ -133,17 +156,79 @@ class Primitive:
         normal[rows, entry_axis] = -np.sign(direction[rows, entry_axis])
         return s, normal
 
-    def _intersect_sphere(self, origin, direction):
+    def _intersect_sphere(self, origin, direction, inside: bool = False):
         radius = self.size[0]
         a = np.einsum("ij,ij->i", direction, direction)
         b = 2.0 * direction @ origin
         c = origin @ origin - radius * radius
         disc = b * b - 4.0 * a * c
-        s = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a)
+        root = np.sqrt(np.maximum(disc, 0.0))
+        s = (-b + root if inside else -b - root) / (2.0 * a)  # a dome is seen from inside: the far root
         s = np.where((disc >= 0) & (s > 1e-9), s, np.inf)
         normal = origin + s[:, None] * direction
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        return s, -normal if inside else normal
+
+    def _intersect_cylinder(self, origin, direction):
+        radius, half = self.size[0], self.size[1]
+        dx, dy, dz = direction[:, 0], direction[:, 1], direction[:, 2]
+        a = dx * dx + dz * dz
+        b = 2.0 * (origin[0] * dx + origin[2] * dz)
+        c = origin[0] ** 2 + origin[2] ** 2 - radius * radius
+        disc = b * b - 4.0 * a * c
+        side = (-b - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * a)
+        side_y = origin[1] + side * dy
+        side = np.where((disc >= 0) & (side > 1e-9) & (np.abs(side_y) <= half) & np.isfinite(side), side, np.inf)
+        caps = []
+        for y in (-half, half):
+            s = (y - origin[1]) / dy
+            x, z = origin[0] + s * dx, origin[2] + s * dz
+            caps.append(np.where((s > 1e-9) & (x * x + z * z <= radius * radius) & np.isfinite(s), s, np.inf))
+        s = np.minimum(side, np.minimum(*caps))
+        hit = origin + np.where(np.isfinite(s), s, 0.0)[:, None] * direction
+        normal = np.zeros_like(direction)
+        on_side = (s == side) & np.isfinite(s)
+        normal[on_side, 0], normal[on_side, 2] = hit[on_side, 0] / radius, hit[on_side, 2] / radius
+        normal[~on_side, 1] = np.sign(hit[~on_side, 1])
         return s, normal
+
+
+class _RayBins:
+    """Rays through pixel positions uv (N, 2) sorted into square cells of the image, so that the rays that may
+    hit a small object are found from its projected bounding sphere without testing every ray."""
+
+    CELL = 16.0
+
+    def __init__(self, uv: np.ndarray, K: np.ndarray, height: int, width: int) -> None:
+        self.K = K
+        self.cols, self.rows = max(1, math.ceil(width / self.CELL)), max(1, math.ceil(height / self.CELL))
+        col = np.clip(np.floor(uv[:, 0] / self.CELL), 0, self.cols - 1).astype(np.int64)
+        row = np.clip(np.floor(uv[:, 1] / self.CELL), 0, self.rows - 1).astype(np.int64)
+        cell = row * self.cols + col
+        self.order = np.argsort(cell, kind="stable")
+        self.start = np.searchsorted(cell[self.order], np.arange(self.rows * self.cols + 1))
+
+    def near(self, cam_from_world: np.ndarray, corners: np.ndarray | None) -> np.ndarray | slice:
+        """Indices of the rays that may hit an object inside the convex hull of ``corners`` (K, 3) (world);
+        every ray (a slice) when it has none (unbounded) or straddles the camera's plane z = 0."""
+        if corners is None:
+            return slice(None)
+        cam = corners @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        if np.all(cam[:, 2] <= 0.0):
+            return np.zeros(0, np.int64)  # wholly behind the camera: no ray hits it ahead
+        if np.any(cam[:, 2] <= 1e-9):
+            return slice(None)
+        bounds = []
+        for axis, focal, principal, cells in ((0, self.K[0, 0], self.K[0, 2], self.cols),
+                                              (1, self.K[1, 1], self.K[1, 2], self.rows)):
+            image = focal * cam[:, axis] / cam[:, 2] + principal  # the hull's projection's bounding box
+            first = int(np.clip(np.floor(image.min() / self.CELL), 0, cells - 1))
+            last = int(np.clip(np.floor(image.max() / self.CELL), 0, cells - 1))
+            bounds.append((first, last))
+        (c0, c1), (r0, r1) = bounds
+        parts = [self.order[self.start[r * self.cols + c0]:self.start[r * self.cols + c1 + 1]]
+                 for r in range(r0, r1 + 1)]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
 
 
 @dataclass
@@ -163,6 +248,21 @@ class FrameTruth:
     depth: np.ndarray  # (H, W) float64 z-depth
     object_index: np.ndarray  # (H, W) int
     local_point: np.ndarray  # (H, W, 3)
+    _groups: list | None = field(default=None, repr=False)
+
+    def groups(self) -> list[tuple[int, np.ndarray]]:
+        """(object index, flat pixel indices) for every object seen (cached)."""
+        if self._groups is None:
+            self._groups = _group_by(self.object_index.ravel())
+        return self._groups
+
+
+def _group_by(index: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(value, positions) of every value >= 0 of a 1-D int array, from one sort."""
+    order = np.argsort(index, kind="stable")
+    values, starts = np.unique(index[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    return [(int(v), order[a:b]) for v, a, b in zip(values, starts, ends, strict=True) if v >= 0]
 
 
 LIGHT_DIRECTION = np.array([-0.4, -0.8, -0.45]) / np.linalg.norm([-0.4, -0.8, -0.45])
@@ -208,6 +308,18 @@ class Scene:
         """(num_objects,) bool: which objects move in the world."""
         return np.array([obj.moving for obj in self.objects])
 
+    @property
+    def group_of(self) -> np.ndarray:
+        """(num_objects,) int: for each object the index of the first object of its group (itself when it has
+        none): the limbs of one figure map to one moving thing."""
+        first: dict[str, int] = {}
+        return np.array([first.setdefault(obj.group, k) if obj.group else k for k, obj in enumerate(self.objects)])
+
+    @property
+    def photoreal(self) -> bool:
+        """Whether every object has a material, so that a physically based renderer can paint the scene."""
+        return all(obj.material is not None for obj in self.objects)
+
     # -- ray casting -----------------------------------------------------------------------------
     def cast(self, i: float, uv: np.ndarray, chunk: int = 1 << 18) -> Hits:
         """Cast rays through pixel positions uv (N, 2) of frame i and return the nearest hits."""
@@ -226,21 +338,24 @@ class Scene:
         best = np.full(len(uv), np.inf)
         best_index = np.full(len(uv), -1, dtype=np.int64)
         best_normal = np.zeros((len(uv), 3))
+        bins = _RayBins(uv, self.K, self.height, self.width)
+        cam_from_world = np.linalg.inv(pose)
+        poses = [obj.trajectory.pose(i) for obj in self.objects]
         for index, obj in enumerate(self.objects):
-            obj_pose = obj.trajectory.pose(i)
+            obj_pose = poses[index]
             rot_t = obj_pose[:3, :3].T
-            s, normal = obj.intersect(rot_t @ (origin_world - obj_pose[:3, 3]), rays_world @ rot_t.T)
-            closer = s < best
-            best = np.where(closer, s, best)
-            best_index = np.where(closer, index, best_index)
-            best_normal = np.where(closer[:, None], normal @ rot_t, best_normal)  # back to world
+            rays = bins.near(cam_from_world, obj.hull_corners(obj_pose))
+            s, normal = obj.intersect(rot_t @ (origin_world - obj_pose[:3, 3]), rays_world[rays] @ rot_t.T)
+            closer = s < best[rays]
+            rows = rays[closer] if isinstance(rays, np.ndarray) else np.flatnonzero(closer)
+            best[rows] = s[closer]
+            best_index[rows] = index
+            best_normal[rows] = normal[closer] @ rot_t  # back to world
         local = np.zeros((len(uv), 3))
-        for index, obj in enumerate(self.objects):
-            sel = best_index == index
-            if np.any(sel):
-                obj_pose = obj.trajectory.pose(i)
-                world = origin_world + best[sel, None] * rays_world[sel]
-                local[sel] = (world - obj_pose[:3, 3]) @ obj_pose[:3, :3]
+        for index, sel in _group_by(best_index):
+            obj_pose = poses[index]
+            world = origin_world + best[sel, None] * rays_world[sel]
+            local[sel] = (world - obj_pose[:3, 3]) @ obj_pose[:3, :3]
         return Hits(best_index, best, local, best_normal)
 
     def pixel_centres(self) -> np.ndarray:
@@ -270,13 +385,12 @@ class Scene:
     def world_points_at(self, i: int, j: float) -> np.ndarray:
         """(H, W, 3) world positions at time j of the surface points seen at frame i's pixel centres."""
         truth = self.truth(i)
-        out = np.full((self.height, self.width, 3), np.nan)
-        for index, obj in enumerate(self.objects):
-            sel = truth.object_index == index
-            if np.any(sel):
-                pose = obj.trajectory.pose(j)
-                out[sel] = truth.local_point[sel] @ pose[:3, :3].T + pose[:3, 3]
-        return out
+        out = np.full((self.height * self.width, 3), np.nan)
+        local = truth.local_point.reshape(-1, 3)
+        for index, sel in truth.groups():
+            pose = self.objects[index].trajectory.pose(j)
+            out[sel] = local[sel] @ pose[:3, :3].T + pose[:3, 3]
+        return out.reshape(self.height, self.width, 3)
 
     def scene_flow(self, i: int, j: int) -> np.ndarray:
         """(H, W, 3) exact world-space scene flow S_{i->j} of frame i's pixels (zero where static)."""
@@ -337,6 +451,8 @@ class Scene:
             "K": self.K.tolist(), "camera": self.camera.to_dict(),
             "objects": [{"name": o.name, "kind": o.kind, "size": list(o.size), "moving": o.moving,
                          "texture_seed": o.texture.seed, "trajectory": o.trajectory.to_dict()}
+                        | ({"material": o.material.to_dict()} if o.material else {})
+                        | ({"group": o.group} if o.group else {})
                         for o in self.objects],
         }
 
