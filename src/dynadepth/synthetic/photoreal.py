@@ -455,14 +455,17 @@ def build_street(frames: int = 48, height: int = 256, width: int = 448, seed: in
     s = _Set(seed, frames)
     ground = _outdoor(s)
     road_x = s.u(2.0, 3.0)
-    s.floor("road", ground, 3.5, 60.0, 55.0, s.material("road", 7.0), centre_x=road_x)
-    s.floor("cross_road", ground - 0.001, 40.0, 3.5, s.u(16.0, 18.0), s.material("asphalt", 3.0))
-    s.floor("pavement", ground - 0.002, 1.2, 60.0, 55.0, s.material("concrete", 1.5), centre_x=road_x - 4.7)
-    for k in range(4):
-        s.building(f"building{k}", road_x - s.u(11.0, 13.0), 6.0 + 11.0 * k, ground, (5.0, s.u(4.0, 9.0), 5.0))
-        s.building(f"building_far{k}", road_x + s.u(12.0, 14.0), 6.0 + 11.0 * k, ground, (5.0, s.u(4.0, 9.0), 5.0))
-    for k in range(3):
-        s.tree(f"tree{k}", road_x - 6.5, 5.0 + 7.0 * k + s.u(-1.0, 1.0), ground)
+    crossing = s.u(11.0, 12.5)  # a T-junction in a dense town: the street ends at a facade some 20 m away
+    s.floor("road", ground, 3.5, 25.0, 25.0, s.material("road", 7.0), centre_x=road_x)
+    s.floor("cross_road", ground - 0.001, 20.0, 3.5, crossing, s.material("asphalt", 3.0), centre_x=road_x + 20.0)
+    s.floor("pavement", ground - 0.002, 1.2, 25.0, 25.0, s.material("concrete", 1.5), centre_x=road_x - 4.7)
+    for k in range(3):  # a street of facades on the pavement's side, and across the road on both sides of a crossing
+        s.building(f"building{k}", road_x - 9.0, 4.0 + 8.0 * k, ground, (3.0, s.u(4.0, 9.0), 4.0))
+    for k, z in enumerate((crossing - 15.5, crossing - 7.5, crossing + 7.5)):
+        s.building(f"building_across{k}", road_x + 8.0, z, ground, (3.0, s.u(4.0, 9.0), 4.0))
+    s.building("building_end", road_x, s.u(20.5, 22.5), ground, (14.0, s.u(5.0, 9.0), 3.0))
+    for k in range(2):
+        s.tree(f"tree{k}", road_x - 5.5, 5.0 + 7.0 * k + s.u(-1.0, 1.0), ground)
     car_speed = s.u(3.5, 4.5) / s.span
     s.car("car", Turn((road_x + 1.7, 0.0, s.u(13.0, 15.0)), math.pi, car_speed, turn_time=s.u(0.15, 0.3) * s.span,
                       turn_rate=-s.u(0.6, 0.9) / s.span), ground, car_speed)
@@ -475,13 +478,16 @@ def build_street(frames: int = 48, height: int = 256, width: int = 448, seed: in
 def build_park(frames: int = 48, height: int = 256, width: int = 448, seed: int = 0) -> Scene:
     s = _Set(seed, frames)
     ground = _outdoor(s)
-    s.floor("path", ground, 1.2, 40.0, 40.0, s.material("concrete", 1.5), centre_x=s.u(-3.0, -2.0))
+    s.floor("path", ground, 1.2, 15.0, 15.0, s.material("concrete", 1.5), centre_x=s.u(-3.0, -2.0))
     for k in range(6):
-        s.tree(f"tree{k}", s.u(-12.0, 12.0), s.u(9.0, 25.0), ground)
+        side = 1.0 if k % 2 else -1.0
+        s.tree(f"tree{k}", side * s.u(3.5, 9.0), s.u(8.0, 15.0), ground)
     for k in range(2):
         s.box(f"bench{k}", (s.u(-4.0, 4.0), ground - 0.45, s.u(6.0, 9.0)), (0.8, 0.05, 0.25), s.material("wood", 0.8),
               s.u(-0.5, 0.5))
-    s.building("pavilion", s.u(-6.0, 6.0), 32.0, ground, (6.0, 3.0, 3.0))
+    hedge = s.u(16.0, 18.0)  # a hedge and a pavilion close the park off
+    s.box("hedge", (0.0, ground - 0.9, hedge), (14.0, 0.9, 0.6), s.material("leaves", 1.0))
+    s.building("pavilion", s.u(-4.0, 4.0), hedge + 5.0, ground, (6.0, 3.0, 3.0))
     dog_speed = s.u(4.0, 5.0) / s.span
     dog_path = Turn((s.u(-2.8, -2.2), 0.0, s.u(4.5, 5.5)), _HALF_PI + s.u(-0.15, 0.15), dog_speed,
                     turn_time=s.u(0.5, 0.7) * s.span, turn_rate=s.u(-0.6, 0.6) / s.span)
@@ -496,21 +502,21 @@ def build_park(frames: int = 48, height: int = 256, width: int = 448, seed: int 
 def build_parking(frames: int = 48, height: int = 256, width: int = 448, seed: int = 0) -> Scene:
     s = _Set(seed, frames)
     ground = _outdoor(s)
-    s.floor("lot", ground, 15.0, 15.0, 14.0, s.material("asphalt", 3.0))
+    s.floor("lot", ground, 15.0, 10.0, 8.0, s.material("asphalt", 3.0))
     for k in range(5):  # parked cars and a building behind them
-        s.box(f"parked{k}", (-8.0 + 3.2 * k + s.u(-0.2, 0.2), ground - 0.7, s.u(17.0, 18.0)), (0.9, 0.7, 2.1),
+        s.box(f"parked{k}", (-8.0 + 3.2 * k + s.u(-0.2, 0.2), ground - 0.7, s.u(12.5, 13.0)), (0.9, 0.7, 2.1),
               s.material("paint", 1.0, tint=tuple(s.rng.uniform(0.05, 0.8, 3))), s.u(-0.05, 0.05))
-    s.building("building", s.u(-3.0, 3.0), 26.0, ground, (14.0, s.u(5.0, 8.0), 3.0))
-    s.tree("tree0", -11.0, 12.0, ground)
-    s.tree("tree1", 11.0, 14.0, ground)
+    s.building("building", s.u(-3.0, 3.0), 18.0, ground, (14.0, s.u(5.0, 8.0), 2.5))
+    s.tree("tree0", -9.0, 11.0, ground)
+    s.tree("tree1", 9.0, 12.0, ground)
     speed = s.u(6.0, 8.0) / s.span
-    s.car("car", Turn((s.u(-5.0, -4.0), 0.0, s.u(9.0, 10.0)), _HALF_PI, speed, turn_time=s.u(0.3, 0.5) * s.span,
+    s.car("car", Turn((s.u(-5.0, -4.0), 0.0, s.u(6.5, 7.5)), _HALF_PI, speed, turn_time=s.u(0.3, 0.5) * s.span,
                       turn_rate=-s.u(0.8, 1.1) / s.span), ground, speed)
     distance = s.u(5.0, 7.0)  # from rest, speeding up along -x
-    accelerating = Trajectory(position=(s.u(3.0, 5.0), 0.0, s.u(13.0, 14.0)), rotation=(0.0, -_HALF_PI, 0.0),
+    accelerating = Trajectory(position=(s.u(3.0, 5.0), 0.0, s.u(4.5, 5.0)), rotation=(0.0, -_HALF_PI, 0.0),
                               acceleration=(-2 * distance / s.span**2, 0.0, 0.0))
     s.car("car2", accelerating, ground, distance / s.span)
-    camera = tripod(s, (s.u(-1.0, 1.0), s.u(-0.3, 0.0), 0.0), s.u(-0.1, 0.1), s.u(0.06, 0.12))
+    camera = tripod(s, (s.u(-1.0, 1.0), s.u(-0.3, 0.0), 0.0), s.u(-0.1, 0.1), s.u(0.08, 0.14))
     return s.scene("parking", camera, frames, height, width, seed)
 
 
