@@ -325,6 +325,13 @@ def tripod(s: _Set, start, yaw: float, pitch: float) -> Trajectory:
                       rotation=(-pitch, yaw, 0.0), angular_velocity=(0.0, s.u(-0.006, 0.006) / s.span, 0.0))
 
 
+def following(s: _Set, subject, aim: float) -> LookAt:
+    """A camera held still (a hand's slight sway) that turns to keep ``subject`` in view, aimed at height
+    ``aim`` (world y) above the subject's path."""
+    eye = Trajectory(position=(s.u(-0.2, 0.2), 0.0, 0.0), wobble=(0.01, 0.015, 0.0), wobble_period=s.span / 2.5)
+    return LookAt(eye, subject, offset=(0.0, aim, 0.0))
+
+
 def _room(s: _Set, half_x: float, depth: float, height: float, back: float, floor: str, walls: str) -> float:
     """Floor, ceiling and four walls around a camera near z = 0 (the room runs from z = back to depth);
     returns the floor's y (the camera is at y = 0, about 1.5 m up)."""
@@ -422,8 +429,7 @@ def build_playroom(frames: int = 48, height: int = 256, width: int = 448, seed: 
     s.dog("dog", dog_path, ground, dog_speed)
     s.ball("ball", (s.u(-1.5, -0.5), 0.0, s.u(4.8, 5.4)), _HALF_PI + s.u(-0.3, 0.3), s.u(1.0, 1.5) / s.span, ground,
            s.u(0.4, 0.6))
-    eye = Trajectory(position=(s.u(-0.2, 0.2), 0.0, 0.0), wobble=(0.01, 0.015, 0.0), wobble_period=s.span / 2.5)
-    camera = LookAt(eye, dog_path, offset=(0.0, ground - 0.5, 0.0))
+    camera = following(s, dog_path, ground - 0.5)
     return s.scene("playroom", camera, frames, height, width, seed)
 
 
@@ -494,8 +500,7 @@ def build_park(frames: int = 48, height: int = 256, width: int = 448, seed: int 
     s.dog("dog", dog_path, ground, dog_speed)
     s.ball("ball", (s.u(-1.5, -0.5), 0.0, s.u(6.0, 7.0)), _HALF_PI + s.u(-0.3, 0.3), s.u(1.5, 2.0) / s.span, ground,
            s.u(0.0, 0.2))
-    eye = Trajectory(position=(s.u(-0.2, 0.2), 0.0, 0.0), wobble=(0.01, 0.015, 0.0), wobble_period=s.span / 2.5)
-    camera = LookAt(eye, dog_path, offset=(0.0, ground - 0.8, 0.0))
+    camera = following(s, dog_path, ground - 0.8)
     return s.scene("park", camera, frames, height, width, seed)
 
 

@@ -112,8 +112,14 @@ class Primitive:
         if self.kind == "dome" or not all(math.isfinite(x) for x in self.size):
             return None
         size = self.size
-        half = {"plane": lambda: (size[0], size[1], 0.0), "box": lambda: size[:3],
-                "sphere": lambda: (size[0],) * 3, "cylinder": lambda: (size[0], size[1], size[0])}[self.kind]()
+        if self.kind == "plane":
+            half = (size[0], size[1], 0.0)
+        elif self.kind == "box":
+            half = size[:3]
+        elif self.kind == "sphere":
+            half = (size[0],) * 3
+        else:  # cylinder about y
+            half = (size[0], size[1], size[0])
         signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
         return (signs * np.asarray(half, np.float64)) @ pose[:3, :3].T + pose[:3, 3]
 
