@@ -39,7 +39,8 @@ def test_the_identity_is_every_section_but_runtime():
     assert changed.identity() != config.identity() and changed.losses.alpha == 0.2 and config.losses.alpha == 0.1
     assert set(config.to_dict()) - set(config.identity()) == {"bf16", "bf16_depth", "device", "checkpoint_minutes",
                                                               "segment_overlap",  # at 16: as before it existed
-                                                              "mlp_width"}  # at 256: likewise
+                                                              "mlp_width",  # at 256: likewise
+                                                              "finetune_scales"}  # at False: likewise
 
 
 def test_fields_added_later_leave_the_identity_of_the_runs_before_them_alone():

@@ -35,6 +35,8 @@ class DepthSettings:
     """Adam learning rate of the depth model (paper: 1e-6 MiDaS-like init, 1e-5 MC-like init)."""
     lr_scale: float = 0.0
     """Learning rate of the residual model's per-frame log-scales, deformation grids and detail filter; 0 = lr_depth."""
+    finetune_scales: bool = False
+    """``finetune``: also learn one log-scale per frame on top of the network (at lr_scale)."""
 
 
 @dataclass
@@ -268,7 +270,7 @@ NEUTRAL = {"pairs_per_frame": 0.0, "segment_frames": 0, "segment_overlap": 16}
 """Fields left out of a config's identity at these values, where they change nothing: runs made before
 the fields existed keep their fingerprints and checkpoints."""
 
-UNCHANGED = {"mlp_width": 256}
+UNCHANGED = {"mlp_width": 256, "finetune_scales": False}
 """Fields added later, left out of a config's identity at the value every run had before they existed,
 so that those runs keep their fingerprints (unlike NEUTRAL's, a clip's config keeps them as set)."""
 

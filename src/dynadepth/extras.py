@@ -16,7 +16,8 @@ from types import ModuleType
 EXTRAS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "hf": (("transformers", "transformers", "Depth Anything V2 / DPT priors"),
            ("timm", "timm", "MiDaS priors")),
-    "onnx": (("onnxruntime", "onnxruntime", "--prior onnx:FILE (onnxruntime-gpu instead for CUDA)"),),
+    "onnx": (("onnxruntime", "onnxruntime", "--prior onnx:FILE (onnxruntime-gpu instead for CUDA)"),
+             ("onnx", "onnx", "fine-tuning an ONNX network (--prior onnx:FILE --depth-model finetune)")),
     "viewer": (("rerun", "rerun-sdk", "dynadepth view (4D recordings)"),),
     "apps": (("trimesh", "trimesh", "mesh files for apps insert"),
              ("yaml", "pyyaml", "YAML proxy and trajectory files")),

@@ -192,14 +192,39 @@ class FinetuneDepth(nn.Module):
 
     ``network`` maps images (B, 3, H, W) in [0, 1] to positive depth (B, 1, H, W); the prior is not an
     input (it is what the network was trained to produce).
+
+    Args:
+        network: the single-frame network, at its pretrained weights.
+        alignment: (N, 2) per-frame (a, b) of a relative network's disparity alignment (the scale
+            stage's, prepare/scale.align_disparity): depth = 1 / max(a / network + b, floor x the frame's
+            99th percentile), fixed, so that the model's depth is in the units of the training prior.
+        alignment_floor: that floor's fraction.
+        frames: number of frames, for ``per_frame_scale``.
+        per_frame_scale: also learn one log-scale per frame (as the residual model does), at lr_scale.
     """
 
-    def __init__(self, network: nn.Module) -> None:
+    def __init__(self, network: nn.Module, alignment: Tensor | None = None, alignment_floor: float = 1e-3,
+                 frames: int = 0, per_frame_scale: bool = False) -> None:
         super().__init__()
         self.network = network
+        self.alignment_floor = alignment_floor
+        if alignment is not None:
+            self.register_buffer("alignment", alignment.double())
+        else:
+            self.alignment = None
+        self.log_scale = nn.Parameter(torch.zeros(frames)) if per_frame_scale else None
 
     def forward(self, frame_indices: Tensor, images: Tensor, prior: Tensor) -> Tensor:
-        return self.network(images)
+        depth = self.network(images)
+        if self.alignment is not None:
+            a, b = self.alignment[frame_indices.to(self.alignment.device)].T
+            with torch.autocast(depth.device.type, enabled=False):  # in fp64, as the scale stage aligned the prior
+                disparity = a.view(-1, 1, 1, 1) / depth.double() + b.view(-1, 1, 1, 1)
+                top = torch.quantile(disparity.detach().flatten(1), 0.99, dim=1).clamp_min(1e-12 / self.alignment_floor)
+                depth = (1.0 / torch.maximum(disparity, (self.alignment_floor * top).view(-1, 1, 1, 1))).float()
+        if self.log_scale is not None:
+            depth = depth * torch.exp(self.log_scale[frame_indices.to(self.log_scale.device)]).view(-1, 1, 1, 1)
+        return depth
 
 
 def fit_to_prior(network: nn.Module, images: Tensor, prior: Tensor, steps: int = 300, batch: int = 4,

@@ -14,7 +14,9 @@ What the model expects is read from the model itself where it says so, else from
   Depth Anything predict; turned into depth with the prior's positive clamp) (``--prior-kind``, or the
   metadata key ``kind``).
 
-ONNX models are not differentiable here, so they serve as priors only (``--depth-model residual``).
+Both resizes are separable weight matrices (:func:`frame_weights`, :func:`linear_weights`), the same in
+numpy here and in torch in :class:`OnnxNetwork`, the trainable form of the same network
+(``--depth-model finetune``), whose step 0 is therefore the prior this module writes.
 """
 
 from __future__ import annotations
@@ -22,12 +24,15 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import cv2
 import numpy as np
+import torch
+from torch import Tensor, nn
 
 from dynadepth.extras import require
 from dynadepth.io.errors import FormatError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
+from dynadepth.model.onnx_torch import convert
+from dynadepth.model.pretrained import disparity_to_depth as torch_disparity_to_depth
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +42,60 @@ DYNAMIC_SHORT_SIDE = 384
 NORMALIZATIONS = {"none": (np.zeros(3, np.float32), np.ones(3, np.float32)),
                   "imagenet": (np.array([0.485, 0.456, 0.406], np.float32),
                                np.array([0.229, 0.224, 0.225], np.float32))}
+
+def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in): output pixel i averages the input over [i n_in / n_out, (i + 1) n_in / n_out), each
+    input pixel weighted by its overlap (area averaging, as OpenCV's INTER_AREA when shrinking)."""
+    edges = np.arange(n_out + 1, dtype=np.float64) * (n_in / n_out)
+    low, high = edges[:-1, None], edges[1:, None]
+    pixels = np.arange(n_in, dtype=np.float64)[None]
+    overlap = np.clip(np.minimum(high, pixels + 1) - np.maximum(low, pixels), 0, None)
+    return overlap / overlap.sum(axis=1, keepdims=True)
+
+
+def _cubic_weights(n_in: int, n_out: int, a: float = -0.75) -> np.ndarray:
+    """(n_out, n_in): cubic convolution (Keys, a = -0.75, as OpenCV's INTER_CUBIC) at pixel centres, edge
+    pixels repeated."""
+    x = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
+    base = np.floor(x).astype(int)
+    weights = np.zeros((n_out, n_in))
+    rows = np.arange(n_out)
+    for offset in (-1, 0, 1, 2):
+        t = np.abs(x - (base + offset))
+        w = np.where(t <= 1, ((a + 2) * t - (a + 3)) * t * t + 1,
+                     np.where(t < 2, ((a * t - 5 * a) * t + 8 * a) * t - 4 * a, 0.0))
+        np.add.at(weights, (rows, np.clip(base + offset, 0, n_in - 1)), w)
+    return weights
+
+
+def frame_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) float32 weights resizing a frame's side to the network's: area averaging when
+    shrinking, cubic interpolation when enlarging."""
+    if n_out == n_in:
+        return np.eye(n_in, dtype=np.float32)
+    return (_area_weights(n_in, n_out) if n_out < n_in else _cubic_weights(n_in, n_out)).astype(np.float32)
+
+
+def linear_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) float32 weights of linear interpolation at pixel centres, edges clamped (the network's
+    output back to the frame: F.interpolate's bilinear with align_corners=False, OpenCV's INTER_LINEAR)."""
+    x = np.clip((np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5, 0, n_in - 1)
+    low = np.floor(x).astype(int)
+    high = np.minimum(low + 1, n_in - 1)
+    weights = np.zeros((n_out, n_in))
+    rows = np.arange(n_out)
+    np.add.at(weights, (rows, low), 1 - (x - low))
+    np.add.at(weights, (rows, high), x - low)
+    return weights.astype(np.float32)
+
+
+def _resize(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(H, W[, C]) -> (h, w[, C]) through (h, H) row and (w, W) column weights, in float32."""
+    image = image.astype(np.float32)
+    if image.ndim == 2:
+        return rows @ image @ cols.T
+    return np.einsum("ih,hwc,jw->ijc", rows, image, cols, optimize=True)
+
 
 def _describe(values) -> str:
     return ", ".join(f"{v.name} {list(v.shape)} {v.type}" for v in values) or "none"
@@ -128,8 +187,8 @@ class OnnxDepth:
     def __call__(self, image: np.ndarray) -> np.ndarray:
         height, width = image.shape[:2]
         h, w = self.input_size(height, width)
-        x = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if h < height else cv2.INTER_CUBIC)
-        x = (x.astype(np.float32) / 255.0 - self.mean) / self.std
+        x = _resize(image.astype(np.float32) / 255.0, frame_weights(height, h), frame_weights(width, w))
+        x = (np.clip(x, 0.0, 1.0) - self.mean) / self.std  # cubic enlarging overshoots a little
         x = x[None] if self.layout == "NHWC" else x.transpose(2, 0, 1)[None]
         x = np.ascontiguousarray(x, np.float16 if self.half else np.float32)
         out = np.asarray(self.graph.run([self.output_name], {self.input_name: x})[0], np.float32)
@@ -138,9 +197,9 @@ class OnnxDepth:
             raise FormatError(self.path, f"the output has shape {list(out.shape)}, not one map",
                               "the first output should be (1, 1, H, W), (1, H, W) or (1, H, W, 1)")
         # back to the frame, in disparity (smoother across depth edges, as the folder priors)
+        rows, cols = linear_weights(out.shape[0], height), linear_weights(out.shape[1], width)
         if self.kind == "disparity":
-            disparity = cv2.resize(out, (width, height), interpolation=cv2.INTER_LINEAR)
-            return disparity_to_depth(disparity)
+            return disparity_to_depth(_resize(out, rows, cols))
         if not np.all(np.isfinite(out)) or np.any(out <= 0):
             bad = int((~np.isfinite(out) | (out <= 0)).sum())
             if bad > out.size // 2:
@@ -148,5 +207,57 @@ class OnnxDepth:
                                   "if the model predicts disparity (inverse depth) use --prior-kind disparity")
             good = out[np.isfinite(out) & (out > 0)]
             out = np.where(np.isfinite(out) & (out > 0), out, float(np.min(good))).astype(np.float32)
-        depth = 1.0 / cv2.resize(1.0 / out, (width, height), interpolation=cv2.INTER_LINEAR)
+        depth = 1.0 / _resize(1.0 / out, rows, cols)
         return check_depth(depth.astype(np.float32), self.path)
+
+
+class OnnxNetwork(nn.Module):
+    """The network of an :class:`OnnxDepth` prior as a trainable torch module (``--depth-model finetune``):
+    images (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W), with the prior's resizes, normalisation and
+    output handling in torch and the graph converted by :func:`dynadepth.model.onnx_torch.convert`. At
+    its initial weights it is the function OnnxDepth computes (up to float rounding): step 0 of
+    fine-tuning is the prior. Batch normalisation uses the network's running statistics throughout."""
+
+    def __init__(self, prior: OnnxDepth) -> None:
+        super().__init__()
+        self.spec = prior
+        self.graph = convert(prior.path)
+        self.register_buffer("mean", torch.from_numpy(prior.mean.copy()).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.from_numpy(prior.std.copy()).view(1, 3, 1, 1), persistent=False)
+        self._weights: dict[tuple, Tensor] = {}
+        # a graph that reshapes to fixed sizes may hold batch 1 in its shapes: run it one frame at a time
+        self.batched = not any(n.op in ("Reshape", "Expand", "ConstantOfShape", "Tile", "Flatten")
+                               for n in self.graph.nodes)
+
+    def _matrix(self, kind: str, n_in: int, n_out: int, like: Tensor) -> Tensor:
+        key = (kind, n_in, n_out, str(like.device))
+        if key not in self._weights:
+            weights = frame_weights(n_in, n_out) if kind == "frame" else linear_weights(n_in, n_out)
+            self._weights[key] = torch.from_numpy(weights).to(like.device)
+        return self._weights[key]
+
+    def _resize(self, x: Tensor, kind: str, size: tuple[int, int]) -> Tensor:
+        rows = self._matrix(kind, x.shape[-2], size[0], x)
+        cols = self._matrix(kind, x.shape[-1], size[1], x)
+        return rows @ x @ cols.T
+
+    def forward(self, images: Tensor) -> Tensor:
+        height, width = images.shape[-2:]
+        size = self.spec.input_size(height, width)
+        with torch.autocast(images.device.type, enabled=False):  # the resizes in fp32 whatever the graph runs in
+            x = (self._resize(images.float(), "frame", size).clamp(0.0, 1.0) - self.mean) / self.std
+        if self.spec.layout == "NHWC":
+            x = x.permute(0, 2, 3, 1)
+        out = self.graph(x) if self.batched else torch.cat([self.graph(x[b:b + 1]) for b in range(len(x))])
+        with torch.autocast(images.device.type, enabled=False):
+            out = out.float()
+            if out.ndim == 3:
+                out = out[:, None]
+            elif out.shape[1] != 1:
+                out = out[..., 0][:, None]
+            if self.spec.kind == "disparity":
+                return torch_disparity_to_depth(self._resize(out, "linear", (height, width)))
+            good = torch.isfinite(out) & (out > 0)
+            floor = torch.where(good, out, torch.full_like(out, torch.inf)).amin(dim=(1, 2, 3), keepdim=True)
+            out = torch.where(good, out, floor)
+            return 1.0 / self._resize(1.0 / out, "linear", (height, width))

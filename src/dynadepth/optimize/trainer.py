@@ -194,8 +194,8 @@ class Trainer:
         direct = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
                    "lr": config.depth.lr_depth}]
-        if isinstance(self.depth_model, ResidualDepth):
-            params = [p for n, p in self.depth_model.named_parameters() if n in direct]
+        params = [p for n, p in self.depth_model.named_parameters() if n in direct]
+        if params or isinstance(self.depth_model, ResidualDepth):
             groups.append({"params": params, "lr": config.depth.lr_scale or config.depth.lr_depth})
         self.depth_optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999))
         self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.motion.lr_mlp, betas=(0.9, 0.999))
@@ -241,7 +241,7 @@ class Trainer:
         requested = {}
         if self.motion.learned:
             workloads["mlp"], requested["mlp"] = mlp, cfg.runtime.bf16
-        if isinstance(self.depth_model, ResidualDepth):
+        if any(p.requires_grad for p in self.depth_model.parameters()):
             workloads["depth"], requested["depth"] = depth, cfg.runtime.bf16_depth
         shape = (f"mlp {anchors}x{pixels} width {cfg.motion.mlp_width} | depth {type(self.depth_model).__name__} "
                  f"{window}x{height}x{width}")

@@ -20,12 +20,14 @@ from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
+from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.pretrained import load_network
 from dynadepth.optimize.inputs import ClipInputs, load_workspace, trained_range
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import Trainer, residual_depth_model
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import priors
+from dynadepth.prepare.scale import ALIGN_CLAMP
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
 
@@ -63,8 +65,10 @@ def compute(run: Run) -> None:
     for k, frames in enumerate(ranges):
         inputs = clip if single else load_workspace(ws, schedule.gaps, frames=frames)
         suffix = "" if single else f"_{k:03d}"
-        trainer = Trainer(inputs, config, depth_model=build_depth_model(inputs, config, ws.root, options.prior,
-                                                                       f"prior_network{suffix}.pt"))
+        onnx_options = {"size": options.prior_size, "normalize": options.prior_normalize, "kind": options.prior_kind}
+        depth_model = build_depth_model(inputs, config, ws.root, options.prior, f"prior_network{suffix}.pt",
+                                        onnx_options, first_frame=frames.start)
+        trainer = Trainer(inputs, config, depth_model=depth_model)
         if not runtime:
             runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
             atomic_write_json(ws.path("runtime.json"), runtime)
@@ -105,31 +109,49 @@ def compute(run: Run) -> None:
 
 
 def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: str = "simulated",
-                      cache_name: str = "prior_network.pt") -> torch.nn.Module:
+                      cache_name: str = "prior_network.pt", onnx_options: dict | None = None,
+                      first_frame: int = 0) -> torch.nn.Module:
     """The configured depth model. ``finetune`` fine-tunes the prior's own network when the prior is one
-    (hf:MODEL, midas:CHECKPOINT: step 0 reproduces the prior); otherwise (simulated, folder, sfm priors)
-    a :class:`SmallDepthNet` first fitted to the prior stands in for it (cached in
-    ws/checkpoints/``cache_name``). Seeded with ``config.schedule.seed``, so that a run's result depends on its
-    settings only, not on what drew random numbers before it."""
+    (hf:MODEL, midas:CHECKPOINT, onnx:FILE with ``onnx_options`` as the prior stage had them: step 0
+    reproduces the training prior, a relative network's disparity aligned as the scale stage aligned
+    it); otherwise (simulated, folder, sfm priors) a :class:`SmallDepthNet` first fitted to the prior
+    stands in for it (cached in ws/checkpoints/``cache_name``). ``first_frame``: the clip frame of the
+    inputs' first (a segment's start). Seeded with ``config.schedule.seed``, so that a run's result
+    depends on its settings only, not on what drew random numbers before it."""
     torch.manual_seed(config.schedule.seed)
     if config.depth.model == "residual":
         return residual_depth_model(inputs.frames, config)
     if config.depth.model != "finetune":
         raise ValueError(f"unknown depth model {config.depth.model!r}; use residual or finetune")
     kind, arg = priors.parse_spec(prior)
-    if kind in ("hf", "midas"):
-        return FinetuneDepth(load_network(kind, arg))
+    scales = {"frames": inputs.frames, "per_frame_scale": config.depth.finetune_scales}
+    if kind in ("hf", "midas", "onnx"):
+        network = OnnxNetwork(OnnxDepth(arg, **(onnx_options or {}))) if kind == "onnx" else load_network(kind, arg)
+        alignment = _prior_alignment(ws, first_frame, inputs.frames) if ws is not None else None
+        return FinetuneDepth(network.eval(), alignment, ALIGN_CLAMP, **scales)
     network = SmallDepthNet(width=config.depth.residual_width)
     cache = ws / "checkpoints" / cache_name
     if cache.is_file():
-        network.load_state_dict(torch.load(cache, map_location="cpu"))
+        network.load_state_dict(torch.load(cache, map_location="cpu", weights_only=True))
     else:
         error = fit_to_prior(network, inputs.images, inputs.prior, steps=config.depth.prior_fit_steps,
                              seed=config.schedule.seed)
         log.info("fitted the stand-in network to the prior: mean |log error| %.3f", error)
         with atomic_path(cache) as tmp:
             torch.save(network.state_dict(), tmp)
-    return FinetuneDepth(network)
+    return FinetuneDepth(network, **scales)
+
+
+def _prior_alignment(ws: Path, first: int, frames: int) -> torch.Tensor | None:
+    """(frames, 2) per-frame (a, b) of the scale stage's disparity alignment of the prior (scale.json)
+    from clip frame ``first`` on, or None where the prior was not aligned in scale and shift."""
+    path = ws / "scale.json"
+    record = json.loads(path.read_text()).get("alignment") if path.is_file() else None
+    if not record:
+        return None
+    per_frame = record["per_frame"]
+    return torch.tensor([[per_frame[str(i)]["a"], per_frame[str(i)]["b"]] for i in range(first, first + frames)],
+                        dtype=torch.float64)
 
 
 def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:

@@ -23,7 +23,8 @@ def settings(run: Run) -> dict:
     if folder is not None and folder.is_dir():  # recomputed priors in the same folder are noticed
         out["content"] = content_digest(folder)
     if kind == "onnx":  # another model file under the same name is noticed
-        out |= {"size": options.prior_size, "normalize": options.prior_normalize, "content": content_digest(Path(arg))}
+        out |= {"size": options.prior_size, "normalize": options.prior_normalize, "content": content_digest(Path(arg)),
+                "resize": "weights"}  # frames resized by weight matrices, as the fine-tuned network does
     return out
 
 
