@@ -91,6 +91,8 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     start = time.perf_counter()
     source = Path(input_path)
     options = resolve_options(options or RunOptions(), source)
+    if config.depth.model == "finetune" and options.until in (None, "optimize"):
+        priors.check_finetunable(options.prior)
     ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
     with log_to_file(ws.root / "run.log"):
         log.info("run: %s -> %s (preset %s, flow %s, prior %s, cameras %s)", source, ws.root, preset, options.flow,

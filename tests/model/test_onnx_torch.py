@@ -329,3 +329,17 @@ def test_finetuning_an_onnx_network_trains_its_weights_and_resumes_bit_for_bit(r
     for key, value in trained.items():
         assert torch.equal(value, resumed.depth_model.state_dict()[key]), key
     assert [h["total"] for h in straight.history] == [h["total"] for h in resumed.history]
+
+
+def test_a_graph_that_cannot_be_fine_tuned_stops_the_run_before_any_stage(room_folder, tmp_path, capsys):
+    from dynadepth.cli import main
+
+    g = Graph()
+    x = g.node("Round", [g.node("Relu", ["image"])])
+    path = g.save(tmp_path / "odd.onnx", g.node("ReduceMean", [x], axes=[1], keepdims=1), 13)
+    code = main(["run", str(room_folder), "-o", str(tmp_path / "ws"), "--prior", f"onnx:{path}",
+                 "--depth-model", "finetune", "--preset", "smoke"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "odd.onnx" in err and "Round (1x)" in err and "--depth-model residual" in err
+    assert not (tmp_path / "ws" / "frames").exists()  # nothing was computed first

@@ -33,6 +33,7 @@ from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import FormatError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
 from dynadepth.model.onnx_depth import OnnxDepth
+from dynadepth.model.onnx_torch import convert
 from dynadepth.model.pretrained import load_network
 from dynadepth.prepare.sfm import read_sparse_depth
 from dynadepth.prepare.workspace import Workspace
@@ -62,6 +63,15 @@ def parse_spec(spec: str) -> tuple[str, str]:
                          + {"hf": "depth-anything/Depth-Anything-V2-Small-hf", "midas": "midas_v21_small_256.pt",
                             "onnx": "depth_model.onnx", "folder": "DIR"}[kind])
     return kind, arg
+
+
+def check_finetunable(spec: str) -> None:
+    """Fail before any stage runs when ``--depth-model finetune`` cannot fine-tune this prior's network:
+    an ONNX graph is converted once here, so a missing ``onnx`` package or an unsupported operator is
+    named now, not after the flow and the prior were computed."""
+    kind, arg = parse_spec(spec)
+    if kind == "onnx":
+        convert(arg)
 
 
 def check_available(spec: str) -> None:
