@@ -311,6 +311,16 @@ PRIOR_ADJUSTMENTS: dict[tuple[str, str], dict] = {
 """Fields a preset changes for one kind of prior (--prior SPEC's kind), before ``fields`` and --set."""
 
 
+DEPTH_MODEL_ADJUSTMENTS: dict[tuple[str, str], dict] = {
+    # Fine-tuning a pretrained network's own weights (not a zero-initialised correction): fast's 6e-4 trains
+    # FastDepth's static scene further but throws its moving objects off (photoreal kitchen at 128x224,
+    # exact cameras and flow: Dynamic L1 rel 0.274 -> 0.755); 2e-5 keeps them (-> 0.086) (docs/experiments.md,
+    # "Fine-tuning an ONNX network").
+    ("fast", "finetune"): {"lr_depth": 2e-5},
+}
+"""Fields a preset changes for one depth model (--depth-model), unless set by hand (--set or fields)."""
+
+
 CAMERA_MOTION_ADJUSTMENTS: dict[str, dict] = {
     # A camera that only turns gives no parallax: nothing but the prior says how far a moving object is,
     # and the scene-flow MLP absorbs any distance, so the objects drift. L_anchor (l2) keeps them at the
@@ -337,6 +347,7 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
     values = dict(PRESETS[preset]) | prior_adjustment(preset, prior) | fields
+    chosen = set(fields)
     for item in overrides or []:
         key, sep, text = item.partition("=")
         try:
@@ -347,6 +358,9 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
             names = ", ".join(TrainConfig().to_dict())
             raise ValueError(f"--set {item!r}: expected key=value with key one of {names} (or section.field)") from None
         values[flat_name(*locate(key))] = _parse(key, text, spec)
+        chosen.add(flat_name(*locate(key)))
+    model = values.get("depth_model", DepthSettings.model)
+    values |= {k: v for k, v in DEPTH_MODEL_ADJUSTMENTS.get((preset, model), {}).items() if k not in chosen}
     return TrainConfig.from_flat(values)
 
 
