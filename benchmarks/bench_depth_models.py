@@ -33,7 +33,6 @@ MODELS = Path(__file__).resolve().parents[2] / "shared" / "models" / "fastdepth_
 def _case(model: str, size: tuple[int, int], precision: str, preset: str, onnx_file: Path, repeats: int) -> dict:
     """One case in this process: seconds per step (median of ``repeats`` after one to warm up)."""
     from bench_cost import random_clip
-
     from dynadepth.model import FinetuneDepth
     from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
     from dynadepth.optimize.trainer import Trainer
@@ -109,11 +108,12 @@ def main() -> None:
     print(json.dumps(result, indent=2))
     print(f"\n{args.preset} preset (window {rows[0]['window']}, {rows[0]['pixels']} pixels), "
           f"on {describe_machine(machine)}\n")
-    print("| size | depth model | parameters | bf16_depth | chose | s / step | peak memory GiB |\n|---|---|---|---|---|---|---|")
+    print("| size | depth model | parameters | bf16_depth | chose | s / step | peak memory GiB |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         chose = "bf16" if r["chosen"].get("depth_bf16") else "fp32"
-        print(f"| {r['size'][0]}x{r['size'][1]} | {r['model']} | {r['depth_parameters']:,} | {r['precision']} | {chose} "
-              f"| {r['step_s']:.3f} | {r['peak_rss_gib']:.2f} |")
+        print(f"| {r['size'][0]}x{r['size'][1]} | {r['model']} | {r['depth_parameters']:,} | {r['precision']} "
+              f"| {chose} | {r['step_s']:.3f} | {r['peak_rss_gib']:.2f} |")
     print()
     for size, ratio in ratios.items():
         print(f"- {size}: a fine-tuning step costs {ratio:.2f}x a residual step (each at its auto precision)")

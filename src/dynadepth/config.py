@@ -127,8 +127,8 @@ class RuntimeSettings:
     dynadepth.runtime; on CUDA, when the GPU supports bf16), true, false. bf16 is 2.5-4.5x faster on CPUs
     with AMX / AVX512-BF16 and 16-18x slower on AVX2-only CPUs; the gradients agree (cosine >= 0.999)."""
     bf16_depth: str = "auto"
-    """bf16 autocast for the residual depth model: auto, true, false, as ``bf16`` (1.6-1.9x faster on AMX
-    CPUs, depth within 0.3% of fp32)."""
+    """bf16 autocast for the depth model (residual or fine-tuned): auto, true, false, as ``bf16`` (the
+    residual model 1.6-1.9x faster on AMX CPUs, depth within 0.3% of fp32)."""
     device: str = "auto"
     """Where to train: auto (CUDA when available, else CPU), cpu, cuda, cuda:1, ..."""
     checkpoint_minutes: float = 3.0

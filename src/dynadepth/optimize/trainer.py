@@ -212,7 +212,7 @@ class Trainer:
         self._frozen_depth: Tensor | None = None  # every frame's depth while the warm-up holds it fixed
 
     def _choose_precision(self) -> Precision:
-        """bf16 or fp32 for the MLP and the residual depth model (config ``bf16``, ``bf16_depth``: auto
+        """bf16 or fp32 for the MLP and the depth model (config ``bf16``, ``bf16_depth``: auto
         measures both at this run's batch shape, :mod:`dynadepth.runtime`), and the CPU threads."""
         cfg, data = self.config, self.inputs
         window = 2 if cfg.schedule.one_pair_per_step else min(cfg.schedule.window, data.frames)
