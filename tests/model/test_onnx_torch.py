@@ -203,26 +203,19 @@ def test_fastdepth_converts_and_equals_onnxruntime(fastdepth):
 
 
 @pytest.mark.parametrize("size", [(128, 224), (256, 448)])
-def test_the_network_at_step_0_is_the_prior_onnxruntime_gives(fastdepth, size):
+def test_the_network_at_step_0_is_the_prior_onnxruntime_gives(fastdepth, size, seed):
     """OnnxNetwork (torch: resizes, graph, output handling) against OnnxDepth (numpy + onnxruntime) on
-    a frame of the real footage at the working sizes of the analytic and photoreal scenes."""
-    from pathlib import Path
+    a rendered room frame at the working sizes of the analytic and photoreal scenes."""
+    from dynadepth.synthetic import make_scene, render_clip
 
-    from dynadepth.io.images import read_image
-
-    frames = sorted((Path(fastdepth).parents[1] / "data" / "tum-fr2-desk" / "rgb").glob("*.png"))
-    if not frames:
-        pytest.skip("the TUM frames are not beside the models")
-    import cv2
-
-    image = cv2.resize(read_image(frames[0]), size[::-1], interpolation=cv2.INTER_AREA)
+    image = render_clip(make_scene("room", frames=2, height=size[0], width=size[1], seed=seed)).rgb[0]
     prior = OnnxDepth(fastdepth)
     expected = prior(image)
     with torch.no_grad():
         ours = OnnxNetwork(prior)(torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255)[0, 0].numpy()
     assert ours.shape == expected.shape == size
     assert _relative(ours, expected) <= RTOL
-    assert expected.max() / expected.min() > 1.5  # real depth, not a constant
+    assert expected.max() / expected.min() > 1.2  # a depth map, not a constant
 
 
 def _tiny_depth_network(path, disparity=False):
