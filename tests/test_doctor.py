@@ -75,3 +75,25 @@ def test_the_cli_prints_json_and_warns_of_low_disk(caches, capsys, monkeypatch):
     monkeypatch.setattr(doctor, "MIN_FREE_GIB", 1e9)
     assert main(["doctor", "--no-probe", "-o", str(caches)]) == 0
     assert "GiB free  LOW" in capsys.readouterr().out
+
+
+@pytest.mark.needs("onnx")
+def test_doctor_says_whether_an_onnx_network_can_be_fine_tuned(tmp_path, real_model):
+    from dynadepth import doctor
+
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"0" * 2048)
+    fastdepth = real_model("fastdepth_7.onnx")
+    info = doctor.collect(tmp_path, [fastdepth, junk], probe=False)
+    given = {w["path"]: w for w in info["weights_given"]}
+    import numpy as np
+    import onnx
+
+    model = onnx.load(str(fastdepth))  # counted from the graph itself: its nodes; conv weights and biases,
+    sizes = {t.name: int(np.prod(t.dims)) for t in model.graph.initializer}  # batch norms' scales and offsets
+    trained = {n.input[i] for n in model.graph.node for i in ((1, 2) if n.op_type in ("Conv", "BatchNormalization")
+                                                                 else ()) if i < len(n.input)}
+    expected = f"yes ({len(model.graph.node)} nodes, {sum(sizes[name] for name in trained):,} weights)"
+    assert given[str(fastdepth)]["finetune"] == expected
+    assert given[str(junk)]["finetune"].startswith("no: ") and "junk.onnx" in given[str(junk)]["finetune"]
+    assert f"--depth-model finetune: {expected}" in doctor.format_report(info)

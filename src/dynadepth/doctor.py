@@ -135,7 +135,24 @@ def _weights_file(path: Path) -> dict:
     suffix = path.suffix.lower()
     use = {".onnx": f"--prior onnx:{path}", ".pkl": f"--flow gmflow:{path}", ".pth": f"--flow gmflow:{path} "
            f"(GMFlow) or --flow raft:{path} (RAFT)", ".pt": f"--prior midas:{path}"}.get(suffix)
-    return {"path": str(path), "found": True, "size_mb": round(path.stat().st_size / 2**20, 1), "use": use}
+    out = {"path": str(path), "found": True, "size_mb": round(path.stat().st_size / 2**20, 1), "use": use}
+    if suffix == ".onnx":
+        out["finetune"] = _finetunable(path)
+    return out
+
+
+def _finetunable(path: Path) -> str:
+    """Whether --depth-model finetune can train an ONNX file's network: the converter's verdict."""
+    if not available("onnx"):
+        return f"cannot tell: {install_hint('onnx')}"
+    from dynadepth.io.errors import FormatError
+    from dynadepth.model.onnx_torch import convert
+
+    try:
+        graph = convert(path)
+    except FormatError as exc:
+        return f"no: {exc}"
+    return f"yes ({len(graph.nodes)} nodes, {sum(p.numel() for p in graph.parameters()):,} weights)"
 
 
 def capabilities(weights: list[Path]) -> dict:
@@ -242,6 +259,8 @@ def format_report(info: dict) -> str:
         for w in info["weights_given"]:
             lines.append(f"  {w['path']}: " + (f"{w['size_mb']} MB" + (f", use as {w['use']}" if w["use"] else "")
                                                if w["found"] else "NOT FOUND"))
+            if w.get("finetune"):
+                lines.append(f"    --depth-model finetune: {w['finetune']}")
     lines += ["", "to install"]
     if info["missing_extras"]:
         lines += [f"  {install_hint(extra)}  ({', '.join(dists)})" for extra, dists in info["missing_extras"].items()]
