@@ -20,6 +20,8 @@ import torch
 
 from dynadepth import __version__
 from dynadepth.extras import EXTRAS, available, install_hint
+from dynadepth.io.errors import FormatError
+from dynadepth.model.onnx_torch import convert
 from dynadepth.runtime import BF16_WIN, _read_cache, available_cores, cache_dir, cpu_has_bf16, cpu_model
 
 PACKAGES = ("torch", "torchvision", "numpy", "pycolmap", "av", "opencv-python-headless", "OpenEXR", "onnxruntime",
@@ -145,9 +147,6 @@ def _finetunable(path: Path) -> str:
     """Whether --depth-model finetune can train an ONNX file's network: the converter's verdict."""
     if not available("onnx"):
         return f"cannot tell: {install_hint('onnx')}"
-    from dynadepth.io.errors import FormatError
-    from dynadepth.model.onnx_torch import convert
-
     try:
         graph = convert(path)
     except FormatError as exc:
