@@ -124,12 +124,27 @@ def _transformer_opset17(path):
     return g.save(path, out, 17)
 
 
-GRAPHS = {"cnn-opset7": _cnn_opset7, "unet-opset13": _unet_opset13, "transformer-opset17": _transformer_opset17}
+def _constants_opset13(path):
+    """Constants in the graph rather than its initialisers (Constant, ConstantOfShape from Shape), and
+    variadic Max and Sum, Neg, Reciprocal."""
+    g = Graph(4)
+    scale = g.node("Constant", [], value=numpy_helper.from_array(np.full((1, 3, 1, 1), 0.7, np.float32)))
+    offset = g.node("ConstantOfShape", [g.node("Shape", ["image"])],
+                    value=numpy_helper.from_array(np.array([0.25], np.float32)))
+    floor = g.node("Constant", [], value_floats=[0.5])
+    x = g.node("Add", [g.node("Mul", ["image", scale]), offset])
+    x = g.node("Max", [x, g.node("Neg", [x]), floor])
+    x = g.node("Sum", [x, g.node("Reciprocal", [g.node("Add", [x, g.weight(values=1.0)])]), x])
+    return g.save(path, g.conv(x, 3, 1), 13)
+
+
+GRAPHS = {"cnn-opset7": _cnn_opset7, "constants-opset13": _constants_opset13, "unet-opset13": _unet_opset13,
+          "transformer-opset17": _transformer_opset17}
 
 
 def _run_both(path, x):
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    reference = session.run(None, {session.get_inputs()[0].name: x})[0]
+    runtime = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    reference = runtime.run(None, {runtime.get_inputs()[0].name: x})[0]
     with torch.no_grad():
         ours = convert(path)(torch.from_numpy(x)).numpy()
     return reference, ours

@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from dynadepth.extras import require
 from dynadepth.io.errors import FormatError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
-from dynadepth.model.onnx_torch import convert
+from dynadepth.model.onnx_torch import convert, resize_weights
 from dynadepth.model.pretrained import disparity_to_depth as torch_disparity_to_depth
 
 log = logging.getLogger(__name__)
@@ -53,40 +53,21 @@ def _area_weights(n_in: int, n_out: int) -> np.ndarray:
     return overlap / overlap.sum(axis=1, keepdims=True)
 
 
-def _cubic_weights(n_in: int, n_out: int, a: float = -0.75) -> np.ndarray:
-    """(n_out, n_in): cubic convolution (Keys, a = -0.75, as OpenCV's INTER_CUBIC) at pixel centres, edge
-    pixels repeated."""
-    x = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
-    base = np.floor(x).astype(int)
-    weights = np.zeros((n_out, n_in))
-    rows = np.arange(n_out)
-    for offset in (-1, 0, 1, 2):
-        t = np.abs(x - (base + offset))
-        w = np.where(t <= 1, ((a + 2) * t - (a + 3)) * t * t + 1,
-                     np.where(t < 2, ((a * t - 5 * a) * t + 8 * a) * t - 4 * a, 0.0))
-        np.add.at(weights, (rows, np.clip(base + offset, 0, n_in - 1)), w)
-    return weights
-
-
 def frame_weights(n_in: int, n_out: int) -> np.ndarray:
     """(n_out, n_in) float32 weights resizing a frame's side to the network's: area averaging when
-    shrinking, cubic interpolation when enlarging."""
+    shrinking, cubic convolution when enlarging (Keys, a = -0.75, at pixel centres, edge pixels repeated,
+    as OpenCV's INTER_CUBIC and ONNX Resize's cubic half-pixel mode)."""
     if n_out == n_in:
         return np.eye(n_in, dtype=np.float32)
-    return (_area_weights(n_in, n_out) if n_out < n_in else _cubic_weights(n_in, n_out)).astype(np.float32)
+    if n_out < n_in:
+        return _area_weights(n_in, n_out).astype(np.float32)
+    return resize_weights(n_in, n_out, n_out / n_in, "cubic", "half_pixel").astype(np.float32)
 
 
 def linear_weights(n_in: int, n_out: int) -> np.ndarray:
     """(n_out, n_in) float32 weights of linear interpolation at pixel centres, edges clamped (the network's
     output back to the frame: F.interpolate's bilinear with align_corners=False, OpenCV's INTER_LINEAR)."""
-    x = np.clip((np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5, 0, n_in - 1)
-    low = np.floor(x).astype(int)
-    high = np.minimum(low + 1, n_in - 1)
-    weights = np.zeros((n_out, n_in))
-    rows = np.arange(n_out)
-    np.add.at(weights, (rows, low), 1 - (x - low))
-    np.add.at(weights, (rows, high), x - low)
-    return weights.astype(np.float32)
+    return resize_weights(n_in, n_out, n_out / n_in, "linear", "half_pixel").astype(np.float32)
 
 
 def _resize(image: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:

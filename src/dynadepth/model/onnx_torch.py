@@ -19,6 +19,7 @@ for every opset it names, and the tests compare each with onnxruntime.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import re
@@ -50,16 +51,34 @@ def _ints(values) -> list[int]:
     return [int(v) for v in values]
 
 
+# operators that are one torch function of their inputs, attributes aside
+_ELEMENTWISE: dict[str, Callable] = {
+    "Relu": F.relu, "Sigmoid": torch.sigmoid, "HardSwish": F.hardswish, "Tanh": torch.tanh, "Softplus": F.softplus,
+    "Erf": torch.erf, "Exp": torch.exp, "Log": torch.log, "Sqrt": torch.sqrt, "Abs": torch.abs, "Neg": torch.neg,
+    "Floor": torch.floor, "Ceil": torch.ceil, "Not": torch.logical_not, "Reciprocal": torch.reciprocal,
+    "Add": torch.add, "Sub": torch.sub, "Mul": torch.mul, "Equal": torch.eq, "Less": torch.lt, "Greater": torch.gt,
+    "Identity": lambda x: x, "Dropout": lambda x: x,  # Dropout at inference: its optional ratio inputs unused
+}
+_ARITY = {"Add": 2, "Sub": 2, "Mul": 2, "Equal": 2, "Less": 2, "Greater": 2}
+
+
+def _elementwise(op: str) -> Callable:
+    fn, arity = _ELEMENTWISE[op], _ARITY.get(op, 1)
+    return lambda node, args: fn(*args[:arity])
+
+
 class _Node:
     """One graph node: operator, inputs, outputs and attributes (as Python values)."""
 
-    def __init__(self, proto, helper) -> None:
+    def __init__(self, proto, helper, numpy_helper) -> None:
         self.op, self.name = proto.op_type, proto.name
         self.inputs, self.outputs = list(proto.input), list(proto.output)
         self.attrs = {a.name: helper.get_attribute_value(a) for a in proto.attribute}
         for key, value in list(self.attrs.items()):
             if isinstance(value, bytes):
                 self.attrs[key] = value.decode()
+            elif hasattr(value, "dims") and hasattr(value, "data_type"):  # a tensor (Constant, ConstantOfShape)
+                self.attrs[key] = numpy_helper.to_array(value)
 
 
 def _key(name: str, used: set[str]) -> str:
@@ -85,7 +104,7 @@ class OnnxGraph(nn.Module):
         self.path = Path(path)
         graph = model.graph
         self.opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 13)
-        self.nodes = [_Node(n, helper) for n in graph.node]
+        self.nodes = [_Node(n, helper, numpy_helper) for n in graph.node]
         others = sorted({n.domain for n in graph.node if n.domain not in ("", "ai.onnx")})
         missing = Counter(n.op for n in self.nodes if n.op not in SUPPORTED)
         if missing or others:
@@ -117,7 +136,8 @@ class OnnxGraph(nn.Module):
             raise FormatError(self.path, f"the graph has {len(inputs)} inputs besides its weights",
                               "export it with one image input")
         self.input_name, self.output_name = inputs[0].name, graph.output[0].name
-        self._ops: list[Callable] = [getattr(self, f"_op_{node.op}") for node in self.nodes]
+        self._ops: list[Callable] = [_elementwise(n.op) if n.op in _ELEMENTWISE else getattr(self, f"_op_{n.op}")
+                                     for n in self.nodes]
         # how many nodes read each value: a value is dropped after its last reader (memory, at 256x448)
         self._last_use: list[list[str]] = [[] for _ in self.nodes]
         last: dict[str, int] = {}
@@ -239,15 +259,6 @@ class OnnxGraph(nn.Module):
         return torch.matmul(args[0], args[1])
 
     # -- element-wise -------------------------------------------------------------------------------
-    def _op_Add(self, node, args):
-        return args[0] + args[1]
-
-    def _op_Sub(self, node, args):
-        return args[0] - args[1]
-
-    def _op_Mul(self, node, args):
-        return args[0] * args[1]
-
     def _op_Div(self, node, args):
         a, b = args
         if not a.is_floating_point() and not b.is_floating_point():
@@ -258,28 +269,16 @@ class OnnxGraph(nn.Module):
         return torch.pow(args[0], args[1].to(args[0].dtype) if args[1].is_floating_point() else args[1])
 
     def _op_Max(self, node, args):
-        out = args[0]
-        for a in args[1:]:
-            out = torch.maximum(out, a)
-        return out
+        return functools.reduce(torch.maximum, args)
 
     def _op_Min(self, node, args):
-        out = args[0]
-        for a in args[1:]:
-            out = torch.minimum(out, a)
-        return out
+        return functools.reduce(torch.minimum, args)
 
     def _op_Sum(self, node, args):
-        out = args[0]
-        for a in args[1:]:
-            out = out + a
-        return out
+        return functools.reduce(torch.add, args)
 
     def _op_Mean(self, node, args):
         return self._op_Sum(node, args) / len(args)
-
-    def _op_Relu(self, node, args):
-        return F.relu(args[0])
 
     def _op_LeakyRelu(self, node, args):
         return F.leaky_relu(args[0], float(node.attrs.get("alpha", 0.01)))
@@ -297,51 +296,12 @@ class OnnxGraph(nn.Module):
         x = args[0]
         return gamma * torch.where(x > 0, x, alpha * (torch.exp(x) - 1))
 
-    def _op_Sigmoid(self, node, args):
-        return torch.sigmoid(args[0])
-
     def _op_HardSigmoid(self, node, args):
         alpha, beta = float(node.attrs.get("alpha", 0.2)), float(node.attrs.get("beta", 0.5))
         return torch.clamp(alpha * args[0] + beta, 0.0, 1.0)
 
-    def _op_HardSwish(self, node, args):
-        return F.hardswish(args[0])
-
-    def _op_Tanh(self, node, args):
-        return torch.tanh(args[0])
-
-    def _op_Softplus(self, node, args):
-        return F.softplus(args[0])
-
     def _op_Gelu(self, node, args):
         return F.gelu(args[0], approximate="tanh" if node.attrs.get("approximate", "none") == "tanh" else "none")
-
-    def _op_Erf(self, node, args):
-        return torch.erf(args[0])
-
-    def _op_Exp(self, node, args):
-        return torch.exp(args[0])
-
-    def _op_Log(self, node, args):
-        return torch.log(args[0])
-
-    def _op_Sqrt(self, node, args):
-        return torch.sqrt(args[0])
-
-    def _op_Reciprocal(self, node, args):
-        return 1.0 / args[0]
-
-    def _op_Abs(self, node, args):
-        return torch.abs(args[0])
-
-    def _op_Neg(self, node, args):
-        return -args[0]
-
-    def _op_Floor(self, node, args):
-        return torch.floor(args[0])
-
-    def _op_Ceil(self, node, args):
-        return torch.ceil(args[0])
 
     def _op_Clip(self, node, args):
         x = args[0]
@@ -354,30 +314,12 @@ class OnnxGraph(nn.Module):
             high = None if high is None else float(high)
         return torch.clamp(x, low, high)
 
-    def _op_Identity(self, node, args):
-        return args[0]
-
-    def _op_Dropout(self, node, args):
-        return args[0]
-
     def _op_Cast(self, node, args):
         dtype = _DTYPES.get(int(node.attrs["to"]))
         if dtype is None:
             raise self._fail(node, f"cast to ONNX type {node.attrs['to']} is not supported")
         # float16 and float64 stay float32: the module computes in fp32 (or under the trainer's autocast)
         return args[0].float() if dtype in (torch.float16, torch.float64, torch.bfloat16) else args[0].to(dtype)
-
-    def _op_Equal(self, node, args):
-        return args[0] == args[1]
-
-    def _op_Less(self, node, args):
-        return args[0] < args[1]
-
-    def _op_Greater(self, node, args):
-        return args[0] > args[1]
-
-    def _op_Not(self, node, args):
-        return ~args[0]
 
     def _op_Where(self, node, args):
         return torch.where(args[0], args[1], args[2])
@@ -497,22 +439,17 @@ class OnnxGraph(nn.Module):
         return torch.tensor(shape[start:None if end is None else int(end)], dtype=torch.int64)
 
     def _op_Constant(self, node, args):
-        onnx = require("onnx")
         for key in ("value", "value_float", "value_floats", "value_int", "value_ints"):
             if key in node.attrs:
                 value = node.attrs[key]
                 if key == "value":
-                    array = onnx.numpy_helper.to_array(value)
-                    floating = np.issubdtype(array.dtype, np.floating)
-                    return torch.from_numpy(np.array(array, np.float32 if floating else array.dtype, copy=True))
-                dtype = torch.float32 if "float" in key else torch.int64
-                return torch.tensor(value, dtype=dtype)
+                    floating = np.issubdtype(value.dtype, np.floating)
+                    return torch.from_numpy(np.array(value, np.float32 if floating else value.dtype, copy=True))
+                return torch.tensor(value, dtype=torch.float32 if "float" in key else torch.int64)
         raise self._fail(node, "a Constant of sparse or string type is not supported")
 
     def _op_ConstantOfShape(self, node, args):
-        onnx = require("onnx")
-        value = node.attrs.get("value")
-        fill = onnx.numpy_helper.to_array(value) if value is not None else np.zeros(1, np.float32)
+        fill = node.attrs.get("value", np.zeros(1, np.float32))
         dtype = torch.float32 if np.issubdtype(fill.dtype, np.floating) else torch.from_numpy(fill).dtype
         return torch.full(_ints(args[0].tolist()), fill.reshape(-1)[0].item(), dtype=dtype)
 
@@ -629,8 +566,8 @@ class OnnxGraph(nn.Module):
         return F.pad(x, torch_pads, mode={"reflect": "reflect", "edge": "replicate", "wrap": "circular"}[mode])
 
 
-def _resize_weights(n_in: int, n_out: int, scale: float, mode: str, transform: str, nearest: str,
-                    cubic_a: float, exclude_outside: bool) -> np.ndarray:
+def resize_weights(n_in: int, n_out: int, scale: float, mode: str, transform: str, nearest: str = "round_prefer_floor",
+                   cubic_a: float = -0.75, exclude_outside: bool = False) -> np.ndarray:
     """(n_out, n_in) weights of ONNX Resize along one axis (float64)."""
     out = np.arange(n_out, dtype=np.float64)
     if transform == "half_pixel":
@@ -712,14 +649,14 @@ def resize(x: Tensor, scales: list[float] | None, sizes: list[int] | None, mode:
     for a in spatial:
         if sizes[a] == x.shape[a] and scales[a] == 1:
             continue
-        weights = _resize_weights(x.shape[a], sizes[a], float(scales[a]), mode, transform, nearest, cubic_a,
-                                  exclude_outside)
+        weights = resize_weights(x.shape[a], sizes[a], float(scales[a]), mode, transform, nearest, cubic_a,
+                                 exclude_outside)
         matrix = torch.from_numpy(weights).to(out.device, out.dtype if out.is_floating_point() else torch.float32)
         out = torch.movedim(torch.movedim(out, a, -1) @ matrix.T, -1, a)
     return out
 
 
-SUPPORTED = frozenset(name[4:] for name in dir(OnnxGraph) if name.startswith("_op_"))
+SUPPORTED = frozenset(name[4:] for name in dir(OnnxGraph) if name.startswith("_op_")) | frozenset(_ELEMENTWISE)
 """The ONNX operators the converter runs."""
 
 

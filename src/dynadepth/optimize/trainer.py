@@ -195,7 +195,7 @@ class Trainer:
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
                    "lr": config.depth.lr_depth}]
         params = [p for n, p in self.depth_model.named_parameters() if n in direct]
-        if params or isinstance(self.depth_model, ResidualDepth):
+        if params:
             groups.append({"params": params, "lr": config.depth.lr_scale or config.depth.lr_depth})
         self.depth_optimizer = torch.optim.Adam(groups, betas=(0.9, 0.999))
         self.mlp_optimizer = torch.optim.Adam(self.mlp.parameters(), lr=config.motion.lr_mlp, betas=(0.9, 0.999))
