@@ -59,6 +59,11 @@ def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_cli
     sparse = np.load(tmp_path / "sfm" / "sparse" / "frame_0005.npz")
     uv, depth = sparse["uv"], sparse["depth"]
     assert len(depth) > 50 and not wider[4][np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)].any()
+    # No point of the written model ran off in that adjustment (one at 7e153 px made every mean error
+    # downstream meaningless): all reproject within the mapper's own filter threshold (1.5 px here).
+    model = pycolmap.Reconstruction(str(tmp_path / "sfm" / "model"))
+    model.update_point_3d_errors()
+    assert max(p.error for p in model.points3D.values()) <= 1.5, f"seed {seed}"
 
 
 def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):

@@ -148,6 +148,7 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
     if frames is None:
         log.info("cameras: flow refinement skipped (no static flow tracks)")
         return None
+    recon.update_point_3d_errors()  # a model file's stored errors may predate its last adjustment
     sift_error_before = recon.compute_mean_reprojection_error()
     refined, image_ids, sift_ids = _joint_model(recon, poses, names, frames, xy, X)
     summary = _bundle_adjust(refined, poses.camera, image_ids, refine_focal, log_path)
@@ -174,8 +175,10 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
         log.info("cameras: %d of %d SIFT points ran off in the adjustment (reprojection error over %.0f px) "
                  "and leave the model", int(lost.sum()), len(lost), SIFT_RUNAWAY)
     if not accepted:
-        log.warning("cameras: the flow refinement made COLMAP's points reproject worse (%.3f -> %.3f px, %d of %d "
-                    "lost); keeping the SfM cameras", sift_error_before, sift_error_after, int(lost.sum()), len(lost))
+        why = ("lost more than %.0f%% of COLMAP's points" % (100 * SIFT_RUNAWAY_SHARE)
+               if sift_error_after <= SIFT_ERROR_GROWTH * sift_error_before + 0.1 else "made COLMAP's points reproject worse")
+        log.warning("cameras: the flow refinement %s (%.3f -> %.3f px, %d of %d lost); keeping the SfM cameras", why,
+                    sift_error_before, sift_error_after, int(lost.sum()), len(lost))
         return None
     return refined, sift_ids
 

@@ -170,6 +170,7 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
         adjustment.print_summary = False
         with colmap_log(job.work / "colmap.log"):
             pycolmap.bundle_adjustment(recon, adjustment)
+        recon.update_point_3d_errors()
     return _written(job, recon, out)
 
 
@@ -234,6 +235,12 @@ def refit_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work
             adjustment.refine_principal_point = adjustment.refine_extra_params = False
             adjustment.print_summary = False
             pycolmap.bundle_adjustment(recon, adjustment)
+        # as COLMAP's mapper does after each adjustment: points that ran off (one at 7e153 px on a 16-frame
+        # room) or stand behind a camera or on too narrow an angle leave the model, the others' errors updated
+        mapper = _mapper_options(job, refine_focal=False)
+        pycolmap.ObservationManager(recon).filter_all_points3D(mapper.mapper.filter_max_reproj_error,
+                                                               mapper.mapper.filter_min_tri_angle)
+        recon.update_point_3d_errors()
     except Exception as exc:  # a database COLMAP cannot triangulate from: map the clip again instead
         shutil.rmtree(out, ignore_errors=True)
         return again(f"triangulating from the first poses failed ({exc})")
