@@ -20,7 +20,7 @@ from dynadepth.prepare import camera_motion, priors
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare.frames import input_kind
-from dynadepth.prepare.workspace import STAGES, Workspace
+from dynadepth.prepare.workspace import STAGES, Workspace, locked, remove_temporary_files
 from dynadepth.progress import log_to_file
 from dynadepth.stages import cameras, flow, frames, masks, optimize, prior, scale
 from dynadepth.stages.base import Run, RunOptions, Stage
@@ -93,19 +93,27 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     options = resolve_options(options or RunOptions(), source)
     if config.depth.model == "finetune" and options.until in (None, "optimize"):
         priors.check_finetunable(options.prior)
-    ws = Workspace(workspace, force=options.force or (None if resume else "optimize"))
-    with log_to_file(ws.root / "run.log"):
-        log.info("run: %s -> %s (preset %s, flow %s, prior %s, cameras %s)", source, ws.root, preset, options.flow,
-                 options.prior, options.cameras)
-        _lens(options)
-        state = Run(ws, source, options, config, preset, require_checkpoint, start)
-        for stage in stage_order(options):
-            notes = stage.notes(state) if stage.notes else None
-            with ws.stage(stage.name, stage.fingerprinted(state), after=stage.after(state), notes=notes) as todo:
-                if todo:
-                    stage.compute(state)
-            if stage.name == options.until:
-                break
+    root = Path(workspace)
+    with locked(root), log_to_file(root / "run.log"):
+        remove_temporary_files(root)
+        return _run_locked(source, Workspace(root, force=options.force or (None if resume else "optimize")),
+                           config, preset, require_checkpoint, options, start)
+
+
+def _run_locked(source: Path, ws: Workspace, config: TrainConfig, preset: str, require_checkpoint: bool,
+                options: RunOptions, start: float) -> dict:
+    """The stages of :func:`run` in a workspace it holds the lock of."""
+    log.info("run: %s -> %s (preset %s, flow %s, prior %s, cameras %s)", source, ws.root, preset, options.flow,
+             options.prior, options.cameras)
+    _lens(options)
+    state = Run(ws, source, options, config, preset, require_checkpoint, start)
+    for stage in stage_order(options):
+        notes = stage.notes(state) if stage.notes else None
+        with ws.stage(stage.name, stage.fingerprinted(state), after=stage.after(state), notes=notes) as todo:
+            if todo:
+                stage.compute(state)
+        if stage.name == options.until:
+            break
     if options.until not in (None, "optimize"):
         return {}
     if state.metrics is not None:

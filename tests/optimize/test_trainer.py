@@ -1,13 +1,16 @@
 """The trainer: a tiny end-to-end run, resume bit-for-bit, and sampled windows against dense pairs."""
 
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from dynadepth.config import make_config
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject
-from dynadepth.optimize.trainer import Trainer
+from dynadepth.optimize.trainer import DamagedCheckpoint, Trainer, read_checkpoint, write_checkpoint
+from dynadepth.prepare.workspace import file_digest
 
 
 @pytest.fixture(autouse=True)
@@ -415,3 +418,51 @@ def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surro
     trainer.config = trainer.config.replace(anchor_form="l1")  # a constant pull beyond 2%
     assert float(term(pushed(0.5))) == pytest.approx(np.hypot(0.5, 0.02) - 0.02, rel=1e-4)
     assert float(term(pushed(-1.0))) == pytest.approx(np.hypot(1.0, 0.02) - 0.02, rel=1e-4)
+
+
+class _Code:
+    """Something a pickle would construct by running code."""
+
+
+def test_a_damaged_or_foreign_checkpoint_is_refused_and_one_cut_off_mid_replace_still_reads(inputs, tmp_path):
+    path = tmp_path / "last.pt"
+    trainer = Trainer(inputs, _config())
+    trainer.train(checkpoint=path, stop_after=2)
+    data = bytearray(path.read_bytes())
+    good = bytes(data)
+    data[len(data) // 2] ^= 0x10  # one flipped bit inside a tensor's bytes: torch alone reads it without a word
+    path.write_bytes(bytes(data))
+    with pytest.raises(DamagedCheckpoint, match="not those written"):
+        Trainer(inputs, _config()).load(path)
+    path.write_bytes(good[: len(good) // 3])  # truncated
+    with pytest.raises(DamagedCheckpoint):
+        Trainer(inputs, _config()).load(path)
+    write_checkpoint(path, {"step": 1, "thing": _Code()})  # its digest listed, but it runs code when unpickled
+    with pytest.raises(DamagedCheckpoint, match="unreadable"):
+        read_checkpoint(path)
+    # a stop while the checkpoint was being replaced: the digest file lists the old one and the new one
+    path.write_bytes(good)
+    (tmp_path / "last.pt.sum").write_text(json.dumps({"blake2b": [file_digest(path), "0" * 16]}))
+    resumed = Trainer(inputs, _config())
+    resumed.load(path)
+    assert resumed.step == 2
+
+
+def test_a_resume_continues_with_the_checkpoints_threads_whatever_this_start_chose(inputs, tmp_path, monkeypatch):
+    from dynadepth.runtime import set_threads
+
+    config = _config(bf16="false", bf16_depth="false")
+    set_threads(1)
+    straight = Trainer(inputs, config)
+    straight.train()
+    interrupted = Trainer(inputs, config)
+    interrupted.train(checkpoint=tmp_path / "last.pt", stop_after=4)
+    assert interrupted.precision.threads == 1
+    set_threads(2)  # this start's own choice differs (a busy machine measured another)
+    resumed = Trainer(inputs, config)
+    assert resumed.precision.threads == 2
+    resumed.load(tmp_path / "last.pt")
+    assert resumed.precision.threads == 1 and torch.get_num_threads() == 1 and resumed.precision.source == "checkpoint"
+    resumed.train()
+    for a, b in zip(straight.mlp.state_dict().values(), resumed.mlp.state_dict().values(), strict=True):
+        assert torch.equal(a, b)

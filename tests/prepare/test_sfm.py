@@ -1,8 +1,11 @@
+import contextlib
 import dataclasses
 import json
 import logging
 import os
+import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -393,3 +396,29 @@ def test_colmaps_own_mapping_failing_is_reported_with_colmaps_message(room_mappi
     assert sfm._best_mapping(job, database, tmp_path / "failed", refine_focal=False) is None
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "initial pair auto failed" in warnings[0] and "Check failed" in warnings[0]
+
+
+def _table(path, n: int, tag: int) -> None:
+    with contextlib.closing(sqlite3.connect(path)) as db:
+        db.execute("create table t (k integer primary key, v blob)")
+        db.executemany("insert into t values (?, ?)", [(i, bytes([tag]) * 500) for i in range(n)])
+        db.commit()
+
+
+def test_a_database_copied_over_one_a_killed_writer_left_is_the_copy(tmp_path):
+    """SQLite replays a killed writer's journal onto whatever database next has that name: a fresh copy put
+    there came back as the old content (or, with COLMAP's tables, "database disk image is malformed")."""
+    old, new, target = tmp_path / "old.db", tmp_path / "new.db", tmp_path / "database.db"
+    _table(old, 2000, 1)
+    _table(new, 3000, 2)
+    shutil.copyfile(old, target)
+    # a writer killed inside a transaction big enough to spill pages to the file: a hot journal stays
+    code = ("import os, sqlite3, sys\ndb = sqlite3.connect(sys.argv[1]); db.execute('pragma cache_size=5')\n"
+            "db.execute('begin'); db.execute('update t set v = zeroblob(700)'); os._exit(9)\n")
+    subprocess.run([sys.executable, "-c", code, str(target)], check=False)
+    assert Path(f"{target}-journal").is_file()
+    assert not sfm._cached_database(target, tmp_path / "record.json", "key")  # a cut-short write is not reused
+    sfm._copy_database(new, target)
+    with contextlib.closing(sqlite3.connect(target)) as db:
+        assert db.execute("pragma integrity_check").fetchone() == ("ok",)
+        assert db.execute("select count(*), min(v) = max(v), min(v) from t").fetchone() == (3000, 1, bytes([2]) * 500)

@@ -1,5 +1,15 @@
+import logging
+import os
+import shutil
+import stat
+import subprocess
+import sys
+
+import numpy as np
 import pytest
 
+from dynadepth.cli import main
+from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
 from dynadepth.prepare.workspace import Workspace
 
 
@@ -81,3 +91,54 @@ def test_an_interrupted_stage_continues_and_keeps_what_it_wrote(tmp_path):
 def test_unknown_stage_names_are_refused(tmp_path):
     with pytest.raises(ValueError, match="stages: frames, flow"):
         Workspace(tmp_path, force="flwo")
+
+
+def _holder(ws) -> subprocess.Popen:
+    """Another process holding the workspace's lock (as a run does) until it is killed."""
+    code = ("import sys, time; from pathlib import Path; from dynadepth.prepare.workspace import locked\n"
+            "with locked(Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(120)\n")
+    process = subprocess.Popen([sys.executable, "-c", code, str(ws)], stdout=subprocess.PIPE, text=True)
+    assert process.stdout.readline().strip() == "held"
+    return process
+
+
+def test_a_second_run_on_a_workspace_in_use_stops_naming_the_holder_and_a_killed_ones_lock_is_taken_over(
+        room_folder, tmp_path, capsys, caplog):
+    ws = tmp_path / "ws"
+    holder = _holder(ws)
+    try:
+        assert main(["run", str(room_folder), "-o", str(ws), "--until", "frames"]) == 2
+        err = capsys.readouterr().err
+        assert f"process {holder.pid} on " in err and str(ws) in err and "-o" in err
+        assert not (ws / "frames").exists() and not (ws / "stages.json").exists()  # nothing of it ran
+    finally:
+        holder.kill()  # SIGKILL: the holder cannot tidy up; the kernel releases its lock
+        holder.wait()
+    caplog.set_level(logging.INFO, logger="dynadepth.prepare.workspace")
+    assert main(["run", str(room_folder), "-o", str(ws), "--until", "frames"]) == 0
+    assert f"the lock left by process {holder.pid}" in caplog.text and (ws / "frames").is_dir()
+
+
+def test_a_run_removes_the_temporary_files_a_killed_writer_left_and_only_those(room_folder, tmp_path):
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--until", "frames"]) == 0
+    with atomic_path(ws / "depth" / "frame_0001.npz") as tmp:  # what a kill inside a write leaves
+        left = ws / "depth" / f"{tmp.name}.kept"
+        shutil.copyfile(tmp, left)
+    left.rename(ws / "depth" / tmp.name)
+    kept = [ws / "depth" / ".notes.txt", ws / "frames" / "frame_0001.tmp.png"]  # a user's files, not ours
+    for path in kept:
+        path.write_text("mine")
+    assert main(["run", str(room_folder), "-o", str(ws), "--until", "frames"]) == 0
+    assert not (ws / "depth" / tmp.name).exists() and all(path.read_text() == "mine" for path in kept)
+
+
+def test_written_files_get_the_umasks_mode_not_the_temporary_files(tmp_path):
+    old = os.umask(0o002)  # a studio's group-writable share
+    try:
+        atomic_write_json(tmp_path / "a.json", {"v": 1})
+        save_npz(tmp_path / "b.npz", x=np.zeros(3))
+    finally:
+        os.umask(old)
+    for name in ("a.json", "b.npz"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o664, name

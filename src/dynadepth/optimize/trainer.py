@@ -13,6 +13,8 @@ same from elsewhere (another thread).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import json
 import logging
 import math
 import signal
@@ -29,11 +31,12 @@ from torch import Tensor
 from dynadepth import losses
 from dynadepth.config import RUNTIME_FIELDS, TrainConfig, identity_of
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
-from dynadepth.io.atomic import atomic_path
+from dynadepth.io.atomic import atomic_path, atomic_write_json
 from dynadepth.model import ResidualDepth, SceneFlowMLP, SceneNormalizer
 from dynadepth.model.motion import make_motion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
+from dynadepth.prepare.workspace import file_digest
 from dynadepth.progress import Progress
 from dynadepth.runtime import Precision, bf16_autocast, choose_precision, resolve_device
 
@@ -172,6 +175,48 @@ class Pairs:
     flow3d: Tensor  # (S, P, 3) S_{i->j}
     projected: Tensor  # (S, P, 2) the moved points in camera j
     z: Tensor  # (S, P) their depth there
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint whose bytes are not those written (or that torch cannot read back)."""
+
+
+def _digest_path(path: Path) -> Path:
+    return path.with_name(path.name + ".sum")
+
+
+def write_checkpoint(path: Path, state: dict) -> None:
+    """``state`` saved to ``path`` atomically, and the BLAKE2b digest of its bytes to ``path``.sum. The digest
+    file lists the new digest beside the old one while the checkpoint is replaced, so that a stop at any
+    moment leaves a checkpoint whose digest it lists."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    digests = _digest_path(path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+        new = file_digest(tmp)
+        old = [file_digest(path)] if path.is_file() else []
+        atomic_write_json(digests, {"blake2b": [*old, new]})
+    atomic_write_json(digests, {"blake2b": [new]})
+
+
+def _listed_digests(digests: Path) -> list[str]:
+    try:
+        return list(json.loads(digests.read_text())["blake2b"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def read_checkpoint(path: Path) -> dict:
+    """A checkpoint written by :func:`write_checkpoint`, read with ``weights_only=True`` (no code in it runs).
+    Raises DamagedCheckpoint when its digest is not one ``path``.sum lists or torch cannot read it (a checkpoint
+    without a digest file, as earlier versions wrote them, is read without the first check)."""
+    digests = _digest_path(path)
+    if digests.is_file() and file_digest(path) not in _listed_digests(digests):
+        raise DamagedCheckpoint(f"{path}: its bytes are not those written (digest not in {_digest_path(path).name})")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise DamagedCheckpoint(f"{path}: unreadable ({type(exc).__name__}: {exc})") from exc
 
 
 class Trainer:
@@ -514,16 +559,18 @@ class Trainer:
         return {"step": self.step, "config": self.config.to_dict(), "depth_model": self.depth_model.state_dict(),
                 "mlp": self.mlp.state_dict(), "depth_optimizer": self.depth_optimizer.state_dict(),
                 "mlp_optimizer": self.mlp_optimizer.state_dict(), "generator": self.generator.get_state(),
-                "torch_rng": torch.get_rng_state(), "history": self.history}
+                "torch_rng": torch.get_rng_state(), "history": self.history, "precision": self.precision.to_dict()}
 
     def save(self, path: Path) -> None:
-        """Write a checkpoint atomically: a killed run never leaves a half-written one."""
-        with atomic_path(path) as tmp:
-            torch.save(self.state(), tmp)
+        """Write a checkpoint atomically (a killed run never leaves a half-written one), with its digest in
+        ``path``.sum (see :func:`write_checkpoint`)."""
+        write_checkpoint(path, self.state())
         log.debug("checkpoint at step %d -> %s", self.step, path)
 
     def load(self, path: Path) -> None:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        """Continue from the checkpoint ``path`` (:func:`read_checkpoint`: raises DamagedCheckpoint when its bytes
+        are not those written)."""
+        state = read_checkpoint(path)
         # a field added since the checkpoint was made counts as its default (what that run used)
         usual = TrainConfig().to_dict()
         saved = usual | state["config"]
@@ -537,6 +584,7 @@ class Trainer:
         if moved:
             log.info("continuing %s with other run settings: %s", path,
                      ", ".join(f"{k} {a} -> {b}" for k, (a, b) in moved.items()))
+        self._resume_precision(path, state.get("precision"))
         self.step = state["step"]
         self.depth_model.load_state_dict(state["depth_model"])
         self.mlp.load_state_dict(state["mlp"])
@@ -545,6 +593,23 @@ class Trainer:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         self.history = state["history"]
+
+    def _resume_precision(self, path: Path, saved: dict | None) -> None:
+        """Continue with the precision and threads the checkpoint's steps ran with (on the same device), so that
+        the resumed run is the uninterrupted one to the bit even where this start measured another choice
+        (a busy machine's timings are not cached, and fp32 sums differ between thread counts)."""
+        if not saved or saved.get("device") != self.precision.device:
+            return
+        then = Precision(**saved)
+        now = self.precision
+        if (then.mlp_bf16, then.depth_bf16, then.threads) == (now.mlp_bf16, now.depth_bf16, now.threads):
+            return
+        log.info("continuing %s with the precision it was made with: %s (chosen now: %s)", path, then.describe(),
+                 now.describe())
+        self.precision = dataclasses.replace(then, source="checkpoint")
+        self.motion.bf16 = self.precision.mlp_bf16
+        if self.device.type == "cpu":
+            torch.set_num_threads(then.threads)
 
     # -- dense outputs -------------------------------------------------------------------------------
     @torch.no_grad()

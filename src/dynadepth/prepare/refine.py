@@ -175,8 +175,9 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
         log.info("cameras: %d of %d SIFT points ran off in the adjustment (reprojection error over %.0f px) "
                  "and leave the model", int(lost.sum()), len(lost), SIFT_RUNAWAY)
     if not accepted:
-        why = ("lost more than %.0f%% of COLMAP's points" % (100 * SIFT_RUNAWAY_SHARE)
-               if sift_error_after <= SIFT_ERROR_GROWTH * sift_error_before + 0.1 else "made COLMAP's points reproject worse")
+        worse = sift_error_after > SIFT_ERROR_GROWTH * sift_error_before + 0.1
+        why = "made COLMAP's points reproject worse" if worse else \
+            f"lost more than {100 * SIFT_RUNAWAY_SHARE:.0f}% of COLMAP's points"
         log.warning("cameras: the flow refinement %s (%.3f -> %.3f px, %d of %d lost); keeping the SfM cameras", why,
                     sift_error_before, sift_error_after, int(lost.sum()), len(lost))
         return None

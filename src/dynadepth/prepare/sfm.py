@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.io.atomic import save_npz
+from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.images import read_image
 from dynadepth.prepare.cameras import Cameras, from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.flow import load_flow
@@ -153,8 +153,8 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
     centre = ((job.size[1] - 1) / 2, (job.size[0] - 1) / 2)  # a guessed principal point: the image centre
     reader = _reader_options(K, focal, centre)
     database = out / "database.db"
-    shutil.copyfile(_feature_database(job.frames_dir, [f"{n}.png" for n in job.names], job.masks, job.work, reader,
-                                      job.threads, job.threads * job.parallel), database)
+    _copy_database(_feature_database(job.frames_dir, [f"{n}.png" for n in job.names], job.masks, job.work, reader,
+                                     job.threads, job.threads * job.parallel), database)
     if K is None and focal is not None:  # this try's focal start, on the features and matches of the first
         db = pycolmap.Database.open(str(database))
         try:
@@ -336,13 +336,13 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
         digest.update(np.packbits(np.asarray(masks, bool)).tobytes())
     key = digest.hexdigest()
     cached, record = work / "features.db", work / "features.json"
-    if cached.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
+    if _cached_database(cached, record, key):
         log.info("sfm: features and matches reused from %s", cached)
         return cached
     start = time.perf_counter()
     unmasked = _unmasked_features(frames_dir, frame_files, work, reader, extraction_threads)
     partial = work / "features.partial.db"
-    shutil.copyfile(unmasked, partial)
+    _copy_database(unmasked, partial)
     db = pycolmap.Database.open(str(partial))
     try:
         if reader.camera_params:  # this camera, as COLMAP enters given parameters: a prior focal length
@@ -371,10 +371,47 @@ def _feature_database(frames_dir: Path, image_names: list[str], masks: np.ndarra
             pycolmap.match_image_pairs(partial, matching_options=matching, pairing_options=imported,
                                        verification_options=verification, device=pycolmap.Device.cpu)
         log.info("sfm: %d loop pairs matched (frames far apart that look alike)", len(loops))
-    os.replace(partial, cached)
-    record.write_text(json.dumps({"key": key}))
+    _store_database(partial, cached, record, key)
     log.info("sfm: features extracted and matched in %.1f s", time.perf_counter() - start)
     return cached
+
+
+SQLITE_SIDECARS = ("-journal", "-wal", "-shm")
+"""What SQLite keeps beside a database while it writes. A process killed mid-write leaves its journal; SQLite
+replays a journal onto whatever database then has that name, so a fresh copy put there reads as "database disk
+image is malformed"."""
+
+
+def _remove_database(path: Path) -> None:
+    """A database file and its SQLite side files gone."""
+    for suffix in ("", *SQLITE_SIDECARS):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+
+
+def _copy_database(source: Path, target: Path) -> None:
+    """``target`` a fresh copy of the database ``source``, without any side file an earlier ``target`` left."""
+    _remove_database(target)
+    shutil.copyfile(source, target)
+
+
+def _cached_database(cached: Path, record: Path, key: str) -> bool:
+    """Whether ``cached`` is a complete database for ``key``: its record (JSON) says so and no write to it was
+    cut short (no side file beside it)."""
+    if not cached.is_file() or any(Path(f"{cached}{suffix}").exists() for suffix in SQLITE_SIDECARS):
+        return False
+    try:
+        return json.loads(record.read_text()).get("key") == key
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _store_database(partial: Path, cached: Path, record: Path, key: str) -> None:
+    """The complete database ``partial`` becomes ``cached`` for ``key``. The old record goes first, so that a
+    stop between the two steps leaves no record naming content the file no longer has."""
+    record.unlink(missing_ok=True)
+    _remove_database(cached)
+    os.replace(partial, cached)
+    atomic_write_json(record, {"key": key})
 
 
 def _frame_files(frames_dir: Path, image_names: list[str]) -> list:
@@ -405,11 +442,11 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
                                       bool(reader.camera_params)]).encode(), digest_size=12).hexdigest()
     image_names = [name for name, *_ in frame_files]
     cached, record = work / "features_unmasked.db", work / "features_unmasked.json"
-    if cached.is_file() and record.is_file() and json.loads(record.read_text()).get("key") == key:
+    if _cached_database(cached, record, key):
         return cached
     work.mkdir(parents=True, exist_ok=True)
     partial = work / "features_unmasked.partial.db"
-    partial.unlink(missing_ok=True)
+    _remove_database(partial)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = extraction_threads
     extraction.sift.max_num_features = 4096
@@ -420,8 +457,7 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
         pycolmap.extract_features(partial, frames_dir, image_names=image_names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
-    os.replace(partial, cached)
-    record.write_text(json.dumps({"key": key}))
+    _store_database(partial, cached, record, key)
     return cached
 
 
@@ -586,7 +622,7 @@ def _start_mapping(job: SfMJob, database: Path, out: Path, pair: tuple[int, int]
         # others until the time bound: 156 s instead of 57 on a 60-frame clip)
         options.multiple_models = False
     own_database = out / "database.db"  # SQLite locks a database that two processes open
-    shutil.copyfile(database, own_database)
+    _copy_database(database, own_database)
     task = out / "task.pkl"
     task.write_bytes(pickle.dumps({"database": str(own_database), "images": str(job.frames_dir), "output": str(out),
                                    "options": options, "parent": os.getpid()}))

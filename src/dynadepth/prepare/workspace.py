@@ -10,17 +10,21 @@ stage and every stage after it.
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import logging
 import os
 import shutil
+import socket
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from dynadepth.io.atomic import atomic_write_json
+from dynadepth.io.atomic import atomic_write_json, file_mode, is_temporary
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +41,72 @@ OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras"
 
 PREPROCESSING = (*(path for stage in STAGES[:-1] for path in OUTPUTS[stage]), "stages.json")
 """What every stage before optimize writes, and the stage record: what a second workspace can share."""
+
+
+class WorkspaceBusy(RuntimeError):
+    """Another process is running in this workspace."""
+
+
+LOCK_NAME = ".lock"
+
+
+@contextmanager
+def locked(root: Path) -> Iterator[None]:
+    """Hold WS/.lock (an exclusive ``fcntl`` lock) while the block runs: a second run on the workspace stops
+    with WorkspaceBusy naming the process that holds it. The kernel releases the lock when its process ends,
+    however it ends, so the file a killed run leaves behind is stale and simply taken over."""
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, file_mode())
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            holder = _lock_holder(path)
+            raise WorkspaceBusy(
+                f"{root}: another dynadepth run is working in this workspace ({holder}); wait for it to finish, "
+                f"stop it, or give this run another output folder (-o)") from None
+        stale = _lock_holder(path, default="")
+        if stale:
+            log.info("workspace: the lock left by %s (no longer running) is taken over", stale)
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": time.time(),
+                                 "command": " ".join(sys.argv[:3])}).encode())
+        try:
+            yield
+        finally:
+            os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
+
+
+def _lock_holder(path: Path, default: str = "a process that wrote no details") -> str:
+    """Who a lock file says holds it: process, host, since when, its command."""
+    try:
+        info = json.loads(path.read_text() or "null")
+    except (OSError, json.JSONDecodeError):
+        info = None
+    if not isinstance(info, dict) or "pid" not in info:
+        return default
+    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(info.get("since", 0))))
+    return f"process {info['pid']} on {info.get('host', '?')}, since {since}: {info.get('command', '?')}"
+
+
+def remove_temporary_files(root: Path) -> int:
+    """Delete the temporary files (:func:`dynadepth.io.atomic.is_temporary`) a killed process left in the
+    workspace ``root``; returns how many. Call it only while holding :func:`locked`: a live writer's
+    temporary file must not be taken away from it."""
+    count = 0
+    for dirpath, _, filenames in os.walk(root):
+        for name in filenames:
+            if name.startswith(".") and is_temporary(Path(name)):
+                Path(dirpath, name).unlink(missing_ok=True)
+                count += 1
+    if count:
+        log.info("workspace: %d unfinished temporary file(s) of an interrupted run removed", count)
+    return count
 
 
 def share_preprocessing(source: Path, target: Path) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import gc
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 
 from dynadepth.config import TrainConfig
-from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
+from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.colormap import colorize_depth
 from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
@@ -24,7 +25,13 @@ from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.pretrained import load_network
 from dynadepth.optimize.inputs import ClipInputs, load_workspace, trained_range
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
-from dynadepth.optimize.trainer import Trainer, residual_depth_model
+from dynadepth.optimize.trainer import (
+    DamagedCheckpoint,
+    Trainer,
+    read_checkpoint,
+    residual_depth_model,
+    write_checkpoint,
+)
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.scale import ALIGN_CLAMP
@@ -69,15 +76,23 @@ def compute(run: Run) -> None:
         depth_model = build_depth_model(inputs, config, ws.root, options.prior, f"prior_network{suffix}.pt",
                                         onnx_options, first_frame=frames.start)
         trainer = Trainer(inputs, config, depth_model=depth_model)
-        if not runtime:
-            runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
-            atomic_write_json(ws.path("runtime.json"), runtime)
         checkpoint = ws.path("checkpoints", "last.pt" if single else f"segment{suffix}.pt")
         if run.require_checkpoint and k == 0 and not checkpoint.is_file():
             raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
         if checkpoint.is_file():
-            trainer.load(checkpoint)
-            log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, trainer.config.total_steps)
+            try:
+                trainer.load(checkpoint)
+                log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, trainer.config.total_steps)
+            except DamagedCheckpoint as exc:
+                if run.require_checkpoint:
+                    raise
+                aside = checkpoint.with_name(checkpoint.name + ".damaged")
+                os.replace(checkpoint, aside)
+                log.warning("optimize: %s; it is kept as %s and the training starts again from step 0", exc,
+                            aside.name)
+        if not runtime:
+            runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
+            atomic_write_json(ws.path("runtime.json"), runtime)
         if not single:
             log.info("optimize: segment %d of %d, frames %d-%d", k + 1, len(ranges), frames.start, frames.stop - 1)
         trainer.train(checkpoint=checkpoint)
@@ -131,14 +146,18 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
         return FinetuneDepth(network.eval(), alignment, ALIGN_CLAMP, **scales)
     network = SmallDepthNet(width=config.depth.residual_width)
     cache = ws / "checkpoints" / cache_name
-    if cache.is_file():
-        network.load_state_dict(torch.load(cache, map_location="cpu", weights_only=True))
-    else:
+    fitted = cache.is_file()
+    try:
+        if fitted:
+            network.load_state_dict(read_checkpoint(cache))
+    except DamagedCheckpoint as exc:
+        log.warning("optimize: %s; fitting the stand-in network again", exc)
+        fitted = False
+    if not fitted:
         error = fit_to_prior(network, inputs.images, inputs.prior, steps=config.depth.prior_fit_steps,
                              seed=config.schedule.seed)
         log.info("fitted the stand-in network to the prior: mean |log error| %.3f", error)
-        with atomic_path(cache) as tmp:
-            torch.save(network.state_dict(), tmp)
+        write_checkpoint(cache, network.state_dict())
     return FinetuneDepth(network, **scales)
 
 
