@@ -145,6 +145,24 @@ def test_long_gap_flow_is_checked_against_and_filled_from_the_chained_gap_1_flow
         assert (filled_error[filled_valid & static] > 3).mean() < 0.02, f"seed {seed}: {(i, j)}"
 
 
+def test_a_chain_check_stopped_between_a_pairs_two_files_finishes_as_an_uninterrupted_one(room_video_clip,
+                                                                                           tmp_path):
+    """The check rewrites i -> j, then j -> i; a kill between them left j -> i unchecked for good."""
+    import shutil
+
+    from dynadepth.prepare.flow import chain_check
+
+    frames = np.rint(room_video_clip.rgb[:10] * 255).astype(np.uint8)
+    compute_flow(frames, tmp_path / "whole", "dis", gaps=(1, 8))
+    shutil.copytree(tmp_path / "whole", tmp_path / "cut")
+    direct = DISFlow()(frames[8], frames[0]), DISFlow()(frames[0], frames[8])  # 8 -> 0 as before its check
+    np.savez(pair_path(tmp_path / "cut", 8, 0), flow=direct[0].astype(np.float16), valid=consistency(*direct))
+    chain_check(tmp_path / "cut", 10, (1, 8))
+    for name in sorted(p.name for p in (tmp_path / "whole").iterdir()):
+        with np.load(tmp_path / "whole" / name) as a, np.load(tmp_path / "cut" / name) as b:
+            assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files), name
+
+
 def test_chains_compose_the_gap_1_flows_and_stop_at_a_missing_pair(tmp_path):
     """A camera panning 1 px right and 0.5 px down a frame: the chain of gap-1 flows over k frames is
     k times that step. Long-gap flows of zero disagree with it and are replaced by it (where the chain

@@ -394,12 +394,13 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
             chains[end] = flow
         return chains
 
-    def todo(i: int, j: int) -> bool:
-        paths = pair_path(out, i, j), pair_path(out, j, i)
-        if not all(p.is_file() for p in paths):
-            return False
-        with np.load(paths[0]) as data:
+    def unchecked(path: Path) -> bool:
+        with np.load(path) as data:
             return "chain_checked" not in data.files
+
+    def todo(i: int, j: int) -> bool:  # either direction still unchecked (a stop can fall between the two)
+        paths = pair_path(out, i, j), pair_path(out, j, i)
+        return all(p.is_file() for p in paths) and any(unchecked(p) for p in paths)
 
     long_gaps = sorted(k for k in set(gaps) if k >= 2)
     pending = {(i, i + k) for k in long_gaps for i in range(n - k) if todo(i, i + k)}
@@ -422,6 +423,8 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
             paths = pair_path(out, i, j), pair_path(out, j, i)
             for (a, b), path, chain, back in (((i, j), paths[0], chains[0], chains[1]),
                                               ((j, i), paths[1], chains[1], chains[0])):
+                if not unchecked(path):  # checked before the stop: the check is not to be applied twice
+                    continue
                 flow, valid = load_flow(out, a, b)
                 agree = valid & (vector_length(flow - chain) <= threshold)
                 if fill:  # where the direct flow fails, a chain that passes its own forward-backward check
