@@ -122,7 +122,7 @@ def kill_at(cmd: list[str], ws: Path, log: Path, trigger: str, at: float, count:
             seen.update(_temporary_files(ws))
             fire = fire or len(seen) >= count
         elif trigger == "mapping":
-            fire = fire or any((ws / "sfm").rglob("mapping_*/task.pkl")) and elapsed >= at
+            fire = fire or (any((ws / "sfm").rglob("mapping_*/task.pkl")) and elapsed >= at)
         elif trigger == "checkpoint":
             fire = fire or bool(_temporary_files(ws, only="checkpoints"))
         if fire:
@@ -148,7 +148,7 @@ def read_back(ws: Path) -> list[str]:
                         data[key].sum()
             elif path.suffix == ".json":
                 json.loads(path.read_text())
-        except Exception as exc:  # noqa: BLE001 - any failure to read is what this looks for
+        except Exception as exc:
             bad.append(f"{path.relative_to(ws)} ({type(exc).__name__})")
     return bad
 
@@ -185,12 +185,13 @@ def make_clip(folder: Path, frames: int, seed: int) -> Path:
     return clip_dir / "video.mp4"
 
 
-def plan(kills: int, windows: dict[str, tuple[float, float]], rng: random.Random) -> list[tuple[str, float, int]]:
+def plan(kills: int, windows: dict[str, tuple[float, float]], rng: random.Random,
+         triggers: tuple[str, ...] = TRIGGERS) -> list[tuple[str, float, int]]:
     """(trigger, time, count) of each trial: the triggers in turn, a time trigger's stage in turn."""
     stages = [name for name in ("start-up", *STAGES) if name in windows]
     out, timed = [], 0
     for k in range(kills):
-        trigger = TRIGGERS[k % len(TRIGGERS)]
+        trigger = triggers[k % len(triggers)]
         if trigger == "time":
             a, b = windows[stages[timed % len(stages)]]
             timed += 1
@@ -202,20 +203,23 @@ def plan(kills: int, windows: dict[str, tuple[float, float]], rng: random.Random
     return out
 
 
-def run_trials(video: Path, prior: str, folder: Path, kills: int, seed: int, rerun_limit: float = 600.0) -> dict:
+def run_trials(video: Path, prior: str, folder: Path, kills: int, seed: int, rerun_limit: float = 600.0,
+               triggers: tuple[str, ...] = TRIGGERS, repeat_reference: bool = True) -> dict:
     """The whole benchmark in ``folder``; returns its result (see the module's docstring)."""
     logs = folder / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     reference = folder / "reference"
     shutil.rmtree(reference, ignore_errors=True)
     total, windows = timed_reference(command(video, reference, prior), reference, logs / "reference.log")
-    again = folder / "reference_again"
-    shutil.rmtree(again, ignore_errors=True)
-    subprocess.run(command(video, again, prior), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
-    repeatable = not differences(reference, again)
+    repeatable = None
+    if repeat_reference:
+        again = folder / "reference_again"
+        shutil.rmtree(again, ignore_errors=True)
+        subprocess.run(command(video, again, prior), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+        repeatable = not differences(reference, again)
     rng = random.Random(seed)
     trials = []
-    for k, (trigger, at, count) in enumerate(plan(kills, windows, rng)):
+    for k, (trigger, at, count) in enumerate(plan(kills, windows, rng, triggers)):
         ws = folder / f"trial_{k:03d}"
         shutil.rmtree(ws, ignore_errors=True)
         log = logs / f"trial_{k:03d}.log"

@@ -1,6 +1,7 @@
 """The whole pre-processing from a video file, then a short optimisation (smoke preset)."""
 
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -321,3 +322,40 @@ def test_a_stage_s_version_reruns_it_and_what_reads_it(room_folder, tmp_path, mo
     assert after["flow"]["fingerprint"] != before["flow"]["fingerprint"]
     assert after["masks"]["fingerprint"] != before["masks"]["fingerprint"]  # it reads the flow
     assert after["prior"]["fingerprint"] == before["prior"]["fingerprint"]  # it reads the frames only
+
+
+@pytest.mark.parametrize("damage", ["truncated flow file", "flow of another shape", "edited cameras.json",
+                                    "flipped byte in the checkpoint"])
+def test_damaged_intermediate_files_are_noticed_and_computed_again_to_the_same_result(room_folder, tmp_path, damage,
+                                                                                      caplog):
+    ws = tmp_path / "ws"
+    args = ["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--flow", "dis", "--cameras", "gt",
+            "--threads", "1"]
+    assert main(args) == 0
+    depth = {p.name: np.load(p)["depth"] for p in sorted((ws / "depth").glob("*.npz"))}
+    flow_file = ws / "flow" / "0002_0003.npz"
+    if damage == "truncated flow file":
+        flow_file.write_bytes(flow_file.read_bytes()[:1000])
+        stage = "flow"
+    elif damage == "flow of another shape":
+        with np.load(flow_file) as data:
+            np.savez(flow_file, flow=data["flow"][:-4], valid=data["valid"][:-4])
+        stage = "flow"
+    elif damage == "edited cameras.json":
+        cams = json.loads((ws / "cameras.json").read_text())
+        cams["frames"][3]["world_from_cam"][0][3] += 0.5
+        (ws / "cameras.json").write_text(json.dumps(cams))
+        stage = "scale"  # the file as the scale stage wrote it (the cameras in the prior's units)
+    else:
+        checkpoint = ws / "checkpoints" / "last.pt"
+        data = bytearray(checkpoint.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        checkpoint.write_bytes(bytes(data))
+        stage = "optimize"
+    caplog.set_level(logging.WARNING, logger="dynadepth")
+    assert main(args) == 0
+    assert f"stage {stage}: 1 of its files changed or went missing" in caplog.text
+    for name, value in depth.items():
+        np.testing.assert_array_equal(np.load(ws / "depth" / name)["depth"], value, err_msg=name)
+    caplog.clear()
+    assert main(args) == 0 and "changed or went missing" not in caplog.text  # the new files' digests recorded

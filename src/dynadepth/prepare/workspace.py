@@ -39,6 +39,14 @@ OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras"
 """What each stage writes, relative to the workspace (removed when the stage starts over)."""
 
 
+REWRITES = {"scale": [("cameras", "cameras.json")]}
+"""Files of an earlier stage that a stage writes again (the cameras in the prior's units): from its start on,
+that stage's record, not the first one's, holds their digests."""
+
+UNVERIFIED_SUFFIXES = (".log",)
+"""Outputs left out of the digests: logs that later runs append to."""
+
+
 PREPROCESSING = (*(path for stage in STAGES[:-1] for path in OUTPUTS[stage]), "stages.json")
 """What every stage before optimize writes, and the stage record: what a second workspace can share."""
 
@@ -204,12 +212,16 @@ class Workspace:
         # A stage it reads was recomputed with the same settings (--force, or that stage had been
         # interrupted): the fingerprint cannot tell, but this stage's outputs were made from the old results.
         recomputed = [a for a in after if a in self.computed]
-        if self.is_done(name, key) and not recomputed:
+        damaged = self.changed_outputs(name) if self.is_done(name, key) and not recomputed else []
+        if self.is_done(name, key) and not recomputed and not damaged:
             log.info("stage %s: up to date, skipped", name)
             yield False
             return
-        if entry.get("fingerprint") != key or recomputed:
-            if recomputed and entry:
+        if entry.get("fingerprint") != key or recomputed or damaged:
+            if damaged:
+                log.warning("stage %s: %d of its files changed or went missing since it finished (%s); computing it "
+                            "again", name, len(damaged), ", ".join(damaged[:3]) + (", ..." if len(damaged) > 3 else ""))
+            elif recomputed and entry:
                 log.info("stage %s: %s recomputed, starting over", name, ", ".join(recomputed))
             elif entry:
                 log.info("stage %s: settings or inputs changed, starting over", name)
@@ -218,13 +230,39 @@ class Workspace:
             log.info("stage %s: continuing an interrupted run", name)
         self.record[name] = {"fingerprint": key, "finished": False, "settings": settings} | (
             {"notes": notes} if notes else {})
+        for owner, rel in REWRITES.get(name, []):  # about to be written again: verified with this stage's outputs
+            self.record.get(owner, {}).get("outputs", {}).pop(rel, None)
         self._save()
         start = time.perf_counter()
         yield True
         self.computed.add(name)
-        self.record[name] |= {"finished": True, "seconds": round(time.perf_counter() - start, 2)}
+        outputs = self.output_digests(name)
+        self.record[name] |= {"finished": True, "seconds": round(time.perf_counter() - start, 2), "outputs": outputs}
         self._save()
         log.info("stage %s: done in %.1f s", name, self.record[name]["seconds"])
+
+    def output_digests(self, name: str) -> dict[str, str]:
+        """Each file stage ``name`` wrote (its OUTPUTS and what it writes again, REWRITES) with its digest."""
+        files = []
+        for rel in [*OUTPUTS[name], *(r for _, r in REWRITES.get(name, []))]:
+            target = self.root / rel
+            if target.is_file():
+                files.append(target)
+            elif target.is_dir():
+                files += sorted(p for p in target.rglob("*") if p.is_file() and not p.name.startswith("."))
+        return {str(p.relative_to(self.root)): file_digest(p) for p in files
+                if not p.name.endswith(UNVERIFIED_SUFFIXES)}
+
+    def changed_outputs(self, name: str) -> list[str]:
+        """The files a finished stage recorded whose bytes differ now or that are gone (empty for a record of
+        an earlier version, which kept no digests)."""
+        recorded = self.record.get(name, {}).get("outputs") or {}
+        changed = []
+        for rel, digest in recorded.items():
+            path = self.root / rel
+            if not path.is_file() or file_digest(path) != digest:
+                changed.append(rel)
+        return changed
 
     def clear(self, name: str) -> None:
         """Remove what stage ``name`` wrote."""
