@@ -20,7 +20,7 @@ from dynadepth.prepare import camera_motion, priors
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare.frames import input_kind
-from dynadepth.prepare.workspace import STAGES, Workspace, locked, remove_temporary_files
+from dynadepth.prepare.workspace import STAGES, Workspace, expected_bytes, locked, remove_temporary_files
 from dynadepth.progress import log_to_file
 from dynadepth.stages import cameras, flow, frames, masks, optimize, prior, scale
 from dynadepth.stages.base import Run, RunOptions, Stage
@@ -112,6 +112,10 @@ def _run_locked(source: Path, ws: Workspace, config: TrainConfig, preset: str, r
         with ws.stage(stage.name, stage.fingerprinted(state), after=stage.after(state), notes=notes) as todo:
             if todo:
                 stage.compute(state)
+        if stage.name == "frames":
+            n, (height, width) = len(state.meta["frames"]), state.size
+            ws.expected_bytes = expected_bytes(n, height, width, 2 * len(flow_io.frame_pairs(n, state.gaps)))
+            ws.check_space()
         if stage.name == options.until:
             break
     if options.until not in (None, "optimize"):

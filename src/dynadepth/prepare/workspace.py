@@ -51,6 +51,56 @@ PREPROCESSING = (*(path for stage in STAGES[:-1] for path in OUTPUTS[stage]), "s
 """What every stage before optimize writes, and the stage record: what a second workspace can share."""
 
 
+class DiskFull(OSError):
+    """The workspace's disk filled while a stage wrote."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+BYTES_PER_PIXEL = {"frames": 3.0, "flow": 5.5, "prior": 4.5, "prior_aligned": 4.0, "masks": 0.3, "depth": 4.0,
+                   "scene_flow": 12.0, "disparity": 2.0, "preview": 1.5}
+"""Bytes each stage's files take per pixel of a frame (flow: of a frame pair), rounded up from a 16-frame room
+at 128x224 (flow 5.1, scene flow 10.9, the prior 4.1, depth 3.4, PNG frames 1.7: real footage compresses worse)."""
+SFM_BYTES_PER_PIXEL, SFM_BYTES_PER_FRAME_MAX = 14.0, 2.5e6  # SIFT features and matches: 13.5 B/px there, capped
+CHECKPOINT_BYTES = 4e6  # the scene-flow MLP and its optimiser's moments, and the depth model's (more when fine-tuned)
+FULL_MARGIN = 4 << 20
+"""Free bytes below which a failed write is put down to a full disk (whatever error the writer raised)."""
+
+
+def expected_bytes(frames: int, height: int, width: int, pairs: int) -> int:
+    """About how many bytes a workspace of ``frames`` frames of ``height`` x ``width`` with ``pairs`` flow pairs
+    (both directions) takes when every stage has finished (BYTES_PER_PIXEL)."""
+    pixels = height * width
+    per_frame = sum(v for k, v in BYTES_PER_PIXEL.items() if k != "flow") * pixels
+    sfm = min(SFM_BYTES_PER_PIXEL * pixels, SFM_BYTES_PER_FRAME_MAX)
+    return int(frames * (per_frame + sfm) + pairs * BYTES_PER_PIXEL["flow"] * pixels + CHECKPOINT_BYTES)
+
+
+def folder_bytes(root: Path) -> int:
+    """Bytes of the files under ``root``."""
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def megabytes(n: float) -> str:
+    """A size for a message: 0.4 MB, 12 MB, 3.1 GB."""
+    return f"{n / 1e6:.1f} MB" if n < 1e7 else f"{n / 1e6:.0f} MB" if n < 1e10 else f"{n / 1e9:.1f} GB"
+
+
+def _disk_full(exc: BaseException, root: Path) -> bool:
+    """Whether ``exc`` (or what caused it) is a full disk: ENOSPC / EDQUOT, or the disk has next to no room left
+    (torch, OpenCV and COLMAP report a failed write in their own words)."""
+    seen = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    try:
+        return shutil.disk_usage(root).free < FULL_MARGIN
+    except OSError:
+        return False
+
+
 class WorkspaceBusy(RuntimeError):
     """Another process is running in this workspace."""
 
@@ -183,6 +233,7 @@ class Workspace:
                 self.record = json.loads(self.record_path.read_text())
             except json.JSONDecodeError:
                 log.warning("%s is unreadable; every stage will be recomputed", self.record_path)
+        self.expected_bytes: int | None = None  # what the whole workspace takes, once the frames are known
         self.fingerprints: dict[str, str] = {}
         self.computed: set[str] = set()  # stages (re)computed by this process: what reads them must follow
         if force is not None:  # the forced stage and every later one start over now
@@ -234,12 +285,38 @@ class Workspace:
             self.record.get(owner, {}).get("outputs", {}).pop(rel, None)
         self._save()
         start = time.perf_counter()
-        yield True
+        try:
+            yield True
+        except Exception as exc:
+            if _disk_full(exc, self.root):
+                raise DiskFull(errno.ENOSPC, self._full_message(name, exc)) from exc
+            raise
         self.computed.add(name)
         outputs = self.output_digests(name)
         self.record[name] |= {"finished": True, "seconds": round(time.perf_counter() - start, 2), "outputs": outputs}
         self._save()
         log.info("stage %s: done in %.1f s", name, self.record[name]["seconds"])
+
+    def _full_message(self, name: str, exc: BaseException) -> str:
+        free = shutil.disk_usage(self.root).free
+        have = folder_bytes(self.root)
+        need = ""
+        if self.expected_bytes:
+            more = max(self.expected_bytes - have, 0) + FULL_MARGIN
+            need = (f"; a run of this clip takes about {megabytes(self.expected_bytes)} in all and the workspace "
+                    f"holds {megabytes(have)}: free at least {megabytes(more)}")
+        return (f"{self.root}: the disk is full ({megabytes(free)} free) while the {name} stage wrote ({exc}){need}. "
+                f"Free space there, or move the workspace to a larger disk, and run the same command again: what "
+                f"is finished is kept")
+
+    def check_space(self) -> None:
+        """Warn when the disk has less room than the rest of the run is expected to take."""
+        if not self.expected_bytes:
+            return
+        free, have = shutil.disk_usage(self.root).free, folder_bytes(self.root)
+        if free < self.expected_bytes - have:
+            log.warning("workspace: %s has %s free; the rest of this run is expected to take about %s", self.root,
+                        megabytes(free), megabytes(self.expected_bytes - have))
 
     def output_digests(self, name: str) -> dict[str, str]:
         """Each file stage ``name`` wrote (its OUTPUTS and what it writes again, REWRITES) with its digest."""
