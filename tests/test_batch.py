@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import threading
 import time
 
@@ -81,7 +80,19 @@ def test_the_cli_refuses_bad_run_options_before_starting(clips, tmp_path, capsys
     assert not (tmp_path / "out" / "room").exists()
 
 
-def test_a_killed_worker_s_clip_finishes_from_its_checkpoint(clips, tmp_path, ray_cluster):
+def _worker_pid(ws, deadline: float) -> int | None:
+    """The process running the clip: the one whose pid its workspace's lock file names (no match by name,
+    which could hit another run's worker)."""
+    while time.time() < deadline:
+        try:
+            return int(json.loads((ws / ".lock").read_text())["pid"])
+        except (OSError, ValueError, KeyError):
+            time.sleep(0.05)
+    return None
+
+
+@pytest.mark.parametrize("how, when", [("SIGKILL", "training"), ("SIGTERM", "training"), ("SIGTERM", "start")])
+def test_a_killed_or_preempted_worker_s_clip_finishes_from_what_it_left(clips, tmp_path, ray_cluster, how, when):
     from dynadepth.batch import batch
     from dynadepth.cli import run_clip
 
@@ -91,21 +102,22 @@ def test_a_killed_worker_s_clip_finishes_from_its_checkpoint(clips, tmp_path, ra
     worker = threading.Thread(
         target=lambda: result.update(rows=batch([clips / "room"], out, args, run_clip, retries=2)))
     worker.start()
-    checkpoint = out / "room" / "checkpoints" / "last.pt"
     deadline = time.time() + 240
-    while not checkpoint.is_file() and time.time() < deadline and worker.is_alive():
-        time.sleep(0.2)
-    assert checkpoint.is_file(), "the optimisation never wrote a checkpoint"
-    pids = subprocess.run(["pgrep", "-f", "ray::_call"], capture_output=True, text=True).stdout.split()
-    assert pids, "no Ray worker running the clip"
-    for pid in pids:
-        os.kill(int(pid), signal.SIGKILL)
+    checkpoint = out / "room" / "checkpoints" / "last.pt"
+    if when == "training":
+        while not checkpoint.is_file() and time.time() < deadline and worker.is_alive():
+            time.sleep(0.2)
+        assert checkpoint.is_file(), "the optimisation never wrote a checkpoint"
+    pid = _worker_pid(out / "room", deadline)
+    assert pid is not None and pid != os.getpid(), "no worker running the clip"
+    os.kill(pid, getattr(signal, how))
     worker.join(timeout=600)
     assert not worker.is_alive()
     row = result["rows"][0]
     assert row["status"] == "done", row
     log = (out / "room" / "run.log").read_text()
-    assert "resuming from" in log  # the retry continued the killed run's optimisation
+    if when == "training":
+        assert "resuming from" in log  # the retry continued the stopped run's optimisation
     history = json.loads((out / "room" / "loss_curves.json").read_text())
     assert [h["step"] for h in history] == list(range(1, len(history) + 1))  # every step once, none lost or twice
 

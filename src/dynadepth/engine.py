@@ -82,14 +82,25 @@ def _call(function: Callable, args: tuple, threads: int, level: int) -> dict:
     logging.getLogger().setLevel(level)
     set_threads(max(1, threads))
     start = time.perf_counter()
+    main = threading.current_thread() is threading.main_thread()
+    # SIGTERM (a scheduler preempting the worker) stops the task as Ctrl-C would: at once between stages,
+    # at the next step with a checkpoint inside the training (its own handler); the driver starts it again
+    previous = signal.signal(signal.SIGTERM, _stop_task) if main else None
     try:
         result = function(*args) or {}
     except BaseException as exc:
-        if isinstance(exc, KeyboardInterrupt):
+        if isinstance(exc, KeyboardInterrupt | SystemExit):
             return {"status": "interrupted", "seconds": time.perf_counter() - start}
         return {"status": "failed", "error": f"{type(exc).__name__}: {exc}".splitlines()[0],
                 "traceback": traceback.format_exc(), "seconds": time.perf_counter() - start}
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
     return {"status": "done", "seconds": time.perf_counter() - start} | result
+
+
+def _stop_task(signum, frame) -> None:
+    raise KeyboardInterrupt(f"{signal.Signals(signum).name}")
 
 
 def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], what: str = "tasks",
@@ -101,11 +112,15 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], wh
     remote = ray.remote(_call)
     level = logging.getLogger().getEffectiveLevel()
     pending = {}
+    restarts: dict[int, int] = {}  # a task's restarts after its worker was stopped (SIGTERM, preemption)
     tasks = list(tasks)
+
+    def submit(task: Task):
+        return remote.options(num_cpus=task.cpus, num_gpus=task.gpus, max_retries=task.retries,
+                              retry_exceptions=False).remote(task.function, task.args, int(task.cpus), level)
+
     for task in tasks:
-        ref = remote.options(num_cpus=task.cpus, num_gpus=task.gpus, max_retries=task.retries,
-                             retry_exceptions=False).remote(task.function, task.args, int(task.cpus), level)
-        pending[ref] = task
+        pending[submit(task)] = task
     bar = Progress(what, len(tasks), unit, log)
     try:
         while pending:
@@ -117,6 +132,15 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], wh
                 except Exception as exc:  # the worker died more often than the retries allow
                     result = {"status": "failed", "error": f"worker failed: {type(exc).__name__}: "
                               f"{str(exc).splitlines()[0] if str(exc) else ''}"}
+                # Interrupted while this process did not ask it to stop: its worker was sent SIGTERM or SIGINT
+                # (a scheduler's preemption, a node going down): started again like a killed one.
+                count = restarts.get(id(task), 0)
+                if result.get("status") == "interrupted" and count < task.retries:
+                    restarts[id(task)] = count + 1
+                    log.warning("%s: its worker was stopped; starting it again (%d of %d), from its checkpoints",
+                                task.key, count + 1, task.retries)
+                    pending[submit(task)] = task
+                    continue
                 on_result(task, result)
                 bar.update(1, f"{task.key}: {result.get('status')}")
     except KeyboardInterrupt:
