@@ -6,10 +6,11 @@ import json
 import sys
 
 import pytest
+import torch
 
 from dynadepth import doctor
 from dynadepth.cli import main
-from dynadepth.runtime import cpu_has_bf16
+from dynadepth.runtime import CACHE_ENV, choose_precision, cpu_has_bf16, set_threads
 
 
 @pytest.fixture
@@ -61,10 +62,31 @@ def test_a_missing_extra_is_named_with_its_pip_line(caches, monkeypatch):
 
 
 def test_the_precision_probe_agrees_with_the_cpu_instructions():
-    probe = doctor.precision_probe()
-    assert probe["fp32_ms"] > 0 and probe["bf16_ms"] > 0
-    if cpu_has_bf16() is False:  # no bf16 kernels: oneDNN emulates it, many times slower
-        assert probe["auto_expected"] == "fp32" and probe["bf16_ms"] > 2 * probe["fp32_ms"], probe
+    """Without bf16 instructions oneDNN emulates bf16 12-25x slower than fp32; with them (AVX512-BF16, AMX) a
+    bf16 matmul is at most about as slow. The best of five probes (another process may share the cores)."""
+    probes = [doctor.precision_probe() for _ in range(5)]
+    ratio = min(p["bf16_ms"] / p["fp32_ms"] for p in probes)
+    if cpu_has_bf16() is False:
+        assert ratio > 2 and all(p["auto_expected"] == "fp32" for p in probes if p["bf16_ms"] > 2 * p["fp32_ms"]), \
+            probes
+    elif cpu_has_bf16():
+        assert ratio < 2, probes
+
+
+def test_the_precision_choices_runs_cached_today_are_listed(tmp_path, monkeypatch):
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))
+
+    def work(bf16: bool, fraction: float) -> None:
+        torch.ones(8, 8, requires_grad=True).sum().backward()
+
+    assert doctor.cached_precision() == []
+    set_threads(None)
+    choose_precision({"mlp": "auto"}, {"mlp": work}, torch.device("cpu"), "mlp 1x8 width 8")
+    monkeypatch.setattr("dynadepth.runtime.machine_busy", lambda: 0.0)
+    monkeypatch.setattr("dynadepth.runtime.steal_share", lambda before: 0.0)
+    choose_precision({"mlp": "auto"}, {"mlp": work}, torch.device("cpu"), "mlp 1x8 width 8")
+    listed = doctor.cached_precision()
+    assert len(listed) == 1 and listed[0]["for"].endswith("mlp 1x8 width 8 | mlp=auto"), listed
 
 
 def test_the_cli_prints_json_and_warns_of_low_disk(caches, capsys, monkeypatch):

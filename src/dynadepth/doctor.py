@@ -22,7 +22,7 @@ from dynadepth import __version__
 from dynadepth.extras import EXTRAS, available, install_hint
 from dynadepth.io.errors import FormatError
 from dynadepth.model.onnx_torch import convert
-from dynadepth.runtime import BF16_WIN, _read_cache, available_cores, cache_dir, cpu_has_bf16, cpu_model
+from dynadepth.runtime import BF16_WIN, _read_cache, available_cores, cache_dir, cache_prefix, cpu_has_bf16, cpu_model
 
 PACKAGES = ("torch", "torchvision", "numpy", "pycolmap", "av", "opencv-python-headless", "OpenEXR", "onnxruntime",
             "onnxruntime-gpu", "transformers", "timm", "rerun-sdk", "trimesh", "PyYAML", "ray")
@@ -93,8 +93,8 @@ def precision_probe() -> dict:
 
 def cached_precision() -> list[dict]:
     """The precision choices earlier runs measured on this CPU with this torch (dynadepth's cache)."""
-    prefix = f"{cpu_model()} | {torch.backends.cpu.get_cpu_capability()} | torch {torch.__version__} |"
-    return [{"key": key, "for": " | ".join(key.split(" | ")[4:]), "mlp_bf16": value.get("mlp_bf16"),
+    prefix = cache_prefix() + " | "
+    return [{"key": key, "for": key[len(prefix):], "mlp_bf16": value.get("mlp_bf16"),
              "depth_bf16": value.get("depth_bf16"),
              "threads": value.get("threads")} for key, value in _read_cache().items() if key.startswith(prefix)]
 

@@ -265,9 +265,7 @@ def choose_precision(requested: dict[str, str], workloads: dict[str, Workload], 
         return Precision(requested.get("mlp") == "true", requested.get("depth") == "true", torch.get_num_threads(),
                          "cpu", "forced", {})
     info = machine_info("cpu")
-    key = " | ".join([f"v{CACHE_VERSION}", info["cpu_model"], info["cpu_capability"], f"torch {info['torch']}",
-                      f"cores {info['cores']}",
-                      f"threads {explicit_threads() or 'auto'}", shape_key,
+    key = " | ".join([cache_prefix(info), f"threads {explicit_threads() or 'auto'}", shape_key,
                       ",".join(f"{n}={requested[n]}" for n in names)])
     cached = _read_cache().get(key)
     if cached is not None:
@@ -374,6 +372,14 @@ def steal_share(since: tuple[int, int] | None, now: tuple[int, int] | None = Non
     if since is None or now is None or now[1] <= since[1]:
         return None
     return (now[0] - since[0]) / (now[1] - since[1])
+
+
+def cache_prefix(info: dict | None = None) -> str:
+    """What every precision cache key of this machine (``info``: :func:`machine_info`) starts with: the cache's
+    version, the CPU and its capability, torch, the cores."""
+    info = info or machine_info("cpu")
+    return " | ".join([f"v{CACHE_VERSION}", info["cpu_model"], info["cpu_capability"], f"torch {info['torch']}",
+                       f"cores {info['cores']}"])
 
 
 def _cache_file() -> Path:
