@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import random
+import sys
 
 import pytest
 
@@ -43,11 +44,25 @@ def _threads_back():
     set_threads(None)
 
 
+_SEED: list[int] = []  # the run's seed, once a test asked for it
+
+
 @pytest.fixture(scope="session")
 def seed() -> int:
     value = _fresh_seed()
+    _SEED.append(value)
     print(f"\nsynthetic scene seed for this run: {value} (replay with DYNADEPTH_TEST_SEED={value})")
     return value
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Every failing test's report names the run's seed (a seeded fixture may have been made for another test,
+    so its own captured output would not show it)."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.failed and _SEED:
+        report.sections.append(("synthetic scene seed", f"{_SEED[0]} (replay with DYNADEPTH_TEST_SEED={_SEED[0]})"))
 
 
 @pytest.fixture(scope="session")
@@ -171,9 +186,25 @@ def _ci() -> bool:
     return os.environ.get("CI", "").lower() == "true"
 
 
+_SKIPPED = pytest.StashKey[list]()
+
+
 def pytest_collection_modifyitems(config, items):
     config.stash[_ALLOWED_IDS] = {item.nodeid for item in items
                                   if any(item.get_closest_marker(m) for m in ALLOWED_SKIPS)}
+
+
+_CONFIG: list = []
+
+
+def pytest_configure(config):
+    _CONFIG[:] = [config]
+
+
+def pytest_runtest_logreport(report):
+    """Skips collected here, not from the terminal reporter (which ``-p no:terminal`` takes away)."""
+    if report.skipped:
+        _CONFIG[0].stash.setdefault(_SKIPPED, []).append(report)
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -181,13 +212,15 @@ def pytest_sessionfinish(session, exitstatus):
     than a GPU test fails the run, naming what was missing."""
     if not _ci():
         return
-    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
-    if reporter is None:
-        return
     allowed = session.config.stash.get(_ALLOWED_IDS, set())
-    skipped = [r for r in reporter.stats.get("skipped", []) if r.nodeid not in allowed]
+    skipped = [r for r in session.config.stash.get(_SKIPPED, []) if r.nodeid not in allowed]
     if skipped:
+        reporter = session.config.pluginmanager.get_plugin("terminalreporter")
         for r in skipped:
             reason = r.longrepr[2] if isinstance(r.longrepr, tuple) else str(r.longrepr)
-            reporter.write_line(f"CI=true: skipped without a GPU reason: {r.nodeid}: {reason}", red=True)
+            line = f"CI=true: skipped without a GPU reason: {r.nodeid}: {reason}"
+            if reporter is not None:
+                reporter.write_line(line, red=True)
+            else:
+                sys.stderr.write(line + "\n")
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
