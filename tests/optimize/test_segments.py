@@ -76,5 +76,8 @@ def test_a_clip_cut_into_two_segments_gives_every_output(room_folder, tmp_path):
     curves = json.loads((ws / "loss_curves.json").read_text())
     assert {r["segment"] for r in curves} == {0, 1}
     one, two = (metrics[n]["final"]["full"]["l1_rel"] for n in ("one", "two"))
-    assert two < 1.5 * one + 0.02
+    init = metrics["two"]["init"]["full"]["l1_rel"]
+    # the short training moves L1 rel by under 0.001 here (0.23-0.27 at seeds 1-4): a seam that mixed up
+    # frames or segments' scales would show beyond these bounds (one segment's depth 10% off: +2%)
+    assert two <= 1.01 * one and two <= 1.005 * init, f"one segment {one:.4f}, two {two:.4f}, prior {init:.4f}"
     assert metrics["two"]["final"]["full"]["l1_rel"] != metrics["two"]["init"]["full"]["l1_rel"]  # trained
