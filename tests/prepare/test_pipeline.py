@@ -46,7 +46,16 @@ def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_fol
     c = float(np.mean(ratios))
     assert abs(errors["scale"] * c - 1) < 0.03, f"seed {seed}: prior/true {c:.3f}, alignment {errors['scale']:.3f}"
     metrics = json.loads((ws / "metrics.json").read_text())
-    assert {"full", "dynamic", "static"} <= set(metrics["final"]) and metrics["final"]["full"]["l1_rel"] > 0
+    assert {"full", "dynamic", "static"} <= set(metrics["final"])
+    # the reported errors are those of the depth files against the exact depth, recomputed here: one median
+    # scale for the clip, means over the pooled pixels of each region
+    pred = np.stack([np.load(ws / "depth" / f"{name}.npz")["depth"] for name in cams.names]).astype(np.float64)
+    truth = clip.depth.astype(np.float64)
+    scale = np.median(truth / pred)
+    error = np.abs(scale * pred - truth) / truth
+    for region, mask in (("full", np.ones_like(clip.dynamic_mask)), ("dynamic", clip.dynamic_mask),
+                         ("static", ~clip.dynamic_mask)):
+        assert metrics["final"][region]["l1_rel"] == pytest.approx(error[mask].mean(), rel=1e-4), region
     assert metrics["cameras"] == "sfm" and metrics["flow"] == "dis" and metrics["precision"] == runtime["precision"]
     depth = np.load(ws / "depth" / "frame_0003.npz")["depth"]
     assert depth.shape == (128, 224) and np.all(depth > 0)
@@ -299,7 +308,8 @@ def test_scene_flow_is_scored_against_the_exact_one(room_folder, tmp_path):
     ws = tmp_path / "mlp"
     assert main(["run", str(room_folder), "-o", str(ws), "--preset", "smoke"]) == 0
     flow = json.loads((ws / "metrics.json").read_text())["scene_flow"]
-    assert flow["gap_1"]["static"] > 0 and np.isfinite(flow["gap_8"]["moving"])
+    for gap in flow.values():  # moving points carried about as far as no motion at all, static ones barely moved
+        assert 0 < gap["static"] < 0.3 * gap["true_motion"] and gap["moving_relative"] < 1.05, flow
 
 
 def test_a_stage_s_version_reruns_it_and_what_reads_it(room_folder, tmp_path, monkeypatch):
