@@ -1,3 +1,5 @@
+import logging
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -116,3 +118,29 @@ def test_the_trajectory_error_is_the_standard_one(seed):
     assert ours["ate_rmse"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6), f"seed {seed}"
     assert ours["ate_rmse"] > 0.02  # the noise shows
     assert ours["scale"] == pytest.approx(1 / 2.5, rel=0.05)
+
+
+def test_a_tum_trajectory_is_matched_by_time_and_frames_without_a_pose_are_named(tmp_path, caplog):
+    cams = _trajectory()
+    n = len(cams)
+    times = [i / 30 for i in range(n)]
+    # the same number of poses as frames, but one before the clip and none for frame 3: matched by position,
+    # every frame from 3 on would get its predecessor's pose
+    rows = [(-1 / 30, cams.world_from_cam[0])] + [(t + 0.004, cams.world_from_cam[i]) for i, t in enumerate(times)
+                                                   if i != 3]
+    lines = []
+    for t, pose in rows:
+        q = Rotation.from_matrix(pose[:3, :3]).as_quat()
+        lines.append(" ".join(f"{v:.9f}" for v in (t, *pose[:3, 3], *q)))
+    path = tmp_path / "groundtruth.txt"
+    path.write_text("\n".join(lines) + "\n")
+    assert len(rows) == n
+    caplog.set_level(logging.WARNING)
+    back = load_tum(path, cams.names, times, cams.K[0], (96, 128))
+    keep = [i for i in range(n) if i != 3]
+    np.testing.assert_allclose(back.world_from_cam[keep], cams.world_from_cam[keep], atol=1e-7)
+    assert list(np.flatnonzero(~back.registered)) == [3] and cams.names[3] in caplog.text
+    between = 0.5 * (cams.world_from_cam[2, :3, 3] + cams.world_from_cam[4, :3, 3])
+    np.testing.assert_allclose(back.world_from_cam[3, :3, 3], between, atol=1e-7)  # interpolated
+    with pytest.raises(FormatError, match="no pose within"):  # another clock altogether
+        load_tum(path, cams.names, [1e9 + t for t in times], cams.K[0], (96, 128))

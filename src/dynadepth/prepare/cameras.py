@@ -259,8 +259,15 @@ def from_reconstruction(recon, names: list[str], source: str, source_stems: list
     return fill_unregistered(cams) if registered.any() else cams
 
 
+TUM_TOLERANCE = 0.02
+"""Seconds between a frame's time and the trajectory's nearest pose within which they are matched (the TUM
+benchmark's own association tolerance)."""
+
+
 def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | None, size: tuple[int, int]) -> Cameras:
-    """A TUM trajectory: one ``timestamp tx ty tz qx qy qz qw`` line per pose (camera-to-world)."""
+    """A TUM trajectory: one ``timestamp tx ty tz qx qy qz qw`` line per pose (camera-to-world), each frame
+    given the pose nearest its time (``times``, s) within TUM_TOLERANCE; frames with none are interpolated
+    (registered False: the ends trimmed by the cameras stage) and named in a warning."""
     if K is None:
         raise ValueError(f"--cameras {path}: a TUM trajectory has no intrinsics; add --intrinsics fx,fy,cx,cy")
     rows = []
@@ -276,16 +283,26 @@ def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | N
     if not rows:
         raise FormatError(path, "no poses", "TUM format is 'timestamp tx ty tz qx qy qz qw'")
     data = np.array(rows)
-    if len(data) == len(names):
-        chosen = data
-    else:  # match by timestamp (frames named by their time, as TUM's rgb/ files are)
-        stamps = np.array(times)
-        chosen = data[[int(np.argmin(np.abs(data[:, 0] - t))) for t in stamps]]
+    stamps = np.asarray(times, float)
+    nearest = np.array([int(np.argmin(np.abs(data[:, 0] - t))) for t in stamps])
+    matched = np.abs(data[nearest, 0] - stamps) <= TUM_TOLERANCE
+    if not matched.any():
+        raise FormatError(path, f"no pose within {TUM_TOLERANCE} s of any frame: its timestamps run "
+                          f"{data[0, 0]:.3f}-{data[-1, 0]:.3f}, the frames' {stamps.min():.3f}-{stamps.max():.3f}",
+                          "the frames' times are their file names' numbers (TUM's rgb/ files) or their times in the "
+                          "video in seconds: write the trajectory with the same clock")
+    if not matched.all():
+        log.warning("cameras: %s has no pose within %g s of %d of %d frames (%s); they are interpolated between "
+                    "their neighbours (or trimmed at the ends)", path, TUM_TOLERANCE, int((~matched).sum()),
+                    len(names), ", ".join(np.array(names)[~matched][:5]) + (", ..." if (~matched).sum() > 5 else ""))
+    chosen = data[nearest]
     poses = np.repeat(np.eye(4)[None], len(chosen), axis=0)
     poses[:, :3, :3] = Rotation.from_quat(chosen[:, 4:8]).as_matrix()
     poses[:, :3, 3] = chosen[:, 1:4]
     height, width = size
-    return Cameras(np.repeat(K[None], len(names), axis=0), poses, list(names), width, height, source=f"tum:{path}")
+    cams = Cameras(np.repeat(K[None], len(names), axis=0), poses, list(names), width, height, registered=matched,
+                   source=f"tum:{path}")
+    return fill_unregistered(cams)
 
 
 def fill_unregistered(cams: Cameras) -> Cameras:
