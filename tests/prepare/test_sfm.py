@@ -3,6 +3,7 @@ import dataclasses
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import sqlite3
@@ -288,6 +289,19 @@ def room_mapping(room_video_clip, tmp_path):
     database = sfm._feature_database(job.frames_dir, [f"{n}.png" for n in names], clip.dynamic_mask, job.work,
                                      sfm._reader_options(clip.K[0], None, (0.0, 0.0)), 1)
     return job, database
+
+
+def test_the_mapping_writes_progress_lines_of_the_frames_registered(room_mapping, tmp_path, monkeypatch, caplog):
+    from dynadepth import progress
+
+    monkeypatch.setattr(progress, "PROGRESS_SECONDS", 0.2)  # a line every 0.2 s instead of 30
+    caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
+    job, database = room_mapping
+    recon = sfm._best_mapping(job, database, tmp_path / "all", refine_focal=False)
+    line = r"cameras \(SfM mapping\): (\d+) / " + str(len(job.names)) + r" frames registered, .* elapsed, about "
+    counts = [int(m) for m in re.findall(line, caplog.text)]
+    assert counts, caplog.text
+    assert counts == sorted(counts) and 2 <= counts[-1] <= recon.num_reg_images()
 
 
 def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(room_mapping, tmp_path, monkeypatch,

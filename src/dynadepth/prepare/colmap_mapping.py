@@ -5,7 +5,8 @@ mapper's steps, and a mapping from a poor initial pair spends tens of seconds in
 that fail (the 60-frame synthetic room: stopped at 26 s, it ran to 51 s). The task is a pickle of
 ``{"database", "images", "output", "options", "parent"}``; COLMAP writes the models it keeps to
 output/0, output/1, ... and its log to this process's stderr; an exception's message goes to
-output/error.txt (exit status 1). The process ends when its parent does.
+output/error.txt (exit status 1), and how many frames it has registered so far to output/registered.txt.
+The process ends when its parent does.
 
     python -m dynadepth.prepare.colmap_mapping TASK.pkl
 """
@@ -19,6 +20,9 @@ import sys
 import threading
 import time
 from pathlib import Path
+
+PROGRESS_FILE = "registered.txt"
+"""In a mapping's output folder: how many frames it has registered so far (rewritten as it grows)."""
 
 
 def _end_with(parent: int) -> None:
@@ -34,7 +38,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import pycolmap
 
-        pycolmap.incremental_mapping(task["database"], task["images"], task["output"], task["options"])
+        registered = [0]
+        progress = Path(task["output"]) / PROGRESS_FILE
+
+        def count(images: int) -> None:  # how far this mapping got, for the parent's progress lines
+            registered[0] += images
+            temporary = progress.with_suffix(".tmp")
+            temporary.write_text(str(registered[0]))
+            os.replace(temporary, progress)
+
+        pycolmap.incremental_mapping(task["database"], task["images"], task["output"], task["options"],
+                                     initial_image_pair_callback=lambda: count(2),
+                                     next_image_callback=lambda: count(1))
     except Exception as exc:  # a forced initial pair COLMAP cannot start from, among others
         (Path(task["output"]) / "error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
         return 1

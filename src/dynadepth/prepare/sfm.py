@@ -30,7 +30,9 @@ import numpy as np
 from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.images import read_image
 from dynadepth.prepare.cameras import Cameras, from_colmap, from_reconstruction, to_colmap
+from dynadepth.prepare.colmap_mapping import PROGRESS_FILE
 from dynadepth.prepare.flow import load_flow
+from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
 
@@ -565,6 +567,7 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
     stopped: list[int] = []  # the forced pairs' mappings ended at the bound
     own_seconds, bound = None, None
     colmap_log_path = job.work / "colmap.log"
+    bar = Progress("cameras (SfM mapping)", len(job.names), "frames registered", log)
     with open(colmap_log_path, "a") as colmap_output:
         try:
             while waiting or running:
@@ -573,6 +576,9 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
                     running[k] = (_start_mapping(job, database, work / f"mapping_{k}", pair, refine_focal,
                                                  colmap_output), time.monotonic())
                 time.sleep(0.05)
+                most = max((_registered_so_far(work / f"mapping_{k}") for k in running), default=0)
+                bar.update(max(min(most, len(job.names)) - bar.done, 0),
+                           f"{len(results)} of {len(pairs)} initial pairs mapped")
                 for k, (process, started) in list(running.items()):
                     if process.poll() is None:
                         if bound is not None and time.monotonic() - started > bound:
@@ -593,6 +599,7 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
             for process, _ in running.values():
                 process.kill()
                 process.wait()
+            bar.__exit__()
     for k in stopped:
         log.info("sfm: the mapping from initial pair %s stopped after %.0f s (%gx COLMAP's own, %.1f s)", pairs[k],
                  bound, FORCED_PAIR_FACTOR, own_seconds)
@@ -607,6 +614,14 @@ def _best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
             if best_key is None or key > best_key:
                 best, best_key = recon, key
     return best
+
+
+def _registered_so_far(out: Path) -> int:
+    """How many frames a running mapping has registered (its progress file; 0 before the first)."""
+    try:
+        return int((out / PROGRESS_FILE).read_text())
+    except (OSError, ValueError):
+        return 0
 
 
 def _start_mapping(job: SfMJob, database: Path, out: Path, pair: tuple[int, int] | None, refine_focal: bool,
