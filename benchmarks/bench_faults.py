@@ -10,8 +10,9 @@ run is made twice (the result must repeat to the bit) and timed stage by stage. 
 the same command on an empty workspace and kills its whole process group with SIGKILL, as a crash or a
 power cut would, at one of these moments, in turn:
 
-- ``time``: a random moment inside one stage (the stages taken in turn, and the start-up before them),
-  from the uninterrupted run's timing;
+- ``time``: a random moment inside one stage (the stages taken in turn, and the start-up before them): once
+  the workspace's record shows that stage running, after a random part of its length in the uninterrupted
+  run;
 - ``write``: the moment a temporary file of an atomic write appears (an output or a checkpoint being
   written), after a random number of earlier ones;
 - ``mapping``: while a COLMAP mapping process runs (WS/sfm/mapping_*);
@@ -107,17 +108,22 @@ def _temporary_files(ws: Path, only: str | None = None) -> list[Path]:
     return found
 
 
-def kill_at(cmd: list[str], ws: Path, log: Path, trigger: str, at: float, count: int, limit: float) -> dict:
-    """Start ``cmd`` on ``ws`` and SIGKILL its process group at the moment (``trigger``: time ``at`` s after
-    the start; the ``count``-th temporary file; a COLMAP mapping; a checkpoint write). Returns what happened."""
+def kill_at(cmd: list[str], ws: Path, log: Path, trigger: str, at: float, count: int, limit: float,
+            stage: str = "start-up") -> dict:
+    """Start ``cmd`` on ``ws`` and SIGKILL its process group at the moment (``trigger``: ``at`` s after
+    ``stage`` began; the ``count``-th temporary file; a COLMAP mapping; a checkpoint write). Returns what
+    happened."""
     start = time.monotonic()
     process = _start(cmd, log)
     seen: set[Path] = set()
+    began = start if stage == "start-up" else None
     while process.poll() is None:
         elapsed = time.monotonic() - start
         fire = elapsed > limit
         if trigger == "time":
-            fire = fire or elapsed >= at
+            if began is None and _stage_now(ws) == stage:
+                began = time.monotonic()
+            fire = fire or (began is not None and time.monotonic() - began >= at)
         elif trigger == "write":
             seen.update(_temporary_files(ws))
             fire = fire or len(seen) >= count
@@ -186,20 +192,22 @@ def make_clip(folder: Path, frames: int, seed: int) -> Path:
 
 
 def plan(kills: int, windows: dict[str, tuple[float, float]], rng: random.Random,
-         triggers: tuple[str, ...] = TRIGGERS) -> list[tuple[str, float, int]]:
-    """(trigger, time, count) of each trial: the triggers in turn, a time trigger's stage in turn."""
-    stages = [name for name in ("start-up", *STAGES) if name in windows]
+         triggers: tuple[str, ...] = TRIGGERS) -> list[tuple[str, str, float, int]]:
+    """(trigger, stage, seconds into it, count) of each trial: the triggers in turn, a time trigger's stage in
+    turn (start-up first, then the stages in the order they ran)."""
+    stages = ["start-up", *sorted((k for k in windows if k != "start-up"), key=lambda k: windows[k][0])]
     out, timed = [], 0
     for k in range(kills):
         trigger = triggers[k % len(triggers)]
         if trigger == "time":
-            a, b = windows[stages[timed % len(stages)]]
+            stage = stages[timed % len(stages)]
+            a, b = windows[stage]
             timed += 1
-            out.append((trigger, rng.uniform(a, max(b, a + 0.01)), 0))
+            out.append((trigger, stage, rng.uniform(0.0, max(b - a, 0.0)), 0))
         elif trigger == "mapping":
-            out.append((trigger, rng.uniform(0.0, 0.5), 0))
+            out.append((trigger, "cameras", rng.uniform(0.0, 0.5), 0))
         else:
-            out.append((trigger, 0.0, rng.randint(1, 60)))
+            out.append((trigger, "", 0.0, rng.randint(1, 60)))
     return out
 
 
@@ -207,7 +215,8 @@ def run_trials(video: Path, prior: str, folder: Path, kills: int, seed: int, rer
                triggers: tuple[str, ...] = TRIGGERS, repeat_reference: bool = True) -> dict:
     """The whole benchmark in ``folder``; returns its result (see the module's docstring)."""
     logs = folder / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(logs, ignore_errors=True)
+    logs.mkdir(parents=True)
     reference = folder / "reference"
     shutil.rmtree(reference, ignore_errors=True)
     total, windows = timed_reference(command(video, reference, prior), reference, logs / "reference.log")
@@ -219,12 +228,12 @@ def run_trials(video: Path, prior: str, folder: Path, kills: int, seed: int, rer
         repeatable = not differences(reference, again)
     rng = random.Random(seed)
     trials = []
-    for k, (trigger, at, count) in enumerate(plan(kills, windows, rng, triggers)):
+    for k, (trigger, stage, at, count) in enumerate(plan(kills, windows, rng, triggers)):
         ws = folder / f"trial_{k:03d}"
         shutil.rmtree(ws, ignore_errors=True)
         log = logs / f"trial_{k:03d}.log"
         trial = {"trial": k, "trigger": trigger} | kill_at(command(video, ws, prior), ws, log, trigger, at, count,
-                                                            limit=2 * total + 30)
+                                                            limit=2 * total + 30, stage=stage)
         try:
             rerun = subprocess.run(command(video, ws, prior), stdout=open(log, "ab"), stderr=subprocess.STDOUT,
                                    timeout=rerun_limit, check=False)
