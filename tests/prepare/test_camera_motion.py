@@ -205,3 +205,51 @@ def test_a_given_overlay_mask_and_a_forced_camera_motion_are_followed(pan, pan_f
         run(pan_folder / "video.mp4", tmp_path / "ws2", make_config("smoke"), preset="smoke",
             options=RunOptions(prior=f"folder:{pan_folder / 'prior'}", overlay_mask=str(tmp_path / "missing.png"),
                                until="masks"))
+
+
+def test_a_pan_whose_prior_covers_part_of_the_frame_still_drops_the_translation(pan, pan_flow):
+    """The translation's cost drop is judged on the correspondences both fits use: with the prior defined
+    on the lower 40% of the frame only, comparing a cost over all of them with one over those had kept it."""
+    names = [f"frame_{i + 1:04d}" for i in range(pan.frames)]
+    prior = pan.prior.copy()
+    prior[:, : int(0.6 * SIZE[0])] = 0.0  # no depth there (a relative network's sky, say)
+    cams, record = rotation_cameras(pan_flow, names, SIZE, pan.dynamic_mask, GAPS, "rotating", prior=prior)
+    assert not record["depth_aware"]["translation_kept"], record
+    assert np.abs(cams.world_from_cam[:, :3, 3]).max() == 0.0
+
+
+def test_the_rotation_problems_cost_is_the_one_least_squares_minimises(pan_flow, pan):
+    from dynadepth.prepare import rotation
+
+    corr = rotation._correspondences(pan_flow, pan.frames, GAPS, pan.dynamic_mask, SIZE)
+    problem = rotation._Problem(corr, pan.frames, ((SIZE[1] - 1) / 2, (SIZE[0] - 1) / 2), None, None)
+    x0 = np.concatenate([np.zeros(3 * (pan.frames - 1)), [np.log(200.0)]])
+    x, cost = problem.solve(x0)
+    assert problem.cost(x) == pytest.approx(cost, rel=1e-9) and problem.cost(x0) > cost
+
+
+def test_a_turning_camera_with_non_square_pixels_given_as_intrinsics_gets_its_rotations(tmp_path):
+    """Flow made from a pan-and-tilt's rotations through a K with fy = 1.1 fx (a pure rotation's flow is the
+    homography K R_j^T R_i K^-1, depth-free): the residuals must use fy as the output K does."""
+    from scipy.spatial.transform import Rotation
+
+    frames = 20
+    K = np.array([[150.0, 0.0, 81.0], [0.0, 165.0, 46.0], [0.0, 0.0, 1.0]])
+    ys, xs = np.mgrid[0:SIZE[0], 0:SIZE[1]].astype(np.float64)
+    pixels = np.stack([xs, ys, np.ones_like(xs)], axis=-1)
+    t = np.linspace(0.0, 1.0, frames)[:, None]
+    R = Rotation.from_euler("xyz", np.hstack([12 * t, 20 * t, 3 * t]), degrees=True).as_matrix()
+    truth = np.repeat(np.eye(4)[None], frames, axis=0)
+    truth[:, :3, :3] = R
+    for k in GAPS:
+        for i in range(frames - k):
+            for a, b in ((i, i + k), (i + k, i)):
+                H = K @ R[b].T @ R[a] @ np.linalg.inv(K)
+                moved = pixels @ H.T
+                flow = moved[..., :2] / moved[..., 2:] - pixels[..., :2]
+                save_npz(pair_path(tmp_path, a, b), flow=flow.astype(np.float32), valid=np.ones(SIZE, bool))
+    names = [f"frame_{i + 1:04d}" for i in range(frames)]
+    cams, record = rotation_cameras(tmp_path, names, SIZE, None, GAPS, "rotating", K_hint=K)
+    np.testing.assert_allclose(cams.K[0], K)
+    assert trajectory_errors(cams.world_from_cam, truth)["rotation_error_deg_max"] < 0.05, record
+    assert record["rotation_only"]["median_reprojection_px"] < 0.05, record

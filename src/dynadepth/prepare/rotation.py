@@ -66,9 +66,8 @@ def _correspondences(flow_dir: Path, n: int, gaps: tuple[int, ...], masks: np.nd
             "homographies": homographies}
 
 
-def _initial_rotations(n: int, homographies: dict, f: float, size: tuple[int, int]) -> np.ndarray:
+def _initial_rotations(n: int, homographies: dict, K: np.ndarray) -> np.ndarray:
     """world_from_cam rotations chained from the neighbouring pairs' homographies (R_0 = identity)."""
-    K = centred_K(f, size)
     K_inv = np.linalg.inv(K)
     R = np.repeat(np.eye(3)[None], n, axis=0)
     for i in range(1, n):
@@ -85,11 +84,12 @@ def _initial_rotations(n: int, homographies: dict, f: float, size: tuple[int, in
 
 
 class _Problem:
-    """Reprojection residuals of the correspondences for rotations (+ centres) and a shared focal."""
+    """Reprojection residuals of the correspondences for rotations (+ centres) and a shared focal length
+    (fx; fy = ``aspect`` fx, the given intrinsics' ratio, else square pixels)."""
 
     def __init__(self, corr: dict, n: int, centre: tuple[float, float], depth: np.ndarray | None,
-                 hold_focal: float | None):
-        self.corr, self.n, self.centre, self.hold = corr, n, centre, hold_focal
+                 hold_focal: float | None, aspect: float = 1.0):
+        self.corr, self.n, self.centre, self.hold, self.aspect = corr, n, centre, hold_focal, aspect
         self.depth = depth  # (M,) prior depth at p, or None for rotation only
 
     def unpack(self, x: np.ndarray):
@@ -108,14 +108,15 @@ class _Problem:
         R, c, f = self.unpack(x)
         cx, cy = self.centre
         i, j, p, q = self.corr["i"], self.corr["j"], self.corr["p"], self.corr["q"]
-        rays = np.stack([(p[:, 0] - cx) / f, (p[:, 1] - cy) / f, np.ones(len(p))], axis=1)
+        fy = f * self.aspect
+        rays = np.stack([(p[:, 0] - cx) / f, (p[:, 1] - cy) / fy, np.ones(len(p))], axis=1)
         if self.depth is None:
             world = np.einsum("mab,mb->ma", R[i], rays)
         else:
             world = np.einsum("mab,mb->ma", R[i], rays * self.depth[:, None]) + c[i] - c[j]
         cam = np.einsum("mba,mb->ma", R[j], world)
         z = np.maximum(cam[:, 2], 1e-6)
-        pred = np.stack([f * cam[:, 0] / z + cx, f * cam[:, 1] / z + cy], axis=1)
+        pred = np.stack([f * cam[:, 0] / z + cx, fy * cam[:, 1] / z + cy], axis=1)
         return (pred - q).ravel()
 
     def sparsity(self) -> lil_matrix:
@@ -136,10 +137,16 @@ class _Problem:
         return A
 
     def solve(self, x0: np.ndarray) -> tuple[np.ndarray, float]:
-        """The adjusted parameters and the final robust cost (half the sum of soft-L1 residuals, px^2)."""
+        """The adjusted parameters and the final robust cost (:meth:`cost`)."""
         result = least_squares(self.residuals, x0, jac_sparsity=self.sparsity(), loss="soft_l1", f_scale=1.0,
                                x_scale="jac", max_nfev=60, method="trf")
         return result.x, float(result.cost)
+
+    def cost(self, x: np.ndarray) -> float:
+        """The robust cost at ``x`` as least_squares counts it: half the sum of soft-L1 of the squared
+        residuals (px^2), 2 (sqrt(1 + r^2) - 1) each."""
+        r2 = self.residuals(x) ** 2
+        return float(0.5 * np.sum(2.0 * (np.sqrt(1.0 + r2) - 1.0)))
 
 
 def _reprojection(problem: _Problem, x: np.ndarray) -> float:
@@ -169,11 +176,12 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
             record["focal_from"] = "a guess (1.2 x the longest side): the camera turns too little to measure it"
             log.warning("cameras: the camera turns too little to measure the focal length; guessing %.0f px "
                         "(give --intrinsics fx,fy,cx,cy if known)", f0)
-    R0 = _initial_rotations(n, corr["homographies"], f0, size)
+    R0 = _initial_rotations(n, corr["homographies"], centred_K(f0, size) if K_hint is None else K_hint)
     x = np.concatenate([Rotation.from_matrix(R0[1:]).as_rotvec().ravel()] + ([] if hold else [[np.log(f0)]]))
     centre = ((w - 1) / 2, (h - 1) / 2) if K_hint is None else (float(K_hint[0, 2]), float(K_hint[1, 2]))
-    rotation_only = _Problem(corr, n, centre, None, hold)
-    x, cost = rotation_only.solve(x)
+    aspect = 1.0 if K_hint is None else float(K_hint[1, 1] / K_hint[0, 0])
+    rotation_only = _Problem(corr, n, centre, None, hold, aspect)
+    x, _ = rotation_only.solve(x)
     R, _, f = rotation_only.unpack(x)
     record |= {"focal_start": f0,
                "rotation_only": {"focal": f, "median_reprojection_px": _reprojection(rotation_only, x)}}
@@ -185,12 +193,14 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
         depth = prior[corr["i"], ij[:, 1], ij[:, 0]].astype(np.float64)
         good = np.isfinite(depth) & (depth > 0)
         sub = {key: (value[good] if isinstance(value, np.ndarray) else value) for key, value in corr.items()}
-        aware = _Problem(sub, n, centre, depth[good], hold)
+        aware = _Problem(sub, n, centre, depth[good], hold, aspect)
         x2 = np.concatenate([x[:3 * (n - 1)], np.zeros(3 * (n - 1))] + ([] if hold else [x[-1:]]))
         x2, cost2 = aware.solve(x2)
         # Keep the translation only when it pays for its 3 (N - 1) parameters (BIC: a pure pan's centres
-        # would otherwise fit the prior's depth errors).
-        residuals = 2 * len(corr["p"])
+        # would otherwise fit the prior's depth errors), both costs over the same correspondences: those
+        # the prior has a depth for.
+        cost = _Problem(sub, n, centre, None, hold, aspect).cost(x)
+        residuals = 2 * int(good.sum())
         penalty = 0.5 * (2 * cost / residuals) * 3 * (n - 1) * np.log(residuals)
         R2, centres2, f2 = aware.unpack(x2)
         path = float(np.linalg.norm(np.diff(centres2, axis=0), axis=1).sum())
