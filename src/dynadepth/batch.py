@@ -18,6 +18,7 @@ from pathlib import Path
 
 from dynadepth.engine import Task, run_tasks, start, stop
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.io.errors import FormatError
 from dynadepth.prepare.frames import IMAGE_SUFFIXES, sintel_frames_dir
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,11 @@ def expand_inputs(inputs: list[str | Path]) -> list[Path]:
         if not path.exists():
             missing.append(f"{path}" + (f" (listed in {listed_in})" if listed_in else ""))
         elif path.is_file() and path.suffix.lower() == ".txt":
-            for line in path.read_text().splitlines():
+            try:
+                text = path.read_text()
+            except UnicodeDecodeError as exc:
+                raise FormatError(path, f"not a text list of clips ({exc})", "one video or folder a line") from exc
+            for line in text.splitlines():
                 line = line.split("#", 1)[0].strip()
                 if line:
                     entry = Path(line).expanduser()
@@ -42,7 +47,8 @@ def expand_inputs(inputs: list[str | Path]) -> list[Path]:
         elif path.is_dir() and not _is_clip_folder(path):
             videos = sorted(p for p in path.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES)
             if not videos:
-                missing.append(f"{path} (a folder with no video files, images or Sintel layout)")
+                missing.append(f"{path} (a folder with no video files, images or Sintel layout"
+                               + (f"; listed in {listed_in})" if listed_in else ")"))
             for video in videos:
                 add(video)
         elif path.resolve() not in {c.resolve() for c in clips}:
@@ -53,7 +59,8 @@ def expand_inputs(inputs: list[str | Path]) -> list[Path]:
     if missing:
         raise FileNotFoundError("batch: no such input: " + "; ".join(missing))
     if not clips:
-        raise ValueError("batch: the inputs name no clip")
+        raise ValueError(f"batch: {', '.join(str(i) for i in inputs)}: no clip in them (video files, image folders, "
+                         "Sintel-layout folders, or text files listing them)")
     return clips
 
 

@@ -48,8 +48,11 @@ def read_mask(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such mask file")
-    with Image.open(path) as im:
-        return np.asarray(im.convert("L")) > 127
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("L")) > 127
+    except OSError as exc:
+        raise FormatError(path, f"cannot decode the mask ({exc})", "the file is corrupt or not an image") from exc
 
 
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -114,6 +114,8 @@ def _intrinsics_values(text: str | None) -> list[float] | None:
         values = [float(x) for x in text.split(",")]
     except ValueError:
         values = []
+    if not all(np.isfinite(values)):
+        raise ValueError(f"--intrinsics {text!r}: every value must be a finite number")
     if len(values) not in (4, 8, 9):
         raise ValueError(f"--intrinsics {text!r}: expected fx,fy,cx,cy (e.g. 520.9,521.0,325.1,249.7), optionally "
                          "followed by the distortion k1,k2,p1,p2[,k3]")
@@ -123,18 +125,27 @@ def _intrinsics_values(text: str | None) -> list[float] | None:
 
 
 def load_json(path: Path) -> Cameras:
+    hint = "expected {width, height, frames: [{K, world_from_cam}]}"
     try:
         data = json.loads(path.read_text())
         frames = data["frames"]
         K = np.array([f["K"] for f in frames], float)
+        poses = np.array([f["world_from_cam"] for f in frames], float)
         extra = {k: v for k, v in data.items() if k not in ("width", "height", "frames", "source", "scale")}
-        return Cameras(K, np.array([f["world_from_cam"] for f in frames], float),
-                       [f.get("name", frame_name(i)) for i, f in enumerate(frames)], int(data["width"]),
-                       int(data["height"]), np.array([f.get("registered", True) for f in frames], bool),
-                       data.get("source", str(path)), float(data.get("scale", 1.0)), extra)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise FormatError(path, f"not a dynadepth cameras.json ({exc!r})",
-                          "expected {width, height, frames: [{K, world_from_cam}]}") from exc
+        cams = Cameras(K, poses, [str(f.get("name", frame_name(i))) for i, f in enumerate(frames)],
+                       int(data["width"]), int(data["height"]),
+                       np.array([f.get("registered", True) for f in frames], bool),
+                       str(data.get("source", str(path))), float(data.get("scale", 1.0)), extra)
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError,
+            OverflowError) as exc:
+        raise FormatError(path, f"not a dynadepth cameras.json ({exc!r})", hint) from exc
+    if not frames or K.shape != (len(frames), 3, 3) or poses.shape != (len(frames), 4, 4):
+        raise FormatError(path, f"{len(frames)} frames with K of shape {K.shape} and poses {poses.shape}", hint)
+    if not (np.isfinite(K).all() and np.isfinite(poses).all() and np.isfinite(cams.scale)):
+        raise FormatError(path, "a camera holds a value that is not a finite number (nan or inf)", hint)
+    if cams.width <= 0 or cams.height <= 0:
+        raise FormatError(path, f"the frame size {cams.width}x{cams.height} is not positive", hint)
+    return cams
 
 
 def load_sintel_cameras(folder: Path, stems: list[str], names: list[str] | None = None) -> Cameras:
@@ -168,7 +179,13 @@ def load_colmap(path: Path, names: list[str], source_stems: list[str] | None = N
     except Exception as exc:  # pycolmap raises plain RuntimeError / ValueError on bad models
         raise FormatError(path, f"pycolmap cannot read a COLMAP model here ({exc})",
                           "give the folder holding cameras.txt/images.txt or cameras.bin/images.bin") from exc
-    cams = from_reconstruction(recon, names, f"colmap:{path}", source_stems)
+    try:
+        cams = from_reconstruction(recon, names, f"colmap:{path}", source_stems)
+    except (ValueError, KeyError, IndexError) as exc:  # names that are not text, a camera it does not hold
+        raise FormatError(path, f"the COLMAP model cannot be read as cameras ({exc})", "check its images.txt") from exc
+    if not (np.isfinite(cams.K).all() and np.isfinite(cams.world_from_cam).all()):
+        raise FormatError(path, "a camera or pose of the model holds a value that is not a finite number",
+                          "check its cameras.txt and images.txt")
     if not cams.registered.any():
         raise FormatError(path, "no image of the model matches the frames' names", "name the images like the frames")
     return cams
@@ -271,15 +288,25 @@ def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | N
     if K is None:
         raise ValueError(f"--cameras {path}: a TUM trajectory has no intrinsics; add --intrinsics fx,fy,cx,cy")
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    hint = "TUM format is 'timestamp tx ty tz qx qy qz qw'"
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, f"not a text file ({exc})", hint) from exc
+    for number, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.split()
         if len(parts) != 8:
-            raise FormatError(path, f"line {number} has {len(parts)} fields, not 8",
-                              "TUM format is 'timestamp tx ty tz qx qy qz qw'")
-        rows.append([float(x) for x in parts])
+            raise FormatError(path, f"line {number} has {len(parts)} fields, not 8", hint)
+        try:
+            row = [float(x) for x in parts]
+        except ValueError as exc:
+            raise FormatError(path, f"line {number}: {exc}", hint) from exc
+        if not all(np.isfinite(row)) or np.linalg.norm(row[4:8]) < 1e-9:
+            raise FormatError(path, f"line {number}: values that are not finite, or a quaternion of length 0", hint)
+        rows.append(row)
     if not rows:
         raise FormatError(path, "no poses", "TUM format is 'timestamp tx ty tz qx qy qz qw'")
     data = np.array(rows)
@@ -297,12 +324,15 @@ def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | N
                     len(names), ", ".join(np.array(names)[~matched][:5]) + (", ..." if (~matched).sum() > 5 else ""))
     chosen = data[nearest]
     poses = np.repeat(np.eye(4)[None], len(chosen), axis=0)
-    poses[:, :3, :3] = Rotation.from_quat(chosen[:, 4:8]).as_matrix()
-    poses[:, :3, 3] = chosen[:, 1:4]
-    height, width = size
-    cams = Cameras(np.repeat(K[None], len(names), axis=0), poses, list(names), width, height, registered=matched,
-                   source=f"tum:{path}")
-    return fill_unregistered(cams)
+    try:
+        poses[:, :3, :3] = Rotation.from_quat(chosen[:, 4:8]).as_matrix()
+        poses[:, :3, 3] = chosen[:, 1:4]
+        height, width = size
+        cams = Cameras(np.repeat(K[None], len(names), axis=0), poses, list(names), width, height, registered=matched,
+                       source=f"tum:{path}")
+        return fill_unregistered(cams)
+    except ValueError as exc:  # a quaternion too small to normalise
+        raise FormatError(path, f"a pose is not a rotation ({exc})", hint) from exc
 
 
 def fill_unregistered(cams: Cameras) -> Cameras:

@@ -26,6 +26,7 @@ import functools
 import json
 import logging
 import threading
+import zipfile
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -553,5 +554,13 @@ def load_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | N
     path = pair_path(folder, i, j)
     if not path.is_file():
         return None
-    with np.load(path) as data:
-        return data["flow"].astype(np.float32), data["valid"]
+    try:
+        with np.load(path) as data:
+            flow, valid = data["flow"].astype(np.float32), data["valid"]
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise FormatError(path, f"not a flow file ({type(exc).__name__}: {exc})",
+                          "delete it, or run again with --force flow") from exc
+    if flow.ndim != 3 or flow.shape[-1] != 2 or valid.shape != flow.shape[:2]:
+        raise FormatError(path, f"flow of shape {flow.shape} with validity {valid.shape}, not (H, W, 2) and (H, W)",
+                          "delete it, or run again with --force flow")
+    return flow, valid.astype(bool)
