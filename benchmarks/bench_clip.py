@@ -33,14 +33,14 @@ CPU_TARGET_S, GPU_TARGET_S = 600.0, 120.0
 
 
 def measure(root: Path, frames: int, size: tuple[int, int], preset: str, seed: int, flow: str = "dis",
-            flow_size: int | None = None) -> dict:
+            flow_size: int | None = None, device: str = "auto") -> dict:
     folder = root / f"room_{frames}_{size[0]}x{size[1]}_{seed}"
     if not (folder / "meta.json").is_file():
         write_sintel_folder(render_clip(make_scene("room", frames=frames, height=size[0], width=size[1], seed=seed)),
                             folder)
     ws = root / "ws"
     start = time.perf_counter()
-    metrics = run(folder / "video.mp4", ws, make_config(preset), preset, resume=False,
+    metrics = run(folder / "video.mp4", ws, make_config(preset, device=device), preset, resume=False,
                   options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder), flow=flow,
                                        flow_size=flow_size))
     seconds = time.perf_counter() - start
@@ -58,6 +58,7 @@ def main() -> None:
     parser.add_argument("--workdir", type=Path, help="keep the clip and workspace here (default: a temp folder)")
     parser.add_argument("--flow", default="dis", help="dis (default) | gmflow:FILE | raft[:FILE] (as dynadepth run)")
     parser.add_argument("--flow-size", type=int, metavar="PX", help="gmflow: the short side it runs at")
+    parser.add_argument("--device", default="auto", help="auto (CUDA when there), cpu, cuda")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -66,10 +67,10 @@ def main() -> None:
         root = args.workdir or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
         before = cpu_times()
-        result = measure(root, args.frames, size, args.preset, args.seed, args.flow, args.flow_size)
+        result = measure(root, args.frames, size, args.preset, args.seed, args.flow, args.flow_size, args.device)
         result["cpu_steal"] = steal_share(before)
-    machine = machine_info()
-    target = GPU_TARGET_S if machine.get("gpu") else CPU_TARGET_S
+    machine = machine_info(None if args.device == "auto" else args.device)
+    target = GPU_TARGET_S if machine.get("gpu") and args.device != "cpu" else CPU_TARGET_S
     result = {"benchmark": "clip", "machine": machine, "frames": args.frames, "size": list(size),
               "preset": args.preset, "flow": args.flow, "flow_size": args.flow_size, **result, "target_s": target,
               "meets_target": result["seconds"] <= target}

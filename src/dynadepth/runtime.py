@@ -72,13 +72,27 @@ def resolve_device(name: str) -> torch.device:
     available, else the CPU; otherwise the named device, with a clear error when CUDA is asked for and
     absent."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
     try:
-        return torch.device(name)
+        device = torch.device(name)
     except RuntimeError as exc:
         raise ValueError(f"device {name!r}: {exc}; use auto, cpu, cuda or cuda:N") from None
+    if device.type == "cuda":
+        _deterministic_cuda()
+    return device
+
+
+def _deterministic_cuda() -> None:
+    """CUDA's deterministic kernels wherever they exist (cuBLAS with a fixed workspace, cuDNN without its
+    autotuner), so that a resumed run repeats the uninterrupted one as far as the GPU allows: grid_sample's
+    backward has no deterministic CUDA kernel (torch warns once), so on a GPU a resume is close, not bit for
+    bit; on a CPU it is exact."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
+    torch.use_deterministic_algorithms(True, warn_only=True)
 
 
 def available_cores() -> int:

@@ -10,6 +10,7 @@ from PIL import Image
 from dynadepth.cli import main
 from dynadepth.io.errors import FormatError
 from dynadepth.prepare.cameras import load_colmap, load_json, trajectory_errors
+from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 
 def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_folder, tmp_path, seed):
@@ -369,3 +370,26 @@ def test_damaged_intermediate_files_are_noticed_and_computed_again_to_the_same_r
         np.testing.assert_array_equal(np.load(ws / "depth" / name)["depth"], value, err_msg=name)
     caplog.clear()
     assert main(args) == 0 and "changed or went missing" not in caplog.text  # the new files' digests recorded
+
+
+def test_the_readme_path_from_an_mp4_with_the_defaults_and_the_sfm_prior(tmp_path, seed):
+    """`dynadepth run clip.mp4 --prior sfm` as the README gives it: self-calibrated focal length, automatic
+    masks, two-pass SfM, the flow-track refinement, a shortened `fast` training (150 steps instead of 800);
+    scored against the exact truth. Measured at seeds 3 / 4: static L1 rel 0.052 -> 0.048 / 0.039 -> 0.035,
+    Full 0.167 -> 0.165 / 0.170 -> 0.168, Dynamic 0.865 -> 0.879 / 0.932 -> 0.944 (the sfm prior fills the
+    movers from the background behind them and the training does not bring them forward)."""
+    clip = render_clip(make_scene("room", frames=24, height=128, width=224, seed=seed))
+    folder = write_sintel_folder(clip, tmp_path / "room")
+    ws = tmp_path / "ws"
+    assert main(["run", str(folder / "video.mp4"), "-o", str(ws), "--prior", "sfm", "--gt", str(folder),
+                 "--set", "joint_epochs=2"]) == 0
+    cams = load_json(ws / "cameras.json")
+    assert cams.source == "sfm" and cams.registered.all(), f"seed {seed}"
+    assert abs(cams.K[0, 0, 0] / clip.K[0, 0, 0] - 1) < 0.03, f"seed {seed}: focal {cams.K[0, 0, 0]:.1f}"
+    errors = trajectory_errors(cams.world_from_cam, clip.world_from_cam)
+    assert errors["ate_fraction_of_path"] < 0.02 and errors["rotation_error_deg_max"] < 1.0, f"seed {seed}: {errors}"
+    metrics = json.loads((ws / "metrics.json").read_text())
+    init, final = ({r: metrics[k][r]["l1_rel"] for r in ("full", "dynamic", "static")} for k in ("init", "final"))
+    report = f"seed {seed}: prior {init} -> ours {final}"
+    assert final["static"] <= 0.95 * init["static"], report
+    assert final["full"] <= init["full"] and final["dynamic"] <= 1.05 * init["dynamic"], report
