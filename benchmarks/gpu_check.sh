@@ -89,7 +89,9 @@ result = {"benchmark": "gpu_check", "device": device, "machine": machine_info(de
                               "final": demo.get("final"), "precision": demo.get("precision")},
           "clip_60_frames": {"exit_code": clip_rc, "seconds": clip.get("seconds"),
                              "stage_seconds": clip.get("stage_seconds"), "target_s": 120,
-                             "meets_target": clip.get("seconds") is not None and clip["seconds"] <= 120}}
+                             # the target is the GPU's, for 60 frames at 224x384: not what DEVICE=cpu runs
+                             "meets_target": (clip.get("seconds") is not None and clip["seconds"] <= 120)
+                             if device.startswith("cuda") else None}}
 text = json.dumps(result, indent=2)
 print(text)
 (root / "gpu_check.json").write_text(text + "\n")
