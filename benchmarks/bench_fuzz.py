@@ -2,7 +2,8 @@
 
     python benchmarks/bench_fuzz.py [--cases 10000] [--readers video image ...] [--json OUT]
 
-Each reader starts from a valid input of its kind (a small H.264 mp4, a PNG frame, a mask, a Middlebury
+Each reader starts from a valid input of its kind (a small H.264 mp4, a PNG frame (read as a workspace
+reads it, and as an image folder's frame is decoded), a mask, a Middlebury
 .flo, a flow .npz, a cameras.json, a TUM trajectory, a COLMAP text model, an ``--intrinsics`` string, a
 ``--set`` value, a batch list), and Hypothesis draws mutations of it: bytes flipped, cut, inserted,
 repeated or replaced; for text formats also numbers swapped for nan / inf / huge / negative / words,
@@ -56,6 +57,7 @@ from dynadepth.prepare.cameras import (
     write_tum,
 )
 from dynadepth.prepare.flow import load_flow, pair_path
+from dynadepth.prepare.frames import _image_to_rgb8
 from dynadepth.runtime import machine_info
 from shared_options import emit_json
 
@@ -178,6 +180,8 @@ READERS = {
     "image": Reader("image", "frame.png", _make_image, read_image,
                     lambda v: v.ndim == 3 and v.shape[-1] == 3 and v.dtype == np.uint8),
     "mask": Reader("mask", "mask.png", _make_mask, read_mask, lambda v: v.ndim == 2 and v.dtype == bool),
+    "folder_frame": Reader("folder_frame", "frame_0001.png", _make_image, _image_to_rgb8,
+                           lambda v: v.ndim == 3 and v.shape[-1] == 3 and v.dtype == np.uint8),
     "flo": Reader("flo", "flow.flo", _make_flo, read_flo, lambda v: v.ndim == 3 and v.shape[-1] == 2),
     "flow_npz": Reader("flow_npz", "0000_0001.npz", _make_flow_npz, _read_flow_npz,
                        lambda v: v is not None and v[0].ndim == 3 and v[0].shape[-1] == 2

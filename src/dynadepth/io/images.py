@@ -31,6 +31,11 @@ def _pil_format(path: str | Path) -> str:
     return {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}.get(suffix, "PNG")
 
 
+PIL_ERRORS = (OSError, ValueError, SyntaxError, Image.DecompressionBombError)
+"""What Pillow raises on a damaged or hostile file (a broken PNG chunk is a SyntaxError, a truncated header a
+ValueError): each becomes a FormatError naming the file."""
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as (H, W, 3) uint8 RGB."""
     path = Path(path)
@@ -39,7 +44,7 @@ def read_image(path: str | Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
-    except OSError as exc:
+    except PIL_ERRORS as exc:
         raise FormatError(path, f"cannot decode image ({exc})", "the file is corrupt or not an image") from exc
 
 
@@ -51,7 +56,7 @@ def read_mask(path: str | Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
             return np.asarray(im.convert("L")) > 127
-    except OSError as exc:
+    except PIL_ERRORS as exc:
         raise FormatError(path, f"cannot decode the mask ({exc})", "the file is corrupt or not an image") from exc
 
 

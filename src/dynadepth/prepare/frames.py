@@ -20,7 +20,7 @@ from PIL import Image, ImageOps
 from dynadepth.geometry import resize_intrinsics
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError
-from dynadepth.io.images import read_image, write_image
+from dynadepth.io.images import PIL_ERRORS, read_image, write_image
 from dynadepth.io.sintel import frame_name
 from dynadepth.io.video import decode_frames
 
@@ -125,7 +125,7 @@ def _image_to_rgb8(path: Path) -> np.ndarray:
             if "A" in mode or (mode == "P" and "transparency" in im.info):
                 log.warning("%s: has an alpha channel; it is ignored (colours kept as they are)", path)
             return np.asarray(im.convert("RGB"))
-    except OSError as exc:
+    except PIL_ERRORS as exc:
         if path.suffix.lower() in (".tif", ".tiff", ".png"):
             image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if image is not None:
