@@ -151,7 +151,7 @@ def read_back(ws: Path) -> list[str]:
             if path.suffix == ".npz":
                 with np.load(path) as data:
                     for key in data.files:
-                        data[key].sum()
+                        np.asarray(data[key])  # reads the member whole (zip checks its CRC)
             elif path.suffix == ".json":
                 json.loads(path.read_text())
         except Exception as exc:
