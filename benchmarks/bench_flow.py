@@ -33,7 +33,8 @@ import cv2
 import numpy as np
 
 from dynadepth.io.images import to_uint8
-from dynadepth.prepare.flow import DISRefiner, make_estimator, refinement, sample
+from dynadepth.prepare.flow import DISRefiner, sample
+from dynadepth.prepare.flow_estimators import make_estimator, refinement
 from dynadepth.runtime import describe_machine, machine_info, set_threads
 from dynadepth.synthetic import make_scene
 
@@ -45,7 +46,7 @@ class Memo:
     """A learned estimator whose flows are kept by the frames' content, so that its refined row (Refined)
     does not run the network again; ``reuse`` off (the cost rows) runs it every time."""
 
-    bidirectional = True
+    batch, side_by_side = 1, False
 
     def __init__(self, estimator) -> None:
         self.estimator, self.reuse, self.seen = estimator, True, {}
@@ -61,7 +62,7 @@ class Memo:
 class Refined:
     """A learned estimator's flow (both directions) refined by DIS, as ``--flow-refine dis`` does in a run."""
 
-    bidirectional = True
+    batch, side_by_side = 1, False
 
     def __init__(self, estimator: Memo) -> None:
         self.estimator, self.refine = estimator, DISRefiner()
@@ -73,9 +74,7 @@ class Refined:
 
 
 def both(estimator, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    if getattr(estimator, "bidirectional", False):
-        return estimator.both([a], [b])[0]
-    return estimator(a, b), estimator(b, a)
+    return estimator.both([a], [b])[0]
 
 
 def errors(flow: np.ndarray, truth: np.ndarray, keep: np.ndarray) -> dict:

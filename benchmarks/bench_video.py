@@ -47,7 +47,8 @@ from dynadepth.io.video import write_video
 from dynadepth.metrics.temporal import temporal_consistency
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
-from dynadepth.prepare.flow import load_flow, refinement
+from dynadepth.prepare.flow import load_flow
+from dynadepth.prepare.flow_estimators import refinement
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, share_preprocessing
 from dynadepth.runtime import machine_info

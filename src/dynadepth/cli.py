@@ -25,6 +25,7 @@ from dynadepth.export import clean_results, export, load_results
 from dynadepth.extras import MissingExtra
 from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.pipeline import RunOptions, run
+from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import STAGES, share_preprocessing
 from dynadepth.progress import HideProgressOnTerminal
@@ -103,12 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="logos, timestamps, subtitles and black borders burnt into the frames, kept out of SfM, "
                      "the scale and the losses: auto (default: found from zero flow and fixed colour while the "
                      "camera moves), none, or one image, white = overlay")
-    run.add_argument("--flow", help="dis | raft | raft-small | raft:FILE | raft-small:FILE | gmflow:FILE | gt "
-                     "(default gt for Sintel-layout input, else dis)")
+    run.add_argument("--flow", help=f"{flow_choices()} (default gt for Sintel-layout input, else dis)")
     run.add_argument("--flow-size", type=int, metavar="PX",
                      help="gmflow: short side it runs at; smaller frames are upsampled for it (default 384: "
                      "sub-pixel precision; 256 is about 2x faster)")
-    run.add_argument("--flow-refine", choices=["auto", "dis", "none"], default="auto",
+    run.add_argument("--flow-refine", choices=list(REFINEMENTS), default="auto",
                      help="what refines a learned flow (raft, gmflow): dis (DIS on the motion the network's flow "
                      "leaves: its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis "
                      "after a learned flow, nothing after dis or gt")
@@ -245,8 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "and the runs go")
     ev.add_argument("--methods", help="comma-separated subset of prior,cvd,analytic,ours-noprior,ours,ours-mask "
                     "(default all)")
-    ev.add_argument("--flow", default="dis", help="dis | dis-medium | raft | raft-small | raft:FILE | gmflow:FILE | gt "
-                    "(default dis)")
+    ev.add_argument("--flow", default="dis", help=f"{flow_choices()} (default dis)")
     ev.add_argument("--cameras", default="gt", choices=["gt", "sfm"], help="default gt (the data's .cam files)")
     ev.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
     ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")

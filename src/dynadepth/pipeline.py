@@ -19,6 +19,7 @@ from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.prepare import camera_motion, priors
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
+from dynadepth.prepare import flow_estimators as flows
 from dynadepth.prepare.frames import input_kind
 from dynadepth.prepare.workspace import STAGES, Workspace, expected_bytes, locked, remove_temporary_files
 from dynadepth.progress import log_to_file
@@ -58,8 +59,8 @@ def resolve_options(options: RunOptions, source: Path) -> RunOptions:
         raise ValueError(f"{source}: --cameras gt, --flow gt and --prior simulated need a Sintel-layout folder "
                          "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
     if out.until != "frames":  # nothing is computed for a flow or prior that cannot run
-        flow_io.check_available(out.flow)
-        flow_io.refinement(out.flow, out.flow_refine)
+        flows.check_available(out.flow)
+        flows.refinement(out.flow, out.flow_refine)
     if out.until not in ("frames", "flow"):
         priors.check_available(out.prior)
     return out

@@ -9,19 +9,16 @@ from dynadepth.io.errors import FormatError
 from dynadepth.pipeline import RunOptions
 from dynadepth.prepare.flow import (
     SCALE_CHECK_RANGE,
-    DISFlow,
     DISRefiner,
-    RAFTFlow,
     check_against_dis,
     compute_flow,
     consistency,
     frame_pairs,
     load_flow,
-    make_estimator,
     pair_path,
-    refinement,
     save_pair,
 )
+from dynadepth.prepare.flow_estimators import DISFlow, RAFTFlow, make_estimator, refinement
 from dynadepth.stages import flow as flow_stage
 
 
@@ -284,3 +281,35 @@ def test_ground_truth_flow_the_folder_does_not_hold_is_named(room_folder, room_c
     truth, visible = room_clip.flow(0, 6)
     np.testing.assert_allclose(flow, truth, atol=1e-4)
     np.testing.assert_array_equal(valid, visible)
+
+
+class _ZerosFlow:
+    """A flow estimator a test adds: no motion anywhere (the FlowEstimator protocol, nothing else)."""
+
+    name, batch, side_by_side = "zeros", 2, False
+
+    def both(self, firsts, seconds):
+        return [(np.zeros((*a.shape[:2], 2), np.float32),) * 2 for a in firsts]
+
+
+def test_a_flow_estimator_is_added_with_one_registry_entry(room_folder, tmp_path, monkeypatch, capsys):
+    from dynadepth.cli import main
+    from dynadepth.prepare import flow_estimators
+
+    kind = flow_estimators.FlowKind("zeros", "zeros", lambda arg, device, size: _ZerosFlow())
+    monkeypatch.setitem(flow_estimators.FLOWS, "zeros", kind)
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "zeros" in capsys.readouterr().out  # the CLI's help lists it
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--flow", "zeros", "--until", "flow"]) == 0
+    flows = sorted((ws / "flow").glob("*.npz"))
+    assert len(flows) == 2 * len(frame_pairs(12, (1, 2, 4, 6, 8)))
+    for path in flows:
+        with np.load(path) as data:
+            assert not data["flow"].any() and data["valid"].mean() > 0.5  # zero flow returns to itself
+    stages = json.loads((ws / "stages.json").read_text())
+    assert stages["flow"]["settings"]["estimator"] == "zeros" and "refine" not in stages["flow"]["settings"]
+    monkeypatch.delitem(flow_estimators.FLOWS, "zeros")
+    assert main(["run", str(room_folder), "-o", str(tmp_path / "gone"), "--flow", "zeros", "--until", "flow"]) == 2
+    assert "unknown estimator" in capsys.readouterr().err

@@ -397,7 +397,7 @@ class GMFlowEstimator:
     flow brought back; others are padded to multiples of 32 by edge replication and the flow cropped."""
 
     name = "gmflow"
-    bidirectional = True
+    side_by_side = False  # (the FlowEstimator protocol of dynadepth.prepare.flow_estimators)
 
     def __init__(self, weights: str | Path | None, device: str = "cpu", batch: int | None = None,
                  min_side: int | None = None) -> None:

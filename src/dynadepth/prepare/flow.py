@@ -8,12 +8,8 @@ gaps longer than 1, the direct flow is kept where it agrees within 1 px with the
 from i to j, and replaced by that chain where it does not and the chain passes its own
 forward-backward check (:func:`chain_check`).
 
-Estimators: ``dis`` (OpenCV DIS refined to full resolution, the CPU default; ``dis-medium`` is
-OpenCV's MEDIUM preset), ``raft`` / ``raft-small``
-(torchvision RAFT with its standard pretrained weights, or ``raft:FILE`` / ``raft-small:FILE`` for a
-weights file on disk), ``gmflow:FILE`` (GMFlow with refinement, :mod:`dynadepth.model.gmflow`, both
-directions of a pair in one pass), ``gt`` (a Sintel-layout input: a synthetic folder's exact flow,
-exact_flow/, otherwise its gap-1 .flo files).
+The estimators and the ``--flow`` registry: :mod:`dynadepth.prepare.flow_estimators`; ``gt`` reads a
+Sintel-layout input's flow (a synthetic folder's exact_flow/, otherwise its gap-1 .flo files).
 
 A learned estimator's flow is refined by DIS by default (``--flow-refine``, :func:`refinement`,
 :class:`DISRefiner`): DIS measures what motion the network's flow leaves, so the network's long-range
@@ -27,19 +23,17 @@ import json
 import logging
 import threading
 import zipfile
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.errors import FormatError
 from dynadepth.io.images import read_mask, resize_nearest
 from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
-from dynadepth.model.gmflow import WEIGHTS_HELP, GMFlowEstimator
+from dynadepth.prepare.flow_estimators import DISFlow, FlowEstimator, make_estimator, parse_flow, refinement
 from dynadepth.progress import Progress
 from dynadepth.runtime import cpu_workers
 
@@ -92,32 +86,6 @@ def consistency(forward: np.ndarray, backward: np.ndarray, threshold: float = FB
     return inside & (error <= threshold)
 
 
-class DISFlow:
-    """OpenCV's DIS optical flow on grayscale frames.
-
-    ``fine`` (the default, ``--flow dis``): OpenCV's MEDIUM preset refined down to full resolution
-    (finest scale 0, 8 px patches every 4 px, 25 gradient-descent and 5 variational iterations).
-    Measured on the synthetic room (128x224, gaps 1-8, against exact flow): median endpoint error
-    0.05 px static / 0.14 px moving vs 0.10 / 0.43 for MEDIUM, at 9 vs 4 ms a pair.
-    ``medium`` (``--flow dis-medium``): OpenCV's preset as it is.
-    """
-
-    def __init__(self, quality: str = "fine") -> None:
-        self.name = "dis" if quality == "fine" else f"dis-{quality}"
-        self.quality = quality
-        self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        if quality == "fine":
-            self.dis.setFinestScale(0)
-            self.dis.setPatchSize(8)
-            self.dis.setPatchStride(4)
-            self.dis.setGradientDescentIterations(25)
-            self.dis.setVariationalRefinementIterations(5)
-
-    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
-        return self.dis.calc(ga, gb, None)
-
-
 class DISRefiner:
     """``--flow-refine dis``: another estimator's flow a -> b corrected by DIS on what it leaves. Frame b is
     warped onto a by the flow (bicubic), DIS measures the residual motion r between a and the warped b,
@@ -141,114 +109,6 @@ class DISRefiner:
         return residual + sample(flow, xs + residual[..., 0], ys + residual[..., 1])
 
 
-REFINEMENTS = ("auto", "dis", "none")
-LEARNED = ("raft", "raft-large", "raft-small", "gmflow")
-
-
-def refinement(spec: str, refine: str = "auto") -> str:
-    """What refines an estimator's flow: ``dis`` or ``none``. ``auto``: DIS after a learned estimator
-    (``--flow raft`` or ``gmflow``), nothing after DIS or ground truth.
-
-    Why by default, measured on the synthetic room from its mp4 (seed 0, 128x224, against the exact flow):
-    the GMFlow weights of the GMFSS package read motions short (median error on static pixels 0.50 px at
-    gap 1, 2.4 px at gap 8); refined, 0.10 / 0.21 px (DIS alone 0.09 / 0.15). On moving pixels at gap 8
-    the mean error is 8.6 px with DIS (it loses fast objects), 3.4 px with GMFlow and 2.2 px refined
-    (docs/experiments.md, "Refining a learned flow by DIS").
-    """
-    if refine not in REFINEMENTS:
-        raise ValueError(f"--flow-refine {refine}: use one of {', '.join(REFINEMENTS)}")
-    name = spec.partition(":")[0]
-    if refine == "auto":
-        return "dis" if name in LEARNED else "none"
-    if refine == "dis" and name not in LEARNED:
-        raise ValueError(f"--flow-refine dis refines a learned flow (--flow {' or '.join(LEARNED)}); "
-                         f"--flow {spec} is not one: leave --flow-refine out")
-    return refine
-
-
-RAFT_WEIGHTS_HELP = ("download the torchvision RAFT weights once where there is internet "
-                     "(python -c 'import torchvision; torchvision.models.optical_flow.raft_large(weights=\"DEFAULT\")' "
-                     "fills ~/.cache/torch/hub/checkpoints), pass a weights file with --flow raft:FILE, "
-                     "or use --flow dis, which needs no weights")
-
-
-class RAFTFlow:
-    """torchvision RAFT (large or small), from its standard weights or a state-dict file."""
-
-    def __init__(self, variant: str = "large", weights_file: str | Path | None = None,
-                 device: str = "cpu", updates: int = 12) -> None:
-        from torchvision.models import optical_flow as of
-
-        builder = {"large": of.raft_large, "small": of.raft_small}[variant]
-        self.name = f"raft-{variant}"
-        if weights_file is not None:
-            path = Path(weights_file)
-            if not path.is_file():
-                raise FileNotFoundError(f"{path}: no such RAFT weights file ({RAFT_WEIGHTS_HELP})")
-            model = builder(weights=None)
-            try:
-                state = torch.load(path, map_location="cpu", weights_only=True)
-                model.load_state_dict(state.get("state_dict", state) if isinstance(state, dict) else state)
-            except Exception as exc:  # torch raises pickle, runtime and key errors for a wrong file
-                raise FormatError(path, f"not a RAFT-{variant} state dict ({str(exc)[:200]})",
-                                  "use raft:FILE for raft_large weights and raft-small:FILE for raft_small") from exc
-        else:
-            try:
-                model = builder(weights="DEFAULT", progress=False)
-            except (OSError, RuntimeError) as exc:  # URLError is an OSError
-                raise RuntimeError(f"RAFT-{variant}: cannot get the pretrained weights ({exc}); "
-                                   f"{RAFT_WEIGHTS_HELP}") from exc
-        self.model = model.eval().to(device)
-        self.device = device
-        self.updates = updates
-
-    @torch.no_grad()
-    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        h, w = a.shape[:2]
-        # RAFT needs sides that are multiples of 8 and at least 128: pad by edge replication, crop after.
-        ph, pw = max(128, -(-h // 8) * 8) - h, max(128, -(-w // 8) * 8) - w
-
-        def prep(x: np.ndarray) -> torch.Tensor:
-            t = torch.from_numpy(x).permute(2, 0, 1)[None].float().to(self.device) / 127.5 - 1.0
-            return torch.nn.functional.pad(t, (0, pw, 0, ph), mode="replicate") if ph or pw else t
-
-        flows = self.model(prep(a), prep(b), num_flow_updates=self.updates)
-        return flows[-1][0, :, :h, :w].permute(1, 2, 0).cpu().numpy()
-
-
-ESTIMATORS = "dis, dis-medium, raft, raft-small, raft:FILE, raft-small:FILE, gmflow:FILE or gt"
-
-
-def check_available(spec: str) -> None:
-    """Fail before any stage runs when a flow estimator's weights file is missing or the name is unknown."""
-    name, _, arg = spec.partition(":")
-    if name not in ("dis", "dis-medium", "raft", "raft-large", "raft-small", "gmflow", "gt"):
-        raise ValueError(f"--flow {spec}: unknown estimator; use {ESTIMATORS}")
-    if name == "gmflow":
-        if not arg:
-            raise ValueError(f"--flow gmflow needs a weights file, --flow gmflow:FILE ({WEIGHTS_HELP})")
-        if not Path(arg).is_file():
-            raise FileNotFoundError(f"--flow {spec}: no such file ({WEIGHTS_HELP})")
-    if name.startswith("raft") and arg and not Path(arg).is_file():
-        raise FileNotFoundError(f"--flow {spec}: no such file ({RAFT_WEIGHTS_HELP})")
-
-
-def make_estimator(spec: str, device: str = "cpu",
-                   size: int | None = None) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """``dis``, ``dis-medium``, ``raft``, ``raft-small``, ``raft:FILE``, ``raft-small:FILE`` or ``gmflow:FILE``;
-    ``size``: the short side GMFlow runs at (default :data:`dynadepth.model.gmflow.MIN_SIDE`)."""
-    name, _, arg = spec.partition(":")
-    if name == "dis":
-        return DISFlow()
-    if name == "dis-medium":
-        return DISFlow("medium")
-    if name in ("raft", "raft-large", "raft-small"):
-        return RAFTFlow("small" if name == "raft-small" else "large", arg or None, device=device)
-    if name == "gmflow":
-        return GMFlowEstimator(arg or None, device=device, min_side=size)
-    raise ValueError(f"--flow {spec}: unknown estimator; use {ESTIMATORS}")
-
-
 def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...], device: str = "cpu",
                  size: int | None = None, refine: str = "auto") -> None:
     """Estimate flow for every forward pair and its backward pair; skips pairs already written (an
@@ -258,41 +118,39 @@ def compute_flow(frames: np.ndarray, out: Path, spec: str, gaps: tuple[int, ...]
     refiner = DISRefiner() if refinement(spec, refine) == "dis" else None
     pairs = [p for p in frame_pairs(len(frames), gaps)
              if not (pair_path(out, *p).is_file() and pair_path(out, p[1], p[0]).is_file())]
-    batch = getattr(estimator, "batch", 1) if getattr(estimator, "bidirectional", False) else 1
     workers = cpu_workers()
     with Progress(f"flow ({spec})", len(pairs), "pairs", log) as bar:
-        if isinstance(estimator, DISFlow) and refiner is None and workers > 1:
-            _dis_side_by_side(frames, out, pairs, estimator.quality, workers, bar)
+        if estimator.side_by_side and refiner is None and workers > 1:
+            _side_by_side(estimator, frames, out, pairs, workers, bar)
             pairs = []
-        for s in range(0, len(pairs), batch):
-            chunk = pairs[s:s + batch]
-            if batch > 1 or getattr(estimator, "bidirectional", False):
-                both = estimator.both([frames[i] for i, _ in chunk], [frames[j] for _, j in chunk])
-            else:
-                both = [(estimator(frames[i], frames[j]), estimator(frames[j], frames[i])) for i, j in chunk]
+        for s in range(0, len(pairs), estimator.batch):
+            chunk = pairs[s:s + estimator.batch]
+            both = estimator.both([frames[i] for i, _ in chunk], [frames[j] for _, j in chunk])
             for (i, j), (forward, backward) in zip(chunk, both, strict=True):
                 if refiner is not None:
                     forward, backward = refiner(frames[i], frames[j], forward), refiner(frames[j], frames[i], backward)
                 save_pair(out, i, j, forward, backward, np.float16)
             bar.update(len(chunk))
         bar.close(f"both directions, gaps {', '.join(map(str, gaps))}" + (", refined by DIS" if refiner else ""))
-    if not spec.startswith("dis"):
+    if parse_flow(spec).kind.learned:
         check_against_dis(frames, out, spec)
     chain_check(out, len(frames), gaps)
 
 
-def _dis_side_by_side(frames: np.ndarray, out: Path, pairs: list[tuple[int, int]], quality: str, workers: int,
-                      bar: Progress) -> None:
-    """DIS on ``workers`` pairs at once, each on one OpenCV thread (with more, DIS alone ran no faster: it
-    parallelises little of its work; two pairs side by side on 2 cores took 0.5-0.65x the time), each pair
-    written as soon as it is done; the same flow as one pair after another (DIS is deterministic)."""
+def _side_by_side(estimator: FlowEstimator, frames: np.ndarray, out: Path, pairs: list[tuple[int, int]], workers: int,
+                  bar: Progress) -> None:
+    """A ``side_by_side`` estimator (DIS) on ``workers`` pairs at once, each on one OpenCV thread with its own
+    clone (with more threads, DIS alone ran no faster: it parallelises little of its work; two pairs side by
+    side on 2 cores took 0.5-0.65x the time), each pair written as soon as it is done; the same flow as one
+    pair after another (DIS is deterministic)."""
     local = threading.local()
 
     def both(pair: tuple[int, int]) -> tuple[int, int]:
-        if not hasattr(local, "dis"):
-            local.dis = DISFlow(quality)
+        if not hasattr(local, "estimator"):
+            local.estimator = estimator.clone()
         i, j = pair
-        save_pair(out, i, j, local.dis(frames[i], frames[j]), local.dis(frames[j], frames[i]))
+        (forward, backward), = local.estimator.both([frames[i]], [frames[j]])
+        save_pair(out, i, j, forward, backward)
         return pair
 
     before = cv2.getNumThreads()
