@@ -27,6 +27,7 @@ from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
 from dynadepth.prepare.frames import Selection
+from dynadepth.prepare.priors import DEFAULT_VIDEO_PRIOR, prior_choices
 from dynadepth.prepare.workspace import STAGES, share_preprocessing
 from dynadepth.progress import HideProgressOnTerminal
 from dynadepth.runtime import cpu_times, describe_machine, machine_info, set_threads, steal_share
@@ -112,8 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="what refines a learned flow (raft, gmflow): dis (DIS on the motion the network's flow "
                      "leaves: its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis "
                      "after a learned flow, nothing after dis or gt")
-    run.add_argument("--prior", help="hf:MODEL | midas:CHECKPOINT | onnx:FILE | folder:DIR | sfm | simulated "
-                     "(default simulated for synthetic input, else hf:depth-anything/Depth-Anything-V2-Small-hf)")
+    run.add_argument("--prior", help=f"{prior_choices()} (default simulated for synthetic input, else "
+                     f"{DEFAULT_VIDEO_PRIOR})")
     run.add_argument("--prior-kind", choices=["depth", "disparity"],
                      help="what folder:DIR files hold or an onnx model predicts (default: the model's metadata, "
                      "else depth)")

@@ -191,3 +191,32 @@ def test_a_prior_that_cannot_run_fails_before_any_stage(room_video_folder, tmp_p
     empty.mkdir()
     assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(ws), "--prior", f"hf:{empty}"]) == 2
     assert "has no config.json" in capsys.readouterr().err
+
+
+def test_a_prior_is_added_with_one_registry_entry(room_folder, tmp_path, monkeypatch, capsys):
+    """A `constant` prior (every pixel at depth 2) through `dynadepth run`: the help lists it, the prior stage
+    writes it and fingerprints its setting, the training starts from it."""
+    import json
+
+    from dynadepth.cli import main
+    from dynadepth.io.atomic import save_npy
+    from dynadepth.prepare import priors
+
+    def constant(arg, ctx):
+        for name in ctx.names:
+            save_npy(ctx.out / f"{name}.npy", np.full(ctx.size, float(arg), np.float32))
+        return False
+
+    kind = priors.PriorKind("constant", "constant:DEPTH", constant, example="2.0",
+                            settings=lambda arg, ctx: {"depth": float(arg)})
+    monkeypatch.setitem(priors.PRIORS, "constant", kind)
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "constant:DEPTH" in capsys.readouterr().out
+    ws = tmp_path / "ws"
+    assert main(["run", str(room_folder), "-o", str(ws), "--prior", "constant:2", "--preset", "smoke"]) == 0
+    prior = np.load(ws / "prior" / "frame_0001.npy")
+    assert prior.shape == (48, 80) and np.all(prior == 2.0)
+    assert json.loads((ws / "stages.json").read_text())["prior"]["settings"]["depth"] == 2.0
+    assert main(["run", str(room_folder), "-o", str(ws), "--prior", "constant", "--preset", "smoke"]) == 2
+    assert "constant needs an argument, e.g. constant:2.0" in capsys.readouterr().err

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -32,11 +34,12 @@ from dynadepth.geometry import resize_pixels
 from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import FormatError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
-from dynadepth.model.onnx_depth import OnnxDepth
+from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.onnx_torch import convert
 from dynadepth.model.pretrained import load_network
+from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.sfm import read_sparse_depth
-from dynadepth.prepare.workspace import Workspace
+from dynadepth.prepare.workspace import Workspace, content_digest
 from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -53,46 +56,116 @@ def starting_prior_folder(root: Path, names: list[str]) -> Path:
     return aligned if all((aligned / f"{n}.npy").is_file() for n in names) else root / "prior"
 
 
+@dataclass(frozen=True)
+class PriorContext:
+    """What computing a prior reads and where it writes: the working frames, their names and indices in the
+    input, the working size, the device, WS/prior/ (``out``), the workspace, the input, and the --prior-*
+    options (``kind``: depth or disparity for folders and ONNX models; ONNX's size and normalisation)."""
+
+    frames: np.ndarray
+    names: list[str]
+    sources: list[int]
+    size: tuple[int, int]
+    device: str
+    out: Path
+    root: Path
+    source: Path
+    kind: str | None = None
+    onnx_size: str | None = None
+    onnx_normalize: str | None = None
+
+    @property
+    def onnx_options(self) -> dict:
+        return {"size": self.onnx_size, "normalize": self.onnx_normalize, "kind": self.kind}
+
+
+@dataclass(frozen=True)
+class PriorKind:
+    """One ``--prior`` choice: what the CLI, the checks before any stage, the prior stage (its fingerprint
+    and its computation), the stage order and ``--depth-model finetune`` need to know of it."""
+
+    name: str  # what --prior starts with (before ':ARG')
+    syntax: str  # as the help writes it, e.g. "onnx:FILE"
+    compute: Callable[[str | None, PriorContext], bool]
+    """Writes ctx.out/NAME.npy for every frame not yet written; returns whether the prior is relative
+    (disparity up to scale and shift)."""
+    example: str | None = None  # the argument it needs, as an error suggests it (None: it takes none)
+    check: Callable[[str | None, str], None] = field(default=lambda arg, spec: None)
+    """(arg, the whole spec): raises when its weights, files or extra cannot be had, before any stage runs."""
+    settings: Callable[[str | None, PriorContext], dict] = field(default=lambda arg, ctx: {})
+    """What else the prior stage's fingerprint holds for it (a folder's or a model file's digest, ...)."""
+    after_cameras: bool = False  # it reads the cameras stage's results (the sfm prior): its stage runs after
+    network: Callable[[str, dict], torch.nn.Module] | None = None
+    """(arg, ONNX options) -> the network itself, for --depth-model finetune (None: a stand-in is trained)."""
+    check_finetune: Callable[[str], None] = field(default=lambda arg: None)
+
+
+PRIORS: dict[str, PriorKind] = {}
+"""Every --prior choice, by name, in the order the help lists them."""
+
+
+def register_prior(kind: PriorKind) -> PriorKind:
+    """Add a --prior choice (a later one of the same name replaces it)."""
+    PRIORS[kind.name] = kind
+    return kind
+
+
+def prior_choices() -> str:
+    return ", ".join(k.syntax for k in PRIORS.values())
+
+
+def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
+    """``NAME[:ARG]`` -> (its PriorKind, ARG); an unknown name or a missing argument is a ValueError."""
+    name, _, arg = spec.partition(":")
+    if name not in PRIORS:
+        raise ValueError(f"--prior {spec}: unknown prior; use {prior_choices()}")
+    kind = PRIORS[name]
+    if kind.example is not None and not arg:
+        raise ValueError(f"--prior {spec}: {name} needs an argument, e.g. {name}:{kind.example}")
+    return kind, arg or None
+
+
 def parse_spec(spec: str) -> tuple[str, str]:
-    kind, _, arg = spec.partition(":")
-    if kind not in ("hf", "midas", "onnx", "folder", "sfm", "simulated"):
-        raise ValueError(f"--prior {spec}: unknown prior; use hf:MODEL, midas:CHECKPOINT, onnx:FILE, folder:DIR, "
-                         "sfm or simulated")
-    if kind in ("hf", "midas", "onnx", "folder") and not arg:
-        raise ValueError(f"--prior {spec}: {kind} needs an argument, e.g. {kind}:"
-                         + {"hf": "depth-anything/Depth-Anything-V2-Small-hf", "midas": "midas_v21_small_256.pt",
-                            "onnx": "depth_model.onnx", "folder": "DIR"}[kind])
-    return kind, arg
+    """(name, argument) of a --prior string (the argument "" when it takes none)."""
+    kind, arg = parse_prior(spec)
+    return kind.name, arg or ""
 
 
 def check_finetunable(spec: str) -> None:
     """Fail before any stage runs when ``--depth-model finetune`` cannot fine-tune this prior's network:
     an ONNX graph is converted once here, so a missing ``onnx`` package or an unsupported operator is
     named now, not after the flow and the prior were computed."""
-    kind, arg = parse_spec(spec)
-    if kind == "onnx":
-        convert(arg)
+    kind, arg = parse_prior(spec)
+    kind.check_finetune(arg)
 
 
 def check_available(spec: str) -> None:
     """Fail before any stage runs when the prior's weights or files cannot be had (a network prior would
     otherwise fail only after the frames and the flow were computed)."""
-    kind, arg = parse_spec(spec)
-    if kind == "midas":
-        require("timm", f"--prior {spec}")
-    if kind == "hf":
-        require("transformers", f"--prior {spec}")
-    if kind == "midas" and not Path(arg).is_file():
+    kind, arg = parse_prior(spec)
+    kind.check(arg, spec)
+
+
+def _check_midas(arg: str, spec: str) -> None:
+    require("timm", f"--prior {spec}")
+    if not Path(arg).is_file():
         raise FileNotFoundError(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
                                 "priors) and give their path")
-    if kind == "onnx":
-        if not Path(arg).is_file():
-            raise FileNotFoundError(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
-        require("onnxruntime", f"--prior {spec}")
-    if kind == "folder" and not Path(arg).is_dir():
+
+
+def _check_onnx(arg: str, spec: str) -> None:
+    if not Path(arg).is_file():
+        raise FileNotFoundError(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
+    require("onnxruntime", f"--prior {spec}")
+
+
+def _check_folder(arg: str, spec: str) -> None:
+    if not Path(arg).is_dir():
         raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
-    if kind != "hf":
-        return
+
+
+def _check_hf(arg: str, spec: str) -> None:
+    require("transformers", f"--prior {spec}")
     local = Path(arg)
     if local.is_dir():
         if not (local / "config.json").is_file():
@@ -319,3 +392,68 @@ def load_prior(ws: Workspace, names: list[str], aligned: bool = True) -> np.ndar
     shift (``aligned``), else WS/prior/."""
     folder = starting_prior_folder(ws.root, names) if aligned else ws.path("prior")
     return np.stack([np.load(folder / f"{n}.npy") for n in names])
+
+
+def fit_size(depth: np.ndarray, size: tuple[int, int], path: Path) -> np.ndarray:
+    """A given prior map at the working ``size`` (resized in disparity); another aspect ratio is an error."""
+    if depth.shape != tuple(size):
+        ratio = (depth.shape[0] / depth.shape[1]) / (size[0] / size[1])
+        if abs(ratio - 1) > 0.02:
+            raise FormatError(path, f"the prior is {depth.shape[1]}x{depth.shape[0]}, a different aspect ratio from "
+                              f"the frames ({size[1]}x{size[0]})", "give priors computed on the same frames")
+        depth = resize_depth(depth, size)
+    return depth
+
+
+def _given_maps(folder: Path, kind: str, ctx: PriorContext) -> None:
+    for name, (path, depth) in zip(ctx.names, folder_prior(folder, ctx.names, ctx.sources, kind), strict=True):
+        save_npy(ctx.out / f"{name}.npy", fit_size(depth, ctx.size, path).astype(np.float32))
+
+
+def _simulated(arg: str | None, ctx: PriorContext) -> bool:
+    folder = ctx.source / "prior"
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no simulated prior here; --prior simulated is for folders written "
+                                "by `dynadepth synth`")
+    _given_maps(folder, "depth", ctx)
+    return False
+
+
+def _folder(arg: str, ctx: PriorContext) -> bool:
+    _given_maps(Path(arg), ctx.kind or "depth", ctx)
+    return ctx.kind == "disparity"
+
+
+def _sfm(arg: str | None, ctx: PriorContext) -> bool:
+    sfm = ctx.root / "sfm"
+    if not (sfm / "sparse").is_dir():
+        raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
+    # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)
+    points = "sparse_tracks" if (sfm / "sparse_tracks").is_dir() else "sparse"
+    sfm_prior(ctx.frames, ctx.names, sfm / points, final_masks(ctx.root, ctx.names), ctx.out)
+    return False
+
+
+def _network(name: str) -> Callable[[str, PriorContext], bool]:
+    return lambda arg, ctx: network_prior(name, arg, ctx.frames, ctx.names, ctx.out, ctx.device, ctx.onnx_options)
+
+
+def _folder_digest(folder: Path) -> dict:
+    return {"content": content_digest(folder)} if folder.is_dir() else {}  # recomputed maps in it are noticed
+
+
+register_prior(PriorKind("hf", "hf:MODEL", _network("hf"), example="depth-anything/Depth-Anything-V2-Small-hf",
+                         check=_check_hf, network=lambda arg, options: load_network("hf", arg)))
+register_prior(PriorKind("midas", "midas:CHECKPOINT", _network("midas"), example="midas_v21_small_256.pt",
+                         check=_check_midas, network=lambda arg, options: load_network("midas", arg)))
+register_prior(PriorKind(
+    "onnx", "onnx:FILE", _network("onnx"), example="depth_model.onnx", check=_check_onnx,
+    # another model file under the same name is noticed; frames resized by weight matrices, as fine-tuning does
+    settings=lambda arg, ctx: {"size": ctx.onnx_size, "normalize": ctx.onnx_normalize,
+                               "content": content_digest(Path(arg)), "resize": "weights"},
+    network=lambda arg, options: OnnxNetwork(OnnxDepth(arg, **options)), check_finetune=convert))
+register_prior(PriorKind("folder", "folder:DIR", _folder, example="DIR", check=_check_folder,
+                         settings=lambda arg, ctx: _folder_digest(Path(arg))))
+register_prior(PriorKind("sfm", "sfm", _sfm, after_cameras=True))
+register_prior(PriorKind("simulated", "simulated", _simulated,
+                         settings=lambda arg, ctx: _folder_digest(ctx.source / "prior")))

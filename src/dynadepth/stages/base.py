@@ -21,6 +21,7 @@ import numpy as np
 
 from dynadepth.config import TrainConfig, camera_motion_adjustment
 from dynadepth.prepare import cameras as cam_io
+from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, load_frames
 from dynadepth.prepare.workspace import Workspace
 from dynadepth.runtime import resolve_device
@@ -117,7 +118,7 @@ class Run:
     @property
     def prior_after_cameras(self) -> bool:
         """The sfm prior densifies the cameras' points, so its stage runs after the cameras stage."""
-        return self.options.prior == "sfm"
+        return priors.parse_prior(self.options.prior)[0].after_cameras
 
     @cached_property
     def K_hint(self) -> np.ndarray | None:

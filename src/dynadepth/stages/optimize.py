@@ -21,8 +21,6 @@ from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
-from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
-from dynadepth.model.pretrained import load_network
 from dynadepth.optimize.inputs import ClipInputs, load_workspace, trained_range
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import (
@@ -138,10 +136,10 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
         return residual_depth_model(inputs.frames, config)
     if config.depth.model != "finetune":
         raise ValueError(f"unknown depth model {config.depth.model!r}; use residual or finetune")
-    kind, arg = priors.parse_spec(prior)
+    kind, arg = priors.parse_prior(prior)
     scales = {"frames": inputs.frames, "per_frame_scale": config.depth.finetune_scales}
-    if kind in ("hf", "midas", "onnx"):
-        network = OnnxNetwork(OnnxDepth(arg, **(onnx_options or {}))) if kind == "onnx" else load_network(kind, arg)
+    if kind.network is not None:
+        network = kind.network(arg, onnx_options or {})
         alignment = _prior_alignment(ws, first_frame, inputs.frames) if ws is not None else None
         return FinetuneDepth(network.eval(), alignment, ALIGN_CLAMP, **scales)
     network = SmallDepthNet(width=config.depth.residual_width)
