@@ -9,8 +9,8 @@ reads it, and as an image folder's frame is decoded), a mask, a Middlebury
 repeated or replaced; for text formats also numbers swapped for nan / inf / huge / negative / words,
 lines dropped or repeated, JSON keys renamed. Each case must end in one of two ways:
 
-- an error the CLI reports as dynadepth's own (exit 2: ValueError, OSError, RuntimeError or a missing
-  extra) whose message names the file (the option, for strings);
+- an error the CLI reports as dynadepth's own (exit 2: a DynadepthError, or an OSError of the system)
+  whose message names the file (the option, for strings);
 - a result that passes the reader's check (shapes, dtypes, finite values where the format promises them).
 
 Anything else is a crash (another exception type, or an error that does not name the file); a case that
@@ -41,8 +41,8 @@ from hypothesis import strategies as st
 
 from dynadepth.batch import expand_inputs
 from dynadepth.config import make_config
-from dynadepth.extras import MissingExtra
 from dynadepth.io.atomic import save_npz
+from dynadepth.io.errors import DynadepthError
 from dynadepth.io.images import read_image, read_mask, write_image
 from dynadepth.io.sintel import read_flo, write_flo
 from dynadepth.io.video import read_video, write_video
@@ -62,8 +62,8 @@ from dynadepth.runtime import machine_info
 from shared_options import emit_json
 
 HANG_SECONDS = 10
-OWN_ERRORS = (ValueError, OSError, RuntimeError, MissingExtra)
-"""What the CLI turns into exit 2 with the message (cli.main)."""
+OWN_ERRORS = (DynadepthError, OSError)
+"""What the CLI turns into exit 2 with the message (cli.main); anything else it shows with a traceback."""
 NAMES = [f"frame_{i + 1:04d}" for i in range(4)]
 SIZE = (24, 32)
 

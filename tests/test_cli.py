@@ -35,3 +35,26 @@ def test_bad_arguments_give_clear_errors(tmp_path, capsys):
     except SystemExit as exc:
         assert exc.code == 2
     assert "HxW" in capsys.readouterr().err
+
+
+def test_our_errors_are_one_line_and_anything_else_shows_its_traceback(monkeypatch, capsys):
+    from dynadepth import cli
+    from dynadepth.io.errors import DynadepthError, FormatError, UsageError
+
+    def failing(exc):
+        def command(args):
+            raise exc
+        return command
+
+    for exc in (UsageError("--thing 3: use 1 or 2"), FormatError("a.json", "broken"), DynadepthError("no"),
+                PermissionError(13, "Permission denied", "/ws")):
+        monkeypatch.setitem(cli.COMMANDS, "doctor", failing(exc))
+        assert cli.main(["doctor"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and "Traceback" not in err, err
+    for exc in (KeyError("frames"), ValueError("operands could not be broadcast"), RuntimeError("CUDA error")):
+        monkeypatch.setitem(cli.COMMANDS, "doctor", failing(exc))
+        assert cli.main(["doctor"]) == 1
+        err = capsys.readouterr().err
+        assert "Traceback" in err and "fault of dynadepth" in err, err
+    assert issubclass(UsageError, ValueError) and issubclass(FormatError, ValueError)  # `except ValueError` holds

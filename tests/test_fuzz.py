@@ -46,6 +46,6 @@ def test_a_crash_is_told_from_our_own_error(tmp_path):
     for name, (read, check) in cases.items():
         reader = BENCH.Reader(name, "input.txt", make, read, check)
         assert BENCH.run_case(reader, b"1,2,3", tmp_path)[0] == "crash", name
-    named = BENCH.Reader("named", "input.txt", make, lambda p: (_ for _ in ()).throw(ValueError(f"{p}: bad")),
+    named = BENCH.Reader("named", "input.txt", make, lambda p: (_ for _ in ()).throw(BENCH.DynadepthError(f"{p}: bad")),
                          lambda v: True)
     assert BENCH.run_case(named, b"1,2,3", tmp_path)[0] == "error"

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from dynadepth.engine import Task, run_tasks, start, stop
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.prepare.frames import IMAGE_SUFFIXES, sintel_frames_dir
 
 log = logging.getLogger(__name__)
@@ -57,9 +57,9 @@ def expand_inputs(inputs: list[str | Path]) -> list[Path]:
     for item in inputs:
         add(Path(item).expanduser())
     if missing:
-        raise FileNotFoundError("batch: no such input: " + "; ".join(missing))
+        raise MissingInput("batch: no such input: " + "; ".join(missing))
     if not clips:
-        raise ValueError(f"batch: {', '.join(str(i) for i in inputs)}: no clip in them (video files, image folders, "
+        raise UsageError(f"batch: {', '.join(str(i) for i in inputs)}: no clip in them (video files, image folders, "
                          "Sintel-layout folders, or text files listing them)")
     return clips
 
@@ -105,7 +105,7 @@ def batch(inputs: list[str], out: Path, run_args: list[str], run_clip: Callable[
     function, so that Ray can import it there: the CLI gives :func:`dynadepth.cli.run_clip`) and returns
     its summary; ``run_args`` were checked by the caller. ``-o`` is batch's own."""
     if any(a in ("-o", "--output") for a in run_args):
-        raise ValueError("batch: give the output folder with batch's own -o; each clip gets OUT/<name>/")
+        raise UsageError("batch: give the output folder with batch's own -o; each clip gets OUT/<name>/")
     clips = expand_inputs(inputs)
     names = workspace_names(clips)
     out.mkdir(parents=True, exist_ok=True)

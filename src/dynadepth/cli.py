@@ -8,6 +8,7 @@ import logging
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from dynadepth.doctor import collect, format_report
 from dynadepth.evaluate import bench
 from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
 from dynadepth.export import clean_results, export, load_results
-from dynadepth.extras import MissingExtra
+from dynadepth.io.errors import DynadepthError, UsageError
 from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
@@ -299,7 +300,7 @@ def _gaps(text: str) -> tuple[int, ...]:
 def _render(args: argparse.Namespace, scene_name: str, previews: bool,
             flow_gaps: tuple[int, ...] = EXACT_FLOW_GAPS):
     if args.frames < 2:
-        raise ValueError(f"--frames must be at least 2, got {args.frames}")
+        raise UsageError(f"--frames must be at least 2, got {args.frames}")
     height, width = args.size or (None, None)
     scene = make_scene(scene_name, frames=args.frames, height=height, width=width, seed=args.seed)
     clip = render_clip(scene, PriorConfig(strength=args.prior_strength), spp=getattr(args, "spp", PHOTOREAL_SPP))
@@ -396,9 +397,9 @@ def cmd_synth_suite(args: argparse.Namespace) -> int:
     scenes = tuple(args.scenes or names)
     unknown = [s for s in scenes if s not in names]
     if unknown:
-        raise ValueError(f"--scenes: {', '.join(unknown)} not in the {args.kind} suite ({', '.join(names)})")
+        raise UsageError(f"--scenes: {', '.join(unknown)} not in the {args.kind} suite ({', '.join(names)})")
     if args.jobs < 1:
-        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     started = time.perf_counter()
     folders = write_suite(args.output, args.seed, args.frames, args.size, scenes, kind=args.kind, jobs=args.jobs)
     print(f"wrote {len(folders)} {args.kind} sequences (seed {args.seed}) to {args.output}/ in "
@@ -426,9 +427,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     if len(target) == 2 and target[0] == "cameras":
         target = target[1:]
         if any(f not in ("colmap", "tum", "json") for f in args.format):
-            raise ValueError("export cameras: --format colmap, tum or json")
+            raise UsageError("export cameras: --format colmap, tum or json")
     if len(target) != 1:
-        raise ValueError(f"export: give one workspace, got {' '.join(args.target)}")
+        raise UsageError(f"export: give one workspace, got {' '.join(args.target)}")
     for fmt in args.format:
         out = export(Path(target[0]), fmt, args.output, clean_edges=args.clean_edges, stride=args.stride)
         print(f"wrote {out} ({fmt})")
@@ -439,9 +440,9 @@ def _vector(text: str, name: str, count: int | None = 3) -> list[float]:
     try:
         values = [float(x) for x in text.split(",")]
     except ValueError:
-        raise ValueError(f"--{name} {text}: expected comma-separated numbers") from None
+        raise UsageError(f"--{name} {text}: expected comma-separated numbers") from None
     if count is not None and len(values) != count:
-        raise ValueError(f"--{name} {text}: expected {count} numbers")
+        raise UsageError(f"--{name} {text}: expected {count} numbers")
     return values
 
 
@@ -450,10 +451,10 @@ def _keyframes(args: argparse.Namespace) -> list[dict]:
         data = read_spec(args.trajectory, "trajectory")
         keys = data.get("keyframes") if isinstance(data, dict) else data
         if not isinstance(keys, list) or not keys:
-            raise ValueError(f"{args.trajectory}: expected a list of keyframes or {{\"keyframes\": [...]}}")
+            raise UsageError(f"{args.trajectory}: expected a list of keyframes or {{\"keyframes\": [...]}}")
         return keys
     if not args.position:
-        raise ValueError("give --position x,y,z or --trajectory FILE")
+        raise UsageError("give --position x,y,z or --trajectory FILE")
     return [{"frame": 0, "position": _vector(args.position, "position")}]
 
 
@@ -483,7 +484,7 @@ def check_run_args(run_args: list[str]) -> None:
     try:
         build_parser().parse_args(["run", "INPUT", "-o", "WS", *run_args])
     except SystemExit as exc:
-        raise ValueError(f"batch: the run options after -- are not valid for dynadepth run: {' '.join(run_args)}") \
+        raise UsageError(f"batch: the run options after -- are not valid for dynadepth run: {' '.join(run_args)}") \
             from exc
 
 
@@ -633,7 +634,7 @@ def main(argv: list[str] | None = None) -> int:
             set_threads(args.threads)
             log.info("machine: %s", describe_machine())
         return COMMANDS[args.command](args)
-    except (ValueError, FileNotFoundError, OSError, RuntimeError, MissingExtra) as exc:
+    except (DynadepthError, OSError) as exc:  # what the user can fix (a missing file, a full disk, a bad option)
         log.debug("failed", exc_info=True)
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -641,6 +642,12 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted; files already written are complete (atomic writes), and a stopped optimisation left a "
               "checkpoint: run the same command again to continue", file=sys.stderr)
         return 130
+    except Exception:  # a fault of dynadepth or of a library under it: the traceback is what finds it
+        traceback.print_exc()
+        print("error: the above is a fault of dynadepth, not of your input; files already written are complete, "
+              "and the same command continues from them. Please report it with the traceback and `dynadepth "
+              "doctor --json`.", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from dynadepth.io.errors import UsageError
 from dynadepth.runtime import parse_precision
 
 
@@ -155,17 +156,17 @@ class TrainConfig:
         runtime.bf16 = parse_precision(runtime.bf16, "bf16")
         runtime.bf16_depth = parse_precision(runtime.bf16_depth, "bf16_depth")
         if self.motion.model not in ("mlp", "analytic", "static"):
-            raise ValueError(f"motion={self.motion.model!r}: use mlp, analytic or static")
+            raise UsageError(f"motion={self.motion.model!r}: use mlp, analytic or static")
         if not (isinstance(self.motion.mlp_width, int) and self.motion.mlp_width >= 8):
-            raise ValueError(f"mlp_width={self.motion.mlp_width!r}: use a whole number of at least 8 (paper: 256)")
+            raise UsageError(f"mlp_width={self.motion.mlp_width!r}: use a whole number of at least 8 (paper: 256)")
         if losses.anchor_form not in ("l1", "l2"):
-            raise ValueError(f"anchor_form={losses.anchor_form!r}: use l1 or l2")
+            raise UsageError(f"anchor_form={losses.anchor_form!r}: use l1 or l2")
         if losses.disparity_form not in ("disparity", "log"):
-            raise ValueError(f"disparity_form={losses.disparity_form!r}: use disparity (the paper's L_disp) or log")
+            raise UsageError(f"disparity_form={losses.disparity_form!r}: use disparity (the paper's L_disp) or log")
         if depth.detail_kernel < 0 or (depth.detail_kernel and depth.detail_kernel % 2 == 0):
-            raise ValueError(f"detail_kernel={depth.detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
+            raise UsageError(f"detail_kernel={depth.detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
         if depth.detail_edge_sigma < 0:
-            raise ValueError(f"detail_edge_sigma={depth.detail_edge_sigma}: a positive value (0.01) or 0 (no gate)")
+            raise UsageError(f"detail_edge_sigma={depth.detail_edge_sigma}: a positive value (0.01) or 0 (no gate)")
 
     @classmethod
     def from_flat(cls, values: dict) -> TrainConfig:
@@ -345,7 +346,7 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
     """The preset's config, its adjustment for the kind of ``prior`` (PRIOR_ADJUSTMENTS), then
     ``fields``, then ``key=value`` strings (as --set gives them)."""
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+        raise UsageError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
     values = dict(PRESETS[preset]) | prior_adjustment(preset, prior) | fields
     chosen = set(fields)
     for item in overrides or []:
@@ -356,7 +357,7 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
             spec = None
         if not sep or spec is None:
             names = ", ".join(TrainConfig().to_dict())
-            raise ValueError(f"--set {item!r}: expected key=value with key one of {names} (or section.field)") from None
+            raise UsageError(f"--set {item!r}: expected key=value with key one of {names} (or section.field)") from None
         values[flat_name(*locate(key))] = _parse(key, text, spec)
         chosen.add(flat_name(*locate(key)))
     model = values.get("depth_model", DepthSettings.model)
@@ -375,7 +376,7 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
     try:
         if kind == "bool":
             if text.lower() not in ("1", "0", "true", "false", "yes", "no"):
-                raise ValueError(text)
+                raise UsageError(text)
             return text.lower() in ("1", "true", "yes")
         if kind == "int":
             return int(text)
@@ -385,7 +386,7 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
             return tuple(int(x) for x in text.split(","))
         return text
     except ValueError:
-        raise ValueError(f"--set {key}={text}: not a valid {kind}") from None
+        raise UsageError(f"--set {key}={text}: not a valid {kind}") from None
 
 
 __all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "SECTIONS", "DepthSettings",

@@ -29,6 +29,7 @@ from scipy import ndimage
 
 from dynadepth.geometry import np_project, np_unproject
 from dynadepth.io.atomic import atomic_write_json, save_npz
+from dynadepth.io.errors import MissingInput, UsageError
 from dynadepth.io.formats import write_exr, write_ply
 from dynadepth.io.images import read_image, write_png16
 from dynadepth.prepare.cameras import export as export_cameras
@@ -55,13 +56,13 @@ def load_results(ws: str | Path) -> Results:
     ws = Path(ws)
     depth_dir = ws / "depth"
     if not depth_dir.is_dir() or not any(depth_dir.glob("*.npz")):
-        raise FileNotFoundError(f"{depth_dir}: no depth yet; finish `dynadepth run INPUT -o {ws}` first")
+        raise MissingInput(f"{depth_dir}: no depth yet; finish `dynadepth run INPUT -o {ws}` first")
     names = sorted(p.stem for p in depth_dir.glob("*.npz"))
     cams = load_json(ws / "cameras.json")
     index = {n: i for i, n in enumerate(cams.names)}
     missing = [n for n in names if n not in index]
     if missing:
-        raise ValueError(f"{ws / 'cameras.json'}: no camera for {', '.join(missing[:5])}; rerun the workspace")
+        raise UsageError(f"{ws / 'cameras.json'}: no camera for {', '.join(missing[:5])}; rerun the workspace")
     keep = [index[n] for n in names]
     depth = np.stack([np.load(depth_dir / f"{n}.npz")["depth"] for n in names]).astype(np.float32)
     images = np.stack([read_image(ws / "frames" / f"{n}.png") for n in names])
@@ -142,7 +143,7 @@ def _unit_colour(image: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     colour = np.asarray(image)
     colour = colour[..., None] if colour.ndim == 2 else colour
     if colour.shape[:2] != tuple(shape):
-        raise ValueError(f"image of {colour.shape[1]}x{colour.shape[0]} for a depth map of {shape[1]}x{shape[0]}: "
+        raise UsageError(f"image of {colour.shape[1]}x{colour.shape[0]} for a depth map of {shape[1]}x{shape[0]}: "
                          "pass the frame the depth belongs to")
     if np.issubdtype(colour.dtype, np.integer):
         return colour.astype(np.float32) / float(np.iinfo(colour.dtype).max)
@@ -185,7 +186,7 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
     """Write one format (module docstring); returns the file or folder written."""
     ws = Path(ws)
     if fmt not in FORMATS:
-        raise ValueError(f"--format {fmt}: use one of {', '.join(FORMATS)}")
+        raise UsageError(f"--format {fmt}: use one of {', '.join(FORMATS)}")
     if fmt in ("colmap", "tum", "json"):
         return _export_cameras(ws, fmt, out)
     results = load_results(ws)
@@ -206,14 +207,14 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
                                                   "in the workspace's units (cameras.json); 0 = no depth"})
     elif fmt == "ply":
         if stride < 1:
-            raise ValueError(f"--stride {stride}: must be at least 1")
+            raise UsageError(f"--stride {stride}: must be at least 1")
         target = root / "points"
         for i, name in enumerate(results.names):
             X = world_points(depth[i], results.K[i], results.world_from_cam[i])[::stride, ::stride]
             write_ply(target / f"{name}.ply", X.reshape(-1, 3), results.images[i][::stride, ::stride].reshape(-1, 3))
     else:
         if results.scene_flow is None:
-            raise FileNotFoundError(f"{ws / 'scene_flow'}: no scene flow in this workspace; rerun its optimize stage")
+            raise MissingInput(f"{ws / 'scene_flow'}: no scene flow in this workspace; rerun its optimize stage")
         target = root / "scene_flow.npz"
         save_npz(target, scene_flow=results.scene_flow.astype(np.float32), names=np.array(results.names[:-1]))
     log.info("export: wrote %s (%s)", target, fmt)
@@ -223,7 +224,7 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
 def _export_cameras(ws: Path, fmt: str, out: str | Path | None) -> Path:
     path = ws / "cameras.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until scale`")
+        raise MissingInput(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until scale`")
     cams = load_json(path)
     default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[fmt]
     target = Path(out) if out else ws / "export" / default

@@ -12,6 +12,8 @@ import importlib
 import importlib.util
 from types import ModuleType
 
+from dynadepth.io.errors import DynadepthError
+
 # extra -> (import name, pip distribution, what it serves)
 EXTRAS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "hf": (("transformers", "transformers", "Depth Anything V2 / DPT priors"),
@@ -27,7 +29,7 @@ EXTRAS: dict[str, tuple[tuple[str, str, str], ...]] = {
 }
 
 
-class MissingExtra(ImportError):
+class MissingExtra(DynadepthError, ImportError):
     """An optional dependency is not installed; the message names the extra that brings it."""
 
 

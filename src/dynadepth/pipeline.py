@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from dynadepth.config import TrainConfig
+from dynadepth.io.errors import UsageError
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.prepare import camera_motion, priors
 from dynadepth.prepare import cameras as cam_io
@@ -52,11 +53,11 @@ def resolve_options(options: RunOptions, source: Path) -> RunOptions:
     if options.masks is None and sintel and (source / "dynamic_mask").is_dir():
         out.masks = str(source / "dynamic_mask")  # a Sintel-layout folder's motion masks
     if options.camera_motion not in ("auto", *camera_motion.KINDS[:2]):
-        raise ValueError(f"--camera-motion {options.camera_motion}: use auto, translating or rotating")
+        raise UsageError(f"--camera-motion {options.camera_motion}: use auto, translating or rotating")
     if options.until is not None and options.until not in STAGES:
-        raise ValueError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
+        raise UsageError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
     if not sintel and (out.cameras == "gt" or out.flow == "gt" or out.prior == "simulated"):
-        raise ValueError(f"{source}: --cameras gt, --flow gt and --prior simulated need a Sintel-layout folder "
+        raise UsageError(f"{source}: --cameras gt, --flow gt and --prior simulated need a Sintel-layout folder "
                          "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
     if out.until != "frames":  # nothing is computed for a flow or prior that cannot run
         flows.check_available(out.flow)

@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from dynadepth.io.atomic import atomic_write_json
+from dynadepth.io.errors import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -74,11 +75,11 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
+        raise UsageError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
     try:
         device = torch.device(name)
     except RuntimeError as exc:
-        raise ValueError(f"device {name!r}: {exc}; use auto, cpu, cuda or cuda:N") from None
+        raise UsageError(f"device {name!r}: {exc}; use auto, cpu, cuda or cuda:N") from None
     if device.type == "cuda":
         _deterministic_cuda()
     return device
@@ -107,7 +108,7 @@ def set_threads(threads: int | None) -> int:
     too and which the automatic measurement then respects), or None: every available core, COLMAP one."""
     global _explicit_threads
     if threads is not None and threads < 1:
-        raise ValueError(f"--threads {threads}: give 1 or more")
+        raise UsageError(f"--threads {threads}: give 1 or more")
     _explicit_threads = threads
     count = threads or available_cores()
     torch.set_num_threads(count)
@@ -204,7 +205,7 @@ def parse_precision(value: object, name: str) -> str:
     text = str(value).lower()
     text = {"1": "true", "yes": "true", "0": "false", "no": "false"}.get(text, text)
     if text not in PRECISION_CHOICES:
-        raise ValueError(f"{name}={value!r}: use auto (measured per machine), true (bf16) or false (fp32)")
+        raise UsageError(f"{name}={value!r}: use auto (measured per machine), true (bf16) or false (fp32)")
     return text
 
 

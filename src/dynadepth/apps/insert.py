@@ -19,6 +19,7 @@ from dynadepth.apps.keyframes import pose, write_frames
 from dynadepth.extras import require
 from dynadepth.geometry import np_pixel_rays
 from dynadepth.io.atomic import save_npz
+from dynadepth.io.errors import MissingInput, UsageError
 from dynadepth.synthetic.scene import Primitive, Trajectory
 from dynadepth.synthetic.texture import SolidTexture
 
@@ -38,7 +39,7 @@ class InsertedObject:
 
     def __post_init__(self) -> None:
         if self.kind not in ("box", "sphere", "mesh"):
-            raise ValueError(f"object kind {self.kind!r}: use box, sphere or a mesh file")
+            raise UsageError(f"object kind {self.kind!r}: use box, sphere or a mesh file")
         self._mesh = _load_mesh(self.mesh_path, self.size[0]) if self.kind == "mesh" else None
         self._primitive = (None if self.kind == "mesh" else
                            Primitive("inserted", self.kind, self.size, Trajectory(), SolidTexture(self.texture_seed)))
@@ -56,10 +57,10 @@ class InsertedObject:
 def _load_mesh(path: str | None, scale: float):
     trimesh = require("trimesh", "inserting a mesh file")
     if path is None or not Path(path).is_file():
-        raise FileNotFoundError(f"{path}: no such mesh file (obj, ply, stl, glb, ...)")
+        raise MissingInput(f"{path}: no such mesh file (obj, ply, stl, glb, ...)")
     mesh = trimesh.load(path, force="mesh")
     if len(mesh.faces) == 0:
-        raise ValueError(f"{path}: the mesh has no faces")
+        raise UsageError(f"{path}: the mesh has no faces")
     mesh.apply_scale(scale)
     return mesh
 

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from dynadepth.extras import MissingExtra, require
+from dynadepth.io.errors import MissingInput, UsageError
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
 
@@ -23,7 +24,7 @@ def read_spec(path: str | Path, what: str):
     """A JSON or YAML file (by suffix: .yaml / .yml are YAML) parsed, with errors naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such {what} file (JSON or YAML)")
+        raise MissingInput(f"{path}: no such {what} file (JSON or YAML)")
     text = path.read_text()
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
@@ -33,15 +34,15 @@ def read_spec(path: str | Path, what: str):
     except MissingExtra:
         raise
     except Exception as exc:  # json and yaml raise their own error types
-        raise ValueError(f"{path}: cannot parse this {what} file ({exc})") from exc
+        raise UsageError(f"{path}: cannot parse this {what} file ({exc})") from exc
 
 
 def _sorted(keyframes: list[dict], what: str) -> list[dict]:
     if not keyframes:
-        raise ValueError(f"{what}: at least one keyframe is needed")
+        raise UsageError(f"{what}: at least one keyframe is needed")
     for k in keyframes:
         if "frame" not in k:
-            raise ValueError(f"{what}: every keyframe needs a 'frame' (0-based), got {k}")
+            raise UsageError(f"{what}: every keyframe needs a 'frame' (0-based), got {k}")
     return sorted(keyframes, key=lambda k: k["frame"])
 
 
@@ -51,7 +52,7 @@ def interpolate(keyframes: list[dict], key: str, t: float, default=None, what: s
     with_key = [k for k in frames if key in k]
     if not with_key:
         if default is None:
-            raise ValueError(f"{what}: no keyframe gives '{key}'")
+            raise UsageError(f"{what}: no keyframe gives '{key}'")
         return np.asarray(default, np.float64)
     times = np.array([k["frame"] for k in with_key], np.float64)
     values = np.array([k[key] for k in with_key], np.float64)

@@ -36,7 +36,7 @@ from dynadepth.apps.keyframes import interpolate, pose, read_spec, write_frames
 from dynadepth.export import world_points
 from dynadepth.extras import require
 from dynadepth.io.atomic import atomic_write_bytes, save_npz
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.io.images import MASK_SUFFIXES, read_user_mask
 
 PALETTE = [(255, 80, 40), (40, 200, 90), (60, 120, 255), (240, 200, 40), (200, 60, 220), (40, 210, 220)]
@@ -65,7 +65,7 @@ class Proxy:
             normal = interpolate(self.keyframes, "normal", t, what=what)
             normal = normal / max(np.linalg.norm(normal), 1e-12)
             return np.abs((points - origin) @ normal) / max(self.thickness, 1e-12)
-        raise ValueError(f"proxy {self.name!r}: kind {self.kind!r}, use box or plane")
+        raise UsageError(f"proxy {self.name!r}: kind {self.kind!r}, use box or plane")
 
     def contains(self, points: np.ndarray, t: float) -> np.ndarray:
         """(...) bool: which world points (..., 3) the proxy holds at frame t."""
@@ -76,11 +76,11 @@ def load_proxies(path: str | Path) -> list[Proxy]:
     path = Path(path)
     data = read_spec(path, "proxy")
     if not isinstance(data, dict) or not isinstance(data.get("proxies"), list):
-        raise ValueError(f"{path}: expected {{\"proxies\": [...]}} at the top")
+        raise UsageError(f"{path}: expected {{\"proxies\": [...]}} at the top")
     proxies = []
     for k, entry in enumerate(data["proxies"]):
         if "kind" not in entry or "keyframes" not in entry:
-            raise ValueError(f"{path}: proxy {k} needs 'kind' (box or plane) and 'keyframes'")
+            raise UsageError(f"{path}: proxy {k} needs 'kind' (box or plane) and 'keyframes'")
         proxies.append(Proxy(entry.get("name", f"proxy_{k}"), entry["kind"], entry["keyframes"],
                              tuple(entry.get("color", Proxy.color)), float(entry.get("thickness", Proxy.thickness))))
     return proxies
@@ -167,7 +167,7 @@ def fit_box_proxies(results, masks: dict[str, dict[int, np.ndarray]], depth: np.
             pad = 0.5 * float(np.median(depth[t][inner])) / float(K[0, 0])
             keys.append({"frame": int(t), **fit_box(points, pose_t[:3, 3], pose_t[:3, 0], margin, depth_margin, pad)})
         if not keys:
-            raise ValueError(f"object {name!r}: no keyframe mask with at least {min_pixels} pixels of valid depth")
+            raise UsageError(f"object {name!r}: no keyframe mask with at least {min_pixels} pixels of valid depth")
         proxies.append(Proxy(name, "box", keys, PALETTE[n % len(PALETTE)]))
     return proxies
 
@@ -178,7 +178,7 @@ def read_keyframe_masks(folder: str | Path, names: list[str],
     index) as ``{object: {frame index: (H, W) bool}}``, resized to the workspace's size."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"--keyframe-masks {folder}: no such folder (one sub-folder per object, "
+        raise MissingInput(f"--keyframe-masks {folder}: no such folder (one sub-folder per object, "
                                 "holding a mask image per keyframe named like the frame)")
     index = {name: k for k, name in enumerate(names)}
     out: dict[str, dict[int, np.ndarray]] = {}

@@ -37,6 +37,7 @@ import numpy as np
 from dynadepth import engine
 from dynadepth.config import make_config
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
+from dynadepth.io.errors import MissingInput, UsageError
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_GAPS, frame_name
 from dynadepth.metrics.errors import REGIONS, evaluate_sequence
 from dynadepth.metrics.field import (
@@ -102,10 +103,10 @@ def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[
     for path in paths:
         path = Path(path)
         if not path.is_dir():
-            raise FileNotFoundError(f"{path}: no such folder (give Sintel-layout sequence folders or an MPI Sintel "
+            raise MissingInput(f"{path}: no such folder (give Sintel-layout sequence folders or an MPI Sintel "
                                     "split such as MPI-Sintel/training)")
         if frames not in ("clean", "final"):
-            raise ValueError(f"--frames {frames}: use clean or final")
+            raise UsageError(f"--frames {frames}: use clean or final")
         images = path / frames if (path / frames).is_dir() else path / ("final" if frames == "clean" else "clean")
         if images.is_dir() and any(p.suffix.lower() == ".png" for p in images.iterdir()):
             _add(found, path.name, path)
@@ -114,16 +115,16 @@ def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[
             for seq in sorted(p for p in images.iterdir() if p.is_dir()):
                 _add(found, seq.name, _sintel_view(path, seq.name, images.name, out / "data" / seq.name))
             continue
-        raise ValueError(f"{path}: neither a Sintel-layout sequence (clean/*.png, depth/, camdata_left/) nor an MPI "
+        raise UsageError(f"{path}: neither a Sintel-layout sequence (clean/*.png, depth/, camdata_left/) nor an MPI "
                          "Sintel split (clean/SEQ/*.png); see README, 'Evaluation'")
     if not found:
-        raise ValueError("no sequences to evaluate")
+        raise UsageError("no sequences to evaluate")
     return found
 
 
 def _add(found: dict[str, Path], name: str, folder: Path) -> None:
     if name in found:
-        raise ValueError(f"two sequences are named {name!r} ({found[name]} and {folder}); rename one")
+        raise UsageError(f"two sequences are named {name!r} ({found[name]} and {folder}); rename one")
     found[name] = folder
 
 
@@ -140,7 +141,7 @@ def _sintel_view(root: Path, seq: str, images: str, view: Path) -> Path:
             break
     for name in ("depth", "camdata_left"):
         if name not in links:
-            raise FileNotFoundError(f"{root / name / seq}: missing; evaluation needs ground-truth depth and "
+            raise MissingInput(f"{root / name / seq}: missing; evaluation needs ground-truth depth and "
                                     "cameras (the MPI Sintel depth training data)")
     for name, target in links.items():
         link = view / name
@@ -209,7 +210,7 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
     elif scale == "median":
         factor = "median"
     else:
-        raise ValueError(f"--scale {scale}: use calibration or median")
+        raise UsageError(f"--scale {scale}: use calibration or median")
     result = evaluate_sequence(depth, gt, dynamic, scale=factor)
     flows = ground_truth_flows(folder, meta, keep, size)
     regions = {"full": np.ones_like(gt, bool)}
@@ -287,9 +288,9 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     """
     unknown = [m for m in settings.methods if m not in METHODS]
     if unknown:
-        raise ValueError(f"--methods: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
+        raise UsageError(f"--methods: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
     if jobs < 1 or (threads is not None and threads < 1):
-        raise ValueError(f"--jobs {jobs} --threads {threads}: give 1 or more")
+        raise UsageError(f"--jobs {jobs} --threads {threads}: give 1 or more")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sequences = find_sequences(paths, out, settings.frames)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import atomic_path
+from dynadepth.io.errors import UsageError
 
 
 def write_exr(path: str | Path, depth: np.ndarray, channel: str = "Z") -> None:
@@ -20,7 +21,7 @@ def write_exr(path: str | Path, depth: np.ndarray, channel: str = "Z") -> None:
 
     depth = np.ascontiguousarray(depth, np.float32)
     if depth.ndim != 2:
-        raise ValueError(f"{path}: depth must be (H, W), got shape {depth.shape}")
+        raise UsageError(f"{path}: depth must be (H, W), got shape {depth.shape}")
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_path(path) as tmp:
         with OpenEXR.File(header, {channel: depth}) as exr:
@@ -32,7 +33,7 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray) -> None:
     points = np.asarray(points, np.float32).reshape(-1, 3)
     colors = np.asarray(colors, np.uint8).reshape(-1, 3)
     if len(points) != len(colors):
-        raise ValueError(f"{path}: {len(points)} points but {len(colors)} colours")
+        raise UsageError(f"{path}: {len(points)} points but {len(colors)} colours")
     vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                           ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     for k, name in enumerate("xyz"):

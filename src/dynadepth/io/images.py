@@ -9,7 +9,7 @@ import numpy as np
 from PIL import Image
 
 from dynadepth.io.atomic import atomic_path
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
@@ -40,7 +40,7 @@ def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as (H, W, 3) uint8 RGB."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such image file")
+        raise MissingInput(f"{path}: no such image file")
     try:
         with Image.open(path) as im:
             return np.asarray(im.convert("RGB"))
@@ -52,7 +52,7 @@ def read_mask(path: str | Path) -> np.ndarray:
     """Read a mask image as (H, W) bool: True where the pixel value is above half range."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such mask file")
+        raise MissingInput(f"{path}: no such mask file")
     try:
         with Image.open(path) as im:
             return np.asarray(im.convert("L")) > 127
@@ -89,7 +89,7 @@ def write_png16(path: str | Path, image: np.ndarray) -> None:
     """Write an (H, W) uint16 array as a 16-bit grayscale PNG."""
     image = np.asarray(image)
     if image.dtype != np.uint16 or image.ndim != 2:
-        raise ValueError(f"{path}: need (H, W) uint16, got {image.dtype} {image.shape}")
+        raise UsageError(f"{path}: need (H, W) uint16, got {image.dtype} {image.shape}")
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), image):
             raise OSError(f"{path}: OpenCV could not write the 16-bit PNG")

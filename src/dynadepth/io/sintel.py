@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_bytes
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 
 TAG_FLOAT = 202021.25
 _MAX_SIDE = 1 << 16
@@ -22,7 +22,7 @@ _MAX_SIDE = 1 << 16
 def _read(path: str | Path) -> bytes:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+        raise MissingInput(f"{path}: no such file")
     return path.read_bytes()
 
 
@@ -66,7 +66,7 @@ def write_dpt(path: str | Path, depth: np.ndarray) -> None:
     """Write (H, W) depth as a Sintel .dpt file (atomically)."""
     depth = np.asarray(depth)
     if depth.ndim != 2:
-        raise ValueError(f"{path}: depth must be (H, W), got shape {depth.shape}")
+        raise UsageError(f"{path}: depth must be (H, W), got shape {depth.shape}")
     height, width = depth.shape
     header = np.array([TAG_FLOAT], "<f4").tobytes() + np.array([width, height], "<i4").tobytes()
     atomic_write_bytes(path, header + depth.astype("<f4").tobytes())
@@ -86,7 +86,7 @@ def write_cam(path: str | Path, K: np.ndarray, cam_from_world: np.ndarray) -> No
     K = np.asarray(K, np.float64)
     extrinsic = np.asarray(cam_from_world, np.float64)[:3]
     if K.shape != (3, 3) or extrinsic.shape != (3, 4):
-        raise ValueError(f"{path}: need K (3, 3) and cam_from_world (3, 4), got {K.shape} and {extrinsic.shape}")
+        raise UsageError(f"{path}: need K (3, 3) and cam_from_world (3, 4), got {K.shape} and {extrinsic.shape}")
     data = np.array([TAG_FLOAT], "<f4").tobytes() + K.astype("<f8").tobytes() + extrinsic.astype("<f8").tobytes()
     atomic_write_bytes(path, data)
 
@@ -104,7 +104,7 @@ def write_flo(path: str | Path, flow: np.ndarray) -> None:
     """Write (H, W, 2) flow as a .flo file (atomically)."""
     flow = np.asarray(flow)
     if flow.ndim != 3 or flow.shape[2] != 2:
-        raise ValueError(f"{path}: flow must be (H, W, 2), got shape {flow.shape}")
+        raise UsageError(f"{path}: flow must be (H, W, 2), got shape {flow.shape}")
     height, width = flow.shape[:2]
     header = np.array([TAG_FLOAT], "<f4").tobytes() + np.array([width, height], "<i4").tobytes()
     atomic_write_bytes(path, header + flow.astype("<f4").tobytes())

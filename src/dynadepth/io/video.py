@@ -12,7 +12,7 @@ import av
 import numpy as np
 
 from dynadepth.io.atomic import atomic_path
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.io.images import to_uint8
 
 log = logging.getLogger(__name__)
@@ -27,10 +27,10 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float = 24.0, crf: in
     the frames are stored turned the other way and the track's display matrix says so.
     """
     if rotation % 90:
-        raise ValueError(f"rotation {rotation}: use a multiple of 90 degrees")
+        raise UsageError(f"rotation {rotation}: use a multiple of 90 degrees")
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
-        raise ValueError(f"{path}: need (N, H, W, 3) frames with N >= 1, got {frames.shape}")
+        raise UsageError(f"{path}: need (N, H, W, 3) frames with N >= 1, got {frames.shape}")
     height, width = frames.shape[1:3]
     pix_fmt = "yuv420p"
     if height % 2 or width % 2:
@@ -94,7 +94,7 @@ def decode_frames(path: str | Path) -> Iterator[VideoFrame]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such video file")
+        raise MissingInput(f"{path}: no such video file")
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, UnicodeDecodeError) as exc:

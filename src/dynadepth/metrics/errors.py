@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from dynadepth.io.errors import UsageError
 from dynadepth.metrics.field import SceneFlowAccuracy
 
 METRIC_NAMES = ("l1_rel", "log_rmse", "rmse", "delta1")
@@ -69,7 +70,7 @@ def sequence_scale(pred: np.ndarray, gt: np.ndarray, max_depth: float = 80.0) ->
     ratios = [(g[v].astype(np.float64) / p[v]) for p, g in _chunks(pred, gt) for v in [_valid(p, g, max_depth)]]
     ratios = np.concatenate(ratios) if ratios else np.empty(0)
     if ratios.size == 0:
-        raise ValueError("no valid pixels to fit a scale (all ground truth missing or beyond max_depth)")
+        raise UsageError("no valid pixels to fit a scale (all ground truth missing or beyond max_depth)")
     return float(np.median(ratios))
 
 

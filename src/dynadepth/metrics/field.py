@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dynadepth.io.errors import UsageError
 from dynadepth.metrics.temporal import pair_disagreement
 
 DISPARITY_FLOOR = 1e-6
@@ -38,7 +39,7 @@ def fit_scale_shift_disparity(pred: np.ndarray, gt: np.ndarray, max_depth: float
         sums += np.array([[x @ x, x.sum()], [x.sum(), x.size]])
         rhs += np.array([x @ y, y.sum()])
     if sums[1, 1] < 2:
-        raise ValueError("fewer than two valid pixels to fit a scale and shift")
+        raise UsageError("fewer than two valid pixels to fit a scale and shift")
     a, b = np.linalg.solve(sums, rhs)
     return float(a), float(b)
 

@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dynadepth.io.errors import UsageError
+
 
 def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride=stride, padding=1), nn.GroupNorm(4, cout), nn.ReLU(True))
@@ -117,7 +119,7 @@ class ResidualDepth(nn.Module):
             nn.init.zeros_(layer.bias)
         self.log_scale = nn.Parameter(torch.zeros(frames))
         if detail_kernel and detail_kernel % 2 == 0:
-            raise ValueError(f"detail_kernel={detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
+            raise UsageError(f"detail_kernel={detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
         self.detail = nn.Parameter(torch.zeros(1, 1, detail_kernel, detail_kernel)) if detail_kernel else None
         self.detail_edge_sigma = detail_edge_sigma
         # the edge gate depends on a frame's prior only, which this model corrects and never changes: one

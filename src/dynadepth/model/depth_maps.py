@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, UsageError
 
 CLAMP = 1e-3
 """Disparity below this fraction of the frame's 99th percentile is clamped (sky, far background); the
@@ -18,7 +18,7 @@ def disparity_to_depth(disparity: np.ndarray) -> np.ndarray:
     """Relative disparity -> positive depth, clamping near-zero and negative disparity."""
     top = float(np.percentile(disparity, 99))
     if not np.isfinite(top) or top <= 0:
-        raise ValueError("the disparity map has no positive values")
+        raise UsageError("the disparity map has no positive values")
     return (1.0 / np.maximum(disparity, CLAMP * top)).astype(np.float32)
 
 

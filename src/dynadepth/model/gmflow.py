@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
@@ -357,7 +357,7 @@ def load_gmflow(path: str | Path) -> GMFlow:
     {"model": state dict} (names with a "module." prefix from multi-GPU training are accepted)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"--flow gmflow:{path}: no such file ({WEIGHTS_HELP})")
+        raise MissingInput(f"--flow gmflow:{path}: no such file ({WEIGHTS_HELP})")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle, zip and runtime errors for a file of another kind
@@ -402,7 +402,7 @@ class GMFlowEstimator:
     def __init__(self, weights: str | Path | None, device: str = "cpu", batch: int | None = None,
                  min_side: int | None = None) -> None:
         if not weights:
-            raise ValueError(f"--flow gmflow needs a weights file: --flow gmflow:FILE ({WEIGHTS_HELP})")
+            raise UsageError(f"--flow gmflow needs a weights file: --flow gmflow:FILE ({WEIGHTS_HELP})")
         self.device = torch.device(device)
         self.model = load_gmflow(weights).to(self.device)
         self.batch = batch or (4 if self.device.type == "cuda" else 1)

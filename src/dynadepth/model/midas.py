@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dynadepth.extras import require
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 
 ARCHS = {
     # name: timm encoder, encoder channels at strides 4..32, features, expand, input size
@@ -65,7 +65,7 @@ class MiDaS(nn.Module):
         timm = require("timm", "a MiDaS prior")
 
         if arch not in ARCHS:
-            raise ValueError(f"unknown MiDaS architecture {arch!r}; known: {', '.join(ARCHS)}")
+            raise UsageError(f"unknown MiDaS architecture {arch!r}; known: {', '.join(ARCHS)}")
         backbone, channels, features, expand, self.input_size = ARCHS[arch]
         self.arch = arch
         net = timm.create_model(backbone, pretrained=False)
@@ -114,7 +114,7 @@ def detect_arch(state: dict) -> str:
 def load_midas(path: Path) -> tuple[MiDaS, int]:
     """Build the architecture the checkpoint holds and load it; returns (model, input size)."""
     if not path.is_file():
-        raise FileNotFoundError(f"--prior midas:{path}: no such checkpoint (download midas_v21_small_256.pt or "
+        raise MissingInput(f"--prior midas:{path}: no such checkpoint (download midas_v21_small_256.pt or "
                                 "model.pt (MiDaS v2) from the MiDaS releases on GitHub)")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)

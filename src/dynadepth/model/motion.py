@@ -19,6 +19,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor, nn
 
+from dynadepth.io.errors import UsageError
 from dynadepth.model.scene_flow import SceneFlowMLP
 from dynadepth.runtime import bf16_autocast
 
@@ -129,5 +130,5 @@ MOTION_MODELS = {"mlp": MLPMotion, "analytic": AnalyticMotion, "static": StaticM
 def make_motion(name: str, mlp: SceneFlowMLP) -> MotionModel:
     """The motion model ``name`` (config ``motion``); the MLP is used by ``mlp`` only."""
     if name not in MOTION_MODELS:
-        raise ValueError(f"motion {name!r}: use one of {', '.join(MOTION_MODELS)}")
+        raise UsageError(f"motion {name!r}: use one of {', '.join(MOTION_MODELS)}")
     return MLPMotion(mlp) if name == "mlp" else MOTION_MODELS[name]()

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from dynadepth.extras import require
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
 from dynadepth.model.onnx_torch import convert, resize_weights
 from dynadepth.model.pretrained import disparity_to_depth as torch_disparity_to_depth
@@ -93,7 +93,7 @@ class OnnxDepth:
                  kind: str | None = None, device: str = "cpu", threads: int | None = None) -> None:
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"--prior onnx:{path}: no such file; give the path of a depth model exported "
+            raise MissingInput(f"--prior onnx:{path}: no such file; give the path of a depth model exported "
                                     "to ONNX (e.g. Depth Anything, MiDaS or DPT exports)")
         ort = require("onnxruntime", f"--prior onnx:{path}")
         options = ort.SessionOptions()
@@ -132,7 +132,7 @@ class OnnxDepth:
         fixed = (_fixed(hw[0]), _fixed(hw[1]))
         if all(fixed):
             if size is not None and size != min(fixed):
-                raise ValueError(f"--prior-size {size}: {self.path} has a fixed {fixed[1]}x{fixed[0]} input; "
+                raise UsageError(f"--prior-size {size}: {self.path} has a fixed {fixed[1]}x{fixed[0]} input; "
                                  "leave --prior-size out")
             self.fixed = fixed
         else:
@@ -146,11 +146,11 @@ class OnnxDepth:
         else:
             self.normalize = (normalize or meta.get("normalize", "none")).lower()
             if self.normalize not in NORMALIZATIONS:
-                raise ValueError(f"--prior-normalize {self.normalize}: use none or imagenet")
+                raise UsageError(f"--prior-normalize {self.normalize}: use none or imagenet")
             self.mean, self.std = NORMALIZATIONS[self.normalize]
         self.kind = (kind or meta.get("kind", "depth")).lower()
         if self.kind not in ("depth", "disparity"):
-            raise ValueError(f"--prior-kind {self.kind}: use depth or disparity")
+            raise UsageError(f"--prior-kind {self.kind}: use depth or disparity")
         self.output_name = outputs[0].name
         log.info("prior onnx: %s (%s), input %s %s %s, normalize %s, output %s %s as %s", self.path.name,
                  self.provider, spec.name, layout, f"{fixed[1]}x{fixed[0]}" if self.fixed else

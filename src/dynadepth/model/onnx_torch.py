@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dynadepth.extras import require
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, UsageError
 
 log = logging.getLogger(__name__)
 
@@ -584,7 +584,7 @@ def resize_weights(n_in: int, n_out: int, scale: float, mode: str, transform: st
         offset = centre * (1 - adjustment)
         x = offset + (out + 0.5) / scale - 0.5
     else:
-        raise ValueError(f"coordinate_transformation_mode {transform} is not supported")
+        raise UsageError(f"coordinate_transformation_mode {transform} is not supported")
     weights = np.zeros((n_out, n_in))
     rows = np.arange(n_out)
     if mode == "nearest":
@@ -621,7 +621,7 @@ def resize_weights(n_in: int, n_out: int, scale: float, mode: str, transform: st
         if exclude_outside:
             weights /= weights.sum(axis=1, keepdims=True)
         return weights
-    raise ValueError(f"resize mode {mode} is not supported")
+    raise UsageError(f"resize mode {mode} is not supported")
 
 
 def resize(x: Tensor, scales: list[float] | None, sizes: list[int] | None, mode: str, transform: str,
@@ -632,7 +632,7 @@ def resize(x: Tensor, scales: list[float] | None, sizes: list[int] | None, mode:
     else:
         sizes = [math.floor(n * s) for n, s in zip(x.shape, scales, strict=True)]
     if scales[0] != 1 or scales[1] != 1:
-        raise ValueError(f"resizing the batch or channel axis (scales {scales}) is not supported")
+        raise UsageError(f"resizing the batch or channel axis (scales {scales}) is not supported")
     spatial = list(range(2, x.ndim))
     if mode == "nearest" and transform == "asymmetric" and nearest == "floor" and all(
             float(scales[a]).is_integer() for a in spatial):

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dynadepth.extras import require
+from dynadepth.io.errors import UsageError
 from dynadepth.model.depth_maps import CLAMP
 from dynadepth.model.midas import load_midas
 
@@ -87,4 +88,4 @@ def load_network(kind: str, arg: str) -> nn.Module:
         return HFNetwork(arg)
     if kind == "midas":
         return MiDaSNetwork(arg)
-    raise ValueError(f"no pretrained network for prior kind {kind!r} (use hf:MODEL or midas:CHECKPOINT)")
+    raise UsageError(f"no pretrained network for prior kind {kind!r} (use hf:MODEL or midas:CHECKPOINT)")

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.io.images import read_image, read_mask, resize_nearest
 from dynadepth.io.sintel import read_dpt
 from dynadepth.prepare import cameras as cam_io
@@ -220,7 +220,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     prior_folder = priors.starting_prior_folder(ws.root, kept_names)
     for path in (ws.path("frames", f"{kept_names[0]}.png"), prior_folder / f"{kept_names[0]}.npy"):
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: missing; rerun the pipeline with --force {path.parent.name}")
+            raise MissingInput(f"{path}: missing; rerun the pipeline with --force {path.parent.name}")
 
     def image(n: int) -> Tensor:
         pixels = np.array(read_image(ws.path("frames", f"{kept_names[n]}.png")))  # a writable copy
@@ -242,7 +242,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     available = [(a, a + k) for k in gaps for a in range(len(keep) - k)
                  if flow_io.pair_path(folder, keep[a], keep[a + k]).is_file()]
     if not available:
-        raise ValueError(f"{folder}: no flow for the training gaps {gaps}")
+        raise UsageError(f"{folder}: no flow for the training gaps {gaps}")
     store = PairStore(available, pair, pair_cache_mb)
     inputs = ClipInputs(images=FrameStore(image, len(keep), (3, height, width), frame_cache_mb),
                         prior=FrameStore(prior, len(keep), (1, height, width), frame_cache_mb),
@@ -277,7 +277,7 @@ def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int
     """GT depth (and motion masks when present) of the kept frames, resized (nearest) to the working size."""
     files = sorted((folder / "depth").glob("*.dpt"))
     if not files:
-        raise FileNotFoundError(f"--gt {folder}: no depth/*.dpt files (a Sintel-layout folder)")
+        raise MissingInput(f"--gt {folder}: no depth/*.dpt files (a Sintel-layout folder)")
     depth, masks = [], []
     for i in keep:
         index = meta["frames"][i]["source_index"]

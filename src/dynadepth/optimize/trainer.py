@@ -32,6 +32,7 @@ from dynadepth import losses
 from dynadepth.config import RUNTIME_FIELDS, TrainConfig, identity_of
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
 from dynadepth.io.atomic import atomic_path, atomic_write_json
+from dynadepth.io.errors import DynadepthError, UsageError
 from dynadepth.model import ResidualDepth, SceneFlowMLP, SceneNormalizer
 from dynadepth.model.motion import make_motion
 from dynadepth.optimize.inputs import ClipInputs
@@ -177,7 +178,7 @@ class Pairs:
     z: Tensor  # (S, P) their depth there
 
 
-class DamagedCheckpoint(ValueError):
+class DamagedCheckpoint(DynadepthError, ValueError):
     """A checkpoint whose bytes are not those written (or that torch cannot read back)."""
 
 
@@ -577,7 +578,7 @@ class Trainer:
         then, now = identity_of(saved), self.config.identity()
         if then != now:  # a field left out of one identity (at its usual value) counts as that value
             changed = sorted(k for k in then.keys() | now.keys() if then.get(k, usual[k]) != now.get(k, usual[k]))
-            raise ValueError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
+            raise UsageError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
                              "rerun without --resume or delete the checkpoint")
         now = self.config.to_dict()
         moved = {k: (saved.get(k), now[k]) for k in RUNTIME_FIELDS if saved.get(k) != now[k]}

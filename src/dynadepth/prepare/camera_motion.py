@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from dynadepth.io.errors import MissingInput
 from dynadepth.io.images import read_user_mask
 from dynadepth.prepare.cameras import intrinsics_matrix
 from dynadepth.prepare.flow import load_flow
@@ -133,7 +134,7 @@ def _clean_overlay(mask: np.ndarray) -> np.ndarray:
 def read_overlay_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
     """``--overlay-mask FILE``: one image for the whole clip, white = overlay, resized to the working size."""
     if not path.is_file():
-        raise FileNotFoundError(f"--overlay-mask {path}: no such file (one image, white where a logo, timestamp "
+        raise MissingInput(f"--overlay-mask {path}: no such file (one image, white where a logo, timestamp "
                                 "or border covers the frame; or 'auto' / 'none')")
     return read_user_mask(path, size, "white = overlay")
 

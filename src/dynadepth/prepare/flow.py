@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_json, save_npz
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.io.images import read_mask, resize_nearest
 from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
 from dynadepth.prepare.flow_estimators import DISFlow, FlowEstimator, make_estimator, parse_flow, refinement
@@ -101,7 +101,7 @@ class DISRefiner:
     def __call__(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> np.ndarray:
         h, w = a.shape[:2]
         if flow.shape != (h, w, 2):
-            raise ValueError(f"a flow of shape {flow.shape} to refine for frames of {w}x{h}")
+            raise UsageError(f"a flow of shape {flow.shape} to refine for frames of {w}x{h}")
         ys, xs = _pixel_grid(h, w)
         flow = flow.astype(np.float32)
         warped = cv2.remap(b, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
@@ -331,11 +331,11 @@ class GroundTruthFlow:
         self.exact = self.source / EXACT_FLOW_DIR
         self.exact_size = _rendered_size(self.source) if self.exact.is_dir() else None
         if self.exact_size is not None and self.exact_size != self.size and not resize:
-            raise ValueError(f"--flow gt: {source} is {self.exact_size[1]}x{self.exact_size[0]} but the working "
+            raise UsageError(f"--flow gt: {source} is {self.exact_size[1]}x{self.exact_size[0]} but the working "
                              f"size is {size[1]}x{size[0]}; raise --max-size to {max(self.exact_size)}")
         self.files = sorted((self.source / "flow").glob("*.flo"))
         if self.exact_size is None and not self.files:
-            raise FileNotFoundError(f"{self.source / 'flow'}: no .flo files for --flow gt; use --flow dis")
+            raise MissingInput(f"{self.source / 'flow'}: no .flo files for --flow gt; use --flow dis")
 
     @property
     def every_pair(self) -> bool:
@@ -358,7 +358,7 @@ class GroundTruthFlow:
         visible = ~read_mask(occlusion) if occlusion.is_file() else np.ones(flow.shape[:2], bool)
         if flow.shape[:2] != self.size:
             if not self.resize:
-                raise ValueError(f"--flow gt: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
+                raise UsageError(f"--flow gt: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
                                  f"{self.size[1]}x{self.size[0]}; raise --max-size or use --flow dis")
             sy, sx = self.size[0] / flow.shape[0], self.size[1] / flow.shape[1]
             flow = resize_nearest(flow, self.size) * np.array([sx, sy], np.float32)

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import torch
 
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import DynadepthError, FormatError, MissingInput, UsageError
 from dynadepth.model.gmflow import MIN_SIDE, WEIGHTS_HELP, GMFlowEstimator
 
 
@@ -97,7 +97,7 @@ class RAFTFlow:
         if weights_file is not None:
             path = Path(weights_file)
             if not path.is_file():
-                raise FileNotFoundError(f"{path}: no such RAFT weights file ({RAFT_WEIGHTS_HELP})")
+                raise MissingInput(f"{path}: no such RAFT weights file ({RAFT_WEIGHTS_HELP})")
             model = builder(weights=None)
             try:
                 state = torch.load(path, map_location="cpu", weights_only=True)
@@ -109,7 +109,7 @@ class RAFTFlow:
             try:
                 model = builder(weights="DEFAULT", progress=False)
             except (OSError, RuntimeError) as exc:  # URLError is an OSError
-                raise RuntimeError(f"RAFT-{variant}: cannot get the pretrained weights ({exc}); "
+                raise DynadepthError(f"RAFT-{variant}: cannot get the pretrained weights ({exc}); "
                                    f"{RAFT_WEIGHTS_HELP}") from exc
         self.model = model.eval().to(device)
         self.device = device
@@ -181,7 +181,7 @@ def parse_flow(spec: str) -> FlowSpec:
     """``NAME[:ARG]`` -> FlowSpec; an unknown name is a ValueError listing the choices."""
     name, _, arg = spec.partition(":")
     if name not in FLOWS:
-        raise ValueError(f"--flow {spec}: unknown estimator; use {flow_choices()}")
+        raise UsageError(f"--flow {spec}: unknown estimator; use {flow_choices()}")
     return FlowSpec(FLOWS[name], arg or None, spec)
 
 
@@ -190,9 +190,9 @@ def check_available(spec: str) -> None:
     parsed = parse_flow(spec)
     kind = parsed.kind
     if kind.weights == "required" and not parsed.arg:
-        raise ValueError(f"--flow {kind.name} needs a weights file, --flow {kind.name}:FILE ({kind.weights_help})")
+        raise UsageError(f"--flow {kind.name} needs a weights file, --flow {kind.name}:FILE ({kind.weights_help})")
     if kind.weights != "none" and parsed.arg and not Path(parsed.arg).is_file():
-        raise FileNotFoundError(f"--flow {spec}: no such file ({kind.weights_help})")
+        raise MissingInput(f"--flow {spec}: no such file ({kind.weights_help})")
 
 
 def make_estimator(spec: str, device: str = "cpu", size: int | None = None) -> FlowEstimator:
@@ -200,7 +200,7 @@ def make_estimator(spec: str, device: str = "cpu", size: int | None = None) -> F
     :data:`dynadepth.model.gmflow.MIN_SIDE`)."""
     parsed = parse_flow(spec)
     if parsed.kind.from_input:
-        raise ValueError(f"--flow {spec} is read from the input folder, not estimated")
+        raise UsageError(f"--flow {spec} is read from the input folder, not estimated")
     return parsed.kind.build(parsed.arg, device, size)
 
 
@@ -218,13 +218,13 @@ def refinement(spec: str, refine: str = "auto") -> str:
     (docs/experiments.md, "Refining a learned flow by DIS").
     """
     if refine not in REFINEMENTS:
-        raise ValueError(f"--flow-refine {refine}: use one of {', '.join(REFINEMENTS)}")
+        raise UsageError(f"--flow-refine {refine}: use one of {', '.join(REFINEMENTS)}")
     learned = parse_flow(spec).kind.learned
     if refine == "auto":
         return "dis" if learned else "none"
     if refine == "dis" and not learned:
         names = " or ".join(k.name for k in FLOWS.values() if k.learned)
-        raise ValueError(f"--flow-refine dis refines a learned flow (--flow {names}); "
+        raise UsageError(f"--flow-refine dis refines a learned flow (--flow {names}); "
                          f"--flow {spec} is not one: leave --flow-refine out")
     return refine
 

@@ -19,7 +19,7 @@ from PIL import Image, ImageOps
 
 from dynadepth.geometry import resize_intrinsics
 from dynadepth.io.atomic import atomic_write_json
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.io.images import PIL_ERRORS, read_image, write_image
 from dynadepth.io.sintel import frame_name
 from dynadepth.io.video import decode_frames
@@ -61,7 +61,7 @@ class Selection:
         if self.undistort_size and tuple(self.undistort_size) != (width, height):
             (w0, h0) = self.undistort_size
             if abs((width / w0) / (height / h0) - 1) > 0.01:
-                raise ValueError(f"the lens to undistort with is for {w0}x{h0} images, the input is {width}x{height}, "
+                raise UsageError(f"the lens to undistort with is for {w0}x{h0} images, the input is {width}x{height}, "
                                  "a different aspect ratio: give the model made from these frames")
             K = resize_intrinsics(K, width / w0, height / h0)
         return K, coefficients
@@ -70,7 +70,7 @@ class Selection:
 def input_kind(path: Path) -> str:
     """'video', 'images' or 'sintel' (a folder with clean/ or final/)."""
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file or folder (give a video file, an image folder or a "
+        raise MissingInput(f"{path}: no such file or folder (give a video file, an image folder or a "
                                 "Sintel-layout folder)")
     if path.is_file():
         return "video"
@@ -181,7 +181,7 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     """Decode, select and resize; write ``out/frame_0001.png ...`` and ``out/frames.json``."""
     kind = input_kind(path)
     if selection.stride < 1 or selection.start < 0:
-        raise ValueError(f"--stride must be >= 1 and --start >= 0, got {selection.stride} and {selection.start}")
+        raise UsageError(f"--stride must be >= 1 and --start >= 0, got {selection.stride} and {selection.start}")
     first: dict = {}
 
     def to_working(image: np.ndarray, where: str) -> np.ndarray:

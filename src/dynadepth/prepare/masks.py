@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from dynadepth.geometry import np_pixel_rays
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput
 from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
 from dynadepth.prepare.flow import load_flow, vector_length
 
@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 def read_user_masks(folder: Path, names: list[str], source_indices: list[int], size: tuple[int, int]) -> np.ndarray:
     """Masks from a user folder, one image per frame: by frame name, else by position in sorted order."""
     if not folder.is_dir():
-        raise FileNotFoundError(f"--masks {folder}: no such folder (one mask image per frame, white = moving)")
+        raise MissingInput(f"--masks {folder}: no such folder (one mask image per frame, white = moving)")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MASK_SUFFIXES)
     by_stem = {p.stem: p for p in files}
     chosen = []

@@ -32,7 +32,7 @@ import torch
 from dynadepth.extras import require
 from dynadepth.geometry import resize_pixels
 from dynadepth.io.atomic import save_npy
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import DynadepthError, FormatError, MissingInput, UsageError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
 from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.onnx_torch import convert
@@ -118,10 +118,10 @@ def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
     """``NAME[:ARG]`` -> (its PriorKind, ARG); an unknown name or a missing argument is a ValueError."""
     name, _, arg = spec.partition(":")
     if name not in PRIORS:
-        raise ValueError(f"--prior {spec}: unknown prior; use {prior_choices()}")
+        raise UsageError(f"--prior {spec}: unknown prior; use {prior_choices()}")
     kind = PRIORS[name]
     if kind.example is not None and not arg:
-        raise ValueError(f"--prior {spec}: {name} needs an argument, e.g. {name}:{kind.example}")
+        raise UsageError(f"--prior {spec}: {name} needs an argument, e.g. {name}:{kind.example}")
     return kind, arg or None
 
 
@@ -149,19 +149,19 @@ def check_available(spec: str) -> None:
 def _check_midas(arg: str, spec: str) -> None:
     require("timm", f"--prior {spec}")
     if not Path(arg).is_file():
-        raise FileNotFoundError(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
+        raise MissingInput(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
                                 "priors) and give their path")
 
 
 def _check_onnx(arg: str, spec: str) -> None:
     if not Path(arg).is_file():
-        raise FileNotFoundError(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
+        raise MissingInput(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
     require("onnxruntime", f"--prior {spec}")
 
 
 def _check_folder(arg: str, spec: str) -> None:
     if not Path(arg).is_dir():
-        raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
+        raise MissingInput(f"--prior {spec}: no folder {arg}")
 
 
 def _check_hf(arg: str, spec: str) -> None:
@@ -169,11 +169,11 @@ def _check_hf(arg: str, spec: str) -> None:
     local = Path(arg)
     if local.is_dir():
         if not (local / "config.json").is_file():
-            raise FileNotFoundError(f"--prior {spec}: {local} has no config.json; it should be a folder saved with "
+            raise MissingInput(f"--prior {spec}: {local} has no config.json; it should be a folder saved with "
                                     "save_pretrained (or downloaded from the Hugging Face hub)")
         return
     if arg.startswith((".", "/", "~")):
-        raise FileNotFoundError(f"--prior {spec}: no folder {arg}")
+        raise MissingInput(f"--prior {spec}: no folder {arg}")
     try:
         from huggingface_hub import hf_hub_download, try_to_load_from_cache
 
@@ -181,7 +181,7 @@ def _check_hf(arg: str, spec: str) -> None:
             return  # downloaded before: no network needed
         hf_hub_download(arg, "config.json")  # a small download
     except Exception as exc:  # offline, unknown model, no access: say so now, not after the flow stage
-        raise RuntimeError(f"--prior {spec}: the model's files cannot be had here ({type(exc).__name__}: "
+        raise DynadepthError(f"--prior {spec}: the model's files cannot be had here ({type(exc).__name__}: "
                            f"{str(exc).splitlines()[0][:200]}); on a machine with internet run "
                            f"`huggingface-cli download {arg} --local-dir DIR` and pass --prior hf:DIR, or use "
                            "--prior sfm (no network) or --prior folder:DIR") from None
@@ -228,9 +228,9 @@ def read_exr(path: Path) -> np.ndarray:
 
 def folder_prior(folder: Path, names: list[str], source_indices: list[int], kind: str) -> list[tuple[Path, np.ndarray]]:
     if kind not in ("depth", "disparity"):
-        raise ValueError(f"--prior-kind {kind}: use depth or disparity")
+        raise UsageError(f"--prior-kind {kind}: use depth or disparity")
     if not folder.is_dir():
-        raise FileNotFoundError(f"--prior folder:{folder}: no such folder")
+        raise MissingInput(f"--prior folder:{folder}: no such folder")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in DEPTH_SUFFIXES)
     if not files:
         raise FormatError(folder, "no depth files (npy, npz, png, exr, pfm, tif)", "check the folder")
@@ -274,7 +274,7 @@ class NetworkPrior:
                 raise
             local = Path(arg).is_dir()
             where = "the folder" if local else "the Hugging Face hub (or your HF cache)"
-            raise RuntimeError(
+            raise DynadepthError(
                 f"--prior hf:{arg}: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
                 "Download it once where there is internet (huggingface-cli download "
                 f"{arg if not local else 'MODEL'}, or save_pretrained to a folder and give --prior hf:FOLDER), "
@@ -350,7 +350,7 @@ def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.nda
         rows_, cols_ = (np.clip(np.rint(uv[:, k]).astype(int), 0, top) for k, top in ((1, H - 1), (0, W - 1)))
         keep &= ~moving[rows_, cols_]
     if keep.sum() < 3:
-        raise ValueError("fewer than 3 sparse points")
+        raise UsageError("fewer than 3 sparse points")
     cells = p[keep, 1] * w + p[keep, 0]
     data_w = np.bincount(cells, minlength=n).astype(np.float64)
     data_b = np.bincount(cells, weights=np.log(depth[keep]), minlength=n)
@@ -365,7 +365,7 @@ def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.
     available = {n: read_sparse_depth(sparse_dir, n) for n in names}
     registered = [n for n in names if available[n] is not None and len(available[n][1]) >= 3]
     if not registered:
-        raise ValueError(f"--prior sfm: no frame has sparse SfM depth in {sparse_dir}; it needs --cameras sfm")
+        raise UsageError(f"--prior sfm: no frame has sparse SfM depth in {sparse_dir}; it needs --cameras sfm")
     todo = [i for i, name in enumerate(names) if not (out / f"{name}.npy").is_file()]
     with Progress("prior (sfm)", len(todo), "frames", log) as bar:
         for i in todo:
@@ -413,7 +413,7 @@ def _given_maps(folder: Path, kind: str, ctx: PriorContext) -> None:
 def _simulated(arg: str | None, ctx: PriorContext) -> bool:
     folder = ctx.source / "prior"
     if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: no simulated prior here; --prior simulated is for folders written "
+        raise MissingInput(f"{folder}: no simulated prior here; --prior simulated is for folders written "
                                 "by `dynadepth synth`")
     _given_maps(folder, "depth", ctx)
     return False
@@ -427,7 +427,7 @@ def _folder(arg: str, ctx: PriorContext) -> bool:
 def _sfm(arg: str | None, ctx: PriorContext) -> bool:
     sfm = ctx.root / "sfm"
     if not (sfm / "sparse").is_dir():
-        raise ValueError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
+        raise UsageError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
     # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)
     points = "sparse_tracks" if (sfm / "sparse_tracks").is_dir() else "sparse"
     sfm_prior(ctx.frames, ctx.names, sfm / points, final_masks(ctx.root, ctx.names), ctx.out)

@@ -30,6 +30,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
+from dynadepth.io.errors import UsageError
 from dynadepth.prepare.camera_motion import centred_K, nearest_rotation, rotation_focal, static_correspondences
 from dynadepth.prepare.cameras import Cameras
 
@@ -61,7 +62,7 @@ def _correspondences(flow_dir: Path, n: int, gaps: tuple[int, ...], masks: np.nd
             ps.append(p[idx])
             qs.append(q[idx])
     if not ps:
-        raise ValueError(f"{flow_dir}: no frame pair has enough static flow to estimate a turning camera")
+        raise UsageError(f"{flow_dir}: no frame pair has enough static flow to estimate a turning camera")
     return {"i": np.concatenate(pi), "j": np.concatenate(pj), "p": np.concatenate(ps), "q": np.concatenate(qs),
             "homographies": homographies}
 

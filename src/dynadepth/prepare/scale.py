@@ -19,6 +19,7 @@ import logging
 import numpy as np
 
 from dynadepth.geometry import np_pixel_rays, np_project
+from dynadepth.io.errors import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +129,7 @@ def align_disparity(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray
         if a > 0:
             fits[i] = (a, b, len(d), inliers)
     if not fits:
-        raise ValueError("scale: no frame has enough static sparse points to align the prior's disparity; "
+        raise UsageError("scale: no frame has enough static sparse points to align the prior's disparity; "
                          "use --prior-alignment scale, or cameras with more points")
     fitted = np.array(sorted(fits))
     aligned = np.empty_like(prior, dtype=np.float32)
@@ -156,7 +157,7 @@ def calibrate(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | No
     for i, (uv, d) in static_points(sparse, moving, min_points):
         per_frame[i] = float(np.median(sample_depth(prior[i], uv) / d))
     if not per_frame:
-        raise ValueError("scale: no frame has enough sparse points to calibrate the scale; the cameras may have "
+        raise UsageError("scale: no frame has enough sparse points to calibrate the scale; the cameras may have "
                          "too little translation (try --cameras sfm, or check the camera file)")
     values = np.array(list(per_frame.values()))
     s = float(values.mean())

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_json, save_npz
+from dynadepth.io.errors import DynadepthError
 from dynadepth.io.images import read_image
 from dynadepth.prepare.cameras import Cameras, from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.colmap_mapping import PROGRESS_FILE
@@ -59,7 +60,7 @@ def colmap_log(path: Path):
             os.close(saved)
 
 
-class SfMError(RuntimeError):
+class SfMError(DynadepthError, RuntimeError):
     """COLMAP could not reconstruct enough of the clip."""
 
 

@@ -25,6 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from dynadepth.io.atomic import atomic_write_json, file_mode, is_temporary
+from dynadepth.io.errors import DynadepthError, UsageError
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,7 @@ PREPROCESSING = (*(path for stage in STAGES[:-1] for path in OUTPUTS[stage]), "s
 """What every stage before optimize writes, and the stage record: what a second workspace can share."""
 
 
-class DiskFull(OSError):
+class DiskFull(DynadepthError, OSError):
     """The workspace's disk filled while a stage wrote."""
 
     def __str__(self) -> str:
@@ -101,7 +102,7 @@ def _disk_full(exc: BaseException, root: Path) -> bool:
         return False
 
 
-class WorkspaceBusy(RuntimeError):
+class WorkspaceBusy(DynadepthError, RuntimeError):
     """Another process is running in this workspace."""
 
 
@@ -224,7 +225,7 @@ class Workspace:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         if force is not None and force not in STAGES:
-            raise ValueError(f"--force {force}: unknown stage; stages: {', '.join(STAGES)}")
+            raise UsageError(f"--force {force}: unknown stage; stages: {', '.join(STAGES)}")
         self.force_from = STAGES.index(force) if force else len(STAGES)
         self.record_path = self.root / "stages.json"
         self.record: dict[str, dict] = {}

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
@@ -67,7 +67,7 @@ def _imported(run: Run, path: Path) -> cam_io.Cameras:
     """--cameras FILE: a COLMAP model folder, a cameras.json or a TUM trajectory, one camera per frame."""
     names, meta = run.names, run.meta
     if not path.exists():
-        raise FileNotFoundError(f"--cameras {path}: no such file or folder (sfm, gt, a cameras.json, a "
+        raise MissingInput(f"--cameras {path}: no such file or folder (sfm, gt, a cameras.json, a "
                                 "COLMAP model folder or a TUM trajectory)")
     if path.is_dir():
         stems = [Path(r["source_file"]).stem for r in meta["frames"] if r.get("source_file")]
@@ -121,7 +121,7 @@ def _sfm_cameras(run: Run) -> cam_io.Cameras:
 
 def _rotation_cameras(run: Run, masks: np.ndarray, motion: dict) -> cam_io.Cameras:
     if run.prior_after_cameras:
-        raise ValueError(f"{run.ws.root}: the camera "
+        raise UsageError(f"{run.ws.root}: the camera "
                          f"{'only turns' if motion['kind'] == 'rotating' else 'stands still'}"
                          " (see WS/masks/camera_motion.json), so SfM has no parallax to triangulate and --prior sfm "
                          "has no points to densify; use a depth network prior (the default hf prior, or "

@@ -17,6 +17,7 @@ import torch
 from dynadepth.config import TrainConfig
 from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.colormap import colorize_depth
+from dynadepth.io.errors import MissingInput, UsageError
 from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
@@ -76,7 +77,7 @@ def compute(run: Run) -> None:
         trainer = Trainer(inputs, config, depth_model=depth_model)
         checkpoint = ws.path("checkpoints", "last.pt" if single else f"segment{suffix}.pt")
         if run.require_checkpoint and k == 0 and not checkpoint.is_file():
-            raise FileNotFoundError(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
+            raise MissingInput(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
         if checkpoint.is_file():
             try:
                 trainer.load(checkpoint)
@@ -135,7 +136,7 @@ def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: 
     if config.depth.model == "residual":
         return residual_depth_model(inputs.frames, config)
     if config.depth.model != "finetune":
-        raise ValueError(f"unknown depth model {config.depth.model!r}; use residual or finetune")
+        raise UsageError(f"unknown depth model {config.depth.model!r}; use residual or finetune")
     kind, arg = priors.parse_prior(prior)
     scales = {"frames": inputs.frames, "per_frame_scale": config.depth.finetune_scales}
     if kind.network is not None:

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_json, save_npy
+from dynadepth.io.errors import UsageError
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
@@ -27,7 +28,7 @@ ALIGNMENTS = ("auto", "scale", "scale-shift")
 def _shift(run: Run) -> bool:
     alignment = run.options.prior_alignment
     if alignment not in ALIGNMENTS:
-        raise ValueError(f"--prior-alignment {alignment}: use auto, scale or scale-shift")
+        raise UsageError(f"--prior-alignment {alignment}: use auto, scale or scale-shift")
     return alignment == "scale-shift" or (alignment == "auto" and priors.prior_is_relative(run.ws))
 
 

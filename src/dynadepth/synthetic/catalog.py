@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from dynadepth.io.errors import UsageError
 from dynadepth.synthetic.photoreal import PHOTOREAL
 from dynadepth.synthetic.scene import Scene
 from dynadepth.synthetic.scenes import SCENES as ANALYTIC
@@ -24,8 +25,8 @@ def make_scene(name: str, frames: int = 48, height: int | None = None, width: in
                seed: int = 0) -> Scene:
     """Build the named scene (every parameter drawn from ``seed``); the size defaults to its kind's."""
     if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(sorted(SCENES))}")
+        raise UsageError(f"unknown scene {name!r}; known scenes: {', '.join(sorted(SCENES))}")
     if frames < 2:
-        raise ValueError(f"a scene needs at least 2 frames, got {frames}")
+        raise UsageError(f"a scene needs at least 2 frames, got {frames}")
     default = DEFAULT_SIZE[scene_kind(name)]
     return SCENES[name](frames=frames, height=height or default[0], width=width or default[1], seed=seed)

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from dynadepth.io.errors import UsageError
+
 KINDS = ("wood", "tiles", "plaster", "brick", "grass", "asphalt", "road", "concrete", "fabric", "paint", "skin",
          "fur", "rubber", "leaves", "light", "sky")
 
@@ -37,7 +39,7 @@ class Material:
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"unknown material kind {self.kind!r}; known: {', '.join(KINDS)}")
+            raise UsageError(f"unknown material kind {self.kind!r}; known: {', '.join(KINDS)}")
 
     @property
     def emits(self) -> bool:

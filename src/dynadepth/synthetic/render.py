@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from dynadepth.extras import require
+from dynadepth.io.errors import UsageError
 from dynadepth.synthetic.materials import Material, material_maps
 from dynadepth.synthetic.scene import Primitive, Scene
 
@@ -79,12 +80,12 @@ class MitsubaRenderer:
                  texture_size: int = 256) -> None:
         missing = [o.name for o in scene.objects if o.material is None]
         if missing:
-            raise ValueError(f"scene {scene.name}: objects without a material cannot be rendered physically: "
+            raise UsageError(f"scene {scene.name}: objects without a material cannot be rendered physically: "
                              f"{', '.join(missing)}")
         K = scene.K
         if abs(K[0, 0] - K[1, 1]) > 1e-9 * K[0, 0] or abs(K[0, 2] - (scene.width - 1) / 2) > 1e-6 \
                 or abs(K[1, 2] - (scene.height - 1) / 2) > 1e-6:
-            raise ValueError(f"scene {scene.name}: the renderer's camera needs square pixels and a centred "
+            raise UsageError(f"scene {scene.name}: the renderer's camera needs square pixels and a centred "
                              f"principal point, got K = {K.tolist()}")
         self.scene, self.spp, self.max_depth, self.denoise = scene, spp, max_depth, denoise
         self.mi = _mitsuba()
@@ -144,7 +145,7 @@ class MitsubaRenderer:
         mi, tile, size = self.mi, obj.material.tile, obj.size
         if obj.kind == "plane":
             if not all(math.isfinite(s) for s in size[:2]):
-                raise ValueError(f"object {obj.name}: an unbounded plane cannot be rendered; give it a size")
+                raise UsageError(f"object {obj.name}: an unbounded plane cannot be rendered; give it a size")
             return {obj.name: {"type": "rectangle", "to_world": _matrix(mi, pose @ _scale(size[0], size[1], 1.0))}
                     | self._appearance(obj, (2 * size[0] / tile, 2 * size[1] / tile))}
         if obj.kind == "box":

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from dynadepth.io.errors import UsageError
 from dynadepth.synthetic.scene import Primitive, Scene, Trajectory
 from dynadepth.synthetic.texture import SolidTexture
 
@@ -286,9 +287,9 @@ SCENES: dict[str, Callable[..., Scene]] = {"cube": build_cube, "room": build_roo
 def make_scene(name: str, frames: int = 48, height: int = 128, width: int = 224, seed: int = 0) -> Scene:
     """Build a named scene. Raises ValueError naming the known scenes for an unknown name."""
     if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(sorted(SCENES))}")
+        raise UsageError(f"unknown scene {name!r}; known scenes: {', '.join(sorted(SCENES))}")
     if frames < 2:
-        raise ValueError(f"a scene needs at least 2 frames, got {frames}")
+        raise UsageError(f"a scene needs at least 2 frames, got {frames}")
     if height < 8 or width < 8:
-        raise ValueError(f"image size {height}x{width} is too small (at least 8x8)")
+        raise UsageError(f"image size {height}x{width} is too small (at least 8x8)")
     return SCENES[name](frames=frames, height=height, width=width, seed=seed)

@@ -26,6 +26,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from dynadepth.io.atomic import atomic_write_json
+from dynadepth.io.errors import UsageError
 from dynadepth.synthetic.catalog import make_scene
 from dynadepth.synthetic.clip import render_clip, write_sintel_folder
 from dynadepth.synthetic.photoreal import PHOTOREAL
@@ -56,12 +57,12 @@ def write_suite(out: Path, seed: int = 0, frames: int | None = None, size: tuple
     """Render every scene of the ``kind`` suite into OUT/NAME/ (skipping finished ones), ``jobs`` sequences at
     a time, each in a process of its own; returns the folders in the suite's order."""
     if kind not in SUITES:
-        raise ValueError(f"unknown suite {kind!r}; use {' or '.join(SUITES)}")
+        raise UsageError(f"unknown suite {kind!r}; use {' or '.join(SUITES)}")
     default_scenes, default_frames, default_size = SUITES[kind]
     scenes, frames, size = scenes or default_scenes, frames or default_frames, size or default_size
     unknown = [s for s in scenes if s not in default_scenes]
     if unknown:
-        raise ValueError(f"{', '.join(unknown)} not in the {kind} suite ({', '.join(default_scenes)})")
+        raise UsageError(f"{', '.join(unknown)} not in the {kind} suite ({', '.join(default_scenes)})")
     out = Path(out)
     folders = [out / name for name in scenes]
     # a sequence's seed is its place in the suite's own list, so a subset renders the same sequences

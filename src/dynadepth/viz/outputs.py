@@ -26,6 +26,7 @@ import numpy as np
 from dynadepth.export import Results, load_results, projected_scene_flow, world_points
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.colormap import colorize_depth, colorize_flow
+from dynadepth.io.errors import UsageError
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
 from dynadepth.metrics.temporal import pair_disagreement
@@ -57,7 +58,7 @@ def side_by_side(tiles: list[np.ndarray], gap: int = 4) -> np.ndarray:
 def xt_slice(frames: np.ndarray, row: int) -> np.ndarray:
     """(N, W, 3): row ``row`` of every frame, frame 0 at the top."""
     if not 0 <= row < frames.shape[1]:
-        raise ValueError(f"--row {row}: the frames have rows 0-{frames.shape[1] - 1}")
+        raise UsageError(f"--row {row}: the frames have rows 0-{frames.shape[1] - 1}")
     return frames[:, row]
 
 
@@ -152,7 +153,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         written[f"still_{k}"] = path
     reference = n // 2 if reference is None else reference
     if not 0 <= reference < n:
-        raise ValueError(f"--reference {reference}: frames are 0-{n - 1}")
+        raise UsageError(f"--reference {reference}: frames are 0-{n - 1}")
     video("reprojected", reproject(results, reference))
     # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
     all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
