@@ -22,6 +22,11 @@ class MissingInput(DynadepthError, FileNotFoundError):
     """A file or folder named by an option or an input is not there."""
 
 
+class CannotRun(DynadepthError, RuntimeError):
+    """Something the run needs cannot be had or done here (weights that cannot be downloaded or loaded, a
+    scene that cannot be rendered)."""
+
+
 class FormatError(DynadepthError, ValueError):
     """A file exists but its content is not what its format promises.
 

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import torch
 
-from dynadepth.io.errors import DynadepthError, FormatError, MissingInput, UsageError
+from dynadepth.io.errors import CannotRun, FormatError, MissingInput, UsageError
 from dynadepth.model.gmflow import MIN_SIDE, WEIGHTS_HELP, GMFlowEstimator
 
 
@@ -109,7 +109,7 @@ class RAFTFlow:
             try:
                 model = builder(weights="DEFAULT", progress=False)
             except (OSError, RuntimeError) as exc:  # URLError is an OSError
-                raise DynadepthError(f"RAFT-{variant}: cannot get the pretrained weights ({exc}); "
+                raise CannotRun(f"RAFT-{variant}: cannot get the pretrained weights ({exc}); "
                                    f"{RAFT_WEIGHTS_HELP}") from exc
         self.model = model.eval().to(device)
         self.device = device

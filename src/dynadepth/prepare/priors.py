@@ -32,7 +32,7 @@ import torch
 from dynadepth.extras import require
 from dynadepth.geometry import resize_pixels
 from dynadepth.io.atomic import save_npy
-from dynadepth.io.errors import DynadepthError, FormatError, MissingInput, UsageError
+from dynadepth.io.errors import CannotRun, FormatError, MissingInput, UsageError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
 from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.onnx_torch import convert
@@ -181,7 +181,7 @@ def _check_hf(arg: str, spec: str) -> None:
             return  # downloaded before: no network needed
         hf_hub_download(arg, "config.json")  # a small download
     except Exception as exc:  # offline, unknown model, no access: say so now, not after the flow stage
-        raise DynadepthError(f"--prior {spec}: the model's files cannot be had here ({type(exc).__name__}: "
+        raise CannotRun(f"--prior {spec}: the model's files cannot be had here ({type(exc).__name__}: "
                            f"{str(exc).splitlines()[0][:200]}); on a machine with internet run "
                            f"`huggingface-cli download {arg} --local-dir DIR` and pass --prior hf:DIR, or use "
                            "--prior sfm (no network) or --prior folder:DIR") from None
@@ -274,7 +274,7 @@ class NetworkPrior:
                 raise
             local = Path(arg).is_dir()
             where = "the folder" if local else "the Hugging Face hub (or your HF cache)"
-            raise DynadepthError(
+            raise CannotRun(
                 f"--prior hf:{arg}: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
                 "Download it once where there is internet (huggingface-cli download "
                 f"{arg if not local else 'MODEL'}, or save_pretrained to a folder and give --prior hf:FOLDER), "

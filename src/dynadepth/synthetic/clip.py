@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from dynadepth.io.atomic import atomic_write_json, save_npy, save_npz
 from dynadepth.io.colormap import colorize_depth, colorize_flow
-from dynadepth.io.errors import DynadepthError
+from dynadepth.io.errors import CannotRun
 from dynadepth.io.images import to_uint8, write_image
 from dynadepth.io.sintel import (
     EXACT_FLOW_DIR,
@@ -116,7 +116,7 @@ def render_clip(scene: Scene, prior_config: PriorConfig | None = None, spp: int 
     depth = np.stack([scene.depth(i) for i in range(n)])
     object_index = np.stack([scene.truth(i).object_index for i in range(n)]).astype(np.int16)
     if np.any(object_index < 0):
-        raise DynadepthError(f"scene {scene.name}: {int((object_index < 0).sum())} pixels see no surface")
+        raise CannotRun(f"scene {scene.name}: {int((object_index < 0).sum())} pixels see no surface")
     dynamic = np.stack([scene.dynamic_mask(i) for i in range(n)])
     # the prior errs per moving thing: the limbs of one figure together
     prior, prior_info = simulate_prior(depth, scene.group_of[object_index], scene.moving_objects, scene.seed,
