@@ -17,7 +17,10 @@ from dynadepth.prepare.cameras import relative_pose_errors, trajectory_errors
 def test_scale_and_shift_in_disparity_recovers_an_exact_fit(seed):
     rng = np.random.default_rng(seed)
     gt = rng.uniform(1.0, 20.0, (3, 4, 5))
-    a, b = rng.uniform(0.5, 3.0), rng.uniform(-0.02, 0.03)
+    # a scale away from 1 (a near 1 with a small shift left the unaligned map within 1% of the truth at seed
+    # 154793): the unaligned error is then at least 7% (20,000 seeds tried)
+    a = rng.uniform(0.5, 0.8) if rng.random() < 0.5 else rng.uniform(1.25, 3.0)
+    b = rng.uniform(-0.02, 0.03)
     pred = a / (1.0 / gt - b)  # 1 / gt = a / pred + b exactly (1 / gt >= 0.05 > b, so pred > 0)
     fit_a, fit_b = fit_scale_shift_disparity(pred, gt)
     assert (fit_a, fit_b) == (pytest.approx(a, rel=1e-9), pytest.approx(b, abs=1e-12)), f"seed {seed}"
