@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_bytes
+from dynadepth.optimize.trainer import TERMS
 from dynadepth.runtime import Precision, describe_machine
 
 COLOURS = {"total": "#222222", "flow_2d": "#1f77b4", "disparity": "#2ca02c", "prior": "#d62728", "static": "#9467bd",
-           "ours": "#1f77b4"}
+           "anchor": "#8c564b", "ours": "#1f77b4"}
 REGISTERED, INTERPOLATED = "#1f77b4", "#ff7f0e"
 
 
@@ -95,7 +96,7 @@ def loss_svg(history: list[dict], width: int = 640, height: int = 260) -> str:
     """Each loss term against the step (log10 y axis); a dashed line ends the warm-up."""
     if not history:
         return "<p>No loss curves (the workspace was not trained).</p>"
-    terms = [k for k in ("total", "flow_2d", "disparity", "prior", "static") if any(r.get(k, 0) > 0 for r in history)]
+    terms = [k for k in TERMS if any(r.get(k, 0) > 0 for r in history)]  # the trainer's terms, all of them
     warmup = [r["step"] for r in history if r.get("phase") == "warmup"]
     return line_chart({t: [(r["step"], r.get(t, 0)) for r in history] for t in terms}, "optimisation step",
                       "loss (log scale)", "loss curves", log_y=True, width=width, height=height,
