@@ -1,4 +1,4 @@
-"""Stage 4, cameras: intrinsics and poses of every frame, WS/cameras.json.
+"""Cameras: intrinsics and poses of every frame, WS/cameras.json.
 
 ``{"width", "height", "frames": [{"index", "name", "K": 3x3, "world_from_cam": 4x4, "registered"}],
 "source", "scale"}`` with dynadepth's conventions (pixel centres at integer coordinates, camera looks

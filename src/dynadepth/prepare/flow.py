@@ -1,4 +1,5 @@
-"""Stage 2, flow: forward and backward optical flow for every gap, with occlusion masks, in WS/flow/.
+"""The flow stage's files and checks: forward and backward optical flow for every gap, with occlusion
+masks, in WS/flow/.
 
 One file per ordered pair, ``WS/flow/0003_0007.npz`` (0-based frame indices i, j) holding ``flow``
 (H, W, 2) in pixels, x then y, from frame i to frame j, float16 for estimated flow (float32 for exact

@@ -1,4 +1,4 @@
-"""Stage 1, frames: decode the input, select frames, resize to the working resolution, write WS/frames/.
+"""The frames stage's algorithms: decode the input, select frames, resize to the working resolution, write WS/frames/.
 
 Inputs: a video file (anything FFmpeg reads: mp4, mov, avi, mkv, webm, ...), a folder of images, or a
 Sintel-layout folder (``clean/`` or ``final/`` frames). Odd inputs are handled or refused with a clear

@@ -1,4 +1,4 @@
-"""Stage 3, masks: where things move, WS/masks/frame_0001.png (255 = moving, 0 = static).
+"""The masks stage's algorithms: where things move, WS/masks/frame_0001.png (255 = moving, 0 = static).
 
 From ``--masks DIR`` when given (any image per frame, white = moving; resized to the working size),
 otherwise an automatic motion segmentation from the optical flow and the epipolar geometry: for each

@@ -1,4 +1,5 @@
-"""Stage 5, prior: one single-frame depth map per frame, WS/prior/frame_0001.npy (float32, positive).
+"""The prior stage's kinds (the --prior registry, :data:`PRIORS`) and computations: one single-frame depth
+map per frame, WS/prior/frame_0001.npy (float32, positive).
 
 ``--prior SPEC``:
 

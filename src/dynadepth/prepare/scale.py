@@ -1,4 +1,4 @@
-"""Stage 6, scale: bring the cameras to the prior's scale (paper Sec. 3.2).
+"""The scale stage's algorithms: bring the cameras to the prior's scale (paper Sec. 3.2).
 
 s = mean over frames of median(D_prior / D_sparse) over each frame's sparse points; every camera
 translation is multiplied by s, so that the prior's depth and the cameras agree before training.
