@@ -1,25 +1,10 @@
 """Killed anywhere, rerun, same result: a few SIGKILLs of a run from an mp4 (benchmarks/bench_faults.py does 40+)."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _bench():
-    sys.path.insert(0, str(BENCHMARKS))  # the script imports its neighbour shared_options
-    try:
-        spec = importlib.util.spec_from_file_location("bench_faults", BENCHMARKS / "bench_faults.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCHMARKS))
+from tests.benchmark_module import load_benchmark
 
 
 def test_kills_while_writing_mapping_and_checkpointing_each_rerun_to_the_uninterrupted_result(tmp_path, seed):
-    bench = _bench()
+    bench = load_benchmark("bench_faults")
     video = bench.make_clip(tmp_path, frames=16, seed=seed % 1000)
     result = bench.run_trials(video, "sfm", tmp_path, kills=3, seed=seed, triggers=("write", "mapping", "checkpoint"),
                               repeat_reference=False)

@@ -2,29 +2,15 @@
 or a correct result; never another exception or a hang (benchmarks/bench_fuzz.py runs 10,000 a reader)."""
 
 import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 
+from tests.benchmark_module import load_benchmark
+
 pytestmark = pytest.mark.needs("hypothesis")
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
-
-def _bench():
-    sys.path.insert(0, str(BENCHMARKS))  # the script imports its neighbour shared_options
-    try:
-        spec = importlib.util.spec_from_file_location("bench_fuzz", BENCHMARKS / "bench_fuzz.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["bench_fuzz"] = module  # its dataclasses look their module up there
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-
-
-BENCH = _bench() if importlib.util.find_spec("hypothesis") else None
+BENCH = load_benchmark("bench_fuzz") if importlib.util.find_spec("hypothesis") else None
 
 
 @pytest.mark.parametrize("reader", sorted(BENCH.READERS) if BENCH else [])

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from dynadepth.io.errors import FormatError
-from dynadepth.prepare.priors import NetworkPrior, densify, disparity_to_depth, folder_prior, parse_spec
+from dynadepth.prepare.priors import NetworkPrior, densify, disparity_to_depth, folder_prior, parse_prior
 
 NAMES = ["frame_0001", "frame_0002"]
 
@@ -50,7 +50,7 @@ def test_nan_in_a_prior_names_the_file(tmp_path):
     with pytest.raises(FormatError, match=r"frame_0002\.npy: the prior has 1 NaN"):
         folder_prior(tmp_path, NAMES, [0, 1], "depth")
     with pytest.raises(ValueError, match="hf needs an argument"):
-        parse_spec("hf")
+        parse_prior("hf")
 
 
 def _sparse_static_depth(clip, i: int, rng_seed: int, count: int = 400):

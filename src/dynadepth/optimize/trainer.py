@@ -195,7 +195,8 @@ def write_checkpoint(path: Path, state: dict) -> None:
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
         new = file_digest(tmp)
-        old = [file_digest(path)] if path.is_file() else []
+        # the file there now is one of those listed (hashed only when none is: one of an earlier version)
+        old = (_listed_digests(digests) or [file_digest(path)]) if path.is_file() else []
         atomic_write_json(digests, {"blake2b": [*old, new]})
     atomic_write_json(digests, {"blake2b": [new]})
 
@@ -213,7 +214,7 @@ def read_checkpoint(path: Path) -> dict:
     without a digest file, as earlier versions wrote them, is read without the first check)."""
     digests = _digest_path(path)
     if digests.is_file() and file_digest(path) not in _listed_digests(digests):
-        raise DamagedCheckpoint(f"{path}: its bytes are not those written (digest not in {_digest_path(path).name})")
+        raise DamagedCheckpoint(f"{path}: its bytes are not those written (digest not in {digests.name})")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:

@@ -231,9 +231,15 @@ def refinement(spec: str, refine: str = "auto") -> str:
 
 register_flow(FlowKind("dis", "dis", lambda arg, device, size: DISFlow()))
 register_flow(FlowKind("dis-medium", "dis-medium", lambda arg, device, size: DISFlow("medium")))
+
+
+def _raft(variant: str) -> Callable[[str | None, str, int | None], FlowEstimator]:
+    return lambda arg, device, size: RAFTFlow(variant, arg, device=device)
+
+
 for _name, _variant in (("raft", "large"), ("raft-large", "large"), ("raft-small", "small")):
-    register_flow(FlowKind(_name, f"{_name}[:FILE]", (lambda v: lambda arg, device, size: RAFTFlow(
-        v, arg, device=device))(_variant), weights="optional", weights_help=RAFT_WEIGHTS_HELP, learned=True))
+    register_flow(FlowKind(_name, f"{_name}[:FILE]", _raft(_variant), weights="optional",
+                           weights_help=RAFT_WEIGHTS_HELP, learned=True))
 register_flow(FlowKind("gmflow", "gmflow:FILE",
                        lambda arg, device, size: GMFlowEstimator(arg, device=device, min_side=size),
                        weights="required", weights_help=WEIGHTS_HELP, learned=True,

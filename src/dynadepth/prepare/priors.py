@@ -63,7 +63,7 @@ class PriorContext:
     input, the working size, the device, WS/prior/ (``out``), the workspace, the input, and the --prior-*
     options (``kind``: depth or disparity for folders and ONNX models; ONNX's size and normalisation)."""
 
-    frames: np.ndarray
+    frames: np.ndarray | None  # None where only the options are read (the stage's fingerprint)
     names: list[str]
     sources: list[int]
     size: tuple[int, int]
@@ -124,12 +124,6 @@ def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
     if kind.example is not None and not arg:
         raise UsageError(f"--prior {spec}: {name} needs an argument, e.g. {name}:{kind.example}")
     return kind, arg or None
-
-
-def parse_spec(spec: str) -> tuple[str, str]:
-    """(name, argument) of a --prior string (the argument "" when it takes none)."""
-    kind, arg = parse_prior(spec)
-    return kind.name, arg or ""
 
 
 def check_finetunable(spec: str) -> None:

@@ -264,8 +264,9 @@ class Workspace:
         # A stage it reads was recomputed with the same settings (--force, or that stage had been
         # interrupted): the fingerprint cannot tell, but this stage's outputs were made from the old results.
         recomputed = [a for a in after if a in self.computed]
-        damaged = self.changed_outputs(name) if self.is_done(name, key) and not recomputed else []
-        if self.is_done(name, key) and not recomputed and not damaged:
+        done = self.is_done(name, key) and not recomputed
+        damaged = self.changed_outputs(name) if done else []
+        if done and not damaged:
             log.info("stage %s: up to date, skipped", name)
             yield False
             return
