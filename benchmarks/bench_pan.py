@@ -40,7 +40,7 @@ from dynadepth.io.images import read_mask
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare import sfm
 from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
-from dynadepth.prepare.workspace import Workspace, share_preprocessing
+from dynadepth.prepare.workspace import Workspace, cameras_path, share_preprocessing
 from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 from shared_options import add_common_options, emit_json, print_checks, set_up
@@ -75,7 +75,7 @@ def bench_pan(root: Path, name: str, seed: int, preset: str) -> dict:
     run(folder / "video.mp4", ws, make_config(preset), preset,
         options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder)))
     seconds = time.perf_counter() - start
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(cameras_path(ws))
     truth = load_sintel_cameras(folder, [f"frame_{i + 1:04d}" for i in range(len(cams))])
     errors = trajectory_errors(cams.world_from_cam, truth.world_from_cam)
     focal_error = float(cams.K[0, 0, 0] / truth.K[0, 0, 0] - 1)
@@ -148,7 +148,7 @@ def _timed_cameras(folder: Path, ws: Path, options: RunOptions) -> dict:
     seconds = time.perf_counter() - start
     registered = None
     if error is None:
-        c = load_json(ws / "cameras.json")
+        c = load_json(cameras_path(ws))
         registered = f"{int(c.registered.sum())}/{len(c)}"
     before = {k: v for k, v in Workspace(ws).seconds().items() if k in ("frames", "flow", "prior", "masks")}
     return {"cameras_seconds": seconds, "stages_before_seconds": before, "registered": registered, "error": error}

@@ -32,7 +32,7 @@ from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.masks import final_masks
-from dynadepth.prepare.workspace import Workspace
+from dynadepth.prepare.workspace import Workspace, cameras_path
 from dynadepth.runtime import describe_machine, machine_info
 from shared_options import add_common_options, set_up
 
@@ -41,7 +41,7 @@ TUM_CAMERA = "520.9,521.0,325.1,249.7,0.2312,-0.7849,-0.0033,-0.0001,0.9172"
 
 
 def consistency(ws: Path, masks: np.ndarray | None) -> dict:
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(cameras_path(ws))
     names = cams.names
     flows = {(i, i + 1): p for i in range(len(names) - 1) if (p := load_flow(ws / "flow", i, i + 1)) is not None}
     prior = np.stack([np.load(ws / "prior" / f"{n}.npy") for n in names])
@@ -60,7 +60,7 @@ def bench(clip: str, root: Path, args) -> dict:
     options.selection.max_size = args.max_size
     run(folder, ws, make_config(args.preset, prior=args.prior), args.preset, options=options)
     out = {"workspace": str(ws), "stage_seconds": Workspace(ws).seconds()}
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(cameras_path(ws))
     out["registered"], out["frames"] = int(cams.registered.sum()), len(cams)
     if clip == "tum":
         meta = json.loads((ws / "frames" / "frames.json").read_text())

@@ -50,7 +50,7 @@ from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.flow_estimators import refinement
 from dynadepth.prepare.masks import final_masks
-from dynadepth.prepare.workspace import Workspace, share_preprocessing
+from dynadepth.prepare.workspace import Workspace, cameras_path, share_preprocessing
 from dynadepth.runtime import machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 from shared_options import add_common_options, emit_json, print_checks, set_up
@@ -61,7 +61,7 @@ TUM_DISTORTION = "0.2312,-0.7849,-0.0033,-0.0001,0.9172"
 
 
 def _camera_errors(ws: Path, truth: np.ndarray) -> dict:
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(cameras_path(ws))
     errors = trajectory_errors(cams.world_from_cam, truth)
     return errors | {"registered": int(cams.registered.sum()), "frames": len(cams),
                      "registered_fraction": float(cams.registered.mean()), "focal": float(cams.K[0, 0, 0])}
@@ -143,7 +143,7 @@ def bench_phone(root: Path, seed: int, preset: str, variants: list[str]) -> dict
         ws = root / f"ws_phone_{variant}_{seed}"
         metrics = run(video, ws, make_config(preset), preset,
                       options=RunOptions(prior=f"folder:{folder / 'prior'}", gt=str(folder)))
-        cams = load_json(ws / "cameras.json")
+        cams = load_json(cameras_path(ws))
         frames = json.loads((ws / "frames" / "frames.json").read_text())
         height, width = frames["size"]
         meta = json.loads((folder / "meta.json").read_text())
@@ -203,7 +203,7 @@ def bench_lady(root: Path, preset: str, data: Path) -> dict:
     plain = root / "ws_lady_without_adjustment"  # the preset's own rates, for comparison
     share_preprocessing(ws, plain)
     run(data / "lady-running", plain, make_config(preset), preset, options=RunOptions(flow="dis", prior="sfm"))
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(cameras_path(ws))
     names = cams.names
     masks = final_masks(Path(ws), names)
     prior = np.stack([np.load(ws / "prior" / f"{n}.npy") for n in names])

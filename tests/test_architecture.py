@@ -76,3 +76,11 @@ def test_nothing_that_runs_on_footage_imports_the_synthetic_scenes():
 def test_imports_are_at_the_top():
     local = sorted({(a, b) for a, b, top in _imports() if not top})
     assert not local, f"function-local imports: {local}"
+
+
+def test_no_stage_imports_another_stage():
+    """A stage module is glue: what two stages share lives in prepare/ (or stages/base.py), so that a stage
+    can be changed or replaced without reading the others."""
+    crossing = sorted((a, b) for a, b, _ in _imports() if _room(a) == "stages" and _room(b) == "stages"
+                      and a != b and b not in ("dynadepth.stages", "dynadepth.stages.base"))
+    assert not crossing, crossing

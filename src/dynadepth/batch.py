@@ -20,6 +20,7 @@ from dynadepth.engine import Task, run_tasks, start, stop
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
 from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.prepare.frames import IMAGE_SUFFIXES, sintel_frames_dir
+from dynadepth.prepare.workspace import cameras_path
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +88,7 @@ def summarize(ws: Path) -> dict:
     frames = ws / "frames" / "frames.json"
     if frames.is_file():
         out["frames"] = len(json.loads(frames.read_text())["frames"])
-    cameras = ws / "cameras.json"
+    cameras = cameras_path(ws)
     if cameras.is_file():
         out["registered"] = sum(bool(f.get("registered", True)) for f in json.loads(cameras.read_text())["frames"])
     stages = ws / "stages.json"

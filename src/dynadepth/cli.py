@@ -26,6 +26,7 @@ from dynadepth.export import clean_results, export, load_results
 from dynadepth.io.errors import DynadepthError, UsageError
 from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.pipeline import RunOptions, run
+from dynadepth.prepare.camera_sources import camera_help
 from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.priors import DEFAULT_VIDEO_PRIOR, prior_choices
@@ -88,8 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "Sintel-layout folder (e.g. written by `dynadepth synth`)")
     run.add_argument("-o", "--output", type=Path, required=True, help="workspace folder")
     run.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
-    run.add_argument("--cameras", help="sfm | gt | FILE (cameras.json, COLMAP model folder, TUM trajectory); "
-                     "default gt for Sintel-layout input, else sfm; a COLMAP model's lens distortion "
+    run.add_argument("--cameras", help=f"{camera_help()}; default gt for Sintel-layout input, else sfm; a COLMAP "
+                     "model's lens distortion "
                      "(SIMPLE_RADIAL, RADIAL, OPENCV) is undistorted from the frames")
     run.add_argument("--intrinsics", metavar="FX,FY,CX,CY[,K1,K2,P1,P2[,K3]]",
                      help="pinhole intrinsics in the input's pixels, optionally OpenCV distortion coefficients "

@@ -34,6 +34,7 @@ from dynadepth.io.formats import write_exr, write_ply
 from dynadepth.io.images import read_image, write_png16
 from dynadepth.prepare.cameras import export as export_cameras
 from dynadepth.prepare.cameras import load_json
+from dynadepth.prepare.workspace import CAMERAS_FILE, cameras_path
 
 log = logging.getLogger(__name__)
 
@@ -58,11 +59,11 @@ def load_results(ws: str | Path) -> Results:
     if not depth_dir.is_dir() or not any(depth_dir.glob("*.npz")):
         raise MissingInput(f"{depth_dir}: no depth yet; finish `dynadepth run INPUT -o {ws}` first")
     names = sorted(p.stem for p in depth_dir.glob("*.npz"))
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(ws / CAMERAS_FILE)
     index = {n: i for i, n in enumerate(cams.names)}
     missing = [n for n in names if n not in index]
     if missing:
-        raise UsageError(f"{ws / 'cameras.json'}: no camera for {', '.join(missing[:5])}; rerun the workspace")
+        raise UsageError(f"{ws / CAMERAS_FILE}: no camera for {', '.join(missing[:5])}; rerun the workspace")
     keep = [index[n] for n in names]
     depth = np.stack([np.load(depth_dir / f"{n}.npz")["depth"] for n in names]).astype(np.float32)
     images = np.stack([read_image(ws / "frames" / f"{n}.png") for n in names])
@@ -222,9 +223,13 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
 
 
 def _export_cameras(ws: Path, fmt: str, out: str | Path | None) -> Path:
-    path = ws / "cameras.json"
+    path = cameras_path(ws)
     if not path.is_file():
-        raise MissingInput(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until scale`")
+        raise MissingInput(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until cameras` (or "
+                           "`--until scale` for cameras in the depth's units)")
+    if path.name != CAMERAS_FILE:
+        log.warning("export: %s holds the cameras stage's cameras, in their own units (SfM's scale): the scale "
+                    "stage brings them to the depth's units (`--until scale`)", path)
     cams = load_json(path)
     default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[fmt]
     target = Path(out) if out else ws / "export" / default

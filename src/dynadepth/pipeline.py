@@ -17,7 +17,7 @@ from pathlib import Path
 from dynadepth.config import TrainConfig
 from dynadepth.io.errors import UsageError
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
-from dynadepth.prepare import camera_motion, priors
+from dynadepth.prepare import camera_motion, camera_sources, priors
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import flow_estimators as flows
@@ -44,7 +44,7 @@ def resolve_options(options: RunOptions, source: Path) -> RunOptions:
     kind = input_kind(source)
     sintel = kind == "sintel"
     out = RunOptions(**vars(options))
-    out.cameras = options.cameras or ("gt" if sintel else "sfm")
+    out.cameras = options.cameras or camera_sources.default_cameras(sintel)
     out.flow = options.flow or ("gt" if sintel else "dis")
     if options.prior is None:
         out.prior = "simulated" if sintel and (source / "prior").is_dir() else priors.DEFAULT_VIDEO_PRIOR
@@ -56,9 +56,14 @@ def resolve_options(options: RunOptions, source: Path) -> RunOptions:
         raise UsageError(f"--camera-motion {options.camera_motion}: use auto, translating or rotating")
     if options.until is not None and options.until not in STAGES:
         raise UsageError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
-    if not sintel and (out.cameras == "gt" or out.flow == "gt" or out.prior == "simulated"):
-        raise UsageError(f"{source}: --cameras gt, --flow gt and --prior simulated need a Sintel-layout folder "
-                         "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
+    if not sintel:
+        needs = [f"--cameras {out.cameras}"] * camera_sources.parse_cameras(out.cameras)[0].needs_sintel + [
+            f"--flow {out.flow}"] * flows.parse_flow(out.flow).kind.from_input + [
+            f"--prior {out.prior}"] * priors.parse_prior(out.prior)[0].needs_sintel
+        if needs:
+            raise UsageError(f"{source}: {' and '.join(needs)} {'needs' if len(needs) == 1 else 'need'} a "
+                             "Sintel-layout folder "
+                             "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
     if out.until != "frames":  # nothing is computed for a flow or prior that cannot run
         flows.check_available(out.flow)
         flows.refinement(out.flow, out.flow_refine)
@@ -73,8 +78,9 @@ def _lens(options: RunOptions) -> None:
     distortion = cam_io.parse_distortion(options.intrinsics)
     if distortion is not None:
         options.selection.undistort = (cam_io.parse_intrinsics(options.intrinsics), distortion)
-    elif options.intrinsics is None and options.cameras not in ("sfm", "gt") and Path(options.cameras).is_dir():
-        lens = cam_io.colmap_lens(Path(options.cameras))
+    elif options.intrinsics is None:
+        source, arg = camera_sources.parse_cameras(options.cameras)
+        lens = source.lens(arg)
         if lens is not None:
             log.info("cameras: %s has a %s camera with distortion %s: the frames are undistorted with it",
                      options.cameras, lens.model, ", ".join(f"{v:.4g}" for v in lens.distortion))

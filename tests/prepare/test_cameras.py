@@ -144,3 +144,35 @@ def test_a_tum_trajectory_is_matched_by_time_and_frames_without_a_pose_are_named
     np.testing.assert_allclose(back.world_from_cam[3, :3, 3], between, atol=1e-7)  # interpolated
     with pytest.raises(FormatError, match="no pose within"):  # another clock altogether
         load_tum(path, cams.names, [1e9 + t for t in times], cams.K[0], (96, 128))
+
+
+def test_a_camera_source_is_added_with_one_registry_entry(room_folder, tmp_path, monkeypatch, capsys):
+    """A `still:FOCAL` source (a camera standing at the origin with that focal length) through `dynadepth
+    run`: the help lists it, the cameras stage writes its cameras and fingerprints its setting, and a
+    different argument recomputes the stage."""
+    import json
+
+    from dynadepth.cli import main
+    from dynadepth.prepare import camera_sources
+    from dynadepth.prepare.cameras import intrinsics_matrix
+
+    def still(arg, ctx):
+        h, w = ctx.size
+        K = intrinsics_matrix(float(arg), float(arg), (w - 1) / 2, (h - 1) / 2)
+        n = len(ctx.names)
+        return Cameras(np.repeat(K[None], n, axis=0), np.repeat(np.eye(4)[None], n, axis=0), ctx.names, w, h)
+
+    source = camera_sources.CameraSource("still", "still:FOCAL", "a camera standing still", still,
+                                         settings=lambda arg, refine: {"focal": float(arg)})
+    monkeypatch.setitem(camera_sources.CAMERA_SOURCES, "still", source)
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    assert "still:FOCAL: a camera standing still" in " ".join(capsys.readouterr().out.split())
+    ws = tmp_path / "ws"
+    for focal in (60.0, 70.0):
+        assert main(["run", str(room_folder), "-o", str(ws), "--cameras", f"still:{focal:g}", "--until",
+                     "cameras"]) == 0
+        cams = load_json(ws / "sfm" / "cameras_raw.json")
+        assert len(cams) == 12 and np.allclose(cams.K[:, 0, 0], focal) and np.allclose(cams.world_from_cam, np.eye(4))
+        record = json.loads((ws / "stages.json").read_text())["cameras"]
+        assert record["settings"]["focal"] == focal and record["finished"]

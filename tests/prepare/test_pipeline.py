@@ -70,7 +70,7 @@ def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_fol
     assert main(["run", str(room_video_folder / "video.mp4"), "-o", str(tmp_path / "ws2"), "--cameras",
                  str(tmp_path / "cams.json"), "--prior", f"folder:{room_video_folder / 'prior'}",
                  "--until", "cameras"]) == 0
-    imported = load_json(tmp_path / "ws2" / "cameras.json")
+    imported = load_json(tmp_path / "ws2" / "sfm" / "cameras_raw.json")  # the cameras stage's own file
     np.testing.assert_allclose(imported.world_from_cam, cams.world_from_cam, atol=1e-9)
     np.testing.assert_allclose(imported.K, cams.K, atol=1e-9)
 
@@ -209,7 +209,7 @@ def test_a_colmap_model_of_the_input_folder_matches_frames_by_the_files_names(tm
     ws = tmp_path / "ws"
     assert main(["run", str(folder), "-o", str(ws), "--cameras", str(model), "--stride", "2",
                  "--prior", f"folder:{priors}", "--until", "cameras"]) == 0
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(ws / "sfm" / "cameras_raw.json")
     assert len(cams) == 4 and not cams.registered[2]  # frames 00000, 00002, 00004 (interpolated), 00006
     for k, i in ((0, 0), (1, 2), (3, 6)):
         np.testing.assert_allclose(cams.world_from_cam[k], poses[i], atol=1e-6)

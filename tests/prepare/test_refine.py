@@ -211,7 +211,7 @@ def test_the_pipeline_refines_sfm_poses_unless_told_not_to(room_video_clip, room
     errors = {}
     for label, extra in (("refined", []), ("colmap", ["--no-camera-refinement"])):
         assert main([*args, "-o", str(tmp_path / label), *extra]) == 0
-        cams = load_json(tmp_path / label / "cameras.json")
+        cams = load_json(tmp_path / label / "sfm" / "cameras_raw.json")
         errors[label] = np.median(_step_errors(cams.world_from_cam, clip.world_from_cam))
     assert (tmp_path / "refined" / "sfm" / "model_sfm").is_dir()  # COLMAP's own model is kept beside
     import pycolmap

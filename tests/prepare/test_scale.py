@@ -133,8 +133,8 @@ def test_a_slow_camera_is_calibrated_through_chained_flow(tmp_path):
     from dynadepth.io.atomic import save_npz
     from dynadepth.prepare import flow as flow_io
     from dynadepth.prepare.cameras import Cameras
+    from dynadepth.prepare.scale import MIN_POINTS, triangulated_points
     from dynadepth.prepare.workspace import Workspace
-    from dynadepth.stages.scale import MIN_POINTS, _triangulated
 
     n, h, w, f, depth, speed = 40, 48, 80, 60.0, 5.0, 0.004
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
@@ -150,7 +150,7 @@ def test_a_slow_camera_is_calibrated_through_chained_flow(tmp_path):
                     save_npz(flow_io.pair_path(ws.path("flow"), i, j), flow=flow.astype(np.float16),
                              valid=np.ones((h, w), bool))
     cams = Cameras(np.repeat(K[None], n, axis=0), poses, [f"{i:05d}" for i in range(n)], w, h)
-    sparse = _triangulated(ws, cams, None)
+    sparse = triangulated_points(ws.path("flow"), cams, None)
     used = [entry for entry in sparse if entry is not None and len(entry[1]) >= MIN_POINTS]
     assert len(used) >= n // 2  # every frame with a frame 8 x 3 = 24 later (or earlier) reachable
     assert np.median(np.concatenate([d for _, d in used])) == pytest.approx(depth, rel=0.01)

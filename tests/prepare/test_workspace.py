@@ -142,3 +142,52 @@ def test_written_files_get_the_umasks_mode_not_the_temporary_files(tmp_path):
         os.umask(old)
     for name in ("a.json", "b.npz"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o664, name
+
+
+def test_the_newest_cameras_are_the_scaled_ones_only_while_they_were_scaled_from_the_current_raw_ones(tmp_path):
+    from dynadepth.prepare.cameras import Cameras
+    from dynadepth.prepare.workspace import CAMERAS_FILE, RAW_CAMERAS_FILE, SCALED_FROM, cameras_path, file_digest
+
+    def cams(x):
+        poses = np.repeat(np.eye(4)[None], 2, axis=0)
+        poses[1, 0, 3] = x
+        return Cameras(np.repeat(np.eye(3)[None], 2, axis=0), poses, ["a", "b"], 8, 6)
+
+    raw, scaled = tmp_path / RAW_CAMERAS_FILE, tmp_path / CAMERAS_FILE
+    assert cameras_path(tmp_path) == scaled  # nothing yet: where they will be
+    raw.parent.mkdir()
+    cams(1.0).save(raw)
+    assert cameras_path(tmp_path) == raw  # a run stopped after the cameras stage
+    out = cams(2.0)
+    out.extra[SCALED_FROM] = file_digest(raw)
+    out.save(scaled)
+    assert cameras_path(tmp_path) == scaled
+    cams(1.5).save(raw)  # the cameras stage ran again (--until cameras): the scaled copy is stale
+    assert cameras_path(tmp_path) == raw
+    cams(2.0).save(scaled)  # written by an earlier version, which recorded no origin
+    assert cameras_path(tmp_path) == scaled
+
+
+def test_cameras_exported_after_the_cameras_stage_and_after_the_scale_stage(room_folder, tmp_path, caplog):
+    import json
+
+    from dynadepth.prepare.cameras import load_json
+
+    ws = tmp_path / "ws"
+    args = ["run", str(room_folder), "-o", str(ws), "--cameras", "gt", "--flow", "dis"]
+    assert main([*args, "--until", "cameras"]) == 0
+    assert not (ws / "cameras.json").exists()  # the scale stage's file
+    caplog.set_level(logging.WARNING, logger="dynadepth")
+    assert main(["export", "cameras", str(ws), "--format", "json", "-o", str(tmp_path / "raw.json")]) == 0
+    assert "in their own units" in caplog.text
+    raw = load_json(tmp_path / "raw.json")
+    assert main([*args, "--until", "scale"]) == 0
+    assert main(["export", "cameras", str(ws), "--format", "json", "-o", str(tmp_path / "scaled.json")]) == 0
+    scaled = load_json(tmp_path / "scaled.json")
+    s = json.loads((ws / "scale.json").read_text())["scale"]
+    assert s != pytest.approx(1.0, abs=1e-3)  # the simulated prior is not in the true cameras' units
+    np.testing.assert_allclose(scaled.world_from_cam[:, :3, 3], s * raw.world_from_cam[:, :3, 3], rtol=1e-6,
+                               atol=1e-9)
+    np.testing.assert_allclose(scaled.world_from_cam[:, :3, :3], raw.world_from_cam[:, :3, :3], atol=1e-9)
+    stages = json.loads((ws / "stages.json").read_text())
+    assert "cameras.json" in stages["scale"]["outputs"] and "cameras.json" not in stages["cameras"]["outputs"]

@@ -1,4 +1,4 @@
-"""What the camera does, and what in the frame is not part of the scene: part of stage 3, masks.
+"""What the camera does, and what in the frame is not part of the scene (the masks stage's second job).
 
 **Overlays** (:func:`detect_overlay`): logos, timestamps, subtitles and black borders are burnt into
 the image, so they keep zero flow and the same colour while the camera moves; they fit no static 3D
@@ -21,6 +21,7 @@ below VERY_LOW_PARALLAX_DEG where it does not; else ``translating``.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -37,6 +38,16 @@ from dynadepth.prepare.masks import sampson_distance
 log = logging.getLogger(__name__)
 
 KINDS = ("translating", "rotating", "static")
+
+RECORD_FILE = "camera_motion.json"
+"""WS/masks/camera_motion.json: the camera-motion class with its evidence, and how overlays were found."""
+
+
+def camera_motion_record(masks_dir: Path) -> dict:
+    """The masks stage's camera-motion record in ``masks_dir`` ({"kind": "translating"} for a workspace
+    without one)."""
+    path = masks_dir / RECORD_FILE
+    return json.loads(path.read_text()) if path.is_file() else {"camera_motion": {"kind": "translating"}}
 
 OVERLAY_STILL = 0.85
 """Share of the camera-moving pairs in which an overlay pixel's flow stays below half a pixel."""

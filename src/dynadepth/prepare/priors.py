@@ -96,6 +96,7 @@ class PriorKind:
     settings: Callable[[str | None, PriorContext], dict] = field(default=lambda arg, ctx: {})
     """What else the prior stage's fingerprint holds for it (a folder's or a model file's digest, ...)."""
     after_cameras: bool = False  # it reads the cameras stage's results (the sfm prior): its stage runs after
+    needs_sintel: bool = False  # it reads the input's Sintel-layout folders (the simulated prior)
     network: Callable[[str, dict], torch.nn.Module] | None = None
     """(arg, ONNX options) -> the network itself, for --depth-model finetune (None: a stand-in is trained)."""
     check_finetune: Callable[[str], None] = field(default=lambda arg: None)
@@ -450,5 +451,5 @@ register_prior(PriorKind(
 register_prior(PriorKind("folder", "folder:DIR", _folder, example="DIR", check=_check_folder,
                          settings=lambda arg, ctx: _folder_digest(Path(arg))))
 register_prior(PriorKind("sfm", "sfm", _sfm, after_cameras=True))
-register_prior(PriorKind("simulated", "simulated", _simulated,
+register_prior(PriorKind("simulated", "simulated", _simulated, needs_sintel=True,
                          settings=lambda arg, ctx: _folder_digest(ctx.source / "prior")))

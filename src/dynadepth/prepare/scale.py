@@ -15,11 +15,15 @@ its static sparse points, 1 / D_sparse = a_i / D_prior + b_i, by a robust least-
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
+import cv2
 import numpy as np
 
 from dynadepth.geometry import np_pixel_rays, np_project
 from dynadepth.io.errors import UsageError
+from dynadepth.prepare.cameras import Cameras
+from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
 
@@ -163,3 +167,78 @@ def calibrate(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | No
     s = float(values.mean())
     log.info("scale: s = %.4g from %d frames (per-frame spread %.1f%%)", s, len(values), 100 * values.std() / s)
     return {"scale": s, "per_frame": {str(k): v for k, v in per_frame.items()}, "frames_used": len(per_frame)}
+
+
+CHAIN_HOPS = 8
+"""At most this many flow fields are chained into one track when a frame's widest flow pair has too little parallax."""
+MIN_POINTS = 10
+"""Triangulated points a frame needs to count in the calibration (calibrate's minimum)."""
+
+
+def triangulated_points(flow_dir: Path, cams: Cameras, moving: np.ndarray | None) -> list:
+    """Each frame's static pixels triangulated with the farthest frame joined to it by flow; where that
+    pair's parallax leaves too few points (a slow camera, a long clip sampled densely), with a farther
+    frame reached by chaining flow fields (:func:`_chained`)."""
+    rng = np.random.default_rng(0)
+    n = len(cams)
+    out = []
+    for i in range(n):
+        entry, step = None, 0
+        for k in (8, 6, 4, 2, 1):
+            for j in (i + k, i - k):
+                pair = load_flow(flow_dir, i, j) if 0 <= j < n else None
+                if pair is not None:
+                    flow, valid = pair
+                    if moving is not None:
+                        valid = valid & ~moving[i]
+                    entry = triangulate_from_flow(flow, valid, cams.K[i], cams.world_from_cam[i], cams.K[j],
+                                                  cams.world_from_cam[j], rng)
+                    step = j - i
+                    break
+            if entry is not None:
+                break
+        if entry is not None and len(entry[1]) < MIN_POINTS:
+            entry = _chained(flow_dir, cams, moving, i, step, np.random.default_rng((0, i))) or entry
+        out.append(entry)
+    return out
+
+
+def _chained(flow_dir: Path, cams: Cameras, moving: np.ndarray | None, i: int, step: int,
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+    """Frame i's static pixels followed through the flow fields i -> i + step -> i + 2 step -> ... (each
+    sampled bilinearly where the track has got to; a track ends where a field is not valid or leaves the
+    frame or meets a moving region) and triangulated with the farthest frame that gives MIN_POINTS points,
+    or the frame that gives the most; None when no chain of two fields or more exists."""
+    n = len(cams)
+    first = load_flow(flow_dir, i, i + step)
+    if first is None:
+        return None
+    flow, valid = first
+    valid = valid & (~moving[i] if moving is not None else True)
+    h, w = valid.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    target = np.stack([xs, ys], axis=-1) + flow
+    best = None
+    j = i + step
+    for _ in range(CHAIN_HOPS - 1):
+        nxt = load_flow(flow_dir, j, j + step) if 0 <= j + step < n else None
+        if nxt is None:
+            break
+        inside = (target[..., 0] >= 0) & (target[..., 0] <= w - 1) & (target[..., 1] >= 0) & (target[..., 1] <= h - 1)
+        map_x, map_y = target[..., 0].astype(np.float32), target[..., 1].astype(np.float32)
+        moved = cv2.remap(nxt[0], map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ok = cv2.remap(nxt[1].astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        if moving is not None:
+            ok &= ~cv2.remap(moving[j].astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=1).astype(bool)
+        valid = valid & inside & ok
+        target = target + moved
+        j += step
+        entry = triangulate_from_flow(target - np.stack([xs, ys], axis=-1), valid, cams.K[i], cams.world_from_cam[i],
+                                      cams.K[j], cams.world_from_cam[j], rng)
+        if best is None or len(entry[1]) > len(best[1]):
+            best = entry
+        if len(entry[1]) >= MIN_POINTS * 10:
+            break
+    return best

@@ -33,16 +33,34 @@ STAGES = ("frames", "flow", "prior", "masks", "cameras", "scale", "optimize")
 """The stages in the order they run (the ``sfm`` prior runs after cameras, see pipeline); ``--until`` and
 ``--force`` take these names."""
 
-OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras": ["cameras.json", "sfm"],
-           "prior": ["prior"], "scale": ["scale.json", "prior_aligned"],
+OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras": ["sfm"],
+           "prior": ["prior"], "scale": ["scale.json", "cameras.json", "prior_aligned"],
            "optimize": ["checkpoints", "depth", "scene_flow", "disparity", "preview", "loss_curves.json",
                         "metrics.json"]}
-"""What each stage writes, relative to the workspace (removed when the stage starts over)."""
+"""What each stage writes, relative to the workspace (removed when the stage starts over): each file has one
+writer."""
+
+CAMERAS_FILE = "cameras.json"
+"""WS/cameras.json: the scale stage's cameras, in the prior's units (what training and the outputs use)."""
+RAW_CAMERAS_FILE = "sfm/cameras_raw.json"
+"""WS/sfm/cameras_raw.json: the cameras stage's, in the units they came in (SfM's arbitrary scale)."""
+SCALED_FROM = "scaled_from"
+"""The key of cameras.json that holds the digest of the cameras_raw.json it was scaled from."""
 
 
-REWRITES = {"scale": [("cameras", "cameras.json")]}
-"""Files of an earlier stage that a stage writes again (the cameras in the prior's units): from its start on,
-that stage's record, not the first one's, holds their digests."""
+def cameras_path(root: Path) -> Path:
+    """A workspace's newest cameras: WS/cameras.json when it was scaled from the current
+    WS/sfm/cameras_raw.json (or records no origin), else WS/sfm/cameras_raw.json (a run stopped after the
+    cameras stage: not yet in the prior's units), else WS/cameras.json (which may not exist)."""
+    scaled, raw = root / CAMERAS_FILE, root / RAW_CAMERAS_FILE
+    if scaled.is_file() and raw.is_file():
+        try:
+            origin = json.loads(scaled.read_text()).get(SCALED_FROM)
+        except (OSError, ValueError, AttributeError):
+            origin = None
+        return scaled if origin in (None, file_digest(raw)) else raw
+    return raw if raw.is_file() else scaled
+
 
 UNVERIFIED_SUFFIXES = (".log",)
 """Outputs left out of the digests: logs that later runs append to."""
@@ -67,6 +85,10 @@ SFM_BYTES_PER_PIXEL, SFM_BYTES_PER_FRAME_MAX = 14.0, 2.5e6  # SIFT features and 
 CHECKPOINT_BYTES = 4e6  # the scene-flow MLP and its optimiser's moments, and the depth model's (more when fine-tuned)
 FULL_MARGIN = 4 << 20
 """Free bytes below which a failed write is put down to a full disk (whatever error the writer raised)."""
+
+
+def _under(rel: str, paths: list[str]) -> bool:
+    return any(rel == p or rel.startswith(p + "/") for p in paths)
 
 
 def expected_bytes(frames: int, height: int, width: int, pairs: int) -> int:
@@ -283,8 +305,6 @@ class Workspace:
             log.info("stage %s: continuing an interrupted run", name)
         self.record[name] = {"fingerprint": key, "finished": False, "settings": settings} | (
             {"notes": notes} if notes else {})
-        for owner, rel in REWRITES.get(name, []):  # about to be written again: verified with this stage's outputs
-            self.record.get(owner, {}).get("outputs", {}).pop(rel, None)
         self._save()
         start = time.perf_counter()
         try:
@@ -321,9 +341,9 @@ class Workspace:
                         megabytes(free), megabytes(self.expected_bytes - have))
 
     def output_digests(self, name: str) -> dict[str, str]:
-        """Each file stage ``name`` wrote (its OUTPUTS and what it writes again, REWRITES) with its digest."""
+        """Each file stage ``name`` wrote (its OUTPUTS) with its digest."""
         files = []
-        for rel in [*OUTPUTS[name], *(r for _, r in REWRITES.get(name, []))]:
+        for rel in OUTPUTS[name]:
             target = self.root / rel
             if target.is_file():
                 files.append(target)
@@ -338,10 +358,17 @@ class Workspace:
         recorded = self.record.get(name, {}).get("outputs") or {}
         changed = []
         for rel, digest in recorded.items():
+            if not _under(rel, OUTPUTS[name]):  # a record of an earlier version, when this stage wrote it too
+                continue
             path = self.root / rel
             if not path.is_file() or file_digest(path) != digest:
                 changed.append(rel)
         return changed
+
+    @property
+    def cameras(self) -> Path:
+        """:func:`cameras_path`: the newest cameras."""
+        return cameras_path(self.root)
 
     def clear(self, name: str) -> None:
         """Remove what stage ``name`` wrote."""

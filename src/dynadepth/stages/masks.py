@@ -4,7 +4,6 @@ what the camera does (WS/masks/camera_motion.json)."""
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -13,17 +12,12 @@ import numpy as np
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.images import write_image
 from dynadepth.prepare import camera_motion, priors
-from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import masks as mask_io
-from dynadepth.prepare.sfm import estimate_focal
-from dynadepth.prepare.workspace import Workspace, content_digest
+from dynadepth.prepare.calibration import self_calibrated
+from dynadepth.prepare.workspace import content_digest
 from dynadepth.stages.base import Run, Stage
 
 log = logging.getLogger(__name__)
-
-CAMERA_MOTION_FILE = "camera_motion.json"
-"""WS/masks/camera_motion.json: the camera-motion class with its evidence, and how overlays were found."""
-
 
 def settings(run: Run) -> dict:
     options = run.options
@@ -67,7 +61,7 @@ def compute(run: Run) -> None:
         f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in motion.items() if k != "kind"))
     if not options.masks and not run.prior_after_cameras and motion["kind"] == "translating":
         # the parallax test needs a translation to compare the flow's parallax with the prior's
-        K = run.K_hint if run.K_hint is not None else self_calibrated(ws, names, size, gaps, masks)
+        K = run.K_hint if run.K_hint is not None else self_calibrated(flow, names, size, gaps, masks)
         if K is not None:
             prior = priors.load_prior(ws, names, aligned=False)
             masks = mask_io.motion_masks(flow, len(names), size, gaps, prior=prior, K=K)
@@ -75,23 +69,8 @@ def compute(run: Run) -> None:
     masks |= overlay
     mask_io.write_masks(ws.path("masks"), names, masks)
     write_image(ws.path("masks", mask_io.OVERLAY_FILE), overlay.astype(np.uint8) * 255)
-    atomic_write_json(ws.path("masks", CAMERA_MOTION_FILE), {"camera_motion": motion, "overlay": overlay_record})
+    atomic_write_json(ws.path("masks", camera_motion.RECORD_FILE), {"camera_motion": motion, "overlay": overlay_record})
     log.info("masks: %.1f%% of pixels marked moving, %.2f%% overlay", 100 * moving, 100 * overlay.mean())
-
-
-def camera_motion_record(ws: Workspace) -> dict:
-    """The masks stage's camera-motion record ({"kind": "translating"} for workspaces without one)."""
-    path = ws.path("masks", CAMERA_MOTION_FILE)
-    return json.loads(path.read_text()) if path.is_file() else {"camera_motion": {"kind": "translating"}}
-
-
-def self_calibrated(ws: Workspace, names: list[str], size: tuple[int, int], gaps: tuple[int, ...],
-                    masks: np.ndarray | None) -> np.ndarray | None:
-    """Intrinsics from the flow's focal self-calibration (principal point at the centre), or None."""
-    focal = estimate_focal(ws.path("flow"), len(names), size, masks, gaps)
-    if focal is None:
-        return None
-    return cam_io.intrinsics_matrix(focal, focal, (size[1] - 1) / 2, (size[0] - 1) / 2)
 
 
 STAGE = Stage("masks", settings, after, compute, version=3)  # 3: coarser parallax scale search

@@ -19,6 +19,7 @@ import numpy as np
 
 from dynadepth.io.atomic import atomic_write_bytes
 from dynadepth.optimize.trainer import TERMS
+from dynadepth.prepare.workspace import cameras_path
 from dynadepth.runtime import Precision, describe_machine
 
 COLOURS = {"total": "#222222", "flow_2d": "#1f77b4", "disparity": "#2ca02c", "prior": "#d62728", "static": "#9467bd",
@@ -181,7 +182,7 @@ def summary(ws: Path) -> dict:
     """The facts the report opens with, from the workspace's files (absent ones are left out)."""
     stages = _read(ws / "stages.json", {})
     frames = _read(ws / "frames" / "frames.json", {})
-    cameras = _read(ws / "cameras.json", {})
+    cameras = _read(cameras_path(ws), {})
     runtime = _read(ws / "runtime.json", {})
     metrics = _read(ws / "metrics.json", {})
     out: dict = {"input": stages.get("frames", {}).get("notes", {}).get("input") or frames.get("source")}
@@ -268,7 +269,7 @@ def write_report(ws: str | Path, outputs: dict[str, Path]) -> Path:
                 f"{html.escape(p.stem)}: input | prior | ours (turbo: red near, blue far)</figcaption></figure>"
                 for p in stills),
         "<h2>Cameras and consistency</h2><div class='row'>",
-        camera_path_svg(_read(ws / "cameras.json", {})), consistency_svg(per_frame), "</div>",
+        camera_path_svg(_read(cameras_path(ws), {})), consistency_svg(per_frame), "</div>",
         "<h2>Videos</h2>",
         video("side_by_side", "input | prior | ours (one colour range)"), video("input", "input frames"),
         video("depth", "our depth (turbo: red near, blue far)"), video("disparity", "our disparity (white near)"),
