@@ -56,8 +56,8 @@ def measure(frames: int, size: tuple[int, int], preset: str, repeats: int) -> di
     depth = trainer.predict_depth()
     trainer.predict_scene_flow(depth)
     predict = time.perf_counter() - begin
-    run = config.total_steps * step + predict
-    return {"frames": frames, "steps": config.total_steps, "step_s": step, "predict_s_per_frame": predict / frames,
+    run = trainer.total_steps * step + predict
+    return {"frames": frames, "steps": trainer.total_steps, "step_s": step, "predict_s_per_frame": predict / frames,
             "run_s": run, "run_s_per_frame": run / frames, "precision": trainer.precision.to_dict()}
 
 

@@ -27,8 +27,6 @@ def test_set_takes_flat_and_dotted_names_and_refuses_others():
         make_config("fast", ["nonsense=1"])
     with pytest.raises(ValueError, match=r"--set 'losses\.pixels=1'"):
         make_config("fast", ["losses.pixels=1"])  # a real field, but not in that section
-    with pytest.raises(ValueError, match="motion='spline'"):
-        make_config("fast", motion="spline")
 
 
 def test_the_identity_is_every_section_but_runtime():

@@ -39,7 +39,9 @@ def test_weights_in_the_caches_and_files_given_are_found(caches):
     onnx_file.write_bytes(b"0" * 2048)
 
     info = doctor.collect(caches, [onnx_file, missing], probe=False)
-    assert doctor.hf_depth_models() == ["depth-anything/Depth-Anything-V2-Small-hf"]
+    from dynadepth.model.pretrained import hf_depth_models
+
+    assert hf_depth_models() == ["depth-anything/Depth-Anything-V2-Small-hf"]
     assert info["priors"]["hf:MODEL"]["ready"] == doctor.available("transformers")
     assert info["flows"]["raft"] == {"ready": True, "note": str(raft)}
     assert not info["flows"]["raft-small"]["ready"]

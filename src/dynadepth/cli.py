@@ -25,6 +25,8 @@ from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
 from dynadepth.export import clean_results, export, load_results
 from dynadepth.io.errors import DynadepthError, UsageError
 from dynadepth.metrics.errors import scene_flow_cell
+from dynadepth.model.motion import MOTION_MODELS
+from dynadepth.optimize.depth_models import DEPTH_MODELS
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.camera_sources import camera_help
 from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
@@ -140,8 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--max-size", type=int, default=448, help="longest side of the working resolution (default 448)")
     run.add_argument("--until", choices=list(STAGES), help="stop after this stage")
     run.add_argument("--force", choices=list(STAGES), help="recompute this stage and every later one")
-    run.add_argument("--motion", choices=["mlp", "analytic", "static"], help="motion model (default mlp)")
-    run.add_argument("--depth-model", choices=["residual", "finetune"], help="depth model (default residual)")
+    run.add_argument("--motion", choices=list(MOTION_MODELS), help="motion model: " + "; ".join(
+        f"{name}: {kind.help}" for name, kind in MOTION_MODELS.items()) + " (default mlp)")
+    run.add_argument("--depth-model", choices=list(DEPTH_MODELS), help="depth model: " + "; ".join(
+        f"{name}: {kind.help}" for name, kind in DEPTH_MODELS.items()) + " (default residual)")
     run.add_argument("--no-prior-loss", action="store_true", help="ablation: beta = 0 (no L_prior)")
     run.add_argument("--static-mask", action="store_true", help="use L_static on the motion masks' static parts")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")

@@ -155,8 +155,6 @@ class TrainConfig:
         runtime, depth, losses = self.runtime, self.depth, self.losses
         runtime.bf16 = parse_precision(runtime.bf16, "bf16")
         runtime.bf16_depth = parse_precision(runtime.bf16_depth, "bf16_depth")
-        if self.motion.model not in ("mlp", "analytic", "static"):
-            raise UsageError(f"motion={self.motion.model!r}: use mlp, analytic or static")
         if not (isinstance(self.motion.mlp_width, int) and self.motion.mlp_width >= 8):
             raise UsageError(f"mlp_width={self.motion.mlp_width!r}: use a whole number of at least 8 (paper: 256)")
         if losses.anchor_form not in ("l1", "l2"):
@@ -184,13 +182,14 @@ class TrainConfig:
         """A copy with the fields named (flat names or section.field) changed."""
         return TrainConfig.from_flat(self.to_dict() | {flat_name(*locate(k)): v for k, v in values.items()})
 
-    @property
-    def total_steps(self) -> int:
-        return self.warmup_steps + self.schedule.joint_epochs * self.steps_per_epoch
+    def total_steps(self, learned_motion: bool = True) -> int:
+        """Steps of the whole training: the warm-up (:meth:`warmup_steps`) and the joint epochs."""
+        return self.warmup_steps(learned_motion) + self.schedule.joint_epochs * self.steps_per_epoch
 
-    @property
-    def warmup_steps(self) -> int:
-        return self.schedule.warmup_epochs * self.steps_per_epoch if self.motion.model == "mlp" else 0
+    def warmup_steps(self, learned_motion: bool = True) -> int:
+        """Steps that train a learned motion model alone first (none for a motion model without parameters:
+        the trainer passes its model's ``learned``)."""
+        return self.schedule.warmup_epochs * self.steps_per_epoch if learned_motion else 0
 
     @property
     def steps_per_epoch(self) -> int:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import importlib.util
-import os
 import platform
 import shutil
 import time
@@ -22,6 +21,8 @@ from dynadepth import __version__
 from dynadepth.extras import EXTRAS, available, install_hint
 from dynadepth.io.errors import FormatError
 from dynadepth.model.onnx_torch import convert
+from dynadepth.prepare.flow_estimators import FLOWS
+from dynadepth.prepare.priors import PRIORS
 from dynadepth.runtime import BF16_WIN, _read_cache, available_cores, cache_dir, cache_prefix, cpu_has_bf16, cpu_model
 
 PACKAGES = ("torch", "torchvision", "numpy", "pycolmap", "av", "opencv-python-headless", "OpenEXR", "onnxruntime",
@@ -99,38 +100,6 @@ def cached_precision() -> list[dict]:
              "threads": value.get("threads")} for key, value in _read_cache().items() if key.startswith(prefix)]
 
 
-def hf_cache() -> Path:
-    """The Hugging Face hub cache (HF_HUB_CACHE, else HF_HOME/hub, else ~/.cache/huggingface/hub)."""
-    if os.environ.get("HF_HUB_CACHE"):
-        return Path(os.environ["HF_HUB_CACHE"])
-    home = os.environ.get("HF_HOME") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "huggingface"
-    return Path(home) / "hub"
-
-
-def hf_depth_models() -> list[str]:
-    """Depth models in the Hugging Face cache (a downloaded config.json; names with 'depth' or 'dpt')."""
-    root = hf_cache()
-    found = []
-    for folder in sorted(root.glob("models--*")) if root.is_dir() else []:
-        model_id = folder.name[len("models--"):].replace("--", "/")
-        if any(word in model_id.lower() for word in ("depth", "dpt", "midas")) and any(
-                folder.glob("snapshots/*/config.json")):
-            found.append(model_id)
-    return found
-
-
-def raft_weights() -> dict[str, str | None]:
-    """torchvision's RAFT weights in the torch hub cache (what ``--flow raft`` / ``raft-small`` load)."""
-    from torchvision.models import optical_flow as of
-
-    checkpoints = Path(torch.hub.get_dir()) / "checkpoints"
-    out = {}
-    for spec, weights in (("raft", of.Raft_Large_Weights.DEFAULT), ("raft-small", of.Raft_Small_Weights.DEFAULT)):
-        path = checkpoints / weights.url.rsplit("/", 1)[-1]
-        out[spec] = str(path) if path.is_file() else None
-    return out
-
-
 def _weights_file(path: Path) -> dict:
     if not path.is_file():
         return {"path": str(path), "found": False, "use": None}
@@ -155,38 +124,17 @@ def _finetunable(path: Path) -> str:
 
 
 def capabilities(weights: list[Path]) -> dict:
-    """Which priors and flow estimators can run here, with what is missing for the others."""
-    hf_ok, timm_ok, onnx_ok = available("transformers"), available("timm"), available("onnxruntime")
-    hf_models = hf_depth_models()
-    raft = raft_weights()
+    """Which priors and flow estimators can run here (each registry entry's own readiness), with what is
+    missing for the others."""
     given = [_weights_file(p) for p in weights]
-    onnx_files = [w["path"] for w in given if w["found"] and w["path"].lower().endswith(".onnx")]
-    flow_files = [w["path"] for w in given if w["found"] and w["path"].lower().endswith((".pkl", ".pth"))]
+    files = [Path(w["path"]) for w in given if w["found"]]
 
     def row(ok: bool, note: str) -> dict:
         return {"ready": ok, "note": note}
 
-    priors = {
-        "sfm": row(True, "SfM points densified; needs no weights"),
-        "folder:DIR": row(True, "depth or disparity maps you computed (npy, npz, png, exr)"),
-        "hf:MODEL": row(hf_ok and bool(hf_models),
-                        (f"cached: {', '.join(hf_models)}" if hf_models else
-                         f"no depth model in {hf_cache()}: download one where there is internet "
-                         "(e.g. depth-anything/Depth-Anything-V2-Small-hf) or give a saved folder")
-                        if hf_ok else install_hint("hf")),
-        "midas:CHECKPOINT": row(timm_ok, "give the checkpoint file" if timm_ok else install_hint("hf")),
-        "onnx:FILE": row(onnx_ok and bool(onnx_files),
-                         (f"given: {', '.join(onnx_files)}" if onnx_files else "give a depth model exported to ONNX")
-                         if onnx_ok else install_hint("onnx")),
-    }
-    flows = {
-        "dis": row(True, "OpenCV DIS; needs no weights (the default)"),
-        "raft": row(raft["raft"] is not None, raft["raft"] or "torchvision weights not in the torch hub cache "
-                    f"({Path(torch.hub.get_dir()) / 'checkpoints'}); or --flow raft:FILE"),
-        "raft-small": row(raft["raft-small"] is not None, raft["raft-small"] or "torchvision weights not cached"),
-        "gmflow:FILE": row(bool(flow_files), f"given: {', '.join(flow_files)}" if flow_files
-                           else "give the GMFlow weights file (official release: gmflow_with_refine_*.pth)"),
-    }
+    priors = {kind.syntax: row(*kind.ready(files)) for kind in PRIORS.values() if kind.ready is not None}
+    flows = {kind.syntax.partition("[")[0]: row(*(kind.ready(files) if kind.ready else (True, "needs no weights")))
+             for kind in FLOWS.values() if not kind.from_input}
     return {"priors": priors, "flows": flows, "weights_given": given}
 
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 from dynadepth.config import TrainConfig
 from dynadepth.io.errors import UsageError
+from dynadepth.model.motion import motion_kind
+from dynadepth.optimize.depth_models import parse_depth_model
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.prepare import camera_motion, camera_sources, priors
 from dynadepth.prepare import cameras as cam_io
@@ -99,8 +101,9 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
     start = time.perf_counter()
     source = Path(input_path)
     options = resolve_options(options or RunOptions(), source)
-    if config.depth.model == "finetune" and options.until in (None, "optimize"):
-        priors.check_finetunable(options.prior)
+    if options.until in (None, "optimize"):  # the models the optimize stage builds, before any stage runs
+        motion_kind(config.motion.model)
+        parse_depth_model(config.depth.model).check(options.prior)
     root = Path(workspace)
     with locked(root), log_to_file(root / "run.log"):
         remove_temporary_files(root)

@@ -278,7 +278,7 @@ def test_step_0_of_finetuning_is_the_training_prior(room_96x160, tmp_path, kind)
     import json
 
     from dynadepth.config import make_config
-    from dynadepth.stages.optimize import build_depth_model
+    from dynadepth.optimize.depth_models import build_depth_model
 
     model_file = _tiny_depth_network(tmp_path / "net.onnx", disparity=kind == "disparity")
     prior = f"onnx:{model_file}"
@@ -307,9 +307,9 @@ def test_step_0_of_finetuning_is_the_training_prior(room_96x160, tmp_path, kind)
 
 def test_finetuning_an_onnx_network_trains_its_weights_and_resumes_bit_for_bit(room_folder, tmp_path):
     from dynadepth.config import make_config
+    from dynadepth.optimize.depth_models import build_depth_model
     from dynadepth.optimize.trainer import Trainer
     from dynadepth.runtime import set_threads
-    from dynadepth.stages.optimize import build_depth_model
 
     set_threads(torch.get_num_threads())  # both trainers on one thread count (sums in one order)
     model_file = _tiny_depth_network(tmp_path / "net.onnx")

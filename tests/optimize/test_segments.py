@@ -55,7 +55,7 @@ def test_pairs_per_frame_makes_the_schedule_grow_with_the_clip():
     short, long = config.for_clip(10), config.for_clip(100)
     assert short.schedule.pairs_per_epoch == 48  # the floor for short clips
     assert long.schedule.pairs_per_epoch == 400 and long.for_clip(100) == long
-    assert config.for_clip(1000).total_steps / long.total_steps == pytest.approx(10.0, rel=0.05)  # linear
+    assert config.for_clip(1000).total_steps() / long.total_steps() == pytest.approx(10.0, rel=0.05)  # linear
     assert make_config("smoke").identity() == make_config("smoke").for_clip(1000).identity()  # 0: off
 
 

@@ -49,7 +49,7 @@ def test_smoke_run_reduces_the_flow_loss(inputs, seed):
     before = _dense_flow_loss(trainer)
     trainer.train()
     history = trainer.history
-    assert len(history) == trainer.config.total_steps
+    assert len(history) == trainer.total_steps
     # judged densely: single steps' sampled losses vary with the window by more than a short run gains
     after = _dense_flow_loss(trainer)
     print(f"dense L_2D {before:.3f} -> {after:.3f} px")
@@ -251,7 +251,7 @@ def test_one_pair_per_step_scores_single_pairs(inputs):
     start, pair = trainer._draw()
     assert pair in inputs.flows and start == pair[0]
     trainer.train()
-    assert len(trainer.history) == trainer.config.total_steps
+    assert len(trainer.history) == trainer.total_steps
 
 
 def _frame_coverage(trainer, draws=4000):
@@ -323,7 +323,7 @@ def test_callback_runs_every_n_steps(inputs):
     trainer = Trainer(inputs, _config(pairs_per_epoch=20))
     seen = []
     trainer.train(callback=lambda t: seen.append(t.step), every=3)
-    assert seen == list(range(3, trainer.config.total_steps + 1, 3))
+    assert seen == list(range(3, trainer.total_steps + 1, 3))
 
 
 def test_the_sfm_prior_gets_the_fast_presets_gentler_depth_rates_unless_overridden():

@@ -301,6 +301,9 @@ def test_a_flow_estimator_is_added_with_one_registry_entry(room_folder, tmp_path
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     assert "zeros" in capsys.readouterr().out  # the CLI's help lists it
+    from dynadepth import doctor
+
+    assert doctor.capabilities([])["flows"]["zeros"] == {"ready": True, "note": "needs no weights"}  # and doctor
     ws = tmp_path / "ws"
     assert main(["run", str(room_folder), "-o", str(ws), "--flow", "zeros", "--until", "flow"]) == 0
     flows = sorted((ws / "flow").glob("*.npz"))

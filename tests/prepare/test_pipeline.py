@@ -104,8 +104,8 @@ def test_depth_model_init_depends_on_the_seed_only():
     import torch
 
     from dynadepth.config import make_config
+    from dynadepth.optimize.depth_models import build_depth_model
     from dynadepth.optimize.inputs import ClipInputs
-    from dynadepth.stages.optimize import build_depth_model
 
     inputs = ClipInputs(images=torch.rand(3, 3, 16, 24), prior=torch.rand(3, 1, 16, 24) + 1,
                         K=torch.eye(3).repeat(3, 1, 1), world_from_cam=torch.eye(4).repeat(3, 1, 1),

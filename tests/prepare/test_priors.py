@@ -208,8 +208,12 @@ def test_a_prior_is_added_with_one_registry_entry(room_folder, tmp_path, monkeyp
         return False
 
     kind = priors.PriorKind("constant", "constant:DEPTH", constant, example="2.0",
-                            settings=lambda arg, ctx: {"depth": float(arg)})
+                            settings=lambda arg, ctx: {"depth": float(arg)},
+                            ready=lambda given: (bool(given), f"{len(given)} files given"))
     monkeypatch.setitem(priors.PRIORS, "constant", kind)
+    from dynadepth import doctor
+
+    assert doctor.capabilities([])["priors"]["constant:DEPTH"] == {"ready": False, "note": "0 files given"}
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     assert "constant:DEPTH" in capsys.readouterr().out

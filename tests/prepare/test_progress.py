@@ -31,7 +31,7 @@ def test_training_logs_each_step_with_its_losses_when_the_period_is_zero(trainer
     trainer = _trainer(trainer_inputs)
     with caplog.at_level(logging.INFO, logger="dynadepth"):
         trainer.train()
-    total = trainer.config.total_steps
+    total = trainer.total_steps
     lines = [m for m in (LINE.search(r.getMessage()) for r in caplog.records) if m]
     assert [int(m[1]) for m in lines] == list(range(1, total))  # every step but the last, which closes
     assert all(int(m[2]) == total for m in lines)
@@ -49,7 +49,7 @@ def test_a_long_period_leaves_only_the_closing_line(trainer_inputs, caplog, monk
     with caplog.at_level(logging.INFO, logger="dynadepth"):
         trainer.train()
     messages = [r.getMessage() for r in caplog.records if r.getMessage().startswith("optimize (mlp)")]
-    assert len(messages) == 1 and f"{trainer.config.total_steps} steps in" in messages[0]
+    assert len(messages) == 1 and f"{trainer.total_steps} steps in" in messages[0]
 
 
 def test_the_time_to_go_is_the_rate_so_far_times_what_is_left(monkeypatch, caplog):

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dynadepth.config import TrainConfig
 from dynadepth.io.errors import UsageError
 
 
@@ -245,3 +246,9 @@ def fit_to_prior(network: nn.Module, images: Tensor, prior: Tensor, steps: int =
         errors = [(network(images[i:i + 1]).log() - prior[i:i + 1].clamp_min(1e-6).log()).abs().mean()
                   for i in range(len(images))]
     return float(torch.stack(errors).mean())
+
+
+def residual_depth_model(frames: int, config: TrainConfig) -> ResidualDepth:
+    """The ``residual`` depth model as the config sets it up."""
+    return ResidualDepth(frames, width=config.depth.residual_width, grid=config.depth.deformation_grid,
+                         detail_kernel=config.depth.detail_kernel, detail_edge_sigma=config.depth.detail_edge_sigma)

@@ -5,7 +5,9 @@
   the input flow (satisfies L_2D and L_disp by construction; only L_prior drives it).
 - ``static``: zero scene flow, the static-scene (CVD-style) baseline.
 
-The trainer asks a model for its scene flow through this interface only: :meth:`MotionModel.unrolled`
+Each is a :class:`MotionModel` subclass in :data:`MOTION_MODELS` (the ``--motion`` registry): a new one is a
+subclass with its ``name``, ``help`` and ``learned`` and a ``@register_motion`` above it. The trainer asks a
+model for its scene flow through this interface only: :meth:`MotionModel.unrolled`
 (every anchor's scene flow to every later frame of a window, from one unrolling; None for models whose
 scene flow is not a function of the points alone), :meth:`MotionModel.scene_flow` (from the flow
 target's points) and :meth:`MotionModel.step` / :meth:`MotionModel.carry` (dense outputs).
@@ -37,6 +39,8 @@ class MotionModel(nn.Module, ABC):
     """
 
     name: str = ""
+    help: str = ""
+    """One line for the CLI's help."""
     learned: bool = False
     """True when the model has parameters that the training fits (the MLP)."""
     reads_flow: bool = False
@@ -67,12 +71,33 @@ class MotionModel(nn.Module, ABC):
             current = current + step
         return current
 
+    @classmethod
+    def build(cls, mlp: SceneFlowMLP) -> MotionModel:
+        """The model for a training whose scene-flow MLP is ``mlp`` (which only a learned model uses)."""
+        return cls()
 
+
+MOTION_MODELS: dict[str, type[MotionModel]] = {}
+"""Every --motion choice, by name, in the order the help lists them."""
+
+
+def register_motion(cls: type[MotionModel]) -> type[MotionModel]:
+    """Add a --motion choice (a class decorator; a later one of the same name replaces it)."""
+    MOTION_MODELS[cls.name] = cls
+    return cls
+
+
+@register_motion
 class MLPMotion(MotionModel):
     """The scene-flow MLP; ``bf16`` runs it under bf16 autocast (the trainer's precision choice)."""
 
     name = "mlp"
+    help = "the method: the scene-flow MLP, unrolled for gaps over one frame"
     learned = True
+
+    @classmethod
+    def build(cls, mlp: SceneFlowMLP) -> MotionModel:
+        return cls(mlp)
 
     def __init__(self, mlp: SceneFlowMLP) -> None:
         super().__init__()
@@ -103,8 +128,10 @@ class MLPMotion(MotionModel):
         return out
 
 
+@register_motion
 class AnalyticMotion(MotionModel):
     name = "analytic"
+    help = "the paper's baseline: scene flow read off the input flow and the current depths"
     reads_flow = True
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
@@ -114,8 +141,10 @@ class AnalyticMotion(MotionModel):
         return None
 
 
+@register_motion
 class StaticMotion(MotionModel):
     name = "static"
+    help = "zero scene flow: the static-scene baseline"
 
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:
         return torch.zeros_like(points)
@@ -124,11 +153,13 @@ class StaticMotion(MotionModel):
         return torch.zeros_like(points)
 
 
-MOTION_MODELS = {"mlp": MLPMotion, "analytic": AnalyticMotion, "static": StaticMotion}
+def motion_kind(name: str) -> type[MotionModel]:
+    """The registered motion model ``name`` (config ``motion``)."""
+    if name not in MOTION_MODELS:
+        raise UsageError(f"motion {name!r}: use one of {', '.join(MOTION_MODELS)}")
+    return MOTION_MODELS[name]
 
 
 def make_motion(name: str, mlp: SceneFlowMLP) -> MotionModel:
-    """The motion model ``name`` (config ``motion``); the MLP is used by ``mlp`` only."""
-    if name not in MOTION_MODELS:
-        raise UsageError(f"motion {name!r}: use one of {', '.join(MOTION_MODELS)}")
-    return MLPMotion(mlp) if name == "mlp" else MOTION_MODELS[name]()
+    """The motion model ``name`` (config ``motion``); the MLP is used by a learned model only."""
+    return motion_kind(name).build(mlp)

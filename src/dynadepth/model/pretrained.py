@@ -8,6 +8,7 @@ with a positive clamp (:data:`dynadepth.model.depth_maps.CLAMP` of the frame's 9
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import torch
@@ -89,3 +90,23 @@ def load_network(kind: str, arg: str) -> nn.Module:
     if kind == "midas":
         return MiDaSNetwork(arg)
     raise UsageError(f"no pretrained network for prior kind {kind!r} (use hf:MODEL or midas:CHECKPOINT)")
+
+
+def hf_cache() -> Path:
+    """The Hugging Face hub cache (HF_HUB_CACHE, else HF_HOME/hub, else ~/.cache/huggingface/hub)."""
+    if os.environ.get("HF_HUB_CACHE"):
+        return Path(os.environ["HF_HUB_CACHE"])
+    home = os.environ.get("HF_HOME") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "huggingface"
+    return Path(home) / "hub"
+
+
+def hf_depth_models() -> list[str]:
+    """Depth models in the Hugging Face cache (a downloaded config.json; names with 'depth' or 'dpt')."""
+    root = hf_cache()
+    found = []
+    for folder in sorted(root.glob("models--*")) if root.is_dir() else []:
+        model_id = folder.name[len("models--"):].replace("--", "/")
+        if any(word in model_id.lower() for word in ("depth", "dpt", "midas")) and any(
+                folder.glob("snapshots/*/config.json")):
+            found.append(model_id)
+    return found

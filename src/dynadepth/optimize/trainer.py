@@ -33,7 +33,8 @@ from dynadepth.config import RUNTIME_FIELDS, TrainConfig, identity_of
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject, unproject_points
 from dynadepth.io.atomic import atomic_path, atomic_write_json
 from dynadepth.io.errors import DynadepthError, UsageError
-from dynadepth.model import ResidualDepth, SceneFlowMLP, SceneNormalizer
+from dynadepth.model import SceneFlowMLP, SceneNormalizer
+from dynadepth.model.depth import residual_depth_model
 from dynadepth.model.motion import make_motion
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.schedule import lr_factor
@@ -78,12 +79,6 @@ def near_depth(inputs: ClipInputs) -> float:
     percentile. Nearer (or behind), its disparity and its projection blow up (r / z, f / z): on noisy real
     flow, a few such points made single steps' L_disp 100-1000x its usual value."""
     return NEAR_FRACTION * float(torch.quantile(prior_depth_sample(inputs), 0.01))
-
-
-def residual_depth_model(frames: int, config: TrainConfig) -> ResidualDepth:
-    """The ``residual`` depth model as the config sets it up."""
-    return ResidualDepth(frames, width=config.depth.residual_width, grid=config.depth.deformation_grid,
-                         detail_kernel=config.depth.detail_kernel, detail_edge_sigma=config.depth.detail_edge_sigma)
 
 
 _STOP = threading.Event()
@@ -238,6 +233,8 @@ class Trainer:
         self.mlp = SceneFlowMLP(self.normalizer, width=config.motion.mlp_width,
                                 output_scale=config.motion.mlp_output_scale).to(self.device)
         self.motion = make_motion(config.motion.model, self.mlp)
+        self.warmup_steps = config.warmup_steps(self.motion.learned)  # the MLP alone first; none without one
+        self.total_steps = config.total_steps(self.motion.learned)
         direct = ("log_scale", "deformation", "detail")  # few, directly acting parameters: lr_scale
         groups = [{"params": [p for n, p in self.depth_model.named_parameters() if n not in direct],
                    "lr": config.depth.lr_depth}]
@@ -489,7 +486,7 @@ class Trainer:
 
     def _train(self, checkpoint, stop_after, callback, every) -> None:
         cfg = self.config
-        total = cfg.total_steps
+        total = self.total_steps
         last_save = time.monotonic()
         bar = Progress(f"optimize ({cfg.motion.model})", total, "steps", log, initial=self.step)
         end = total if stop_after is None else min(total, self.step + stop_after)
@@ -501,7 +498,7 @@ class Trainer:
                     log.warning("optimize: stopped at step %d of %d; checkpoint %s (run again to continue)",
                                 self.step, total, checkpoint)
                 raise KeyboardInterrupt(f"stopped at step {self.step} of {total}")
-            warmup = self.step < cfg.warmup_steps
+            warmup = self.step < self.warmup_steps
             if warmup and self._frozen_depth is None:  # the depth model does not change until the joint phase
                 data = self.inputs
                 with torch.no_grad():
@@ -509,7 +506,7 @@ class Trainer:
                                                     for chunk in torch.arange(data.frames).split(cfg.schedule.window)])
             elif not warmup:
                 self._frozen_depth = None
-            factor = lr_factor(self.step, cfg.warmup_steps, total, cfg.schedule.final_lr_fraction)
+            factor = lr_factor(self.step, self.warmup_steps, total, cfg.schedule.final_lr_fraction)
             for optimizer in (self.mlp_optimizer, self.depth_optimizer):
                 for group in optimizer.param_groups:
                     group["lr"] = group["base_lr"] * factor

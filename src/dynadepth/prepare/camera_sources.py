@@ -71,6 +71,7 @@ class CameraSource:
     """(ARG, --refine-cameras) -> what else the cameras stage's fingerprint holds for it."""
     reads_prior: bool = False  # its computation reads WS/prior/ (when the prior comes first)
     needs_sintel: bool = False  # it reads the input's Sintel-layout folders
+    exact: bool = False  # the data's own cameras, in its ground truth's world frame (scene flow can be scored)
     lens: Callable[[str | None], cam_io.Lens | None] = field(default=lambda arg: None)
     """The lens the frames are undistorted with when no --intrinsics are given (a COLMAP camera's), or None."""
 
@@ -227,7 +228,7 @@ register_camera_source(CameraSource(
     "sfm", "sfm", "computed from the frames: SfM for a travelling camera, the flow's homographies for a turning "
     "or standing one", _computed, settings=lambda arg, refine: {"refine": refine}, reads_prior=True))
 register_camera_source(CameraSource("gt", "gt", "a Sintel-layout folder's camdata_left/*.cam", _sintel,
-                                    needs_sintel=True))
+                                    needs_sintel=True, exact=True))
 register_camera_source(CameraSource(
     FILE, "FILE", "imported: a cameras.json, a COLMAP model folder or a TUM trajectory", _imported,
     settings=_imported_settings, lens=_colmap_lens))

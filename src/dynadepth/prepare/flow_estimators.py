@@ -132,6 +132,16 @@ class RAFTFlow:
         return [(self(a, b), self(b, a)) for a, b in zip(firsts, seconds, strict=True)]
 
 
+def raft_weights_file(variant: str) -> Path | None:
+    """torchvision's RAFT weights (``large`` or ``small``) in the torch hub cache (what ``--flow raft`` and
+    ``raft-small`` load without a FILE), or None when they are not there."""
+    from torchvision.models import optical_flow as of
+
+    weights = {"large": of.Raft_Large_Weights.DEFAULT, "small": of.Raft_Small_Weights.DEFAULT}[variant]
+    path = Path(torch.hub.get_dir()) / "checkpoints" / weights.url.rsplit("/", 1)[-1]
+    return path if path.is_file() else None
+
+
 Weights = Literal["none", "optional", "required"]
 
 
@@ -147,6 +157,9 @@ class FlowKind:
     learned: bool = False  # a network's flow: refined by DIS unless --flow-refine none
     settings: Callable[[str | None, int | None], dict] = field(default=lambda arg, size: {})
     """What else the flow stage's fingerprint holds for it, from (arg, --flow-size)."""
+    ready: Callable[[list[Path]], tuple[bool, str]] | None = None
+    """``dynadepth doctor``'s row: (the weights files given to it) -> (whether it can run here, a note); None:
+    ready without weights."""
 
     @property
     def from_input(self) -> bool:
@@ -229,7 +242,8 @@ def refinement(spec: str, refine: str = "auto") -> str:
     return refine
 
 
-register_flow(FlowKind("dis", "dis", lambda arg, device, size: DISFlow()))
+register_flow(FlowKind("dis", "dis", lambda arg, device, size: DISFlow(),
+                       ready=lambda given: (True, "OpenCV DIS; needs no weights (the default)")))
 register_flow(FlowKind("dis-medium", "dis-medium", lambda arg, device, size: DISFlow("medium")))
 
 
@@ -237,12 +251,30 @@ def _raft(variant: str) -> Callable[[str | None, str, int | None], FlowEstimator
     return lambda arg, device, size: RAFTFlow(variant, arg, device=device)
 
 
+def _raft_ready(variant: str) -> Callable[[list[Path]], tuple[bool, str]]:
+    def ready(given: list[Path]) -> tuple[bool, str]:
+        path = raft_weights_file(variant)
+        if path is not None:
+            return True, str(path)
+        return False, (f"torchvision weights not in the torch hub cache ({Path(torch.hub.get_dir()) / 'checkpoints'}); "
+                       f"or --flow raft{'-small' if variant == 'small' else ''}:FILE")
+    return ready
+
+
 for _name, _variant in (("raft", "large"), ("raft-large", "large"), ("raft-small", "small")):
     register_flow(FlowKind(_name, f"{_name}[:FILE]", _raft(_variant), weights="optional",
-                           weights_help=RAFT_WEIGHTS_HELP, learned=True))
+                           weights_help=RAFT_WEIGHTS_HELP, learned=True, ready=_raft_ready(_variant)))
+
+
+def _gmflow_ready(given: list[Path]) -> tuple[bool, str]:
+    files = [str(p) for p in given if p.is_file() and p.suffix.lower() in (".pkl", ".pth")]
+    return bool(files), (f"given: {', '.join(files)}" if files else
+                         "give the GMFlow weights file (official release: gmflow_with_refine_*.pth)")
+
+
 register_flow(FlowKind("gmflow", "gmflow:FILE",
                        lambda arg, device, size: GMFlowEstimator(arg, device=device, min_side=size),
                        weights="required", weights_help=WEIGHTS_HELP, learned=True,
-                       settings=lambda arg, size: {"network_short_side": size or MIN_SIDE}))
+                       settings=lambda arg, size: {"network_short_side": size or MIN_SIDE}, ready=_gmflow_ready))
 register_flow(FlowKind("gt", "gt", None, settings=lambda arg, size: {"ground_truth_pairs": "source_index"}))
 # (ground_truth_pairs: earlier versions paired workspace indices)

@@ -30,14 +30,14 @@ import cv2
 import numpy as np
 import torch
 
-from dynadepth.extras import require
+from dynadepth.extras import available, install_hint, require
 from dynadepth.geometry import resize_pixels
 from dynadepth.io.atomic import save_npy
 from dynadepth.io.errors import CannotRun, FormatError, MissingInput, UsageError
 from dynadepth.model.depth_maps import check_depth, disparity_to_depth
 from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.onnx_torch import convert
-from dynadepth.model.pretrained import load_network
+from dynadepth.model.pretrained import hf_cache, hf_depth_models, load_network
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.sfm import read_sparse_depth
 from dynadepth.prepare.workspace import Workspace, content_digest
@@ -100,6 +100,9 @@ class PriorKind:
     network: Callable[[str, dict], torch.nn.Module] | None = None
     """(arg, ONNX options) -> the network itself, for --depth-model finetune (None: a stand-in is trained)."""
     check_finetune: Callable[[str], None] = field(default=lambda arg: None)
+    ready: Callable[[list[Path]], tuple[bool, str]] | None = None
+    """``dynadepth doctor``'s row: (the weights files given to it) -> (whether it can run here, a note); None:
+    not listed (a prior of synthetic data only)."""
 
 
 PRIORS: dict[str, PriorKind] = {}
@@ -438,18 +441,41 @@ def _folder_digest(folder: Path) -> dict:
     return {"content": content_digest(folder)} if folder.is_dir() else {}  # recomputed maps in it are noticed
 
 
+def _hf_ready(given: list[Path]) -> tuple[bool, str]:
+    if not available("transformers"):
+        return False, install_hint("hf")
+    models = hf_depth_models()
+    return bool(models), (f"cached: {', '.join(models)}" if models else
+                          f"no depth model in {hf_cache()}: download one where there is internet "
+                          "(e.g. depth-anything/Depth-Anything-V2-Small-hf) or give a saved folder")
+
+
+def _midas_ready(given: list[Path]) -> tuple[bool, str]:
+    return (True, "give the checkpoint file") if available("timm") else (False, install_hint("hf"))
+
+
+def _onnx_ready(given: list[Path]) -> tuple[bool, str]:
+    if not available("onnxruntime"):
+        return False, install_hint("onnx")
+    files = [str(p) for p in given if p.is_file() and p.suffix.lower() == ".onnx"]
+    return bool(files), f"given: {', '.join(files)}" if files else "give a depth model exported to ONNX"
+
+
 register_prior(PriorKind("hf", "hf:MODEL", _network("hf"), example="depth-anything/Depth-Anything-V2-Small-hf",
-                         check=_check_hf, network=lambda arg, options: load_network("hf", arg)))
+                         check=_check_hf, network=lambda arg, options: load_network("hf", arg), ready=_hf_ready))
 register_prior(PriorKind("midas", "midas:CHECKPOINT", _network("midas"), example="midas_v21_small_256.pt",
-                         check=_check_midas, network=lambda arg, options: load_network("midas", arg)))
+                         check=_check_midas, network=lambda arg, options: load_network("midas", arg),
+                         ready=_midas_ready))
 register_prior(PriorKind(
-    "onnx", "onnx:FILE", _network("onnx"), example="depth_model.onnx", check=_check_onnx,
+    "onnx", "onnx:FILE", _network("onnx"), example="depth_model.onnx", check=_check_onnx, ready=_onnx_ready,
     # another model file under the same name is noticed; frames resized by weight matrices, as fine-tuning does
     settings=lambda arg, ctx: {"size": ctx.onnx_size, "normalize": ctx.onnx_normalize,
                                "content": content_digest(Path(arg)), "resize": "weights"},
     network=lambda arg, options: OnnxNetwork(OnnxDepth(arg, **options)), check_finetune=convert))
 register_prior(PriorKind("folder", "folder:DIR", _folder, example="DIR", check=_check_folder,
-                         settings=lambda arg, ctx: _folder_digest(Path(arg))))
-register_prior(PriorKind("sfm", "sfm", _sfm, after_cameras=True))
+                         settings=lambda arg, ctx: _folder_digest(Path(arg)),
+                         ready=lambda given: (True, "depth or disparity maps you computed (npy, npz, png, exr)")))
+register_prior(PriorKind("sfm", "sfm", _sfm, after_cameras=True,
+                         ready=lambda given: (True, "SfM points densified; needs no weights")))
 register_prior(PriorKind("simulated", "simulated", _simulated, needs_sintel=True,
                          settings=lambda arg, ctx: _folder_digest(ctx.source / "prior")))

@@ -14,26 +14,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dynadepth.config import TrainConfig
 from dynadepth.io.atomic import atomic_write_json, save_npz
 from dynadepth.io.colormap import colorize_depth
-from dynadepth.io.errors import MissingInput, UsageError
+from dynadepth.io.errors import MissingInput
 from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
-from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
+from dynadepth.optimize.depth_models import build_depth_model
 from dynadepth.optimize.inputs import ClipInputs, load_workspace, trained_range
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
-from dynadepth.optimize.trainer import (
-    DamagedCheckpoint,
-    Trainer,
-    read_checkpoint,
-    residual_depth_model,
-    write_checkpoint,
-)
+from dynadepth.optimize.trainer import DamagedCheckpoint, Trainer
 from dynadepth.prepare import cameras as cam_io
-from dynadepth.prepare import priors
-from dynadepth.prepare.scale import ALIGN_CLAMP
+from dynadepth.prepare.camera_sources import parse_cameras
+from dynadepth.prepare.workspace import CAMERAS_FILE
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
 
@@ -43,7 +36,7 @@ log = logging.getLogger(__name__)
 def settings(run: Run) -> dict:
     """The training config (as adjusted for the cameras, Run.train_config, and for the clip's length:
     TrainConfig.for_clip) and the ground truth it is scored against."""
-    frames = len(trained_range(cam_io.load_json(run.ws.path("cameras.json"))))
+    frames = len(trained_range(cam_io.load_json(run.ws.path(CAMERAS_FILE))))
     return {"config": run.train_config.for_clip(frames).identity(), "gt": run.options.gt}
 
 
@@ -56,7 +49,7 @@ def compute(run: Run) -> None:
     depth_blend = Blend(blend_weights(ranges, clip.frames, ramp), log_space=True)
     flow_weights = blend_weights(ranges, clip.frames, ramp, provides=lambda k, i: i + 1 in ranges[k])
     flow_blend = Blend(flow_weights, log_space=False)
-    scoring = clip.gt_depth is not None and options.cameras == "gt" and options.score_scene_flow
+    scoring = clip.gt_depth is not None and parse_cameras(options.cameras)[0].exact and options.score_scene_flow
     flow_scores = None
     if scoring:
         scale = json.loads(ws.path("scale.json").read_text())["scale"]
@@ -81,7 +74,7 @@ def compute(run: Run) -> None:
         if checkpoint.is_file():
             try:
                 trainer.load(checkpoint)
-                log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, trainer.config.total_steps)
+                log.info("resuming from %s at step %d of %d", checkpoint, trainer.step, trainer.total_steps)
             except DamagedCheckpoint as exc:
                 if run.require_checkpoint:
                     raise
@@ -120,56 +113,6 @@ def compute(run: Run) -> None:
                     "prior": options.prior, "segments": [[r.start, r.stop] for r in ranges]} | runtime
         atomic_write_json(ws.path("metrics.json"), metrics)
     run.metrics = metrics
-
-
-def build_depth_model(inputs: ClipInputs, config: TrainConfig, ws: Path, prior: str = "simulated",
-                      cache_name: str = "prior_network.pt", onnx_options: dict | None = None,
-                      first_frame: int = 0) -> torch.nn.Module:
-    """The configured depth model. ``finetune`` fine-tunes the prior's own network when the prior is one
-    (hf:MODEL, midas:CHECKPOINT, onnx:FILE with ``onnx_options`` as the prior stage had them: step 0
-    reproduces the training prior, a relative network's disparity aligned as the scale stage aligned
-    it); otherwise (simulated, folder, sfm priors) a :class:`SmallDepthNet` first fitted to the prior
-    stands in for it (cached in ws/checkpoints/``cache_name``). ``first_frame``: the clip frame of the
-    inputs' first (a segment's start). Seeded with ``config.schedule.seed``, so that a run's result
-    depends on its settings only, not on what drew random numbers before it."""
-    torch.manual_seed(config.schedule.seed)
-    if config.depth.model == "residual":
-        return residual_depth_model(inputs.frames, config)
-    if config.depth.model != "finetune":
-        raise UsageError(f"unknown depth model {config.depth.model!r}; use residual or finetune")
-    kind, arg = priors.parse_prior(prior)
-    scales = {"frames": inputs.frames, "per_frame_scale": config.depth.finetune_scales}
-    if kind.network is not None:
-        network = kind.network(arg, onnx_options or {})
-        alignment = _prior_alignment(ws, first_frame, inputs.frames) if ws is not None else None
-        return FinetuneDepth(network.eval(), alignment, ALIGN_CLAMP, **scales)
-    network = SmallDepthNet(width=config.depth.residual_width)
-    cache = ws / "checkpoints" / cache_name
-    fitted = cache.is_file()
-    try:
-        if fitted:
-            network.load_state_dict(read_checkpoint(cache))
-    except DamagedCheckpoint as exc:
-        log.warning("optimize: %s; fitting the stand-in network again", exc)
-        fitted = False
-    if not fitted:
-        error = fit_to_prior(network, inputs.images, inputs.prior, steps=config.depth.prior_fit_steps,
-                             seed=config.schedule.seed)
-        log.info("fitted the stand-in network to the prior: mean |log error| %.3f", error)
-        write_checkpoint(cache, network.state_dict())
-    return FinetuneDepth(network, **scales)
-
-
-def _prior_alignment(ws: Path, first: int, frames: int) -> torch.Tensor | None:
-    """(frames, 2) per-frame (a, b) of the scale stage's disparity alignment of the prior (scale.json)
-    from clip frame ``first`` on, or None where the prior was not aligned in scale and shift."""
-    path = ws / "scale.json"
-    record = json.loads(path.read_text()).get("alignment") if path.is_file() else None
-    if not record:
-        return None
-    per_frame = record["per_frame"]
-    return torch.tensor([[per_frame[str(i)]["a"], per_frame[str(i)]["b"]] for i in range(first, first + frames)],
-                        dtype=torch.float64)
 
 
 def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
