@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.config import make_config
 from dynadepth.metrics import evaluate_sequence
 from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.optimize.inputs import load_ground_truth
+from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.runtime import describe_machine, machine_info
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
@@ -54,7 +54,8 @@ def one(scene: str, seed: int, args, root: Path) -> dict:
     if not (folder / "meta.json").is_file():
         write_sintel_folder(render_clip(make_scene(scene, seed=seed)), folder)
     ws = root / f"ws_{scene}_{seed}"
-    metrics = run(folder, ws, make_config("fast", args.set, prior=args.prior), options=RunOptions(prior=args.prior))
+    config = requested_config("fast", args.set, prior=args.prior)
+    metrics = run(folder, ws, config, options=RunOptions(prior=args.prior))
     row = {"scene": scene, "seed": seed}
     for key in ("init", "final"):
         row[key] = {region: metrics[key][region]["l1_rel"] for region in ("full", "dynamic", "static")}

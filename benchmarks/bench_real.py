@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.config import make_config
 from dynadepth.metrics.temporal import temporal_consistency
+from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
@@ -58,7 +58,7 @@ def bench(clip: str, root: Path, args) -> dict:
     options = RunOptions(prior=args.prior, flow=args.flow, flow_size=args.flow_size, flow_refine=args.flow_refine,
                          intrinsics=TUM_CAMERA if clip == "tum" else None)
     options.selection.max_size = args.max_size
-    run(folder, ws, make_config(args.preset, prior=args.prior), args.preset, options=options)
+    run(folder, ws, requested_config(args.preset, prior=args.prior), args.preset, options=options)
     out = {"workspace": str(ws), "stage_seconds": Workspace(ws).seconds()}
     cams = load_json(cameras_path(ws))
     out["registered"], out["frames"] = int(cams.registered.sum()), len(cams)

@@ -23,7 +23,7 @@
 - lady: the real lady-running clip, fully offline (--flow dis --prior sfm): seconds per stage,
   registered frames, how much of each frame the automatic motion mask covers, and the temporal
   consistency of the static background (metrics.temporal) for the prior and for the final depth, with
-  the preset as the CLI runs it with this prior (config.PRIOR_ADJUSTMENTS) and, on the same
+  the preset as the CLI runs it with this prior (the sfm prior's registry adjustments) and, on the same
   pre-processing, without that adjustment (the preset's own depth rates) for comparison.
 
 Prints JSON, then a Markdown table. Run on one machine in one go; the numbers in the README come from it.
@@ -40,11 +40,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.config import make_config, prior_adjustment
+from dynadepth.config import make_config
 from dynadepth.io.images import read_image
 from dynadepth.io.sintel import read_cam
 from dynadepth.io.video import write_video
 from dynadepth.metrics.temporal import temporal_consistency
+from dynadepth.optimize.train_config import prior_adjustment, requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.flow import load_flow
@@ -197,7 +198,7 @@ def bench_tum(root: Path, data: Path) -> dict:
 def bench_lady(root: Path, preset: str, data: Path) -> dict:
     ws = root / "ws_lady"
     start = time.perf_counter()
-    run(data / "lady-running", ws, make_config(preset, prior="sfm"), preset,
+    run(data / "lady-running", ws, requested_config(preset, prior="sfm"), preset,
         options=RunOptions(flow="dis", prior="sfm"))
     seconds = time.perf_counter() - start
     plain = root / "ws_lady_without_adjustment"  # the preset's own rates, for comparison

@@ -73,10 +73,13 @@ def test_run_names_what_a_prior_changes_in_the_preset(room_folder, tmp_path, cap
 
 
 def test_fine_tuning_gets_the_fast_presets_gentler_rate_unless_set_by_hand():
-    fast = make_config("fast")
-    tuned = make_config("fast", ["depth_model=finetune"])
+    from dynadepth.optimize.train_config import requested_config
+
+    fast = requested_config("fast")
+    tuned = requested_config("fast", ["depth_model=finetune"])
     assert tuned.depth.lr_depth == pytest.approx(2e-5) and fast.depth.lr_depth == pytest.approx(6e-4)
-    assert make_config("fast", depth_model="finetune").depth.lr_depth == pytest.approx(2e-5)  # as the CLI sets it
-    assert make_config("fast", ["depth_model=finetune", "lr_depth=1e-4"]).depth.lr_depth == pytest.approx(1e-4)
-    assert make_config("fast", ["lr_depth=1e-4", "depth_model=finetune"]).depth.lr_depth == pytest.approx(1e-4)
-    assert make_config("paper", ["depth_model=finetune"]).depth.lr_depth == make_config("paper").depth.lr_depth
+    assert requested_config("fast", depth_model="finetune").depth.lr_depth == pytest.approx(2e-5)  # as the CLI sets it
+    assert requested_config("fast", ["depth_model=finetune", "lr_depth=1e-4"]).depth.lr_depth == pytest.approx(1e-4)
+    assert requested_config("fast", ["lr_depth=1e-4", "depth_model=finetune"]).depth.lr_depth == pytest.approx(1e-4)
+    paper = requested_config("paper").depth.lr_depth
+    assert requested_config("paper", ["depth_model=finetune"]).depth.lr_depth == paper

@@ -18,7 +18,7 @@ from dynadepth.apps.keyframes import read_spec
 from dynadepth.apps.light import PointLight, write_light
 from dynadepth.apps.segment import fit_and_save_proxies, load_proxies, write_segment
 from dynadepth.batch import add_arguments, batch, summarize
-from dynadepth.config import make_config, prior_adjustment
+from dynadepth.config import make_config
 from dynadepth.doctor import collect, format_report
 from dynadepth.evaluate import bench
 from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
@@ -27,6 +27,7 @@ from dynadepth.io.errors import DynadepthError, UsageError
 from dynadepth.metrics.errors import scene_flow_cell
 from dynadepth.model.motion import MOTION_MODELS
 from dynadepth.optimize.depth_models import DEPTH_MODELS
+from dynadepth.optimize.train_config import prior_adjustment, requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.camera_sources import camera_help
 from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
@@ -363,7 +364,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         fields["beta"] = 0.0
     if args.static_mask:
         fields["static_mask"] = True
-    config = make_config(args.preset, args.set, prior=args.prior, **fields)
+    config = requested_config(args.preset, args.set, prior=args.prior, **fields)
     adjusted, values = prior_adjustment(args.preset, args.prior), config.to_dict()
     if adjusted:
         print(f"preset {args.preset} with --prior {args.prior}: " + ", ".join(

@@ -300,27 +300,6 @@ PRESETS: dict[str, dict] = {
 }
 
 
-PRIOR_ADJUSTMENTS: dict[tuple[str, str], dict] = {
-    # The `sfm` prior is densified from the SfM points, so it starts consistent with the cameras and the
-    # flow; fast's depth rates, 20x the paper's to correct a flickering prior in few steps, then make the
-    # depth follow DIS's noise (lady-running's static background less consistent than the prior; on the
-    # synthetic room with this prior Full L1 rel 0.195 -> 0.663, its moving objects pushed away). The
-    # paper's 1e-6 (MiDaS-like init) is what this is closest to (README, "Presets").
-    ("fast", "sfm"): {"static_mask": True, "lr_depth": 3e-5, "lr_scale": 3e-4},
-}
-"""Fields a preset changes for one kind of prior (--prior SPEC's kind), before ``fields`` and --set."""
-
-
-DEPTH_MODEL_ADJUSTMENTS: dict[tuple[str, str], dict] = {
-    # Fine-tuning a pretrained network's own weights (not a zero-initialised correction): fast's 6e-4 trains
-    # FastDepth's static scene further but throws its moving objects off (photoreal kitchen at 128x224,
-    # exact cameras and flow: Dynamic L1 rel 0.274 -> 0.755); 2e-5 keeps them (-> 0.086) (docs/experiments.md,
-    # "Fine-tuning an ONNX network").
-    ("fast", "finetune"): {"lr_depth": 2e-5},
-}
-"""Fields a preset changes for one depth model (--depth-model), unless set by hand (--set or fields)."""
-
-
 CAMERA_MOTION_ADJUSTMENTS: dict[str, dict] = {
     # A camera that only turns gives no parallax: nothing but the prior says how far a moving object is,
     # and the scene-flow MLP absorbs any distance, so the objects drift. L_anchor (l2) keeps them at the
@@ -340,13 +319,15 @@ def camera_motion_adjustment(config: TrainConfig, kind: str, keep: tuple[str, ..
     return (config.replace(**changes) if changes else config), changes
 
 
-def make_config(preset: str = "fast", overrides: list[str] | None = None, prior: str | None = None,
-                **fields) -> TrainConfig:
-    """The preset's config, its adjustment for the kind of ``prior`` (PRIOR_ADJUSTMENTS), then
-    ``fields``, then ``key=value`` strings (as --set gives them)."""
+def make_config(preset: str = "fast", overrides: list[str] | None = None, adjustments: dict | None = None,
+                model_adjustments: dict[str, dict] | None = None, **fields) -> TrainConfig:
+    """The preset's config, then ``adjustments`` (what the preset changes for the run's kind of prior), then
+    ``fields``, then ``key=value`` strings (as --set gives them), then ``model_adjustments`` of the depth
+    model chosen (depth model name -> fields), except the fields set by hand. A run resolves its config
+    through :mod:`dynadepth.optimize.train_config`, which takes the adjustments from the registries."""
     if preset not in PRESETS:
         raise UsageError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
-    values = dict(PRESETS[preset]) | prior_adjustment(preset, prior) | fields
+    values = dict(PRESETS[preset]) | (adjustments or {}) | fields
     chosen = set(fields)
     for item in overrides or []:
         key, sep, text = item.partition("=")
@@ -360,14 +341,8 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, prior:
         values[flat_name(*locate(key))] = _parse(key, text, spec)
         chosen.add(flat_name(*locate(key)))
     model = values.get("depth_model", DepthSettings.model)
-    values |= {k: v for k, v in DEPTH_MODEL_ADJUSTMENTS.get((preset, model), {}).items() if k not in chosen}
+    values |= {k: v for k, v in (model_adjustments or {}).get(model, {}).items() if k not in chosen}
     return TrainConfig.from_flat(values)
-
-
-def prior_adjustment(preset: str, prior: str | None) -> dict:
-    """What ``preset`` changes for ``prior`` (a --prior SPEC); {} for most."""
-    kind = (prior or "").partition(":")[0]
-    return dict(PRIOR_ADJUSTMENTS.get((preset, kind), {}))
 
 
 def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
@@ -388,6 +363,6 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
         raise UsageError(f"--set {key}={text}: not a valid {kind}") from None
 
 
-__all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "PRIOR_ADJUSTMENTS", "RUNTIME_FIELDS", "SECTIONS", "DepthSettings",
+__all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "RUNTIME_FIELDS", "SECTIONS", "DepthSettings",
            "LossSettings", "MotionSettings", "RuntimeSettings", "ScheduleSettings", "TrainConfig",
-           "camera_motion_adjustment", "flat_name", "locate", "make_config", "prior_adjustment"]
+           "camera_motion_adjustment", "flat_name", "locate", "make_config"]

@@ -277,12 +277,12 @@ def test_step_0_of_finetuning_is_the_training_prior(room_96x160, tmp_path, kind)
     relative network WS/prior_aligned, its disparity aligned to the cameras per frame (a / d + b)."""
     import json
 
-    from dynadepth.config import make_config
     from dynadepth.optimize.depth_models import build_depth_model
+    from dynadepth.optimize.train_config import requested_config
 
     model_file = _tiny_depth_network(tmp_path / "net.onnx", disparity=kind == "disparity")
     prior = f"onnx:{model_file}"
-    config = make_config("smoke", ["depth_model=finetune"], prior=prior)
+    config = requested_config("smoke", ["depth_model=finetune"], prior=prior)
     inputs = _workspace(room_96x160, tmp_path / "ws", prior, config)
     aligned = json.loads((tmp_path / "ws" / "scale.json").read_text()).get("alignment")
     assert (aligned is not None) == (kind == "disparity")  # a relative prior was aligned in scale and shift
@@ -306,15 +306,15 @@ def test_step_0_of_finetuning_is_the_training_prior(room_96x160, tmp_path, kind)
 
 
 def test_finetuning_an_onnx_network_trains_its_weights_and_resumes_bit_for_bit(room_folder, tmp_path):
-    from dynadepth.config import make_config
     from dynadepth.optimize.depth_models import build_depth_model
+    from dynadepth.optimize.train_config import requested_config
     from dynadepth.optimize.trainer import Trainer
     from dynadepth.runtime import set_threads
 
     set_threads(torch.get_num_threads())  # both trainers on one thread count (sums in one order)
     model_file = _tiny_depth_network(tmp_path / "net.onnx")
     prior = f"onnx:{model_file}"
-    config = make_config("smoke", ["depth_model=finetune", "lr_depth=1e-3", "gaps=1,2", "window=4",
+    config = requested_config("smoke", ["depth_model=finetune", "lr_depth=1e-3", "gaps=1,2", "window=4",
                                    "pairs_per_epoch=24"], prior=prior)
     inputs = _workspace(room_folder, tmp_path / "ws", prior, config)
 

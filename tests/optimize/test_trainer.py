@@ -9,6 +9,7 @@ import torch
 
 from dynadepth.config import make_config
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject
+from dynadepth.optimize.train_config import requested_config
 from dynadepth.optimize.trainer import DamagedCheckpoint, Trainer, read_checkpoint, write_checkpoint
 from dynadepth.prepare.workspace import file_digest
 
@@ -328,14 +329,14 @@ def test_callback_runs_every_n_steps(inputs):
 
 def test_the_sfm_prior_gets_the_fast_presets_gentler_depth_rates_unless_overridden():
     fast = make_config("fast")
-    sfm = make_config("fast", prior="sfm")
+    sfm = requested_config("fast", prior="sfm")
     assert sfm.depth.lr_depth == pytest.approx(fast.depth.lr_depth / 20)
     assert sfm.depth.lr_scale == pytest.approx(fast.depth.lr_scale / 20)
     assert sfm.losses.static_mask
     assert not fast.losses.static_mask
-    assert make_config("fast", prior="hf:some/model").depth.lr_depth == fast.depth.lr_depth
-    assert make_config("paper", prior="sfm").depth.lr_depth == make_config("paper").depth.lr_depth  # the paper's
-    overridden = make_config("fast", ["lr_depth=1e-4", "static_mask=false"], prior="sfm")
+    assert requested_config("fast", prior="hf:some/model").depth.lr_depth == fast.depth.lr_depth
+    assert requested_config("paper", prior="sfm").depth.lr_depth == make_config("paper").depth.lr_depth  # the paper's
+    overridden = requested_config("fast", ["lr_depth=1e-4", "static_mask=false"], prior="sfm")
     assert overridden.depth.lr_depth == 1e-4 and not overridden.losses.static_mask
     assert overridden.depth.lr_scale == sfm.depth.lr_scale
 

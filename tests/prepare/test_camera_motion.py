@@ -168,14 +168,14 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
     assert (overlay & pan.overlay_mask).sum() >= 0.9 * pan.overlay_mask.sum()
     assert all(read_mask(ws / "masks" / f"frame_{i + 1:04d}.png")[pan.overlay_mask].all() for i in range(pan.frames))
     # Without parallax the moving objects are held at the prior's depth (L_anchor), unless set by hand.
-    from dynadepth.prepare.workspace import Workspace
-    from dynadepth.stages.base import adjusted_for_cameras
+    from dynadepth.optimize.train_config import trained_config
+    from dynadepth.prepare.cameras import load_json
 
     config = make_config("fast")
     assert config.losses.anchor == 0.0
-    adjusted = adjusted_for_cameras(Workspace(ws), config, options.fields_set)
+    adjusted = trained_config(config, load_json(ws / "cameras.json"), options.fields_set)
     assert adjusted.losses.anchor == 1.0 and adjusted.losses.anchor_form == "l2"
-    kept = adjusted_for_cameras(Workspace(ws), config, ("anchor",))
+    kept = trained_config(config, load_json(ws / "cameras.json"), ("anchor",))
     assert kept.losses.anchor == 0.0 and kept.losses.anchor_form == "l2"
 
     with pytest.raises(ValueError, match="only turns"):

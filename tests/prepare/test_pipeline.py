@@ -397,3 +397,31 @@ def test_the_readme_path_from_an_mp4_with_the_defaults_and_the_sfm_prior(tmp_pat
     assert final["static"] <= 0.995 * init["static"], report
     # the movers get slightly worse (+0.1-1.6% Dynamic), so the whole frame can go either way by a hair
     assert final["full"] <= 1.01 * init["full"] and final["dynamic"] <= 1.05 * init["dynamic"], report
+
+
+@pytest.mark.parametrize("segmented", [False, True])
+def test_the_config_fingerprinted_is_the_config_trained(room_folder, tmp_path, segmented):
+    """The optimize stage's fingerprint holds exactly the config each checkpoint was trained with: for one
+    segment the same, for a clip in segments each segment's own length resolved from it (TrainConfig.for_clip),
+    and pairs_per_frame turned into pairs per epoch for the clip's length."""
+    from dynadepth.config import identity_of
+    from dynadepth.optimize.trainer import read_checkpoint
+
+    ws = tmp_path / "ws"
+    sets = ["pairs_per_frame=6", "pairs_per_epoch=8"] + (["segment_frames=8", "segment_overlap=4"] if segmented else [])
+    args = ["run", str(room_folder), "-o", str(ws), "--preset", "smoke", "--flow", "dis", "--threads", "1"]
+    assert main([*args, *[x for item in sets for x in ("--set", item)]]) == 0
+    fingerprinted = json.loads((ws / "stages.json").read_text())["optimize"]["settings"]["config"]
+    checkpoints = sorted((ws / "checkpoints").glob("segment_*.pt" if segmented else "last.pt"))
+    assert len(checkpoints) == (2 if segmented else 1)
+    for path in checkpoints:
+        trained = identity_of(read_checkpoint(path)["config"])
+        if not segmented:
+            assert trained == fingerprinted
+            assert trained["pairs_per_epoch"] == 72  # 12 frames x 6 pairs, above the floor of 8
+        else:
+            assert fingerprinted["segment_frames"] == 8 and "segment_frames" not in trained  # neutral: one segment
+            assert trained["pairs_per_epoch"] == 48  # a segment's 8 frames x 6
+            assert {k: v for k, v in trained.items() if k not in ("pairs_per_epoch", "pairs_per_frame")} == {
+                k: v for k, v in fingerprinted.items()
+                if k not in ("pairs_per_epoch", "pairs_per_frame", "segment_frames", "segment_overlap")}

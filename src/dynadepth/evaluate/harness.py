@@ -48,6 +48,7 @@ from dynadepth.metrics.field import (
 )
 from dynadepth.metrics.temporal import temporal_error
 from dynadepth.optimize.inputs import load_ground_truth
+from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
 from dynadepth.prepare.flow import GroundTruthFlow
@@ -181,7 +182,7 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
     """Train (or reuse) one method on one sequence and score it; returns the per-region metrics."""
     ws = runs / seq / method
     if METHODS[method] is not None:
-        config = make_config(settings.preset, settings.overrides, prior=settings.prior, **METHODS[method])
+        config = requested_config(settings.preset, settings.overrides, prior=settings.prior, **METHODS[method])
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
             share_preprocessing(prep, ws)
         run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))

@@ -58,6 +58,8 @@ class DepthModelKind:
     build: Callable[[DepthModelContext], torch.nn.Module]
     check: Callable[[str], None] = field(default=lambda prior: None)
     """(the --prior spec): raises before any stage when the model cannot be trained with this prior."""
+    adjustments: dict[str, dict] = field(default_factory=dict)
+    """Training fields a preset changes for this model (preset -> fields), unless set by hand."""
 
 
 DEPTH_MODELS: dict[str, DepthModelKind] = {}
@@ -135,6 +137,11 @@ def _prior_alignment(ws: Path, first: int, frames: int) -> torch.Tensor | None:
 register_depth_model(DepthModelKind(
     "residual", "a CNN correction over the fixed prior, with a log-scale and a deformation grid per frame",
     _residual))
+# Fine-tuning a pretrained network's own weights (not a zero-initialised correction): fast's 6e-4 trains
+# FastDepth's static scene further but throws its moving objects off (photoreal kitchen at 128x224, exact
+# cameras and flow: Dynamic L1 rel 0.274 -> 0.755); 2e-5 keeps them (-> 0.086) (docs/experiments.md,
+# "Fine-tuning an ONNX network").
 register_depth_model(DepthModelKind(
     "finetune", "the prior network's own weights fine-tuned, as in the paper (a stand-in network fitted to the "
-    "prior where the prior is no network)", _finetune, check=priors.check_finetunable))
+    "prior where the prior is no network)", _finetune, check=priors.check_finetunable,
+    adjustments={"fast": {"lr_depth": 2e-5}}))

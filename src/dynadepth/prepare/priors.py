@@ -103,6 +103,8 @@ class PriorKind:
     ready: Callable[[list[Path]], tuple[bool, str]] | None = None
     """``dynadepth doctor``'s row: (the weights files given to it) -> (whether it can run here, a note); None:
     not listed (a prior of synthetic data only)."""
+    adjustments: dict[str, dict] = field(default_factory=dict)
+    """Training fields a preset changes for this prior (preset -> fields), before the fields and --set given."""
 
 
 PRIORS: dict[str, PriorKind] = {}
@@ -475,7 +477,13 @@ register_prior(PriorKind(
 register_prior(PriorKind("folder", "folder:DIR", _folder, example="DIR", check=_check_folder,
                          settings=lambda arg, ctx: _folder_digest(Path(arg)),
                          ready=lambda given: (True, "depth or disparity maps you computed (npy, npz, png, exr)")))
+# The `sfm` prior is densified from the SfM points, so it starts consistent with the cameras and the flow;
+# fast's depth rates, 20x the paper's to correct a flickering prior in few steps, then make the depth follow
+# DIS's noise (lady-running's static background less consistent than the prior; on the synthetic room with
+# this prior Full L1 rel 0.195 -> 0.663, its moving objects pushed away). The paper's 1e-6 (MiDaS-like init)
+# is what this is closest to (README, "Presets").
 register_prior(PriorKind("sfm", "sfm", _sfm, after_cameras=True,
-                         ready=lambda given: (True, "SfM points densified; needs no weights")))
+                         ready=lambda given: (True, "SfM points densified; needs no weights"),
+                         adjustments={"fast": {"static_mask": True, "lr_depth": 3e-5, "lr_scale": 3e-4}}))
 register_prior(PriorKind("simulated", "simulated", _simulated, needs_sintel=True,
                          settings=lambda arg, ctx: _folder_digest(ctx.source / "prior")))

@@ -19,11 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dynadepth.config import TrainConfig, camera_motion_adjustment
+from dynadepth.config import TrainConfig
+from dynadepth.optimize.train_config import trained_config
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.frames import Selection, load_frames
-from dynadepth.prepare.workspace import Workspace
+from dynadepth.prepare.workspace import CAMERAS_FILE, Workspace
 from dynadepth.runtime import resolve_device
 
 log = logging.getLogger(__name__)
@@ -111,9 +112,9 @@ class Run:
 
     @cached_property
     def train_config(self) -> TrainConfig:
-        """The config the optimize stage fingerprints and trains with: ``config`` with the adjustments for
-        cameras without parallax (stages.optimize.adjusted_for_cameras); read once the cameras exist."""
-        return adjusted_for_cameras(self.ws, self.config, self.options.fields_set)
+        """The config the optimize stage fingerprints and trains with: ``config`` resolved for the cameras and
+        the clip's length (:func:`dynadepth.optimize.train_config.trained_config`); read once the cameras exist."""
+        return trained_config(self.config, cam_io.load_json(self.ws.path(CAMERAS_FILE)), self.options.fields_set)
 
     @property
     def prior_after_cameras(self) -> bool:
@@ -129,20 +130,6 @@ class Run:
         (H, W), (h, w) = self.meta["original_size"], self.meta["size"]
         probe = cam_io.Cameras(K[None], np.eye(4)[None], ["x"], W, H)
         return probe.resized(h, w).K[0]
-
-
-def adjusted_for_cameras(ws: Workspace, config: TrainConfig, fields_set: tuple[str, ...] = ()) -> TrainConfig:
-    """The config with config.CAMERA_MOTION_ADJUSTMENTS applied when the cameras come from the rotation
-    path (no parallax), except the fields set by hand."""
-    cams = cam_io.load_json(ws.path("cameras.json"))
-    if cams.source != "rotation":
-        return config
-    kind = cams.extra.get("camera_motion", {}).get("kind", "rotating")
-    config, changes = camera_motion_adjustment(config, kind, fields_set)
-    if changes:
-        log.info("optimize: a %s camera gives no parallax to place moving objects by: %s (--set overrides)", kind,
-                 ", ".join(f"{k}={v}" for k, v in changes.items()))
-    return config
 
 
 @dataclass(frozen=True)

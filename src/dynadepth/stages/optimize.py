@@ -21,12 +21,10 @@ from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
 from dynadepth.optimize.depth_models import build_depth_model
-from dynadepth.optimize.inputs import ClipInputs, load_workspace, trained_range
+from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import DamagedCheckpoint, Trainer
-from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare.camera_sources import parse_cameras
-from dynadepth.prepare.workspace import CAMERAS_FILE
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
 
@@ -34,10 +32,9 @@ log = logging.getLogger(__name__)
 
 
 def settings(run: Run) -> dict:
-    """The training config (as adjusted for the cameras, Run.train_config, and for the clip's length:
-    TrainConfig.for_clip) and the ground truth it is scored against."""
-    frames = len(trained_range(cam_io.load_json(run.ws.path(CAMERAS_FILE))))
-    return {"config": run.train_config.for_clip(frames).identity(), "gt": run.options.gt}
+    """The training config exactly as trained (Run.train_config: resolved for the cameras and the clip's
+    length) and the ground truth it is scored against."""
+    return {"config": run.train_config.identity(), "gt": run.options.gt}
 
 
 def compute(run: Run) -> None:
