@@ -99,7 +99,13 @@ def camera_help() -> str:
 
 def parse_cameras(spec: str) -> tuple[CameraSource, str | None]:
     """A --cameras value -> (its source, ARG): ``NAME`` or ``NAME:ARG`` of a registered source, else a FILE
-    (ARG: the path)."""
+    (ARG: the path).
+
+    >>> source, arg = parse_cameras("sfm"); source.name, arg, source.reads_prior
+    ('sfm', None, True)
+    >>> source, arg = parse_cameras("poses/trajectory.txt"); source.name, arg
+    ('file', 'poses/trajectory.txt')
+    """
     name, _, arg = spec.partition(":")
     if name in CAMERA_SOURCES and name != FILE:
         return CAMERA_SOURCES[name], arg or None

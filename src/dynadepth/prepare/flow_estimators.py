@@ -191,7 +191,11 @@ def flow_choices() -> str:
 
 
 def parse_flow(spec: str) -> FlowSpec:
-    """``NAME[:ARG]`` -> FlowSpec; an unknown name is a ValueError listing the choices."""
+    """``NAME[:ARG]`` -> FlowSpec; an unknown name is a ValueError listing the choices.
+
+    >>> spec = parse_flow("raft-small:weights.pth"); spec.kind.name, spec.arg, spec.kind.learned
+    ('raft-small', 'weights.pth', True)
+    """
     name, _, arg = spec.partition(":")
     if name not in FLOWS:
         raise UsageError(f"--flow {spec}: unknown estimator; use {flow_choices()}")

@@ -122,7 +122,14 @@ def prior_choices() -> str:
 
 
 def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
-    """``NAME[:ARG]`` -> (its PriorKind, ARG); an unknown name or a missing argument is a ValueError."""
+    """``NAME[:ARG]`` -> (its PriorKind, ARG); an unknown name or a missing argument is a ValueError.
+
+    >>> kind, arg = parse_prior("onnx:depth.onnx"); kind.name, arg, kind.after_cameras
+    ('onnx', 'depth.onnx', False)
+    >>> parse_prior("onnx")
+    Traceback (most recent call last):
+    dynadepth.io.errors.UsageError: --prior onnx: onnx needs an argument, e.g. onnx:depth_model.onnx
+    """
     name, _, arg = spec.partition(":")
     if name not in PRIORS:
         raise UsageError(f"--prior {spec}: unknown prior; use {prior_choices()}")

@@ -106,7 +106,11 @@ def folder_bytes(root: Path) -> int:
 
 
 def megabytes(n: float) -> str:
-    """A size for a message: 0.4 MB, 12 MB, 3.1 GB."""
+    """A size for a message.
+
+    >>> megabytes(4e5), megabytes(1.2e7), megabytes(3.1e9), megabytes(2.5e10)
+    ('0.4 MB', '12 MB', '3100 MB', '25.0 GB')
+    """
     return f"{n / 1e6:.1f} MB" if n < 1e7 else f"{n / 1e6:.0f} MB" if n < 1e10 else f"{n / 1e9:.1f} GB"
 
 
