@@ -43,6 +43,7 @@ from dynadepth.batch import expand_inputs
 from dynadepth.config import make_config
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.errors import DynadepthError
+from dynadepth.io.flow_files import load_flow, pair_path
 from dynadepth.io.images import read_image, read_mask, write_image
 from dynadepth.io.sintel import read_flo, write_flo
 from dynadepth.io.video import read_video, write_video
@@ -56,7 +57,6 @@ from dynadepth.prepare.cameras import (
     write_colmap_text,
     write_tum,
 )
-from dynadepth.prepare.flow import load_flow, pair_path
 from dynadepth.prepare.frames import _image_to_rgb8
 from dynadepth.runtime import machine_info
 from shared_options import emit_json

@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
+from dynadepth.io.flow_files import load_flow
 from dynadepth.metrics.temporal import temporal_consistency
 from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
-from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, cameras_path
 from dynadepth.runtime import describe_machine, machine_info

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.config import make_config
+from dynadepth.io.flow_files import load_flow
 from dynadepth.io.images import read_image
 from dynadepth.io.sintel import read_cam
 from dynadepth.io.video import write_video
@@ -48,7 +49,6 @@ from dynadepth.metrics.temporal import temporal_consistency
 from dynadepth.optimize.train_config import prior_adjustment, requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
-from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.flow_estimators import refinement
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, cameras_path, share_preprocessing

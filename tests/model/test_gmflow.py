@@ -155,8 +155,9 @@ def test_real_gmflow_against_exact_flow_and_its_own_backward_flow(gmflow_estimat
 def test_real_gmflow_refined_by_dis_through_the_flow_stage(gmflow_estimator, real_model, tmp_path):
     """--flow gmflow:FILE as a run computes it (refined by DIS by default): these weights read motions short
     (a 1-pixel shift as 0.15 px); the written flow is sub-pixel on static pixels, where the network's own is not."""
+    from dynadepth.io.flow_files import load_flow
     from dynadepth.io.images import to_uint8
-    from dynadepth.prepare.flow import compute_flow, load_flow
+    from dynadepth.prepare.flow import compute_flow
     from dynadepth.synthetic import make_scene
 
     scene = make_scene("room", frames=8, height=128, width=224, seed=5)

@@ -10,10 +10,11 @@ import pytest
 from scipy import ndimage
 
 from dynadepth.io.atomic import save_npz
+from dynadepth.io.flow_files import pair_path
 from dynadepth.io.images import read_mask, to_uint8
 from dynadepth.prepare.camera_motion import classify_camera_motion, detect_overlay
 from dynadepth.prepare.cameras import trajectory_errors
-from dynadepth.prepare.flow import compute_flow, pair_path
+from dynadepth.prepare.flow import compute_flow
 from dynadepth.prepare.rotation import rotation_cameras
 from dynadepth.synthetic import Trajectory, make_scene, render_clip, write_sintel_folder
 

@@ -254,7 +254,7 @@ def test_raft_errors_name_the_file_and_suggest_dis(tmp_path):
 
 def test_ground_truth_flow_follows_the_frame_selection(room_folder, room_clip, tmp_path):
     from dynadepth.cli import main
-    from dynadepth.prepare.flow import load_flow
+    from dynadepth.io.flow_files import load_flow
 
     ws = tmp_path / "ws"
     assert main(["run", str(room_folder), "-o", str(ws), "--flow", "gt", "--start", "2", "--stride", "2",
@@ -271,7 +271,7 @@ def test_ground_truth_flow_the_folder_does_not_hold_is_named(room_folder, room_c
     """At --stride 3 the workspace's gaps 1 and 2 are the input's 3 and 6: 6 was rendered, 3 was not
     (exact_flow/ holds gaps 1, 2, 4, 6, 8): the run goes without those pairs and says which gaps are missing."""
     from dynadepth.cli import main
-    from dynadepth.prepare.flow import load_flow
+    from dynadepth.io.flow_files import load_flow
 
     ws = tmp_path / "ws"
     assert main(["run", str(room_folder), "-o", str(ws), "--flow", "gt", "--stride", "3", "--until", "flow"]) == 0

@@ -267,9 +267,10 @@ def test_real_networks_from_the_cli_onnx_prior_and_gmflow(room_folder, tmp_path,
     """--prior onnx:FILE and --flow gmflow:FILE through the stages: the prior files are FastDepth's maps of
     the frames, the flow is GMFlow's (close to the exact flow on most static pixels), and the settings
     record what ran."""
+    from dynadepth.io.flow_files import load_flow
     from dynadepth.io.images import read_image
     from dynadepth.model.onnx_depth import OnnxDepth
-    from dynadepth.prepare.flow import GroundTruthFlow, load_flow
+    from dynadepth.prepare.flow import GroundTruthFlow
 
     fastdepth, gmflow = real_model("fastdepth_7.onnx"), real_model("gmflow-with-refine.pkl")
     ws = tmp_path / "ws"

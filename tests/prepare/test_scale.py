@@ -130,8 +130,8 @@ def test_a_slow_camera_is_calibrated_through_chained_flow(tmp_path):
     """A camera sliding 4 mm a frame past a wall 5 m away: the widest flow pair (8 frames, 0.37 degrees of
     parallax) triangulates nothing above the 1 degree minimum, so the scale stage follows the pixels
     through chained flow fields to a frame far enough away and recovers the wall's depth."""
+    from dynadepth.io import flow_files
     from dynadepth.io.atomic import save_npz
-    from dynadepth.prepare import flow as flow_io
     from dynadepth.prepare.cameras import Cameras
     from dynadepth.prepare.scale import MIN_POINTS, triangulated_points
     from dynadepth.prepare.workspace import Workspace
@@ -147,7 +147,7 @@ def test_a_slow_camera_is_calibrated_through_chained_flow(tmp_path):
                 if 0 <= j < n:  # the camera moves +x: the wall moves -x in the image, f b / Z pixels
                     flow = np.zeros((h, w, 2), np.float32)
                     flow[..., 0] = -f * speed * (j - i) / depth
-                    save_npz(flow_io.pair_path(ws.path("flow"), i, j), flow=flow.astype(np.float16),
+                    save_npz(flow_files.pair_path(ws.path("flow"), i, j), flow=flow.astype(np.float16),
                              valid=np.ones((h, w), bool))
     cams = Cameras(np.repeat(K[None], n, axis=0), poses, [f"{i:05d}" for i in range(n)], w, h)
     sparse = triangulated_points(ws.path("flow"), cams, None)

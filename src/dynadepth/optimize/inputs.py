@@ -24,11 +24,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dynadepth.io import flow_files
 from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.io.images import read_image, read_mask, resize_nearest
 from dynadepth.io.sintel import read_dpt
 from dynadepth.prepare import cameras as cam_io
-from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.workspace import Workspace
@@ -234,13 +234,13 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     folder = ws.path("flow")
 
     def pair(a: int, b: int) -> tuple[Tensor, Tensor]:
-        flow, valid = flow_io.load_flow(folder, keep[a], keep[b])  # type: ignore[misc]
+        flow, valid = flow_files.load_flow(folder, keep[a], keep[b])  # type: ignore[misc]
         if overlay is not None:
             valid = valid & ~overlay & ~_lands_in(flow, overlay)  # the logo is not the scene
         return torch.from_numpy(flow), torch.from_numpy(valid)
 
     available = [(a, a + k) for k in gaps for a in range(len(keep) - k)
-                 if flow_io.pair_path(folder, keep[a], keep[a + k]).is_file()]
+                 if flow_files.pair_path(folder, keep[a], keep[a + k]).is_file()]
     if not available:
         raise UsageError(f"{folder}: no flow for the training gaps {gaps}")
     store = PairStore(available, pair, pair_cache_mb)

@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dynadepth.io.flow_files import load_flow
 from dynadepth.prepare.cameras import intrinsics_matrix
-from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
 

@@ -30,9 +30,9 @@ import numpy as np
 from scipy import ndimage
 
 from dynadepth.io.errors import MissingInput
+from dynadepth.io.flow_files import load_flow
 from dynadepth.io.images import read_user_mask
 from dynadepth.prepare.cameras import intrinsics_matrix
-from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.masks import sampson_distance
 
 log = logging.getLogger(__name__)

@@ -1,12 +1,8 @@
-"""The flow stage's files and checks: forward and backward optical flow for every gap, with occlusion
-masks, in WS/flow/.
+"""The flow stage's computation and checks: forward and backward optical flow for every gap, with occlusion
+masks, in WS/flow/ (the files' format: :mod:`dynadepth.io.flow_files`).
 
-One file per ordered pair, ``WS/flow/0003_0007.npz`` (0-based frame indices i, j) holding ``flow``
-(H, W, 2) in pixels, x then y, from frame i to frame j, float16 for estimated flow (float32 for exact
-ground truth), and ``valid`` (H, W) bool: False where the forward-backward check fails,
-|v_ij(x) + v_ji(x + v_ij(x))| > 1 px, or where x + v_ij(x) leaves the frame. For estimated flow over
-gaps longer than 1, the direct flow is kept where it agrees within 1 px with the chain of gap-1 flows
-from i to j, and replaced by that chain where it does not and the chain passes its own
+For estimated flow over gaps longer than 1, the direct flow is kept where it agrees within 1 px with the
+chain of gap-1 flows from i to j, and replaced by that chain where it does not and the chain passes its own
 forward-backward check (:func:`chain_check`).
 
 The estimators and the ``--flow`` registry: :mod:`dynadepth.prepare.flow_estimators`; ``gt`` reads a
@@ -23,15 +19,15 @@ import functools
 import json
 import logging
 import threading
-import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from dynadepth.io.atomic import atomic_write_json, save_npz
+from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError, MissingInput, UsageError
+from dynadepth.io.flow_files import load_flow, pair_path, save_flow_npz
 from dynadepth.io.images import read_mask, resize_nearest
 from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
 from dynadepth.prepare.flow_estimators import DISFlow, FlowEstimator, make_estimator, parse_flow, refinement
@@ -45,10 +41,6 @@ FB_THRESHOLD = 1.0
 
 CHAIN_THRESHOLD = 1.0
 """Disagreement (pixels) between a long-gap flow and the chain of gap-1 flows above which it is unreliable."""
-
-
-def pair_path(folder: Path, i: int, j: int) -> Path:
-    return folder / f"{i:04d}_{j:04d}.npz"
 
 
 def frame_pairs(n: int, gaps: tuple[int, ...]) -> list[tuple[int, int]]:
@@ -297,13 +289,6 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
         log.info("flow: %d long-gap flows checked against chained gap-1 flows", checked)
 
 
-def save_flow_npz(path: Path, **arrays: np.ndarray) -> None:
-    """One flow file, uncompressed: flow files are written twice (the estimate, then the chain check) and
-    read thousands of times (masks, cameras, every training window); zlib saved 37% of their size
-    (float16 flow does not compress well) for 20x the time to write and 5x the time to read one."""
-    save_npz(path, compressed=False, **arrays)
-
-
 def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarray, dtype=np.float16,
               valid_ij: np.ndarray | None = None, valid_ji: np.ndarray | None = None) -> None:
     if not (np.all(np.isfinite(forward)) and np.all(np.isfinite(backward))):
@@ -406,20 +391,3 @@ def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[i
     else:
         log.warning("%s: ground-truth flow exists only between consecutive input frames (gap 1, stride 1); "
                     "training uses those pairs only", source)
-
-
-def load_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(flow float32, valid) of pair (i, j), or None when that pair was not computed."""
-    path = pair_path(folder, i, j)
-    if not path.is_file():
-        return None
-    try:
-        with np.load(path) as data:
-            flow, valid = data["flow"].astype(np.float32), data["valid"]
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-        raise FormatError(path, f"not a flow file ({type(exc).__name__}: {exc})",
-                          "delete it, or run again with --force flow") from exc
-    if flow.ndim != 3 or flow.shape[-1] != 2 or valid.shape != flow.shape[:2]:
-        raise FormatError(path, f"flow of shape {flow.shape} with validity {valid.shape}, not (H, W, 2) and (H, W)",
-                          "delete it, or run again with --force flow")
-    return flow, valid.astype(bool)

@@ -20,8 +20,9 @@ import numpy as np
 
 from dynadepth.geometry import np_pixel_rays
 from dynadepth.io.errors import FormatError, MissingInput
+from dynadepth.io.flow_files import load_flow
 from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
-from dynadepth.prepare.flow import load_flow, vector_length
+from dynadepth.prepare.flow import vector_length
 
 log = logging.getLogger(__name__)
 

@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dynadepth.io.flow_files import load_flow
 from dynadepth.prepare.cameras import Cameras, K_from_colmap, from_reconstruction, to_colmap
-from dynadepth.prepare.flow import load_flow
 from dynadepth.prepare.sfm import colmap_log, write_sparse_depth
 
 log = logging.getLogger(__name__)

@@ -22,8 +22,8 @@ import numpy as np
 
 from dynadepth.geometry import np_pixel_rays, np_project
 from dynadepth.io.errors import UsageError
+from dynadepth.io.flow_files import load_flow
 from dynadepth.prepare.cameras import Cameras
-from dynadepth.prepare.flow import load_flow
 
 log = logging.getLogger(__name__)
 

@@ -27,10 +27,11 @@ from dynadepth.export import Results, load_results, projected_scene_flow, world_
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.colormap import colorize_depth, colorize_flow
 from dynadepth.io.errors import UsageError
+from dynadepth.io.flow_files import load_flow
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
 from dynadepth.metrics.temporal import pair_disagreement
-from dynadepth.prepare.flow import load_flow, sample
+from dynadepth.prepare.flow import sample
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.priors import starting_prior_folder
 
