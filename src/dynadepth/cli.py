@@ -328,7 +328,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     clip = _render(argparse.Namespace(**vars(args) | {"output": scene_dir}), "room", previews=True)
     print(f"rendered 'room': {clip.frames} frames, {args.size[0]}x{args.size[1]}, seed {args.seed}, "
           f"{clip.render_seconds:.1f} s -> {scene_dir}/", flush=True)
-    rows, first = {}, None
+    rows: dict[str, dict] = {}
+    first = None
     for label, motion in (("ours (mlp)", "mlp"), ("analytic scene flow", "analytic"), ("static (CVD-style)", "static")):
         workspace = Path(args.output) / f"ws_{motion}"
         if first is not None and not (workspace / "stages.json").is_file():
@@ -520,12 +521,14 @@ def cmd_apps(args: argparse.Namespace) -> int:
         kind, mesh = (args.object, None) if args.object in ("box", "sphere") else ("mesh", args.object)
         if kind == "box" and len(size) == 1:
             size = size * 3
-        obj = InsertedObject(kind, tuple(size), _keyframes(args), tuple(_vector(args.color, "color")), mesh)
+        red, green, blue = _vector(args.color, "color")
+        obj = InsertedObject(kind, tuple(size), _keyframes(args), (red, green, blue), mesh)
         visible = write_insert(results, obj, out)
         print(f"wrote {out}/ ({len(results.names)} frames, insert.mp4); the object is visible on "
               f"{visible:.0%} of the pixels it covers")
     elif args.app == "light":
-        light = PointLight(_keyframes(args), tuple(_vector(args.color, "color")), args.intensity)
+        red, green, blue = _vector(args.color, "color")
+        light = PointLight(_keyframes(args), (red, green, blue), args.intensity)
         write_light(results, light, out, args.ambient, args.shadows)
         print(f"wrote {out}/ ({len(results.names)} frames, light.mp4)")
     else:

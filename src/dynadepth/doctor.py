@@ -14,6 +14,7 @@ import platform
 import shutil
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -58,7 +59,7 @@ def versions() -> dict[str, str | None]:
 
 def devices() -> dict:
     """The CPU (model, instruction set, bf16 instructions, cores, torch threads) and every CUDA GPU."""
-    info = {"cpu_model": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    info: dict[str, Any] = {"cpu_model": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "cpu_bf16_instructions": cpu_has_bf16(), "cores": available_cores(),
             "torch_threads": torch.get_num_threads(), "gpus": []}
     if torch.cuda.is_available():

@@ -27,25 +27,25 @@ from dynadepth.prepare.frames import input_kind
 from dynadepth.prepare.workspace import STAGES, Workspace, expected_bytes, locked, remove_temporary_files
 from dynadepth.progress import log_to_file
 from dynadepth.stages import cameras, flow, frames, masks, optimize, prior, scale
-from dynadepth.stages.base import Run, RunOptions, Stage
+from dynadepth.stages.base import ResolvedOptions, Run, RunOptions, Stage
 
 __all__ = ["RunOptions", "resolve_options", "run", "stage_order", "training_inputs"]
 
 log = logging.getLogger(__name__)
 
 
-def stage_order(options: RunOptions) -> list[Stage]:
+def stage_order(options: ResolvedOptions) -> list[Stage]:
     """The stages in the order they run."""
     if options.prior == "sfm":  # it densifies the cameras' sparse points
         return [frames.STAGE, flow.STAGE, masks.STAGE, cameras.STAGE, prior.STAGE, scale.STAGE, optimize.STAGE]
     return [frames.STAGE, flow.STAGE, prior.STAGE, masks.STAGE, cameras.STAGE, scale.STAGE, optimize.STAGE]
 
 
-def resolve_options(options: RunOptions, source: Path) -> RunOptions:
+def resolve_options(options: RunOptions, source: Path) -> ResolvedOptions:
     """Every default filled in for this kind of input, checked before any stage runs."""
     kind = input_kind(source)
     sintel = kind == "sintel"
-    out = RunOptions(**vars(options))
+    out = ResolvedOptions(**vars(options))
     out.cameras = options.cameras or camera_sources.default_cameras(sintel)
     out.flow = options.flow or ("gt" if sintel else "dis")
     if options.prior is None:
@@ -74,12 +74,13 @@ def resolve_options(options: RunOptions, source: Path) -> RunOptions:
     return out
 
 
-def _lens(options: RunOptions) -> None:
+def _lens(options: ResolvedOptions) -> None:
     """The lens the frames are undistorted with: --intrinsics with distortion terms, or the camera of a
     COLMAP model given as --cameras."""
     distortion = cam_io.parse_distortion(options.intrinsics)
-    if distortion is not None:
-        options.selection.undistort = (cam_io.parse_intrinsics(options.intrinsics), distortion)
+    K = cam_io.parse_intrinsics(options.intrinsics)
+    if distortion is not None and K is not None:
+        options.selection.undistort = (K, distortion)
     elif options.intrinsics is None:
         source, arg = camera_sources.parse_cameras(options.cameras)
         lens = source.lens(arg)
@@ -112,7 +113,7 @@ def run(input_path: str | Path, workspace: str | Path, config: TrainConfig, pres
 
 
 def _run_locked(source: Path, ws: Workspace, config: TrainConfig, preset: str, require_checkpoint: bool,
-                options: RunOptions, start: float) -> dict:
+                options: ResolvedOptions, start: float) -> dict:
     """The stages of :func:`run` in a workspace it holds the lock of."""
     log.info("run: %s -> %s (preset %s, flow %s, prior %s, cameras %s)", source, ws.root, preset, options.flow,
              options.prior, options.cameras)

@@ -113,8 +113,8 @@ def log_to_file(path: Path, logger: str = "dynadepth") -> Iterator[Path]:
     finally:
         target.removeHandler(handler)
         target.setLevel(level)
-        for other, keep in quieter:
-            other.removeFilter(keep)
+        for other, added in quieter:
+            other.removeFilter(added)
         handler.close()
 
 

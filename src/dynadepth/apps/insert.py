@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from dynadepth.extras import require
 from dynadepth.geometry import np_pixel_rays
 from dynadepth.io.atomic import save_npz
 from dynadepth.io.errors import MissingInput, UsageError
-from dynadepth.synthetic.scene import Primitive, Trajectory
+from dynadepth.synthetic.scene import Primitive, PrimitiveKind, Trajectory
 from dynadepth.synthetic.texture import SolidTexture
 
 log = logging.getLogger(__name__)
@@ -42,13 +43,15 @@ class InsertedObject:
             raise UsageError(f"object kind {self.kind!r}: use box, sphere or a mesh file")
         self._mesh = _load_mesh(self.mesh_path, self.size[0]) if self.kind == "mesh" else None
         self._primitive = (None if self.kind == "mesh" else
-                           Primitive("inserted", self.kind, self.size, Trajectory(), SolidTexture(self.texture_seed)))
+                           Primitive("inserted", cast(PrimitiveKind, self.kind), self.size, Trajectory(),
+                                     SolidTexture(self.texture_seed)))
         self.texture = SolidTexture(self.texture_seed, frequency=4.0)
 
     def intersect(self, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """In the object's frame: ray parameter s (inf: miss), normals (N, 3), hit points (N, 3)."""
         if self._mesh is not None:
             return _intersect_mesh(self._mesh, origin, directions)
+        assert self._primitive is not None  # a box or a sphere (__post_init__)
         s, normal = self._primitive.intersect(origin, directions)
         points = origin + np.where(np.isfinite(s), s, 0.0)[:, None] * directions
         return s, normal, points

@@ -205,7 +205,7 @@ def proxies_to_spec(proxies: list[Proxy]) -> dict:
     """The proxy file's content (see the module's docstring) for ``proxies``."""
     spec = []
     for p in proxies:
-        entry = {"name": p.name, "kind": p.kind, "color": [int(c) for c in p.color],
+        entry: dict[str, object] = {"name": p.name, "kind": p.kind, "color": [int(c) for c in p.color],
                  "keyframes": [dict(key) for key in p.keyframes]}
         if p.kind == "plane":
             entry["thickness"] = p.thickness

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -39,7 +40,7 @@ def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, i
     against the exact one (``scene_flow``: gap_1 and gap_8, as `dynadepth run` writes them), and the
     literature's metrics (``field``: scale-and-shift Abs Rel and delta1, TAE; harness.field_metrics)."""
     out: dict = {}
-    runs = {"cube": {"ours": {}, "analytic": {"motion": "analytic"}},
+    runs: dict[str, dict[str, dict[str, Any]]] = {"cube": {"ours": {}, "analytic": {"motion": "analytic"}},
             "room": {"ours": {}, "ours-noprior": {"beta": 0.0}, "static": {"motion": "static"}}}
     for scene, methods in runs.items():
         folder = _scene_folder(root, scene, seed, frames, size)
@@ -118,8 +119,8 @@ def step_cost(folder: Path, config: TrainConfig, repeats: int = 5) -> dict:
 
     step, frozen = timed(full_step), timed(frozen_depth_step)
     depth, mlp = parts(trainer)
-    out = {"step_s": step, "depth_network_s": depth, "mlp_s": mlp, "losses_and_rest_s": max(frozen - mlp, 0.0),
-           "precision": trainer.precision.to_dict()}
+    out: dict[str, Any] = {"step_s": step, "depth_network_s": depth, "mlp_s": mlp,
+                           "losses_and_rest_s": max(frozen - mlp, 0.0), "precision": trainer.precision.to_dict()}
     for name in ("fp32", "bf16"):
         forced = "true" if name == "bf16" else "false"
         other_depth, other_mlp = parts(Trainer(inputs, config.replace(bf16=forced, bf16_depth=forced)))
@@ -143,12 +144,14 @@ def batching(folder: Path, preset: str, overrides: list[str], paper: dict | None
     paper arm's seconds over ours.
     """
     inputs = workspace_inputs(folder, make_config(preset, overrides))
-    dynamic = inputs.dynamic_mask.numpy()
+    if inputs.dynamic_mask is None or inputs.gt_depth is None:
+        raise ValueError(f"{folder}: the batching comparison needs a synthetic clip's depth and motion masks")
+    dynamic, truth = inputs.dynamic_mask.numpy(), inputs.gt_depth
 
     def l1(trainer: Trainer) -> float:
-        return evaluate_sequence(trainer.predict_depth(), inputs.gt_depth, dynamic)["full"]["l1_rel"]
+        return evaluate_sequence(trainer.predict_depth(), truth, dynamic)["full"]["l1_rel"]
 
-    fields = PAPER_SCHEDULE | (paper or {})
+    fields: dict[str, Any] = PAPER_SCHEDULE | (paper or {})
     baseline = Trainer(inputs, make_config(preset, overrides, **fields))
     start = time.perf_counter()
     baseline.train()
@@ -157,7 +160,7 @@ def batching(folder: Path, preset: str, overrides: list[str], paper: dict | None
                  "paper": {"seconds": paper_seconds, "l1_rel_full": target, "optimizer_steps": baseline.step}}
 
     trainer = Trainer(inputs, make_config(preset, overrides))
-    clock = {"train": 0.0, "last": time.perf_counter(), "reached": None, "curve": []}
+    clock: dict[str, Any] = {"train": 0.0, "last": time.perf_counter(), "reached": None, "curve": []}
 
     def probe(t: Trainer) -> None:
         clock["train"] += time.perf_counter() - clock["last"]

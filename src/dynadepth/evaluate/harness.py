@@ -181,8 +181,9 @@ def _prep_fingerprints(ws: Path) -> dict:
 def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
     """Train (or reuse) one method on one sequence and score it; returns the per-region metrics."""
     ws = runs / seq / method
-    if METHODS[method] is not None:
-        config = requested_config(settings.preset, settings.overrides, prior=settings.prior, **METHODS[method])
+    fields = METHODS[method]
+    if fields is not None:
+        config = requested_config(settings.preset, settings.overrides, prior=settings.prior, **fields)
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
             share_preprocessing(prep, ws)
         run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))

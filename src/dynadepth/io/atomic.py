@@ -87,7 +87,7 @@ def save_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) ->
     reads it as any .npz."""
     with atomic_path(path) as tmp, open(tmp, "wb") as handle:
         if not compressed:
-            np.savez(handle, **arrays)
+            np.savez(handle, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
             return
         with zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as archive:
             for key, value in arrays.items():

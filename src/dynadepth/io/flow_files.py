@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import save_npz
-from dynadepth.io.errors import FormatError
+from dynadepth.io.errors import FormatError, MissingInput
 
 
 def pair_path(folder: Path, i: int, j: int) -> Path:
@@ -25,6 +25,14 @@ def save_flow_npz(path: Path, **arrays: np.ndarray) -> None:
     read thousands of times (masks, cameras, every training window); zlib saved 37% of their size
     (float16 flow does not compress well) for 20x the time to write and 5x the time to read one."""
     save_npz(path, compressed=False, **arrays)
+
+
+def require_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`load_flow` of a pair that the flow stage wrote; its absence is a MissingInput naming the file."""
+    pair = load_flow(folder, i, j)
+    if pair is None:
+        raise MissingInput(f"{pair_path(folder, i, j)}: no such flow file; run again with --force flow")
+    return pair
 
 
 def load_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:

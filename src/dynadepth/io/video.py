@@ -108,7 +108,7 @@ def decode_frames(path: str | Path) -> Iterator[VideoFrame]:
         index = 0
         try:
             for frame in container.decode(stream):
-                image = frame.to_ndarray(format="rgb24")
+                image: np.ndarray = frame.to_ndarray(format="rgb24")
                 rotation = int(frame.rotation or 0) % 360  # the display matrix (PyAV >= 14.1)
                 if rotation:
                     # The display matrix's angle is counter-clockwise; np.rot90 turns counter-clockwise.

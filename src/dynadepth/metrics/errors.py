@@ -68,10 +68,10 @@ CHUNK_FRAMES = 16
 def sequence_scale(pred: np.ndarray, gt: np.ndarray, max_depth: float = 80.0) -> float:
     """The single scale s minimising the median error of s * pred against gt: median(gt / pred)."""
     ratios = [(g[v].astype(np.float64) / p[v]) for p, g in _chunks(pred, gt) for v in [_valid(p, g, max_depth)]]
-    ratios = np.concatenate(ratios) if ratios else np.empty(0)
-    if ratios.size == 0:
+    pooled = np.concatenate(ratios) if ratios else np.empty(0)
+    if pooled.size == 0:
         raise UsageError("no valid pixels to fit a scale (all ground truth missing or beyond max_depth)")
-    return float(np.median(ratios))
+    return float(np.median(pooled))
 
 
 def _chunks(*arrays: np.ndarray):

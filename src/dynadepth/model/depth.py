@@ -8,6 +8,8 @@ prototype showed the CNN alone stalls: design.md).
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -34,7 +36,7 @@ def _linear_weights(n_in: int, n_out: int, align_corners: bool, like: Tensor) ->
     return _LINEAR_WEIGHTS[key]
 
 
-def bilinear_resize(x: Tensor, size: tuple[int, int], align_corners: bool = False) -> Tensor:
+def bilinear_resize(x: Tensor, size: tuple[int, ...] | torch.Size, align_corners: bool = False) -> Tensor:
     """F.interpolate(x, size, mode="bilinear") of (..., h, w) as two matrix products, in fp32 (or x's
     fp64): bilinear interpolation is separable, so rows (H, h) @ x @ cols (w, W) gives the same values,
     and forward + backward ran 2-5x faster on a CPU than upsample_bilinear2d's (a frame's 6x10 deformation
@@ -57,6 +59,7 @@ def shifted_filter(padded: Tensor, kernel: Tensor) -> Tensor:
         for j in range(k):
             term = padded[..., i:i + height, j:j + width] * kernel[i, j]
             out = term if out is None else out + term
+    assert out is not None  # k >= 1
     return out
 
 
@@ -107,7 +110,7 @@ class ResidualDepth(nn.Module):
     """
 
     def __init__(self, frames: int, width: int = 32, max_log_correction: float = 1.386,
-                 grid: tuple[int, int] = (6, 10), detail_kernel: int = 5, detail_edge_sigma: float = 0.0) -> None:
+                 grid: tuple[int, ...] = (6, 10), detail_kernel: int = 5, detail_edge_sigma: float = 0.0) -> None:
         super().__init__()
         self.max_log_correction = max_log_correction
         self.encoder = nn.Sequential(_block(4, width, 2), _block(width, width, 2), _block(width, 2 * width, 2))
@@ -115,9 +118,9 @@ class ResidualDepth(nn.Module):
         self.head = nn.Conv2d(width, 1, 3, padding=1)
         # a light full-resolution path: per-pixel detail (noise, edges) the quarter-resolution decoder cannot reach
         self.refine = nn.Sequential(nn.Conv2d(5, 8, 3, padding=1), nn.ReLU(True), nn.Conv2d(8, 1, 3, padding=1))
-        for layer in (self.head, self.refine[2]):
+        for layer in (self.head, cast(nn.Conv2d, self.refine[2])):
             nn.init.zeros_(layer.weight)
-            nn.init.zeros_(layer.bias)
+            nn.init.zeros_(cast(torch.Tensor, layer.bias))  # both convolutions have one
         self.log_scale = nn.Parameter(torch.zeros(frames))
         if detail_kernel and detail_kernel % 2 == 0:
             raise UsageError(f"detail_kernel={detail_kernel}: use an odd size (3, 5, ...) or 0 to disable it")
@@ -160,7 +163,8 @@ class ResidualDepth(nn.Module):
 
     def _edge_gates(self, frame_indices: Tensor, centred: Tensor) -> Tensor:
         """The detail filter's edge gate of each frame in the batch (B, 1, H, W), from the cache where known."""
-        keys = [(int(i), str(centred.device), *centred.shape[-2:]) for i in frame_indices.tolist()]
+        keys = [(int(i), str(centred.device), int(centred.shape[-2]), int(centred.shape[-1]))
+                for i in frame_indices.tolist()]
         missing = [b for b, key in enumerate(keys) if key not in self._gates]
         if missing:
             with torch.no_grad(), torch.autocast(centred.device.type, enabled=False):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -298,11 +299,13 @@ class FeatureFlowAttention(nn.Module):
         offsets = window_offsets(radius)  # neighbours outside the map: zero key (score 0) and zero flow
         scores = torch.stack([(query * shifted(key, dx, dy)).sum(1) for dx, dy in offsets], 1) / math.sqrt(c)
         prob = torch.softmax(scores, dim=1)
-        return sum(prob[:, i:i + 1] * shifted(flow, dx, dy) for i, (dx, dy) in enumerate(offsets))
+        return cast(Tensor, sum(prob[:, i:i + 1] * shifted(flow, dx, dy) for i, (dx, dy) in enumerate(offsets)))
 
 
 # ------------------------------------------------------------------------------------------ the model
 class GMFlow(nn.Module):
+    mean: Tensor  # buffers (register_buffer)
+    std: Tensor
     """GMFlow with refinement; forward(img0, img1) in [0, 1], sides multiples of 32 -> flow (B, 2, H, W),
     or (2B, 2, H, W) forward then backward with ``bidirectional``."""
 

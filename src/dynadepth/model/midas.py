@@ -9,6 +9,7 @@ load as they are: ``v2`` (``model.pt``, ResNeXt-101 32x8d encoder, 256 features,
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -93,11 +94,11 @@ class MiDaS(nn.Module):
         s.output_conv = nn.Sequential(*head) if v2 else nn.Sequential(*head, nn.Identity())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        l1 = self.pretrained.layer1(x)
-        l2 = self.pretrained.layer2(l1)
-        l3 = self.pretrained.layer3(l2)
-        l4 = self.pretrained.layer4(l3)
-        s = self.scratch
+        pretrained, s = cast(Any, self.pretrained), cast(Any, self.scratch)  # submodules set by name above
+        l1 = pretrained.layer1(x)
+        l2 = pretrained.layer2(l1)
+        l3 = pretrained.layer3(l2)
+        l4 = pretrained.layer4(l3)
         p = s.refinenet4(s.layer4_rn(l4))
         p = s.refinenet3(p, s.layer3_rn(l3))
         p = s.refinenet2(p, s.layer2_rn(l2))

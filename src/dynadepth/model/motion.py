@@ -76,6 +76,9 @@ class MotionModel(nn.Module, ABC):
         """The model for a training whose scene-flow MLP is ``mlp`` (which only a learned model uses)."""
         return cls()
 
+    def use_bf16(self, on: bool) -> None:
+        """Run under bf16 autocast (the trainer's precision choice); a model without a network ignores it."""
+
 
 MOTION_MODELS: dict[str, type[MotionModel]] = {}
 """Every --motion choice, by name, in the order the help lists them."""
@@ -103,6 +106,9 @@ class MLPMotion(MotionModel):
         super().__init__()
         self.mlp = mlp
         self.bf16 = False
+
+    def use_bf16(self, on: bool) -> None:
+        self.bf16 = on
 
     def _forward(self, points: Tensor, t: Tensor | float) -> Tensor:
         with bf16_autocast(points.device.type, self.bf16):

@@ -130,13 +130,12 @@ class OnnxDepth:
         self.layout = layout
         hw = (spec.shape[2], spec.shape[3]) if layout == "NCHW" else (spec.shape[1], spec.shape[2])
         fixed = (_fixed(hw[0]), _fixed(hw[1]))
-        if all(fixed):
-            if size is not None and size != min(fixed):
+        self.fixed: tuple[int, int] | None = None
+        if fixed[0] is not None and fixed[1] is not None:
+            if size is not None and size != min(fixed[0], fixed[1]):
                 raise UsageError(f"--prior-size {size}: {self.path} has a fixed {fixed[1]}x{fixed[0]} input; "
                                  "leave --prior-size out")
-            self.fixed = fixed
-        else:
-            self.fixed = None
+            self.fixed = (fixed[0], fixed[1])
         self.short = int(size or meta.get("input_size", DYNAMIC_SHORT_SIDE))
         self.multiple = int(meta.get("multiple", 32))
         if "mean" in meta and "std" in meta and normalize is None:
@@ -193,6 +192,8 @@ class OnnxDepth:
 
 
 class OnnxNetwork(nn.Module):
+    mean: torch.Tensor  # buffers (register_buffer)
+    std: torch.Tensor
     """The network of an :class:`OnnxDepth` prior as a trainable torch module (``--depth-model finetune``):
     images (B, 3, H, W) in [0, 1] -> depth (B, 1, H, W), with the prior's resizes, normalisation and
     output handling in torch and the graph converted by :func:`dynadepth.model.onnx_torch.convert`. At

@@ -373,11 +373,11 @@ class OnnxGraph(nn.Module):
             include = bool(node.attrs.get("count_include_pad", 0))
             if pads[:dims] != pads[dims:]:
                 raise self._fail(node, "asymmetric padding of an average pool is not supported")
-            pool = (F.avg_pool1d, F.avg_pool2d, F.avg_pool3d)[dims - 1]
-            return pool(x, kernel, strides, pads[:dims], ceil, include)
+            average_pool: Callable[..., Tensor] = (F.avg_pool1d, F.avg_pool2d, F.avg_pool3d)[dims - 1]
+            return average_pool(x, kernel, strides, pads[:dims], ceil, include)
         x, padding = self._pad_input(x, pads, value=-math.inf)
-        pool = (F.max_pool1d, F.max_pool2d, F.max_pool3d)[dims - 1]
-        return pool(x, kernel, strides, padding, dilations, ceil)
+        max_pool: Callable[..., Tensor] = (F.max_pool1d, F.max_pool2d, F.max_pool3d)[dims - 1]
+        return max_pool(x, kernel, strides, padding, dilations, ceil)
 
     def _op_MaxPool(self, node, args):
         if sum(1 for o in node.outputs if o) > 1:
@@ -629,8 +629,10 @@ def resize(x: Tensor, scales: list[float] | None, sizes: list[int] | None, mode:
     """ONNX Resize / Upsample of x over its spatial axes (batch and channel scales must be 1)."""
     if sizes is not None:
         scales = [o / i for o, i in zip(sizes, x.shape, strict=True)]
-    else:
+    elif scales is not None:
         sizes = [math.floor(n * s) for n, s in zip(x.shape, scales, strict=True)]
+    else:
+        raise ValueError("a resize needs its scales or its sizes")
     if scales[0] != 1 or scales[1] != 1:
         raise UsageError(f"resizing the batch or channel axis (scales {scales}) is not supported")
     spatial = list(range(2, x.ndim))

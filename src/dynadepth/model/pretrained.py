@@ -35,6 +35,8 @@ def disparity_to_depth(disparity: Tensor) -> Tensor:
 
 
 class HFNetwork(nn.Module):
+    mean: Tensor  # buffers (register_buffer)
+    std: Tensor
     """A transformers AutoModelForDepthEstimation with its processor's resize and normalisation in torch."""
 
     def __init__(self, model_id: str) -> None:
@@ -68,6 +70,8 @@ class HFNetwork(nn.Module):
 
 
 class MiDaSNetwork(nn.Module):
+    mean: Tensor  # buffers (register_buffer)
+    std: Tensor
     """An original MiDaS checkpoint (:mod:`dynadepth.model.midas`) with MiDaS's input normalisation."""
 
     def __init__(self, checkpoint: str | Path) -> None:

@@ -18,6 +18,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import torch
 
@@ -99,27 +100,29 @@ def _finetune(ctx: DepthModelContext) -> torch.nn.Module:
     prior stands in for it (cached in WS/checkpoints/``ctx.cache_name``)."""
     inputs, config = ctx.inputs, ctx.config
     kind, arg = priors.parse_prior(ctx.prior)
-    scales = {"frames": inputs.frames, "per_frame_scale": config.depth.finetune_scales}
+    frames, per_frame_scale = inputs.frames, config.depth.finetune_scales
     if kind.network is not None and arg is not None:
         network = kind.network(arg, ctx.onnx_options)
         alignment = _prior_alignment(ctx.ws, ctx.first_frame, inputs.frames) if ctx.ws is not None else None
-        return FinetuneDepth(network.eval(), alignment, ALIGN_CLAMP, **scales)
+        return FinetuneDepth(network.eval(), alignment, ALIGN_CLAMP, frames=frames, per_frame_scale=per_frame_scale)
     network = SmallDepthNet(width=config.depth.residual_width)
     cache = ctx.ws / "checkpoints" / ctx.cache_name if ctx.ws is not None else None
     fitted = cache is not None and cache.is_file()
     try:
-        if fitted:
+        if cache is not None and fitted:
             network.load_state_dict(read_checkpoint(cache))
     except DamagedCheckpoint as exc:
         log.warning("optimize: %s; fitting the stand-in network again", exc)
         fitted = False
     if not fitted:
-        error = fit_to_prior(network, inputs.images, inputs.prior, steps=config.depth.prior_fit_steps,
+        # a FrameStore (a long clip's lazy frames) is indexed like the tensor it stands for
+        images, prior = cast(torch.Tensor, inputs.images), cast(torch.Tensor, inputs.prior)
+        error = fit_to_prior(network, images, prior, steps=config.depth.prior_fit_steps,
                              seed=config.schedule.seed)
         log.info("fitted the stand-in network to the prior: mean |log error| %.3f", error)
         if cache is not None:
             write_checkpoint(cache, network.state_dict())
-    return FinetuneDepth(network, **scales)
+    return FinetuneDepth(network, frames=frames, per_frame_scale=per_frame_scale)
 
 
 def _prior_alignment(ws: Path, first: int, frames: int) -> torch.Tensor | None:

@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -252,7 +253,7 @@ class Trainer:
         height, width = inputs.size
         self.grid = pixel_grid(height, width, device=self.device).reshape(-1, 2)
         self.precision = self._choose_precision()
-        self.motion.bf16 = self.precision.mlp_bf16
+        self.motion.use_bf16(self.precision.mlp_bf16)
         self._frozen_depth: Tensor | None = None  # every frame's depth while the warm-up holds it fixed
 
     def _choose_precision(self) -> Precision:
@@ -522,7 +523,7 @@ class Trainer:
                 if not warmup:
                     self.depth_optimizer.step()
             self.step += 1
-            record = {"step": self.step, "phase": "warmup" if warmup else "joint"}
+            record: dict[str, Any] = {"step": self.step, "phase": "warmup" if warmup else "joint"}
             record |= {k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in values.items()}
             if not all(math.isfinite(record[k]) for k in TERMS):
                 raise FloatingPointError(f"loss became {record} at step {self.step}; lower the learning rates")
@@ -606,7 +607,7 @@ class Trainer:
         log.info("continuing %s with the precision it was made with: %s (chosen now: %s)", path, then.describe(),
                  now.describe())
         self.precision = dataclasses.replace(then, source="checkpoint")
-        self.motion.bf16 = self.precision.mlp_bf16
+        self.motion.use_bf16(self.precision.mlp_bf16)
         if self.device.type == "cpu":
             torch.set_num_threads(then.threads)
 

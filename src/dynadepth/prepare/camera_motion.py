@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 
 from dynadepth.io.errors import MissingInput
-from dynadepth.io.flow_files import load_flow
+from dynadepth.io.flow_files import load_flow, pair_path, require_flow
 from dynadepth.io.images import read_user_mask
 from dynadepth.prepare.cameras import intrinsics_matrix
 from dynadepth.prepare.masks import sampson_distance
@@ -73,7 +73,7 @@ def _pairs(flow_dir: Path, n: int, gaps: tuple[int, ...], most: int = 40, widest
     of every such gap."""
     chosen = []
     for k in sorted((g for g in gaps if g <= 8), reverse=True) or sorted(gaps, reverse=True):
-        pairs = [(i, i + k) for i in range(n - k) if (flow_dir / f"{i:04d}_{i + k:04d}.npz").is_file()]
+        pairs = [(i, i + k) for i in range(n - k) if pair_path(flow_dir, i, i + k).is_file()]
         if pairs:
             picks = np.unique(np.linspace(0, len(pairs) - 1, min(most, len(pairs))).round().astype(int))
             chosen += [pairs[p] for p in picks]
@@ -90,7 +90,7 @@ def detect_overlay(frames: np.ndarray, flow_dir: Path, gaps: tuple[int, ...]) ->
     # large displacements smear the flow across a small overlay's edges, so the best gap decides.
     counts: dict[int, list] = {}
     for i, j in pairs:
-        flow, _ = load_flow(flow_dir, i, j)
+        flow, _ = require_flow(flow_dir, i, j)
         magnitude = np.linalg.norm(flow, axis=2)
         if np.median(magnitude) < 2.0:  # the camera barely moves here: zero flow says nothing
             continue
@@ -180,12 +180,12 @@ def rotation_focal(homographies: list[np.ndarray], size: tuple[int, int]) -> flo
                 continue
             s = np.linalg.svd(M / np.cbrt(det), compute_uv=False)
             costs.append((s[0] - s[2]) / (s[0] + s[2]))
-        costs = np.array(costs)
-        k = int(np.argmin(costs))
+        costs_array = np.array(costs)
+        k = int(np.argmin(costs_array))
         turn = np.degrees(np.arccos(np.clip((np.trace(nearest_rotation(
             np.linalg.inv(centred_K(candidates[k], size)) @ H @ centred_K(candidates[k], size))) - 1) / 2, -1, 1)))
-        finite = costs[np.isfinite(costs)]
-        if turn > 1.0 and 0 < k < len(candidates) - 1 and costs[k] < 0.5 * np.median(finite):
+        finite = costs_array[np.isfinite(costs_array)]
+        if turn > 1.0 and 0 < k < len(candidates) - 1 and costs_array[k] < 0.5 * np.median(finite):
             best.append(candidates[k])
     if len(best) < 3:
         return None

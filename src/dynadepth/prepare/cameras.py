@@ -56,7 +56,7 @@ class Cameras:
     names: list[str]
     width: int
     height: int
-    registered: np.ndarray | None = None  # (N,) bool; False = interpolated
+    registered: np.ndarray = None  # type: ignore[assignment]  # (N,) bool, False = interpolated; None: all True
     source: str = ""
     scale: float = 1.0
     extra: dict = field(default_factory=dict)

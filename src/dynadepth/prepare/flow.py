@@ -21,16 +21,17 @@ import logging
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import FormatError, MissingInput, UsageError
-from dynadepth.io.flow_files import load_flow, pair_path, save_flow_npz
+from dynadepth.io.flow_files import load_flow, pair_path, require_flow, save_flow_npz
 from dynadepth.io.images import read_mask, resize_nearest
 from dynadepth.io.sintel import EXACT_FLOW_DIR, pair_file, read_flo
-from dynadepth.prepare.flow_estimators import DISFlow, FlowEstimator, make_estimator, parse_flow, refinement
+from dynadepth.prepare.flow_estimators import Cloneable, DISFlow, FlowEstimator, make_estimator, parse_flow, refinement
 from dynadepth.progress import Progress
 from dynadepth.runtime import cpu_workers
 
@@ -140,7 +141,7 @@ def _side_by_side(estimator: FlowEstimator, frames: np.ndarray, out: Path, pairs
 
     def both(pair: tuple[int, int]) -> tuple[int, int]:
         if not hasattr(local, "estimator"):
-            local.estimator = estimator.clone()
+            local.estimator = cast(Cloneable, estimator).clone()
         i, j = pair
         (forward, backward), = local.estimator.both([frames[i]], [frames[j]])
         save_pair(out, i, j, forward, backward)
@@ -236,14 +237,17 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
         a frame: the chain to a far end passes through the nearer ones. An end past a missing gap-1
         pair has none."""
         direction = 1 if ends[0] > a else -1
-        chains, flow, m = {}, None, a
+        chains: dict[int, np.ndarray] = {}
+        flow: np.ndarray | None = None
+        m = a
         for end in sorted(ends, key=lambda e: abs(e - a)):
             while m != end:
                 if (m, m + direction) not in step:
                     return chains
                 flow = step[(m, m + direction)] if flow is None else compose(flow, step[(m, m + direction)])
                 m += direction
-            chains[end] = flow
+            if flow is not None:
+                chains[end] = flow
         return chains
 
     def unchecked(path: Path) -> bool:
@@ -277,7 +281,7 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
                                               ((j, i), paths[1], chains[1], chains[0])):
                 if not unchecked(path):  # checked before the stop: the check is not to be applied twice
                     continue
-                flow, valid = load_flow(out, a, b)
+                flow, valid = require_flow(out, a, b)
                 agree = valid & (vector_length(flow - chain) <= threshold)
                 if fill:  # where the direct flow fails, a chain that passes its own forward-backward check
                     use = ~agree & consistency(chain, back, threshold=threshold / 2)
@@ -313,7 +317,7 @@ class GroundTruthFlow:
     """
 
     def __init__(self, source: Path, size: tuple[int, int], resize: bool = False) -> None:
-        self.source, self.size, self.resize = Path(source), tuple(size), resize
+        self.source, self.size, self.resize = Path(source), (int(size[0]), int(size[1])), resize
         self.exact = self.source / EXACT_FLOW_DIR
         self.exact_size = _rendered_size(self.source) if self.exact.is_dir() else None
         if self.exact_size is not None and self.exact_size != self.size and not resize:
@@ -377,7 +381,7 @@ def ground_truth_flow(source: Path, out: Path, sources: list[int], gaps: tuple[i
         if forward is None or (truth.every_pair and backward is None):
             missing.add(abs(sources[j] - sources[i]))
             continue
-        if truth.every_pair:
+        if backward is not None:
             (fw, vf), (bw, vb) = forward, backward
             save_pair(out, i, j, fw, bw, np.float32, vf, vb)
         else:

@@ -40,6 +40,13 @@ class FlowEstimator(Protocol):
         ...
 
 
+class Cloneable(FlowEstimator, Protocol):
+    """A ``side_by_side`` estimator: each CPU thread gets its own instance."""
+
+    def clone(self) -> FlowEstimator:
+        ...
+
+
 class DISFlow:
     """OpenCV's DIS optical flow on grayscale frames.
 
@@ -57,7 +64,7 @@ class DISFlow:
     def __init__(self, quality: str = "fine") -> None:
         self.name = "dis" if quality == "fine" else f"dis-{quality}"
         self.quality = quality
-        self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        self.dis = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         if quality == "fine":
             self.dis.setFinestScale(0)
             self.dis.setPatchSize(8)
@@ -67,7 +74,7 @@ class DISFlow:
 
     def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
-        return self.dis.calc(ga, gb, None)
+        return self.dis.calc(ga, gb, None)  # type: ignore[call-overload]  # OpenCV's stub wants a flow array
 
     def both(self, firsts: list[np.ndarray], seconds: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
         return [(self(a, b), self(b, a)) for a, b in zip(firsts, seconds, strict=True)]
@@ -216,7 +223,7 @@ def make_estimator(spec: str, device: str = "cpu", size: int | None = None) -> F
     """The estimator ``spec`` names (:data:`FLOWS`); ``size``: the short side GMFlow runs at (default
     :data:`dynadepth.model.gmflow.MIN_SIDE`)."""
     parsed = parse_flow(spec)
-    if parsed.kind.from_input:
+    if parsed.kind.build is None:
         raise UsageError(f"--flow {spec} is read from the input folder, not estimated")
     return parsed.kind.build(parsed.arg, device, size)
 

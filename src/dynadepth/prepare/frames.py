@@ -98,7 +98,7 @@ def working_size(height: int, width: int, max_size: int) -> tuple[int, int]:
     if max(height, width) <= max_size:
         return height, width
     long, short = max(height, width), min(height, width)
-    best = None
+    best: tuple[float, int, int] | None = None
     for side in range(max_size, max(1, int((1 - SIZE_SLACK) * max_size)) - 1, -1):
         other = max(1, round(short * side / long))
         mismatch = abs(other / short - side / long) / (side / long)
@@ -106,6 +106,7 @@ def working_size(height: int, width: int, max_size: int) -> tuple[int, int]:
             best = (mismatch, side, other)
         if mismatch <= SQUARE_TOLERANCE:
             break
+    assert best is not None  # the range holds max_size at least
     _, side, other = best
     return (other, side) if width >= height else (side, other)
 

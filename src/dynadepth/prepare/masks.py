@@ -20,7 +20,7 @@ import numpy as np
 
 from dynadepth.geometry import np_pixel_rays
 from dynadepth.io.errors import FormatError, MissingInput
-from dynadepth.io.flow_files import load_flow
+from dynadepth.io.flow_files import require_flow
 from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
 from dynadepth.prepare.flow import vector_length
 
@@ -200,7 +200,7 @@ def clean(mask: np.ndarray, dilate_fraction: float = 0.04, min_area_fraction: fl
     count, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     keep = np.zeros(count, bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_fraction * h * w
-    m = keep[labels].astype(np.uint8)
+    m = keep[np.asarray(labels)].astype(np.uint8)
     r = max(1, round(float(dilate_fraction * np.hypot(h, w))))
     m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     return m.astype(bool)
@@ -232,7 +232,7 @@ def motion_masks(flow_dir: Path, n: int, size: tuple[int, int], gaps: tuple[int,
     for i in range(n):
         epipolar, parallax = [], []
         for j in _partners(i, n, gaps, flow_dir):
-            flow, valid = load_flow(flow_dir, i, j)
+            flow, valid = require_flow(flow_dir, i, j)
             F = None if cameras is None else fundamental(cameras[i], cameras[j])
             epipolar.append(np.where(valid, residual_to_camera_motion(flow, valid, rng, F), 0.0))
             if prior is not None and K is not None:

@@ -72,8 +72,15 @@ class PriorContext:
     root: Path
     source: Path
     kind: str | None = None
-    onnx_size: str | None = None
+    onnx_size: int | None = None
     onnx_normalize: str | None = None
+
+    @property
+    def images(self) -> np.ndarray:
+        """The frames, for a computation (a context made for the fingerprint has none)."""
+        if self.frames is None:
+            raise ValueError("this prior context holds no frames (it was made for the stage's fingerprint)")
+        return self.frames
 
     @property
     def onnx_options(self) -> dict:
@@ -99,7 +106,7 @@ class PriorKind:
     needs_sintel: bool = False  # it reads the input's Sintel-layout folders (the simulated prior)
     network: Callable[[str, dict], torch.nn.Module] | None = None
     """(arg, ONNX options) -> the network itself, for --depth-model finetune (None: a stand-in is trained)."""
-    check_finetune: Callable[[str], None] = field(default=lambda arg: None)
+    check_finetune: Callable[[str | None], object] = field(default=lambda arg: None)
     ready: Callable[[list[Path]], tuple[bool, str]] | None = None
     """``dynadepth doctor``'s row: (the weights files given to it) -> (whether it can run here, a note); None:
     not listed (a prior of synthetic data only)."""
@@ -139,6 +146,13 @@ def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
     return kind, arg or None
 
 
+def _given(arg: str | None) -> str:
+    """The argument of a kind that needs one (parse_prior refuses a spec without it)."""
+    if arg is None:
+        raise ValueError("a prior kind that takes an argument was called without one")
+    return arg
+
+
 def check_finetunable(spec: str) -> None:
     """Fail before any stage runs when ``--depth-model finetune`` cannot fine-tune this prior's network:
     an ONNX graph is converted once here, so a missing ``onnx`` package or an unsupported operator is
@@ -154,25 +168,29 @@ def check_available(spec: str) -> None:
     kind.check(arg, spec)
 
 
-def _check_midas(arg: str, spec: str) -> None:
+def _check_midas(arg: str | None, spec: str) -> None:
+    arg = _given(arg)
     require("timm", f"--prior {spec}")
     if not Path(arg).is_file():
         raise MissingInput(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
                                 "priors) and give their path")
 
 
-def _check_onnx(arg: str, spec: str) -> None:
+def _check_onnx(arg: str | None, spec: str) -> None:
+    arg = _given(arg)
     if not Path(arg).is_file():
         raise MissingInput(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
     require("onnxruntime", f"--prior {spec}")
 
 
-def _check_folder(arg: str, spec: str) -> None:
+def _check_folder(arg: str | None, spec: str) -> None:
+    arg = _given(arg)
     if not Path(arg).is_dir():
         raise MissingInput(f"--prior {spec}: no folder {arg}")
 
 
-def _check_hf(arg: str, spec: str) -> None:
+def _check_hf(arg: str | None, spec: str) -> None:
+    arg = _given(arg)
     require("transformers", f"--prior {spec}")
     local = Path(arg)
     if local.is_dir():
@@ -296,11 +314,12 @@ class NetworkPrior:
 
 
 def network_prior(spec_kind: str, arg: str, frames: np.ndarray, names: list[str], out: Path, device: str,
-                  onnx_options: dict | None = None) -> None:
+                  onnx_options: dict | None = None) -> bool:
     """Run a network prior (hf, midas or onnx) on every frame not yet written; ``onnx_options`` are
     :class:`~dynadepth.model.onnx_depth.OnnxDepth`'s size, normalize and kind. Returns whether the network
     is relative (disparity up to scale and shift: MiDaS, relative Depth Anything / DPT, an ONNX model
     giving disparity) rather than metric."""
+    net: OnnxDepth | NetworkPrior
     if spec_kind == "onnx":
         net = OnnxDepth(arg, device=device, **(onnx_options or {}))
         relative = net.kind == "disparity"
@@ -370,8 +389,8 @@ def densify(image: np.ndarray, uv: np.ndarray, depth: np.ndarray, moving: np.nda
 
 
 def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.ndarray | None, out: Path) -> None:
-    available = {n: read_sparse_depth(sparse_dir, n) for n in names}
-    registered = [n for n in names if available[n] is not None and len(available[n][1]) >= 3]
+    available = {n: points for n in names if (points := read_sparse_depth(sparse_dir, n)) is not None}
+    registered = [n for n in names if n in available and len(available[n][1]) >= 3]
     if not registered:
         raise UsageError(f"--prior sfm: no frame has sparse SfM depth in {sparse_dir}; it needs --cameras sfm")
     todo = [i for i, name in enumerate(names) if not (out / f"{name}.npy").is_file()]
@@ -427,8 +446,8 @@ def _simulated(arg: str | None, ctx: PriorContext) -> bool:
     return False
 
 
-def _folder(arg: str, ctx: PriorContext) -> bool:
-    _given_maps(Path(arg), ctx.kind or "depth", ctx)
+def _folder(arg: str | None, ctx: PriorContext) -> bool:
+    _given_maps(Path(_given(arg)), ctx.kind or "depth", ctx)
     return ctx.kind == "disparity"
 
 
@@ -438,12 +457,13 @@ def _sfm(arg: str | None, ctx: PriorContext) -> bool:
         raise UsageError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
     # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)
     points = "sparse_tracks" if (sfm / "sparse_tracks").is_dir() else "sparse"
-    sfm_prior(ctx.frames, ctx.names, sfm / points, final_masks(ctx.root, ctx.names), ctx.out)
+    sfm_prior(ctx.images, ctx.names, sfm / points, final_masks(ctx.root, ctx.names), ctx.out)
     return False
 
 
-def _network(name: str) -> Callable[[str, PriorContext], bool]:
-    return lambda arg, ctx: network_prior(name, arg, ctx.frames, ctx.names, ctx.out, ctx.device, ctx.onnx_options)
+def _network(name: str) -> Callable[[str | None, PriorContext], bool]:
+    return lambda arg, ctx: network_prior(name, _given(arg), ctx.images, ctx.names, ctx.out, ctx.device,
+                                          ctx.onnx_options)
 
 
 def _folder_digest(folder: Path) -> dict:
@@ -479,10 +499,11 @@ register_prior(PriorKind(
     "onnx", "onnx:FILE", _network("onnx"), example="depth_model.onnx", check=_check_onnx, ready=_onnx_ready,
     # another model file under the same name is noticed; frames resized by weight matrices, as fine-tuning does
     settings=lambda arg, ctx: {"size": ctx.onnx_size, "normalize": ctx.onnx_normalize,
-                               "content": content_digest(Path(arg)), "resize": "weights"},
-    network=lambda arg, options: OnnxNetwork(OnnxDepth(arg, **options)), check_finetune=convert))
+                               "content": content_digest(Path(_given(arg))), "resize": "weights"},
+    network=lambda arg, options: OnnxNetwork(OnnxDepth(arg, **options)),
+    check_finetune=lambda arg: convert(_given(arg))))
 register_prior(PriorKind("folder", "folder:DIR", _folder, example="DIR", check=_check_folder,
-                         settings=lambda arg, ctx: _folder_digest(Path(arg)),
+                         settings=lambda arg, ctx: _folder_digest(Path(_given(arg))),
                          ready=lambda given: (True, "depth or disparity maps you computed (npy, npz, png, exr)")))
 # The `sfm` prior is densified from the SfM points, so it starts consistent with the cameras and the flow;
 # fast's depth rates, 20x the paper's to correct a flickering prior in few steps, then make the depth follow

@@ -28,12 +28,16 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dynadepth.io.flow_files import load_flow
 from dynadepth.prepare.cameras import Cameras, K_from_colmap, from_reconstruction, to_colmap
 from dynadepth.prepare.sfm import colmap_log, write_sparse_depth
+
+if TYPE_CHECKING:
+    import pycolmap
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +131,7 @@ def reprojection_errors(X: np.ndarray, frames: np.ndarray, xy: np.ndarray, K: np
 
 def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: np.ndarray | None,
                      gaps: tuple[int, ...], refine_focal: bool,
-                     log_path: Path | None = None) -> tuple[object, set[int]] | None:
+                     log_path: Path | None = None) -> tuple[pycolmap.Reconstruction, set[int]] | None:
     """Bundle-adjust the COLMAP model in ``model_dir`` with flow tracks added to its SIFT tracks
     (COLMAP's own log lines go to ``log_path`` when given).
 
@@ -188,7 +192,7 @@ def refine_with_flow(model_dir: Path, names: list[str], flow_dir: Path, masks: n
 class _ModelPoses:
     """A one-camera COLMAP model's camera and the poses of the clip's frames (identity where unregistered)."""
 
-    camera: object
+    camera: pycolmap.Camera
     K: np.ndarray
     cam_from_world: np.ndarray  # (N, 4, 4)
     usable: np.ndarray  # (N,) bool: registered
@@ -249,7 +253,7 @@ def _joint_model(recon, poses: _ModelPoses, names: list[str], frames: np.ndarray
             keypoints[i].append(to_colmap(xy[t, m]))
             elements.append((i, len(keypoints[i]) - 1))
         tracks.append((X[t], elements, False))
-    image_ids = {}
+    image_ids: dict[int, int] = {}
     for i, name in enumerate(names):
         if not poses.usable[i]:
             continue

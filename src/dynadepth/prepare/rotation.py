@@ -165,6 +165,7 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
     widest = max((j - i for i, j in corr["homographies"]), default=0)
     wide_h = [H for (i, j), H in corr["homographies"].items() if j - i == widest]
     record: dict = {"path": "rotation", "correspondences": len(corr["p"])}
+    f0: float | None
     if K_hint is not None:
         hold, f0, record["focal_from"] = float(K_hint[0, 0]), float(K_hint[0, 0]), "--intrinsics"
     else:

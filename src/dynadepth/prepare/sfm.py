@@ -96,7 +96,7 @@ def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: 
         return _run_sfm_once(job, K, None)[0]
     starts = [focal * m for m in FOCAL_TRIES] if focal else [None]
     attempts: list[tuple[tuple[int, float], Cameras, Path]] = []  # (registered, -error), cameras, folder
-    first_error = None
+    first_error: Exception | None = None
     for n, start in enumerate(starts):
         try:
             for refine in (True, False):
@@ -120,6 +120,7 @@ def run_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: 
         log.info("sfm: best so far registers %d of %d frames; trying another focal start",
                  int(best.registered.sum()), len(names))
     if not attempts:
+        assert first_error is not None  # every attempt failed with an error
         raise first_error
     _, best, folder = max(attempts, key=lambda attempt: attempt[0])
     for name in ("model", "sparse"):  # the best attempt's files, where the later stages read them

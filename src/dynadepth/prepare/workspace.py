@@ -117,7 +117,7 @@ def megabytes(n: float) -> str:
 def _disk_full(exc: BaseException, root: Path) -> bool:
     """Whether ``exc`` (or what caused it) is a full disk: ENOSPC / EDQUOT, or the disk has next to no room left
     (torch, OpenCV and COLMAP report a failed write in their own words)."""
-    seen = exc
+    seen: BaseException | None = exc
     while seen is not None:
         if isinstance(seen, OSError) and seen.errno in (errno.ENOSPC, errno.EDQUOT):
             return True

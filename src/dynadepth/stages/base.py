@@ -60,13 +60,23 @@ class RunOptions:
 
 
 @dataclass
+class ResolvedOptions(RunOptions):
+    """RunOptions with every default filled in for the kind of input (:func:`dynadepth.pipeline.resolve_options`):
+    what the stages read."""
+
+    cameras: str = ""
+    flow: str = ""
+    prior: str = ""
+
+
+@dataclass
 class Run:
     """One run of the pipeline: where it reads and writes, its resolved options and training config, and
     what the stages read from the workspace (loaded once, when first asked for)."""
 
     ws: Workspace
     source: Path
-    options: RunOptions
+    options: ResolvedOptions
     config: TrainConfig
     preset: str = "fast"
     require_checkpoint: bool = False
@@ -93,7 +103,7 @@ class Run:
 
     @property
     def size(self) -> tuple[int, int]:
-        return tuple(self.meta["size"])  # type: ignore[return-value]
+        return tuple(self.meta["size"])
 
     @property
     def sources(self) -> list[int]:

@@ -10,6 +10,7 @@ import logging
 import os
 import time
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -48,7 +49,7 @@ def compute(run: Run) -> None:
     flow_blend = Blend(flow_weights, log_space=False)
     scoring = clip.gt_depth is not None and parse_cameras(options.cameras)[0].exact and options.score_scene_flow
     flow_scores = None
-    if scoring:
+    if scoring and options.gt is not None:
         scale = json.loads(ws.path("scale.json").read_text())["scale"]
         flow_scores = SceneFlowScores(Path(options.gt), run.meta, clip, ranges, ramp, scale)
     depth = np.empty((clip.frames, *clip.size), np.float32)
@@ -116,9 +117,12 @@ def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
     """Initial (prior) and final depth against ground truth, one median scale per sequence."""
     dynamic = inputs.dynamic_mask.numpy() if inputs.dynamic_mask is not None else None
     prior = inputs.prior[:, 0].numpy() if isinstance(inputs.prior, torch.Tensor) else _PriorFrames(inputs.prior)
-    result = {}
+    if inputs.gt_depth is None:
+        raise ValueError("evaluate needs the clip's ground-truth depth")
+    result: dict[str, Any] = {}
     for name, pred in (("init", prior), ("final", depth)):
-        result[name] = evaluate_sequence(pred, inputs.gt_depth, dynamic, scale="median")
+        # _PriorFrames is read a slice at a time, as the metrics read an array
+        result[name] = evaluate_sequence(cast(np.ndarray, pred), inputs.gt_depth, dynamic, scale="median")
     result["scale_method"] = "median"  # named in the output; `dynadepth eval` defaults to the calibration scale
     return result
 

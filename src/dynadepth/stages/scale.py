@@ -5,6 +5,7 @@ brought to the prior's scale (prepare/scale.py), a relative prior first aligned 
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from dynadepth.io.atomic import atomic_write_json, save_npy
 from dynadepth.io.errors import UsageError
@@ -61,6 +62,7 @@ def compute(run: Run) -> None:
         prior, alignment_record = align_disparity(prior, sparse, moving)
         for name, depth in zip(names, prior, strict=True):
             save_npy(ws.path("prior_aligned", f"{name}.npy"), depth)
+    result: dict[str, Any]
     try:
         result = calibrate(prior, sparse, moving) | {"points": origin}
     except ValueError:

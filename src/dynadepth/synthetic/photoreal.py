@@ -24,12 +24,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 
 from dynadepth.synthetic.materials import Material
 from dynadepth.synthetic.motion import Chain, LookAt, RollBounce, Turn
-from dynadepth.synthetic.scene import Primitive, Scene, Trajectory
+from dynadepth.synthetic.scene import Primitive, PrimitiveKind, Scene, Trajectory
 from dynadepth.synthetic.scenes import intrinsics
 from dynadepth.synthetic.texture import SolidTexture
 
@@ -37,8 +38,13 @@ _HALF_PI = math.pi / 2
 _FOV = 60.0  # degrees across: a phone's main camera, close to the NYU Kinect's 58-63
 
 
+def _vec3(values) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in values)
+    return x, y, z
+
+
 def _still(position=(0.0, 0.0, 0.0), rotation=(0.0, 0.0, 0.0)) -> Trajectory:
-    return Trajectory(position=tuple(float(p) for p in position), rotation=tuple(float(r) for r in rotation))
+    return Trajectory(position=_vec3(position), rotation=_vec3(rotation))
 
 
 class _Set:
@@ -59,10 +65,10 @@ class _Set:
         return options[int(self.rng.integers(len(options)))]
 
     def colour(self, *choices) -> tuple[float, float, float]:
-        return tuple(float(c) for c in choices[int(self.rng.integers(len(choices)))])
+        return _vec3(choices[int(self.rng.integers(len(choices)))])
 
     def add(self, name: str, kind: str, size, motion, material: Material, group: str | None = None) -> Primitive:
-        obj = Primitive(name, kind, tuple(float(s) for s in size), motion,
+        obj = Primitive(name, cast(PrimitiveKind, kind), tuple(float(s) for s in size), motion,
                         SolidTexture(seed=material.seed, frequency=2.0), material, group)
         self.objects.append(obj)
         return obj
@@ -269,7 +275,7 @@ class _Set:
 
     def ball(self, name: str, start, heading: float, speed: float, ground: float, bounce_at: float) -> None:
         radius = self.u(0.1, 0.16)
-        motion = RollBounce(start=tuple(float(s) for s in start), heading=heading, speed=speed, radius=radius,
+        motion = RollBounce(start=_vec3(start), heading=heading, speed=speed, radius=radius,
                             ground=ground, bounce_time=bounce_at * self.span, hop_height=self.u(0.3, 0.5),
                             hop_frames=self.span * self.u(0.15, 0.22), damping=self.u(0.6, 0.75))
         paint = self.material("paint", 0.15, tint=self.colour((0.8, 0.1, 0.1), (0.1, 0.3, 0.8), (0.9, 0.7, 0.1)))
@@ -294,7 +300,7 @@ class _Set:
 
     def carried(self, name: str, camera, offset, kind: str) -> None:
         """An object held in front of the moving camera (its motion is the camera's, plus a hand's tremor)."""
-        hand = Trajectory(position=tuple(float(o) for o in offset), wobble=(0.006, 0.008, 0.004),
+        hand = Trajectory(position=_vec3(offset), wobble=(0.006, 0.008, 0.004),
                           wobble_period=self.span / self.u(2.5, 4.0), rotation=(0.2, self.u(-0.4, 0.4), 0.0),
                           rot_wobble=(0.02, 0.03, 0.0), rot_wobble_period=self.span / 3.0)
         if kind == "cup":
@@ -310,7 +316,7 @@ class _Set:
 
 def handheld(s: _Set, start, travel, wobble: float = 0.02, yaw: float = 0.0) -> Trajectory:
     """A camera carried while walking: steady travel, a bob and sway of ``wobble`` metres, small turns."""
-    return Trajectory(position=tuple(float(p) for p in start), velocity=tuple(float(t) / s.span for t in travel),
+    return Trajectory(position=_vec3(start), velocity=_vec3(float(t) / s.span for t in travel),
                       wobble=(wobble, wobble * 1.3, wobble * 0.3), wobble_period=s.span / s.u(2.0, 3.0),
                       wobble_phase=s.u(0, 2 * math.pi), rotation=(-s.u(0.08, 0.16), yaw, 0.0),
                       rot_wobble=(0.012, 0.016, 0.006), rot_wobble_period=s.span / s.u(1.5, 2.2),
@@ -320,7 +326,7 @@ def handheld(s: _Set, start, travel, wobble: float = 0.02, yaw: float = 0.0) -> 
 def tripod(s: _Set, start, yaw: float, pitch: float) -> Trajectory:
     """A camera on a tripod, tilted down by ``pitch`` radians, that drifts a little (a centimetre or two, a
     fraction of a degree)."""
-    return Trajectory(position=tuple(float(p) for p in start),
+    return Trajectory(position=_vec3(start),
                       velocity=(s.u(-0.02, 0.02) / s.span, s.u(-0.005, 0.005) / s.span, s.u(-0.02, 0.02) / s.span),
                       rotation=(-pitch, yaw, 0.0), angular_velocity=(0.0, s.u(-0.006, 0.006) / s.span, 0.0))
 

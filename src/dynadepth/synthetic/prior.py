@@ -108,12 +108,11 @@ def simulate_prior(depth: np.ndarray, object_index: np.ndarray, moving: np.ndarr
     v, u = np.mgrid[0:height, 0:width]
     un, vn = u / width, v / height
 
-    gains = 1.0 + k * config.affine_scale_std * rng.standard_normal(frames)
-    gains = np.maximum(gains, 0.3)
-    shifts = k * config.affine_shift_std * rng.standard_normal(frames)
+    gains: np.ndarray = np.maximum(1.0 + k * config.affine_scale_std * rng.standard_normal(int(frames)), 0.3)
+    shifts: np.ndarray = k * config.affine_shift_std * rng.standard_normal(int(frames))
 
     prior = np.empty_like(depth, dtype=np.float32)
-    factors = {name: [] for name in map(str, moving_ids)}
+    factors: dict[str, list[float]] = {name: [] for name in map(str, moving_ids)}
     for i in range(frames):
         log_depth = np.log(depth[i])
         for o in moving_ids:

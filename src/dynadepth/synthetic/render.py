@@ -131,6 +131,8 @@ class MitsubaRenderer:
 
     def _appearance(self, obj: Primitive, tiles: tuple[float, float]) -> dict:
         material = obj.material
+        if material is None:
+            raise ValueError(f"{obj.name}: a physically rendered primitive needs a material")
         key = (material, tiles)
         if material.emits:
             if key not in self._emitters:
@@ -142,7 +144,7 @@ class MitsubaRenderer:
         return {"bsdf": self._bsdfs[key]}
 
     def _shapes(self, obj: Primitive, pose: np.ndarray) -> dict[str, dict]:
-        mi, tile, size = self.mi, obj.material.tile, obj.size
+        mi, tile, size = self.mi, obj.material.tile if obj.material is not None else 1.0, obj.size
         if obj.kind == "plane":
             if not all(math.isfinite(s) for s in size[:2]):
                 raise UsageError(f"object {obj.name}: an unbounded plane cannot be rendered; give it a size")

@@ -23,6 +23,8 @@ from dynadepth.synthetic.texture import SolidTexture
 
 log = logging.getLogger(__name__)
 
+PrimitiveKind = Literal["plane", "box", "sphere", "cylinder", "dome"]
+
 Vec3 = tuple[float, float, float]
 _ZERO: Vec3 = (0.0, 0.0, 0.0)
 
@@ -95,7 +97,7 @@ class Primitive:
     """
 
     name: str
-    kind: Literal["plane", "box", "sphere", "cylinder", "dome"]
+    kind: PrimitiveKind
     size: tuple[float, ...]
     trajectory: Trajectory
     texture: SolidTexture
@@ -115,7 +117,7 @@ class Primitive:
         if self.kind == "plane":
             half = (size[0], size[1], 0.0)
         elif self.kind == "box":
-            half = size[:3]
+            half = (size[0], size[1], size[2])
         elif self.kind == "sphere":
             half = (size[0],) * 3
         else:  # cylinder about y

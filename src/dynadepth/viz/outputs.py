@@ -110,7 +110,7 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
         pair = load_flow(ws / "flow", index[i], index[i + 1])
         valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])
         for key, depth in (("prior", prior), ("ours", results.depth)):
-            if depth is None or valid is None or not valid.any():
+            if depth is None or pair is None or valid is None or not valid.any():
                 out[key].append(None)
                 continue
             values = pair_disagreement(depth[i], depth[i + 1], results.K[i], results.K[i + 1],

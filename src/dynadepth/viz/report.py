@@ -40,14 +40,15 @@ def nice_ticks(low: float, high: float, count: int = 5) -> list[float]:
     return [round(first + k * step, 12) for k in range(int((high - first) / step + 1e-9) + 1)]
 
 
-def line_chart(series: dict[str, list[tuple[float, float]]], xlabel: str, ylabel: str, label: str,
+def line_chart(series: dict[str, list[tuple[float, float | None]]], xlabel: str, ylabel: str, label: str,
                log_y: bool = False, width: int = 640, height: int = 260, marker_x: float | None = None) -> str:
     """An inline SVG chart, one polyline a series ({name: [(x, y), ...]}, coloured by COLOURS), with
     labelled axes and ticks; ``log_y`` draws log10(y) (points with y <= 0 are left out)."""
-    def keep(y):
-        return y is not None and math.isfinite(y) and (y > 0 or not log_y)
+    def keep(y: float) -> bool:
+        return math.isfinite(y) and (y > 0 or not log_y)
 
-    pts = {k: [(x, math.log10(y) if log_y else y) for x, y in v if keep(y)] for k, v in series.items()}
+    pts = {k: [(x, math.log10(y) if log_y else y) for x, y in v if y is not None and keep(y)]
+           for k, v in series.items()}
     pts = {k: v for k, v in pts.items() if v}
     if not pts:
         return ""
