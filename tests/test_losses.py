@@ -97,3 +97,17 @@ def test_log_depth_form_is_zero_at_the_truth_and_free_of_scale(room_clip):
     assert losses.log_depth(3 * z, 3 * noisy, 0.7, valid) == pytest.approx(float(base), rel=1e-9)
     assert losses.disparity(3 * z, 3 * noisy, 5.0, valid) < 0.5 * losses.disparity(z, noisy, 5.0, valid)
     assert 0.005 < base < 0.7 * 0.05
+
+
+def test_anchor_cost_is_the_square_or_a_smooth_absolute_value():
+    from dynadepth.losses import ANCHOR_SMOOTH, anchor_per_pixel
+
+    e = ANCHOR_SMOOTH
+    d = torch.tensor([-1.0, -0.1, -1e-3, 0.0, 1e-3, 0.1, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(anchor_per_pixel(d, "l2"), d * d)
+    l1 = anchor_per_pixel(d, "l1")
+    assert l1[3] == 0 and torch.equal(l1, l1.flip(0))  # zero at no deviation, symmetric
+    small, large = d.abs() <= 1e-3, d.abs() >= 0.1
+    torch.testing.assert_close(l1[small], d[small] ** 2 / (2 * e), rtol=1e-3, atol=0)  # quadratic near 0
+    # beyond e a constant pull: within e^2 / (2 |d|) of |d| - e
+    assert torch.all((l1[large] - (d[large].abs() - e)).abs() <= e * e / (2 * d[large].abs()) + 1e-12)

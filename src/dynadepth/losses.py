@@ -76,3 +76,16 @@ def static_per_pixel(flow: Tensor, radius: float) -> Tensor:
 def static(flow: Tensor, static_mask: Tensor, radius: float) -> Tensor:
     """L_static: |S_{i->i+1}(x)|_1 on static pixels, in normalised units."""
     return _masked_mean(static_per_pixel(flow, radius), static_mask)
+
+
+ANCHOR_SMOOTH = 0.02
+"""L_anchor's l1 form is sqrt(d^2 + e^2) - e with e this (log depth): quadratic within +-2%, linear beyond."""
+
+
+def anchor_per_pixel(deviation: Tensor, form: str = "l2") -> Tensor:
+    """L_anchor's cost of each moving pixel's ``deviation`` (its log-depth correction minus the frame's static
+    median, see the trainer's ``_anchor_term``): the square (``l2``), or a smooth absolute value (``l1``:
+    sqrt(d^2 + e^2) - e, e = ANCHOR_SMOOTH: quadratic near 0, a constant pull beyond)."""
+    if form == "l1":
+        return (deviation * deviation + ANCHOR_SMOOTH**2).sqrt() - ANCHOR_SMOOTH
+    return deviation * deviation

@@ -45,9 +45,6 @@ from dynadepth.runtime import Precision, bf16_autocast, choose_precision, resolv
 
 log = logging.getLogger(__name__)
 
-ANCHOR_SMOOTH = 0.02
-"""L_anchor's l1 form is sqrt(d^2 + e^2) - e with e this (log depth): quadratic within +-2%, linear beyond."""
-
 TERMS = ("total", "flow_2d", "disparity", "prior", "static", "anchor")
 
 
@@ -421,10 +418,7 @@ class Trainer:
                 continue
             reference = correction[f][~moving[f]].detach().median()
             deviation = correction[f][moving[f]] - reference
-            if self.config.losses.anchor_form == "l1":  # smooth near 0, a constant pull beyond ANCHOR_SMOOTH
-                cost = (deviation * deviation + ANCHOR_SMOOTH**2).sqrt() - ANCHOR_SMOOTH
-            else:
-                cost = deviation * deviation
+            cost = losses.anchor_per_pixel(deviation, self.config.losses.anchor_form)
             total = total + cost.sum()
             count = count + deviation.numel()
         return total, count
