@@ -164,18 +164,18 @@ def bench_timing(root: Path, seed: int) -> dict:
     shared = root / f"ws_timing_{seed}_sfm"
     share_preprocessing(base, shared)  # frames, flow and prior reused; the masks stage reruns (forced class)
     out["SfM forced, feature database reused"] = _timed_cameras(folder, shared, forced)
-    original = sfm._feature_database
+    original = sfm.database.feature_database
 
-    def recompute_every_time(frames_dir, image_names, masks, work, reader, threads):
+    def recompute_every_time(frames_dir, image_names, masks, work, *rest):
         (work / "features.json").unlink(missing_ok=True)
-        return original(frames_dir, image_names, masks, work, reader, threads)
+        return original(frames_dir, image_names, masks, work, *rest)
 
-    sfm._feature_database = recompute_every_time
+    sfm.database.feature_database = recompute_every_time
     try:
         forced.force = "cameras"
         out["SfM forced, features recomputed for every try"] = _timed_cameras(folder, shared, forced)
     finally:
-        sfm._feature_database = original
+        sfm.database.feature_database = original
     return out
 
 

@@ -21,6 +21,8 @@ from dynadepth.io.images import write_image
 from dynadepth.prepare import sfm
 from dynadepth.prepare.cameras import trajectory_errors
 from dynadepth.prepare.sfm import SfMError, refit_sfm, run_sfm
+from dynadepth.prepare.sfm import database as sfm_db
+from dynadepth.prepare.sfm import mapping as sfm_mapping
 
 
 def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_clip, tmp_path, seed, caplog):
@@ -87,7 +89,6 @@ def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):
 def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed, monkeypatch):
     import pycolmap
 
-    from dynadepth.prepare import sfm
 
     clip = room_video_clip
     names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
@@ -104,7 +105,7 @@ def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed
     assert len(calls) == 1, calls  # one extraction for both starts
     # the second start ran on the reused database with its own focal start
     reused = json.loads((tmp_path / "sfm" / "features.json").read_text())["key"]
-    sfm._run_sfm_once(sfm.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size), None,
+    sfm._run_sfm_once(sfm_mapping.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", size), None,
                       1.2 * true_focal)
     assert len(calls) == 1  # reused again
     db = pycolmap.Database.open(str(tmp_path / "sfm" / "database.db"))  # the try's own copy, with its own start
@@ -135,8 +136,8 @@ def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed
         kept = masked.num_keypoints()
     finally:
         masked.close()
-    unmasked = sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], None, tmp_path / "sfm",
-                                     sfm._reader_options(None, true_focal, (0.0, 0.0)), 1)
+    unmasked = sfm_db.feature_database(tmp_path / "frames", [f"{n}.png" for n in names], None, tmp_path / "sfm",
+                                     sfm_db.reader_options(None, true_focal, (0.0, 0.0)), 1)
     assert len(calls) == 2
     db = pycolmap.Database.open(str(unmasked))
     try:
@@ -155,7 +156,7 @@ def test_masked_features_are_those_colmap_keeps_with_the_masks(room_video_clip, 
     masks = clip.dynamic_mask[:6]
     for name, mask in zip(names, masks, strict=True):  # COLMAP's mask images: black = no features
         write_image(tmp_path / "colmap_masks" / f"{name}.png", np.where(mask, 0, 255).astype(np.uint8))
-    reader = sfm._reader_options(None, 200.0, (111.5, 63.5))
+    reader = sfm_db.reader_options(None, 200.0, (111.5, 63.5))
     reader.mask_path = str(tmp_path / "colmap_masks")
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = 1
@@ -166,8 +167,8 @@ def test_masked_features_are_those_colmap_keeps_with_the_masks(room_video_clip, 
     pycolmap.extract_features(tmp_path / "colmap.db", tmp_path / "frames", image_names=names,
                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
-    ours = sfm._feature_database(tmp_path / "frames", names, masks, tmp_path / "sfm",
-                                 sfm._reader_options(None, 200.0, (111.5, 63.5)), 1)
+    ours = sfm_db.feature_database(tmp_path / "frames", names, masks, tmp_path / "sfm",
+                                 sfm_db.reader_options(None, 200.0, (111.5, 63.5)), 1)
     theirs, mine, whole = (pycolmap.Database.open(str(path)) for path in
                            (tmp_path / "colmap.db", ours, tmp_path / "sfm" / "features_unmasked.db"))
     try:
@@ -193,9 +194,9 @@ def test_frames_written_again_are_extracted_again(room_video_clip, tmp_path, mon
     calls = []
     extract = pycolmap.extract_features
     monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: (calls.append(a[0]), extract(*a, **k))[1])
-    reader = sfm._reader_options(None, 200.0, (111.5, 63.5))
-    sfm._feature_database(tmp_path / "frames", names, clip.dynamic_mask[:4], tmp_path / "sfm", reader, 1)
-    before = sfm._feature_database(tmp_path / "frames", names, None, tmp_path / "sfm", reader, 1)
+    reader = sfm_db.reader_options(None, 200.0, (111.5, 63.5))
+    sfm_db.feature_database(tmp_path / "frames", names, clip.dynamic_mask[:4], tmp_path / "sfm", reader, 1)
+    before = sfm_db.feature_database(tmp_path / "frames", names, None, tmp_path / "sfm", reader, 1)
     assert len(calls) == 1  # other masks: the same extraction
     db = pycolmap.Database.open(str(before))
     try:
@@ -203,14 +204,14 @@ def test_frames_written_again_are_extracted_again(room_video_clip, tmp_path, mon
     finally:
         db.close()
     write_image(tmp_path / "frames" / names[0], clip.rgb[10])  # another image under the first name
-    database = sfm._feature_database(tmp_path / "frames", names, None, tmp_path / "sfm", reader, 1)
+    database = sfm_db.feature_database(tmp_path / "frames", names, None, tmp_path / "sfm", reader, 1)
     assert len(calls) == 2
     db = pycolmap.Database.open(str(database))
     try:  # the first frame's features are those of its new image
         keypoints = db.read_keypoints(db.read_image_with_name(names[0]).image_id)
     finally:
         db.close()
-    fresh = sfm._feature_database(tmp_path / "frames", names, None, tmp_path / "fresh", reader, 1)
+    fresh = sfm_db.feature_database(tmp_path / "frames", names, None, tmp_path / "fresh", reader, 1)
     db = pycolmap.Database.open(str(fresh))
     try:
         assert np.array_equal(keypoints, db.read_keypoints(db.read_image_with_name(names[0]).image_id))
@@ -229,16 +230,16 @@ def test_a_camera_coming_back_is_matched_across_the_loop(room_video_clip, tmp_pa
     for name, source in zip(names, order, strict=True):
         write_image(tmp_path / "frames" / f"{name}.png", clip.rgb[source])
     masks = np.stack([clip.dynamic_mask[source] for source in order])
-    pairs = sfm.loop_pairs(tmp_path / "frames", [f"{n}.png" for n in names], masks)
-    offsets = sfm.sequential_offsets(len(order))
-    assert pairs and all(b - a > sfm.SEQUENTIAL_OVERLAP and b - a not in offsets for a, b in pairs)
-    keys = range(0, len(order), sfm.LOOP_STRIDE)
+    pairs = sfm_db.loop_pairs(tmp_path / "frames", [f"{n}.png" for n in names], masks)
+    offsets = sfm_db.sequential_offsets(len(order))
+    assert pairs and all(b - a > sfm_db.SEQUENTIAL_OVERLAP and b - a not in offsets for a, b in pairs)
+    keys = range(0, len(order), sfm_db.LOOP_STRIDE)
     same_view = [(a, b) for a in keys for b in keys  # the views at most one frame apart, across the loop
-                 if b - a > sfm.SEQUENTIAL_OVERLAP and b - a not in offsets and abs(order[a] - order[b]) <= 1]
+                 if b - a > sfm_db.SEQUENTIAL_OVERLAP and b - a not in offsets and abs(order[a] - order[b]) <= 1]
     assert same_view and set(same_view) <= set(pairs), (same_view, pairs)
-    monkeypatch.setattr(sfm, "LOOP_MIN_FRAMES", 10)
-    database = sfm._feature_database(tmp_path / "frames", [f"{n}.png" for n in names], masks, tmp_path / "sfm",
-                                     sfm._reader_options(None, None, (0.0, 0.0)), 1)
+    monkeypatch.setattr(sfm_db, "LOOP_MIN_FRAMES", 10)
+    database = sfm_db.feature_database(tmp_path / "frames", [f"{n}.png" for n in names], masks, tmp_path / "sfm",
+                                     sfm_db.reader_options(None, None, (0.0, 0.0)), 1)
     db = pycolmap.Database.open(str(database))
     try:
         a, b = same_view[0]
@@ -257,9 +258,9 @@ def test_features_extracted_on_two_threads_are_one_threads_to_the_bit(room_video
         write_image(tmp_path / "frames" / name, image)
     contents = []
     for threads in (1, 2):
-        reader = sfm._reader_options(None, 200.0, (111.5, 63.5))
-        path = sfm._feature_database(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / f"sfm_{threads}", reader,
-                                     1, extraction_threads=threads)
+        reader = sfm_db.reader_options(None, 200.0, (111.5, 63.5))
+        path = sfm_db.feature_database(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / f"sfm_{threads}",
+                                       reader, 1, extraction_threads=threads)
         db = pycolmap.Database.open(str(path))
         try:
             images = sorted((image.image_id, image.name) for image in db.read_all_images())
@@ -285,9 +286,9 @@ def room_mapping(room_video_clip, tmp_path):
     names = [f"frame_{i + 1:04d}" for i in range(clip.frames)]
     for name, image in zip(names, clip.rgb, strict=True):
         write_image(tmp_path / "frames" / f"{name}.png", image)
-    job = sfm.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", clip.depth.shape[1:])
-    database = sfm._feature_database(job.frames_dir, [f"{n}.png" for n in names], clip.dynamic_mask, job.work,
-                                     sfm._reader_options(clip.K[0], None, (0.0, 0.0)), 1)
+    job = sfm_mapping.SfMJob(tmp_path / "frames", names, clip.dynamic_mask, tmp_path / "sfm", clip.depth.shape[1:])
+    database = sfm_db.feature_database(job.frames_dir, [f"{n}.png" for n in names], clip.dynamic_mask, job.work,
+                                     sfm_db.reader_options(clip.K[0], None, (0.0, 0.0)), 1)
     return job, database
 
 
@@ -297,7 +298,7 @@ def test_the_mapping_writes_progress_lines_of_the_frames_registered(room_mapping
     monkeypatch.setattr(progress, "PROGRESS_SECONDS", 0.2)  # a line every 0.2 s instead of 30
     caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
     job, database = room_mapping
-    recon = sfm._best_mapping(job, database, tmp_path / "all", refine_focal=False)
+    recon = sfm_mapping.best_mapping(job, database, tmp_path / "all", refine_focal=False)
     line = r"cameras \(SfM mapping\): (\d+) / " + str(len(job.names)) + r" frames registered, .* elapsed, about "
     counts = [int(m) for m in re.findall(line, caplog.text)]
     assert counts, caplog.text
@@ -310,17 +311,17 @@ def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(ro
     what is kept is COLMAP's own model, and the log names the pairs."""
     caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
     job, database = room_mapping
-    pairs = sfm.init_pairs(len(job.names))
+    pairs = sfm_mapping.init_pairs(len(job.names))
     assert len(pairs) == 3 and pairs[0] is None
-    sfm._best_mapping(job, database, tmp_path / "all", refine_focal=False)
+    sfm_mapping.best_mapping(job, database, tmp_path / "all", refine_focal=False)
     assert "stopped after" not in caplog.text  # the default bound leaves this clip's mappings alone
-    monkeypatch.setattr(sfm, "FORCED_PAIR_FACTOR", 0.0)
-    monkeypatch.setattr(sfm, "FORCED_PAIR_MIN_SECONDS", 0.0)
-    kept = sfm._best_mapping(job, database, tmp_path / "stopped", refine_focal=False)
+    monkeypatch.setattr(sfm_mapping, "FORCED_PAIR_FACTOR", 0.0)
+    monkeypatch.setattr(sfm_mapping, "FORCED_PAIR_MIN_SECONDS", 0.0)
+    kept = sfm_mapping.best_mapping(job, database, tmp_path / "stopped", refine_focal=False)
     stopped = [line for line in caplog.text.splitlines() if "stopped after" in line]
     assert len(stopped) == 2 and all(str(pair) in line for pair, line in zip(pairs[1:], stopped, strict=True))
-    monkeypatch.setattr(sfm, "init_pairs", lambda n: [None])  # COLMAP's own mapping alone
-    own = sfm._best_mapping(job, database, tmp_path / "own", refine_focal=False)
+    monkeypatch.setattr(sfm_mapping, "init_pairs", lambda n: [None])  # COLMAP's own mapping alone
+    own = sfm_mapping.best_mapping(job, database, tmp_path / "own", refine_focal=False)
     assert kept.num_reg_images() == own.num_reg_images() == len(job.names)
     kept_poses = {i.name: i.cam_from_world().matrix() for i in kept.images.values()}
     own_poses = {i.name: i.cam_from_world().matrix() for i in own.images.values()}
@@ -329,7 +330,7 @@ def test_a_forced_initial_pair_mapping_far_longer_than_colmaps_own_is_stopped(ro
 
 def _mappings_that_never_end(monkeypatch) -> list:
     """Forced pairs' mappings replaced by processes that would sleep for 10 minutes; returns them."""
-    started, start = [], sfm._start_mapping
+    started, start = [], sfm_mapping.start_mapping
 
     def start_mapping(job, database, out, pair, refine_focal, colmap_output):
         if pair is None:
@@ -340,7 +341,7 @@ def _mappings_that_never_end(monkeypatch) -> list:
         started.append(process)
         return process
 
-    monkeypatch.setattr(sfm, "_start_mapping", start_mapping)
+    monkeypatch.setattr(sfm_mapping, "start_mapping", start_mapping)
     return started
 
 
@@ -349,9 +350,9 @@ def test_a_stopped_mapping_ends_at_once_wherever_it_is(room_mapping, tmp_path, m
     (COLMAP checks its cancellation only between the mapper's steps)."""
     job, database = room_mapping
     started = _mappings_that_never_end(monkeypatch)
-    monkeypatch.setattr(sfm, "FORCED_PAIR_FACTOR", 0.0)
-    monkeypatch.setattr(sfm, "FORCED_PAIR_MIN_SECONDS", 0.0)
-    kept = sfm._best_mapping(job, database, tmp_path / "stopped", refine_focal=False)
+    monkeypatch.setattr(sfm_mapping, "FORCED_PAIR_FACTOR", 0.0)
+    monkeypatch.setattr(sfm_mapping, "FORCED_PAIR_MIN_SECONDS", 0.0)
+    kept = sfm_mapping.best_mapping(job, database, tmp_path / "stopped", refine_focal=False)
     assert kept.num_reg_images() == len(job.names)  # COLMAP's own model
     assert len(started) == 3 and started[0].returncode == 0
     assert [process.returncode for process in started[1:]] == [-signal.SIGKILL] * 2
@@ -369,9 +370,9 @@ def test_an_interrupted_mapping_leaves_no_process_behind(room_mapping, tmp_path,
             raise KeyboardInterrupt
         time.sleep(seconds)
 
-    monkeypatch.setattr(sfm.time, "sleep", sleep)
+    monkeypatch.setattr(sfm_mapping.time, "sleep", sleep)
     with pytest.raises(KeyboardInterrupt):
-        sfm._best_mapping(job, database, tmp_path / "interrupted", refine_focal=False)
+        sfm_mapping.best_mapping(job, database, tmp_path / "interrupted", refine_focal=False)
     assert len(started) == 2 and all(process.returncode == -signal.SIGKILL for process in started)
 
 
@@ -398,16 +399,16 @@ def test_a_mapping_process_ends_with_its_parent(tmp_path):
 
 def test_colmaps_own_mapping_failing_is_reported_with_colmaps_message(room_mapping, tmp_path, monkeypatch, caplog):
     job, database = room_mapping
-    options = sfm._mapper_options
+    options = sfm_mapping.mapper_options
 
     def invalid(job, refine_focal):  # options COLMAP refuses
         broken = options(job, refine_focal)
         broken.min_num_matches = 0
         return broken
 
-    monkeypatch.setattr(sfm, "_mapper_options", invalid)
-    monkeypatch.setattr(sfm, "init_pairs", lambda n: [None])
-    assert sfm._best_mapping(job, database, tmp_path / "failed", refine_focal=False) is None
+    monkeypatch.setattr(sfm_mapping, "mapper_options", invalid)
+    monkeypatch.setattr(sfm_mapping, "init_pairs", lambda n: [None])
+    assert sfm_mapping.best_mapping(job, database, tmp_path / "failed", refine_focal=False) is None
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "initial pair auto failed" in warnings[0] and "Check failed" in warnings[0]
 
@@ -431,8 +432,8 @@ def test_a_database_copied_over_one_a_killed_writer_left_is_the_copy(tmp_path):
             "db.execute('begin'); db.execute('update t set v = zeroblob(700)'); os._exit(9)\n")
     subprocess.run([sys.executable, "-c", code, str(target)], check=False)
     assert Path(f"{target}-journal").is_file()
-    assert not sfm._cached_database(target, tmp_path / "record.json", "key")  # a cut-short write is not reused
-    sfm._copy_database(new, target)
+    assert not sfm_db.cached_database(target, tmp_path / "record.json", "key")  # a cut-short write is not reused
+    sfm_db.copy_database(new, target)
     with contextlib.closing(sqlite3.connect(target)) as db:
         assert db.execute("pragma integrity_check").fetchone() == ("ok",)
         assert db.execute("select count(*), min(v) = max(v), min(v) from t").fetchone() == (3000, 1, bytes([2]) * 500)

@@ -39,7 +39,7 @@ from dynadepth.model.onnx_depth import OnnxDepth, OnnxNetwork
 from dynadepth.model.onnx_torch import convert
 from dynadepth.model.pretrained import hf_cache, hf_depth_models, load_network
 from dynadepth.prepare.masks import final_masks
-from dynadepth.prepare.sfm import read_sparse_depth
+from dynadepth.prepare.sfm.sparse import read_sparse_depth
 from dynadepth.prepare.workspace import Workspace, content_digest
 from dynadepth.progress import Progress
 

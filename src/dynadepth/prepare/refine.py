@@ -34,7 +34,8 @@ import numpy as np
 
 from dynadepth.io.flow_files import load_flow
 from dynadepth.prepare.cameras import Cameras, K_from_colmap, from_reconstruction, to_colmap
-from dynadepth.prepare.sfm import colmap_log, write_sparse_depth
+from dynadepth.prepare.sfm.colmap import colmap_log
+from dynadepth.prepare.sfm.sparse import write_sparse_depth
 
 if TYPE_CHECKING:
     import pycolmap

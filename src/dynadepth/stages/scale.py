@@ -14,7 +14,7 @@ from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare import priors
 from dynadepth.prepare.camera_motion import camera_motion_record
 from dynadepth.prepare.scale import align_disparity, calibrate, triangulated_points
-from dynadepth.prepare.sfm import read_sparse_depth
+from dynadepth.prepare.sfm.sparse import read_sparse_depth
 from dynadepth.prepare.workspace import CAMERAS_FILE, RAW_CAMERAS_FILE, SCALED_FROM, Workspace, file_digest
 from dynadepth.stages.base import Run, Stage
 
