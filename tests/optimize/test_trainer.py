@@ -9,8 +9,9 @@ import torch
 
 from dynadepth.config import make_config
 from dynadepth.geometry import backward_warp, pixel_grid, project, unproject
+from dynadepth.optimize.checkpoints import DamagedCheckpoint, read_checkpoint, write_checkpoint
 from dynadepth.optimize.train_config import requested_config
-from dynadepth.optimize.trainer import DamagedCheckpoint, Trainer, read_checkpoint, write_checkpoint
+from dynadepth.optimize.trainer import Trainer
 from dynadepth.prepare.workspace import file_digest
 
 
@@ -89,7 +90,7 @@ def _assert_resumes_to(straight, checkpoint, step):
 def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs, tmp_path, how):
     import signal
 
-    from dynadepth.optimize import trainer as trainer_module
+    from dynadepth.optimize import stopping
 
     config = _config()
     straight = Trainer(inputs, config)
@@ -104,7 +105,7 @@ def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs
                 assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
             signal.raise_signal(signal.SIGTERM)
         else:
-            trainer_module.request_stop()
+            stopping.request_stop()
 
     # as started from a terminal, or (nohup, `&` in a script) with SIGINT ignored by inheritance
     sigint = signal.SIG_IGN if how.endswith("ignored") else signal.default_int_handler
@@ -116,7 +117,7 @@ def test_an_interrupt_stops_at_a_step_with_a_checkpoint_and_loses_nothing(inputs
         assert signal.getsignal(signal.SIGINT) is sigint  # the handlers as they were before are back
         assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     finally:
-        trainer_module._STOP.clear()
+        stopping._STOP.clear()
         signal.signal(signal.SIGINT, before)
     _assert_resumes_to(straight, tmp_path / "last.pt", step=3)
 
@@ -342,7 +343,7 @@ def test_the_sfm_prior_gets_the_fast_presets_gentler_depth_rates_unless_overridd
 
 
 def test_the_unrolling_stops_each_anchor_at_its_longest_pair(inputs):
-    from dynadepth.optimize.trainer import unroll_lengths
+    from dynadepth.optimize.objective import unroll_lengths
 
     window = list(range(3, 12))  # 9 frames, the fast preset's gaps
     local = {f: n for n, f in enumerate(window)}

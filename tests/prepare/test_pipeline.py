@@ -406,7 +406,7 @@ def test_the_config_fingerprinted_is_the_config_trained(room_folder, tmp_path, s
     segment the same, for a clip in segments each segment's own length resolved from it (TrainConfig.for_clip),
     and pairs_per_frame turned into pairs per epoch for the clip's length."""
     from dynadepth.config import identity_of
-    from dynadepth.optimize.trainer import read_checkpoint
+    from dynadepth.optimize.checkpoints import read_checkpoint
 
     ws = tmp_path / "ws"
     sets = ["pairs_per_frame=6", "pairs_per_epoch=8"] + (["segment_frames=8", "segment_overlap=4"] if segmented else [])

@@ -11,7 +11,8 @@ import pytest
 from dynadepth import progress
 from dynadepth.cli import main
 from dynadepth.config import make_config
-from dynadepth.optimize.trainer import TERMS, Trainer
+from dynadepth.optimize.objective import TERMS
+from dynadepth.optimize.trainer import Trainer
 
 LINE = re.compile(r"optimize \(mlp\): (\d+) / (\d+) steps, (.+) elapsed, about (.+) to go \((warmup|joint): (.+)\)")
 

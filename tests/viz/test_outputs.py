@@ -237,7 +237,7 @@ def test_chart_ticks_are_round_and_inside_the_range(low, high):
 def test_the_report_draws_every_loss_term_the_trainer_logs():
     """The loss chart's terms are the trainer's (TERMS): L_anchor, added after the chart was written, is drawn
     when a run used it; a term that stayed zero is left out."""
-    from dynadepth.optimize.trainer import TERMS
+    from dynadepth.optimize.objective import TERMS
     from dynadepth.viz.report import loss_svg
 
     history = [{"step": s, "phase": "joint", **{t: 1.0 / s for t in TERMS}, "static": 0.0} for s in range(1, 6)]

@@ -19,7 +19,8 @@ from dynadepth.config import TrainConfig, make_config
 from dynadepth.evaluate.harness import score_workspace
 from dynadepth.metrics.errors import evaluate_sequence
 from dynadepth.optimize.inputs import ClipInputs
-from dynadepth.optimize.trainer import Trainer, unroll_lengths
+from dynadepth.optimize.objective import unroll_lengths
+from dynadepth.optimize.trainer import Trainer
 from dynadepth.pipeline import run, training_inputs
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 

@@ -26,8 +26,8 @@ from dynadepth.config import TrainConfig
 from dynadepth.io.errors import UsageError
 from dynadepth.model import FinetuneDepth, SmallDepthNet, fit_to_prior
 from dynadepth.model.depth import residual_depth_model
+from dynadepth.optimize.checkpoints import DamagedCheckpoint, read_checkpoint, write_checkpoint
 from dynadepth.optimize.inputs import ClipInputs
-from dynadepth.optimize.trainer import DamagedCheckpoint, read_checkpoint, write_checkpoint
 from dynadepth.prepare import priors
 from dynadepth.prepare.scale import ALIGN_CLAMP
 

@@ -21,10 +21,11 @@ from dynadepth.io.errors import MissingInput
 from dynadepth.io.images import read_mask, write_image, write_png16
 from dynadepth.io.sintel import EXACT_SCENE_FLOW_DIR, EXACT_SCENE_FLOW_GAPS, pair_file, read_dpt
 from dynadepth.metrics.errors import SceneFlowScore, evaluate_sequence
+from dynadepth.optimize.checkpoints import DamagedCheckpoint
 from dynadepth.optimize.depth_models import build_depth_model
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
-from dynadepth.optimize.trainer import DamagedCheckpoint, Trainer
+from dynadepth.optimize.trainer import Trainer
 from dynadepth.prepare.camera_sources import parse_cameras
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.io.atomic import atomic_write_bytes
-from dynadepth.optimize.trainer import TERMS
+from dynadepth.optimize.objective import TERMS
 from dynadepth.prepare.workspace import cameras_path
 from dynadepth.runtime import Precision, describe_machine
 
