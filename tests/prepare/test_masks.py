@@ -1,7 +1,7 @@
 import numpy as np
 from PIL import Image
 
-from dynadepth.prepare.flow import ground_truth_flow
+from dynadepth.prepare.flow_truth import ground_truth_flow
 from dynadepth.prepare.masks import motion_masks, read_user_masks
 
 

@@ -270,7 +270,7 @@ def test_real_networks_from_the_cli_onnx_prior_and_gmflow(room_folder, tmp_path,
     from dynadepth.io.flow_files import load_flow
     from dynadepth.io.images import read_image
     from dynadepth.model.onnx_depth import OnnxDepth
-    from dynadepth.prepare.flow import GroundTruthFlow
+    from dynadepth.prepare.flow_truth import GroundTruthFlow
 
     fastdepth, gmflow = real_model("fastdepth_7.onnx"), real_model("gmflow-with-refine.pkl")
     ws = tmp_path / "ws"

@@ -51,7 +51,7 @@ from dynadepth.optimize.inputs import load_ground_truth
 from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
-from dynadepth.prepare.flow import GroundTruthFlow
+from dynadepth.prepare.flow_truth import GroundTruthFlow
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import fingerprint, share_preprocessing
 

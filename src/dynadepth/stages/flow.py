@@ -6,6 +6,7 @@ from pathlib import Path
 
 from dynadepth.prepare import flow as flow_io
 from dynadepth.prepare.flow_estimators import parse_flow, refinement
+from dynadepth.prepare.flow_truth import ground_truth_flow
 from dynadepth.prepare.workspace import content_digest
 from dynadepth.stages.base import Run, Stage
 
@@ -23,7 +24,7 @@ def settings(run: Run) -> dict:
 
 def compute(run: Run) -> None:
     if parse_flow(run.options.flow).kind.from_input:
-        flow_io.ground_truth_flow(run.source, run.ws.path("flow"), run.sources, run.gaps, run.frames.shape[1:3])
+        ground_truth_flow(run.source, run.ws.path("flow"), run.sources, run.gaps, run.frames.shape[1:3])
     else:
         flow_io.compute_flow(run.frames, run.ws.path("flow"), run.options.flow, run.gaps, run.device,
                              run.options.flow_size, run.options.flow_refine)
