@@ -139,6 +139,7 @@ def test_exporting_an_unfinished_workspace_says_what_to_do(tmp_path, capsys):
     assert main(["export", str(tmp_path), "--format", "exr"]) == 2
     assert "dynadepth run" in capsys.readouterr().err
     with pytest.raises(ValueError, match="colmap, tum or json"):
-        from dynadepth.cli import build_parser, cmd_export
+        from dynadepth.cli import build_parser
+        from dynadepth.cli.results import cmd_export
 
         cmd_export(build_parser().parse_args(["export", "cameras", str(tmp_path), "--format", "exr"]))

@@ -17,11 +17,12 @@ import torch
 
 from dynadepth.config import TrainConfig, make_config
 from dynadepth.evaluate.harness import score_workspace
-from dynadepth.metrics.errors import evaluate_sequence
+from dynadepth.metrics.errors import evaluate_sequence, scene_flow_cell
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.objective import unroll_lengths
 from dynadepth.optimize.trainer import Trainer
 from dynadepth.pipeline import run, training_inputs
+from dynadepth.runtime import describe_machine
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 log = logging.getLogger(__name__)
@@ -179,3 +180,61 @@ def batching(folder: Path, preset: str, overrides: list[str], paper: dict | None
                             "curve": clock["curve"]}
     out["speedup"] = None if reached is None else paper_seconds / reached
     return out
+
+
+def report(result: dict) -> str:
+    """The Markdown tables and the lines ``dynadepth bench method`` prints after its JSON, from that JSON."""
+    lines: list[str] = []
+
+    def say(text: str = "") -> None:
+        lines.append(text)
+
+    for seed, entry in result["seeds"].items():
+        say(f"\n### seed {seed}: L1 rel (Full / Dynamic / Static)\n")
+        say("| scene | method | Full | Dynamic | Static | scene flow static, moving / true motion: gap 1 | gap 8 "
+              "| time |\n|---|---|---|---|---|---|---|---|")
+        for scene, methods in entry["accuracy"].items():
+            for method, m in methods.items():
+                cells = " | ".join(f"{m[r]['l1_rel']:.4f}" for r in ("full", "dynamic", "static"))
+                flow = " | ".join(scene_flow_cell(m.get("scene_flow", {}).get(g, {})) for g in ("gap_1", "gap_8"))
+                say(f"| {scene} | {method} | {cells} | {flow} | {m.get('seconds', 0):.0f} s |")
+        say("\nthe field's metrics: SSI Abs Rel Full / Dynamic / Static, SSI δ<1.25, TAE; scene flow gap 1 on "
+              "moving pixels: EPE3D, Acc3DS, Acc3DR, Outliers3D\n")
+        say("| scene | method | SSI Abs Rel | SSI δ<1.25 | TAE | EPE3D | Acc3DS | Acc3DR | Outliers3D |\n"
+              "|---|---|---|---|---|---|---|---|---|")
+        for scene, methods in entry["accuracy"].items():
+            for method, m in methods.items():
+                ssi, flow = m.get("field", {}).get("ssi", {}), m.get("scene_flow", {}).get("gap_1", {})
+
+                def cell(value, digits=4):
+                    return "–" if value is None else f"{value:.{digits}f}"
+
+                abs_rel = " / ".join(cell(ssi.get(r, {}).get("abs_rel")) for r in ("full", "dynamic", "static"))
+                say(f"| {scene} | {method} | {abs_rel} | {cell(ssi.get('full', {}).get('delta1'), 3)} | "
+                      f"{cell(m.get('field', {}).get('tae'))} | {cell(flow.get('epe3d'))} | "
+                      f"{cell(flow.get('acc3d_strict'), 3)} | {cell(flow.get('acc3d_relaxed'), 3)} | "
+                      f"{cell(flow.get('outliers3d'), 3)} |")
+        say()
+        for name, ok in entry["checks"].items():
+            say(f"- [{'x' if ok else ' '}] {name}")
+    say(f"\nmachine: {describe_machine(result['machine'])}")
+    if result["cpu_steal"] is not None:
+        say(f"CPU steal during the benchmark: {100 * result['cpu_steal']:.1f}% of the machine's CPU time")
+    if "step_cost" in result:
+        c = result["step_cost"]
+        p = c["precision"]
+        say(f"precision chosen: MLP {'bf16' if p['mlp_bf16'] else 'fp32'}, depth network "
+              f"{'bf16' if p['depth_bf16'] else 'fp32'}, {p['threads']} thread(s) ({p['source']})")
+        say(f"step: {c['step_s']:.3f} s (depth network {c['depth_network_s']:.3f} s, MLP {c['mlp_s']:.3f} s, "
+              f"losses and the rest {c['losses_and_rest_s']:.3f} s); MLP bf16 {c['mlp_bf16_s']:.3f} s vs fp32 "
+              f"{c['mlp_fp32_s']:.3f} s ({c['bf16_speedup']:.1f}x); depth network bf16 {c['depth_bf16_s']:.3f} s vs "
+              f"fp32 {c['depth_fp32_s']:.3f} s ({c['depth_bf16_speedup']:.1f}x)")
+    if "batching" in result:
+        b, t = result["batching"], result["batching"]["time_to_error"]
+        reached = "never" if t["ours_seconds"] is None else f"{t['ours_seconds']:.0f} s"
+        speedup = "n/a" if b["speedup"] is None else f"{b['speedup']:.1f}x"
+        say(f"the paper's schedule ({b['paper_schedule']}): {t['paper_seconds']:.0f} s, "
+              f"{b['paper']['optimizer_steps']} steps, L1 rel {t['target_l1_rel']:.4f}; ours reaches it in {reached} "
+              f"(its full schedule: L1 rel "
+              f"{b['ours']['l1_rel_full']:.4f} in {b['ours']['seconds']:.0f} s): speed-up {speedup}")
+    return "\n".join(lines)

@@ -114,6 +114,22 @@ def compute(run: Run) -> None:
     run.metrics = metrics
 
 
+def metrics_summary(metrics: dict) -> str:
+    """WS/metrics.json in a few lines: L1 rel of the prior and of the result per region, and the scene flow's
+    errors against the exact scene flow where it was scored."""
+    lines = [f"{'':8} {'L1 rel init':>12} {'final':>8}   (one {metrics.get('scale_method', 'median')} scale "
+             "per sequence)"]
+    for region in ("full", "dynamic", "static"):
+        init, final = metrics["init"][region]["l1_rel"], metrics["final"][region]["l1_rel"]
+        if init is not None:
+            lines.append(f"{region:8} {init:>12.4f} {final:>8.4f}")
+    for gap, e in metrics.get("scene_flow", {}).items():
+        if e.get("moving") is not None:
+            lines.append(f"scene flow {gap.replace('_', ' ')}: static {e['static']:.4f}, moving {e['moving']:.4f} "
+                         f"(scene units; {e['moving_relative']:.2f} of the true motion {e['true_motion']:.4f})")
+    return "\n".join(lines)
+
+
 def evaluate(inputs: ClipInputs, depth: np.ndarray) -> dict:
     """Initial (prior) and final depth against ground truth, one median scale per sequence."""
     dynamic = inputs.dynamic_mask.numpy() if inputs.dynamic_mask is not None else None
