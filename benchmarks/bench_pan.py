@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from dynadepth.config import make_config
-from dynadepth.evaluate.harness import score_workspace
+from dynadepth.evaluate.scoring import score_workspace
 from dynadepth.io.images import read_mask
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare import sfm

@@ -7,8 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from dynadepth.evaluate import harness
-from dynadepth.evaluate.harness import EvalSettings, evaluate_all, find_sequences
+from dynadepth.evaluate import harness, tables
+from dynadepth.evaluate.harness import EvalSettings, evaluate_all
+from dynadepth.evaluate.sequences import find_sequences
 from dynadepth.io.images import read_mask
 from dynadepth.io.sintel import read_dpt
 
@@ -92,7 +93,7 @@ def test_a_failed_sequence_is_reported_and_the_mean_is_over_the_others(evaluated
         assert "camdata_left" in entry["sequences"][broken.name]["error"]
         assert entry["scored"] == 1
         for region in ("full", "dynamic", "static"):
-            assert entry["mean"][region] == {k: entry["sequences"][seq][region][k] for k in harness.METRICS}
+            assert entry["mean"][region] == {k: entry["sequences"][seq][region][k] for k in tables.METRICS}
     table = (out / "table.md").read_text()
     assert "failed: pre-processing failed" in table and "(1 of 2)" in table
     assert f"{results['methods']['ours']['mean']['full']['l1_rel']:.4f}" in table
@@ -138,7 +139,7 @@ def test_an_mpi_sintel_split_is_found_and_scored_like_the_same_sequence_in_sinte
     mine = split["methods"]["prior"]["sequences"]["alley_9"]
     theirs = results["methods"]["prior"]["sequences"][room_folder.name]
     for region in ("full", "dynamic", "static"):
-        for name in harness.METRICS:
+        for name in tables.METRICS:
             assert mine[region][name] == pytest.approx(theirs[region][name], rel=1e-4), (region, name)
 
 
@@ -168,8 +169,8 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
             for region in ("full", "dynamic", "static"):
                 # the same to rounding: Ray's workers run numpy's BLAS on their own CPUs' threads, which changes
                 # the order of a few float sums (differences of 1e-9 seen)
-                assert {k: mine[region][k] for k in harness.METRICS} == \
-                    pytest.approx({k: theirs[region][k] for k in harness.METRICS}, rel=1e-6), (method, seq, region)
+                assert {k: mine[region][k] for k in tables.METRICS} == \
+                    pytest.approx({k: theirs[region][k] for k in tables.METRICS}, rel=1e-6), (method, seq, region)
             assert (tmp_path / "two" / "runs" / seq / method / "result.json").is_file()
     # The methods differ, so a result put in the wrong cell would show.
     cells = {two["methods"][m]["sequences"]["twin"]["full"]["l1_rel"] for m in settings.methods}

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from dynadepth.config import TrainConfig, make_config
-from dynadepth.evaluate.harness import score_workspace
+from dynadepth.evaluate.scoring import score_workspace
 from dynadepth.metrics.errors import evaluate_sequence, scene_flow_cell
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.objective import unroll_lengths
@@ -40,7 +40,7 @@ def accuracy(root: Path, seed: int, preset: str, frames: int, size: tuple[int, i
              overrides: list[str]) -> dict:
     """Final-depth metrics of every method on cube and room at one seed, each run's scene flow scored
     against the exact one (``scene_flow``: gap_1 and gap_8, as `dynadepth run` writes them), and the
-    literature's metrics (``field``: scale-and-shift Abs Rel and delta1, TAE; harness.field_metrics)."""
+    literature's metrics (``field``: scale-and-shift Abs Rel and delta1, TAE; scoring.field_metrics)."""
     out: dict = {}
     runs: dict[str, dict[str, dict[str, Any]]] = {"cube": {"ours": {}, "analytic": {"motion": "analytic"}},
             "room": {"ours": {}, "ours-noprior": {"beta": 0.0}, "static": {"motion": "static"}}}

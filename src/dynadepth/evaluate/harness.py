@@ -18,13 +18,9 @@ the data's ground-truth flow.
 from __future__ import annotations
 
 import contextlib
-import csv
-import itertools
 import json
 import logging
-import math
 import os
-import shutil
 import signal
 import threading
 import time
@@ -32,26 +28,15 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from dynadepth import engine
 from dynadepth.config import make_config
-from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
-from dynadepth.io.errors import MissingInput, UsageError
-from dynadepth.io.sintel import EXACT_SCENE_FLOW_GAPS, frame_name
-from dynadepth.metrics.errors import REGIONS, evaluate_sequence
-from dynadepth.metrics.field import (
-    abs_rel_delta1,
-    align_scale_shift_disparity,
-    fit_scale_shift_disparity,
-    temporal_alignment_error,
-)
-from dynadepth.metrics.temporal import temporal_error
-from dynadepth.optimize.inputs import load_ground_truth
+from dynadepth.evaluate.scoring import score_workspace
+from dynadepth.evaluate.sequences import find_sequences
+from dynadepth.evaluate.tables import write_tables
+from dynadepth.io.atomic import atomic_write_json
+from dynadepth.io.errors import UsageError
 from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
-from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
-from dynadepth.prepare.flow_truth import GroundTruthFlow
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import fingerprint, share_preprocessing
 
@@ -67,10 +52,6 @@ METHODS: dict[str, dict | None] = {
 }
 """The method names of the table (fixed) and the config fields each one changes."""
 
-METRICS = ("l1_rel", "log_rmse", "rmse", "delta1", "temporal")
-LABELS = {"l1_rel": "L1 rel", "log_rmse": "log RMSE", "rmse": "RMSE", "delta1": "δ<1.25", "temporal": "temporal"}
-MASK_FOLDERS = ("dynamic_mask", "motion_mask", "motion_masks", "rigidity")
-"""Where a sequence's motion masks are looked for (white / non-zero = moving)."""
 @dataclass
 class EvalSettings:
     methods: tuple[str, ...] = tuple(METHODS)
@@ -90,68 +71,6 @@ class EvalSettings:
 
 
 # -- sequences -------------------------------------------------------------------------------------
-
-
-def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[str, Path]:
-    """Sintel-layout sequence folders by name.
-
-    Each path is either one sequence (clean/ or final/ holding images, depth/, camdata_left/, ...) or the
-    root of an MPI Sintel split (clean/SEQ/, final/SEQ/, depth/SEQ/, camdata_left/SEQ/, flow/SEQ/,
-    occlusions/SEQ/ and a mask folder MASKS/SEQ/): a split's sequences are gathered as per-sequence
-    views of symbolic links in OUT/data/SEQ/ and nothing is copied.
-    """
-    found: dict[str, Path] = {}
-    for path in paths:
-        path = Path(path)
-        if not path.is_dir():
-            raise MissingInput(f"{path}: no such folder (give Sintel-layout sequence folders or an MPI Sintel "
-                                    "split such as MPI-Sintel/training)")
-        if frames not in ("clean", "final"):
-            raise UsageError(f"--frames {frames}: use clean or final")
-        images = path / frames if (path / frames).is_dir() else path / ("final" if frames == "clean" else "clean")
-        if images.is_dir() and any(p.suffix.lower() == ".png" for p in images.iterdir()):
-            _add(found, path.name, path)
-            continue
-        if images.is_dir() and any(p.is_dir() for p in images.iterdir()):
-            for seq in sorted(p for p in images.iterdir() if p.is_dir()):
-                _add(found, seq.name, _sintel_view(path, seq.name, images.name, out / "data" / seq.name))
-            continue
-        raise UsageError(f"{path}: neither a Sintel-layout sequence (clean/*.png, depth/, camdata_left/) nor an MPI "
-                         "Sintel split (clean/SEQ/*.png); see README, 'Evaluation'")
-    if not found:
-        raise UsageError("no sequences to evaluate")
-    return found
-
-
-def _add(found: dict[str, Path], name: str, folder: Path) -> None:
-    if name in found:
-        raise UsageError(f"two sequences are named {name!r} ({found[name]} and {folder}); rename one")
-    found[name] = folder
-
-
-def _sintel_view(root: Path, seq: str, images: str, view: Path) -> Path:
-    """OUT/data/SEQ/{clean,depth,camdata_left,flow,occlusions,dynamic_mask} -> the split's SEQ folders."""
-    view.mkdir(parents=True, exist_ok=True)
-    links = {images: root / images / seq}
-    for sub in ("depth", "camdata_left", "flow", "occlusions"):
-        if (root / sub / seq).is_dir():
-            links[sub] = root / sub / seq
-    for sub in MASK_FOLDERS:
-        if (root / sub / seq).is_dir():
-            links["dynamic_mask"] = root / sub / seq
-            break
-    for name in ("depth", "camdata_left"):
-        if name not in links:
-            raise MissingInput(f"{root / name / seq}: missing; evaluation needs ground-truth depth and "
-                                    "cameras (the MPI Sintel depth training data)")
-    for name, target in links.items():
-        link = view / name
-        if link.is_symlink() or link.exists():
-            if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
-                continue
-            link.unlink() if link.is_symlink() else shutil.rmtree(link)
-        link.symlink_to(target.resolve(), target_is_directory=True)
-    return view
 
 
 # -- one (sequence, method) --------------------------------------------------------------------------
@@ -191,87 +110,6 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
         ws = prep
     return score_workspace(ws, folder, settings.scale if settings.cameras == "gt" else "median",
                            prior_only=METHODS[method] is None)
-
-
-def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_only: bool = False) -> dict:
-    """Metrics of a workspace's depth (or its prior, with ``prior_only``) against the sequence's truth."""
-    meta = json.loads((ws / "frames" / "frames.json").read_text())
-    names = [frame_name(i) for i in range(len(meta["frames"]))]
-    cams = load_json(ws / "cameras.json")
-    first, last = cams.extra.get("trim", [0, len(names)])
-    keep = list(range(first, last))
-    size = tuple(meta["size"])
-    if prior_only:
-        depth = np.stack([np.load(ws / "prior" / f"{names[i]}.npy") for i in keep])
-    else:
-        depth = np.stack([np.load(ws / "depth" / f"{names[i]}.npz")["depth"] for i in keep])
-    gt, dynamic = load_ground_truth(folder, meta, keep, size)
-    if scale == "calibration":
-        s = json.loads((ws / "scale.json").read_text())["scale"]
-        factor: float | str = 1.0 / s
-    elif scale == "median":
-        factor = "median"
-    else:
-        raise UsageError(f"--scale {scale}: use calibration or median")
-    result = evaluate_sequence(depth, gt, dynamic, scale=factor)
-    flows = ground_truth_flows(folder, meta, keep, size)
-    regions = {"full": np.ones_like(gt, bool)}
-    if dynamic is not None:
-        regions |= {"dynamic": dynamic, "static": ~dynamic}
-    temporal = temporal_error(depth, gt, flows, regions)
-    out = {}
-    for region in REGIONS:
-        out[region] = {k: result[region][k] for k in ("l1_rel", "log_rmse", "rmse", "delta1", "count")}
-        out[region]["temporal"] = temporal.get(region)
-    out["scale"] = result["scale"]
-    metrics_file = ws / "metrics.json"
-    if not prior_only and metrics_file.is_file():  # the run's own score of its scene flow (--cameras gt)
-        scene_flow = json.loads(metrics_file.read_text()).get("scene_flow")
-        if scene_flow:
-            out["scene_flow"] = scene_flow
-    out["field"] = field_metrics(depth * result["scale"], gt, dynamic, folder, meta, keep, size,
-                                 np.stack([cams.world_from_cam[i] for i in keep]))
-    return out
-
-
-def field_metrics(depth: np.ndarray, gt: np.ndarray, dynamic: np.ndarray | None, folder: Path, meta: dict,
-                  keep: list[int], size: tuple[int, int], world_from_cam: np.ndarray) -> dict:
-    """The literature's metrics (:mod:`dynadepth.metrics.field`) of depth already at the sequence's one scale:
-    Abs Rel and delta < 1.25 after a scale and shift in disparity per sequence, TAE along the data's exact
-    cameras and flow, and the cameras' ATE (Sim(3)) and RPE against the data's."""
-    a, b = fit_scale_shift_disparity(depth, gt)
-    aligned = align_scale_shift_disparity(depth, a, b)
-    regions = {"full": None} | ({"dynamic": dynamic, "static": ~dynamic} if dynamic is not None else {})
-    out: dict = {"ssi": {name: abs_rel_delta1(aligned, gt, mask) for name, mask in regions.items()},
-                 "ssi_fit": [a, b]}
-    sources = [meta["frames"][i]["source_index"] for i in keep]
-    stems = [Path(meta["frames"][i]["source_file"]).stem if meta["frames"][i].get("source_file")
-             else frame_name(s) for i, s in zip(keep, sources, strict=True)]
-    if not all((folder / "camdata_left" / f"{stem}.cam").is_file() for stem in stems):
-        return out
-    truth = load_sintel_cameras(folder, stems).resized(*size)
-    flows_source = GroundTruthFlow(folder, size, resize=True)
-    flows = {}
-    for k in range(len(keep) - 1):
-        if sources[k + 1] != sources[k] + 1:
-            continue
-        for x, y in ((k, k + 1), (k + 1, k)):
-            pair = flows_source.pair(sources[x], sources[y])
-            if pair is not None:
-                flows[(x, y)] = pair
-    out["tae"] = temporal_alignment_error(depth, truth.K, truth.world_from_cam, flows, dynamic)
-    out["cameras"] = {k: v for k, v in trajectory_errors(world_from_cam, truth.world_from_cam).items()
-                      if k in ("ate_rmse", "ate_fraction_of_path", "rpe_translation_rmse", "rpe_rotation_deg_rmse")}
-    return out
-
-
-def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]) -> list:
-    """Flow i -> i + 1 and visibility of the kept frames at the working size (prepare.flow.GroundTruthFlow:
-    a synthetic scene's exact flow, or a Sintel folder's .flo files resized); None for frames whose next
-    frame was not selected or that have no flow file."""
-    sources = [meta["frames"][i]["source_index"] for i in keep]
-    truth = GroundTruthFlow(folder, size, resize=True)
-    return [truth.pair(i, j) if j == i + 1 else None for i, j in itertools.pairwise(sources)]
 
 
 # -- the whole table -------------------------------------------------------------------------------
@@ -430,145 +268,3 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
-def mean_over_sequences(sequences: dict) -> dict:
-    """Each metric's mean over the sequences that have it (every sequence weighs the same)."""
-    ok = [m for m in sequences.values() if "error" not in m]
-    mean: dict = {}
-    for region in REGIONS:
-        mean[region] = {}
-        for metric in METRICS:
-            values = [m[region][metric] for m in ok if m.get(region, {}).get(metric) is not None]
-            mean[region][metric] = float(np.mean(values)) if values else None
-    return mean
-
-
-def _fmt(value) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "–"
-    return f"{value:.4f}" if abs(value) < 10 else f"{value:.3f}"
-
-
-def _row(metrics: dict) -> list[str]:
-    if "error" in metrics:
-        return [f"failed: {metrics['error'][:60]}"] + [""] * (len(REGIONS) * len(METRICS) - 1)
-    return [_fmt(metrics.get(r, {}).get(m)) for r in REGIONS for m in METRICS]
-
-
-SCENE_FLOW_GAPS = tuple(f"gap_{k}" for k in EXACT_SCENE_FLOW_GAPS)
-
-
-def _scene_flow_table(methods: dict, sequences: list[str]) -> list[str]:
-    """table.md's scene-flow section: each run's 3D end-point error against the exact scene flow (static
-    pixels, and moving pixels in scene units and relative to the true motion), where it was scored."""
-    rows = [[seq, name, *[_fmt(m["scene_flow"].get(g, {}).get(k)) for g in SCENE_FLOW_GAPS
-                          for k in ("static", "moving", "moving_relative")]]
-            for seq in sequences for name, v in methods.items()
-            if (m := v["sequences"].get(seq, {})).get("scene_flow")]
-    if not rows:
-        return []
-    header = ["sequence", "method"] + [f"{g.replace('_', ' ')} {k}" for g in SCENE_FLOW_GAPS
-                                       for k in ("static", "moving", "moving / true motion")]
-    return ["## Scene flow", "", "3D end-point error of S_{i->i+k} against the exact scene flow, in scene units "
-            "(static: |S| on static pixels; moving: |S - S_true| on moving pixels, and that over the mean true "
-            "motion: 1 = as large as the motion, what zero scene flow scores).", "",
-            "| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
-        ["| " + " | ".join(r) + " |" for r in rows] + [""]
-
-
-FIELD_COLUMNS = (
-    ("SSI Abs Rel Full", lambda m: m.get("field", {}).get("ssi", {}).get("full", {}).get("abs_rel")),
-    ("SSI Abs Rel Dynamic", lambda m: m.get("field", {}).get("ssi", {}).get("dynamic", {}).get("abs_rel")),
-    ("SSI Abs Rel Static", lambda m: m.get("field", {}).get("ssi", {}).get("static", {}).get("abs_rel")),
-    ("SSI δ<1.25", lambda m: m.get("field", {}).get("ssi", {}).get("full", {}).get("delta1")),
-    ("TAE", lambda m: m.get("field", {}).get("tae")),
-    ("EPE3D", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("epe3d")),
-    ("Acc3DS", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("acc3d_strict")),
-    ("Acc3DR", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("acc3d_relaxed")),
-    ("Outliers3D", lambda m: m.get("scene_flow", {}).get("gap_1", {}).get("outliers3d")),
-    ("ATE / path", lambda m: m.get("field", {}).get("cameras", {}).get("ate_fraction_of_path")),
-    ("RPE t", lambda m: m.get("field", {}).get("cameras", {}).get("rpe_translation_rmse")),
-    ("RPE r (deg)", lambda m: m.get("field", {}).get("cameras", {}).get("rpe_rotation_deg_rmse")),
-)
-"""table.md's columns of the literature's metrics: (header, the value of one sequence's result)."""
-
-
-def _field_table(methods: dict, sequences: list[str]) -> list[str]:
-    """table.md's section of the literature's metrics: each method's mean over the sequences, then each sequence."""
-    header = ["sequence", "method"] + [name for name, _ in FIELD_COLUMNS]
-    rows = []
-    for seq in ["mean", *sequences]:
-        for name, v in methods.items():
-            scored = [m for m in v["sequences"].values() if "error" not in m]
-            if seq == "mean":
-                cells = []
-                for _, get in FIELD_COLUMNS:
-                    values = [get(m) for m in scored if get(m) is not None]
-                    cells.append(_fmt(float(np.mean(values)) if values else None))
-            else:
-                metrics = v["sequences"].get(seq, {})
-                if "error" in metrics or not metrics:
-                    continue
-                cells = [_fmt(get(metrics)) for _, get in FIELD_COLUMNS]
-            rows.append([seq, name, *cells])
-    return ["## The field's metrics", "", "Depth after one scale and shift in disparity per sequence (SSI: Abs Rel, "
-            "δ<1.25); TAE: Abs Rel of each frame's depth moved into the next along the exact cameras and flow, both "
-            "ways, static pixels; scene flow S_{i->i+1} on moving pixels, in scene units (EPE3D; Acc3DS: error < 0.05 "
-            "or < 5%; Acc3DR: < 0.1 or < 10%; Outliers3D: > 0.3 or > 10%); cameras after a Sim(3) alignment (ATE as "
-            "a share of the path, RPE between neighbouring frames).", "",
-            "| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
-        ["| " + " | ".join(r) + " |" for r in rows] + [""]
-
-
-def write_tables(results: dict, out: Path) -> None:
-    """OUT/table.md (the mean, then each sequence), OUT/table.csv (one row per sequence|mean and method),
-    OUT/results.json."""
-    settings = results["settings"]
-    methods = results["methods"]
-    for method in methods.values():
-        method["sequences"] = {s: method["sequences"][s] for s in settings["sequences"] if s in method["sequences"]}
-        method["mean"] = mean_over_sequences(method["sequences"])
-        method["scored"] = sum("error" not in m for m in method["sequences"].values())
-    header = ["method"] + [f"{r.capitalize()} {LABELS[m]}" for r in REGIONS for m in METRICS]
-    lines = [f"# Depth accuracy ({len(settings['sequences'])} sequences)", "",
-             f"Input flow: **{settings['flow']}** (estimated by the flow stage); cameras: **{settings['cameras']}**; "
-             f"preset: **{settings['preset']}** {' '.join(settings['overrides'])}; "
-             f"one scale per sequence: **{settings['scale'] if settings['cameras'] == 'gt' else 'median'}**; "
-             "ground truth beyond 80 m excluded; Dynamic/Static from the motion masks. Lower is better except "
-             "δ<1.25. Temporal: mean |change of log depth along the ground-truth flow − true change| (README).", ""]
-
-    def table(rows: list[list[str]]) -> list[str]:
-        return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
-               ["| " + " | ".join(r) + " |" for r in rows] + [""]
-
-    count = {m: v["scored"] for m, v in methods.items()}
-    total = len(settings["sequences"])
-    lines += ["## Mean over sequences", ""]
-    lines += table([[name + ("" if count[name] == total else f" ({count[name]} of {total})"), *_row(v["mean"])]
-                    for name, v in methods.items()])
-    for seq in settings["sequences"]:
-        lines += [f"## {seq}", ""]
-        lines += table([[name, *_row(v["sequences"].get(seq, {"error": "not run"}))] for name, v in methods.items()])
-    lines += _scene_flow_table(methods, settings["sequences"])
-    lines += _field_table(methods, settings["sequences"])
-    atomic_write_bytes(out / "table.md", "\n".join(lines).encode())
-    rows = []
-    for name, v in methods.items():
-        for seq, metrics in [("mean", v["mean"]), *list(v["sequences"].items())]:
-            row = {"sequence": seq, "method": name, "error": metrics.get("error", "")}
-            for r in REGIONS:
-                for m in METRICS:
-                    row[f"{r}_{m}"] = "" if "error" in metrics else metrics.get(r, {}).get(m)
-            for gap in SCENE_FLOW_GAPS:
-                for key in ("static", "moving", "moving_relative"):
-                    row[f"scene_flow_{gap}_{key}"] = metrics.get("scene_flow", {}).get(gap, {}).get(key, "")
-            for label, get in FIELD_COLUMNS:
-                value = None if seq == "mean" or "error" in metrics else get(metrics)
-                row[label.lower().replace(" ", "_").replace("<", "lt").replace("(", "").replace(")", "")] = \
-                    "" if value is None else value
-            rows.append(row)
-    with open(out / "table.csv.tmp", "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["sequence", "method"])
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(out / "table.csv.tmp", out / "table.csv")
-    atomic_write_json(out / "results.json", results)
