@@ -9,6 +9,7 @@ stage runs after the cameras stage) and stops after ``--until``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -45,7 +46,7 @@ def resolve_options(options: RunOptions, source: Path) -> ResolvedOptions:
     """Every default filled in for this kind of input, checked before any stage runs."""
     kind = input_kind(source)
     sintel = kind == "sintel"
-    out = ResolvedOptions(**vars(options))
+    out = ResolvedOptions(**{f.name: getattr(options, f.name) for f in dataclasses.fields(RunOptions)})
     out.cameras = options.cameras or camera_sources.default_cameras(sintel)
     out.flow = options.flow or ("gt" if sintel else "dis")
     if options.prior is None:
@@ -59,9 +60,9 @@ def resolve_options(options: RunOptions, source: Path) -> ResolvedOptions:
     if options.until is not None and options.until not in STAGES:
         raise UsageError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
     if not sintel:
-        needs = [f"--cameras {out.cameras}"] * camera_sources.parse_cameras(out.cameras)[0].needs_sintel + [
-            f"--flow {out.flow}"] * flows.parse_flow(out.flow).kind.from_input + [
-            f"--prior {out.prior}"] * priors.parse_prior(out.prior)[0].needs_sintel
+        needs = ([f"--cameras {out.cameras}"] * out.camera_spec[0].needs_sintel
+                 + [f"--flow {out.flow}"] * out.flow_spec.kind.from_input
+                 + [f"--prior {out.prior}"] * out.prior_spec[0].needs_sintel)
         if needs:
             raise UsageError(f"{source}: {' and '.join(needs)} {'needs' if len(needs) == 1 else 'need'} a "
                              "Sintel-layout folder "
@@ -82,7 +83,7 @@ def _lens(options: ResolvedOptions) -> None:
     if distortion is not None and K is not None:
         options.selection.undistort = (K, distortion)
     elif options.intrinsics is None:
-        source, arg = camera_sources.parse_cameras(options.cameras)
+        source, arg = options.camera_spec
         lens = source.lens(arg)
         if lens is not None:
             log.info("cameras: %s has a %s camera with distortion %s: the frames are undistorted with it",

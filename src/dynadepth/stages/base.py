@@ -23,6 +23,8 @@ from dynadepth.config import TrainConfig
 from dynadepth.optimize.train_config import trained_config
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import priors
+from dynadepth.prepare.camera_sources import CameraSource, parse_cameras
+from dynadepth.prepare.flow_estimators import FlowSpec, parse_flow
 from dynadepth.prepare.frames import Selection, load_frames
 from dynadepth.prepare.workspace import CAMERAS_FILE, Workspace
 from dynadepth.runtime import resolve_device
@@ -67,6 +69,21 @@ class ResolvedOptions(RunOptions):
     cameras: str = ""
     flow: str = ""
     prior: str = ""
+
+    @cached_property
+    def camera_spec(self) -> tuple[CameraSource, str | None]:
+        """--cameras parsed once: its source and argument (prepare.camera_sources)."""
+        return parse_cameras(self.cameras)
+
+    @cached_property
+    def flow_spec(self) -> FlowSpec:
+        """--flow parsed once (prepare.flow_estimators)."""
+        return parse_flow(self.flow)
+
+    @cached_property
+    def prior_spec(self) -> tuple[priors.PriorKind, str | None]:
+        """--prior parsed once: its kind and argument (prepare.priors)."""
+        return priors.parse_prior(self.prior)
 
 
 @dataclass
@@ -129,7 +146,7 @@ class Run:
     @property
     def prior_after_cameras(self) -> bool:
         """The sfm prior densifies the cameras' points, so its stage runs after the cameras stage."""
-        return priors.parse_prior(self.options.prior)[0].after_cameras
+        return self.options.prior_spec[0].after_cameras
 
     @cached_property
     def K_hint(self) -> np.ndarray | None:

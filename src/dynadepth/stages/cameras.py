@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 
 from dynadepth.prepare import cameras as cam_io
-from dynadepth.prepare.camera_sources import CameraContext, parse_cameras
+from dynadepth.prepare.camera_sources import CameraContext
 from dynadepth.prepare.workspace import RAW_CAMERAS_FILE
 from dynadepth.stages.base import Run, Stage
 
@@ -16,14 +16,14 @@ log = logging.getLogger(__name__)
 
 def settings(run: Run) -> dict:
     options = run.options
-    source, arg = parse_cameras(options.cameras)
+    source, arg = options.camera_spec
     return {"cameras": options.cameras, "intrinsics": options.intrinsics} | source.settings(
         arg, options.refine_cameras)
 
 
 def after(run: Run) -> tuple[str, ...]:
     """A source that reads the prior (SfM's mask refinement) comes after it, unless the prior comes after it."""
-    reads_prior = not run.prior_after_cameras and parse_cameras(run.options.cameras)[0].reads_prior
+    reads_prior = not run.prior_after_cameras and run.options.camera_spec[0].reads_prior
     return ("frames", "masks") + (("prior",) if reads_prior else ())
 
 
@@ -36,7 +36,7 @@ def context(run: Run) -> CameraContext:
 
 def compute(run: Run) -> None:
     names = run.names
-    source, arg = parse_cameras(run.options.cameras)
+    source, arg = run.options.camera_spec
     cams = source.compute(arg, context(run))
     registered = int(cams.registered.sum())
     first, last = cam_io.registered_range(cams)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from dynadepth.prepare import flow as flow_io
-from dynadepth.prepare.flow_estimators import parse_flow, refinement
+from dynadepth.prepare.flow_estimators import refinement
 from dynadepth.prepare.flow_truth import ground_truth_flow
 from dynadepth.prepare.workspace import content_digest
 from dynadepth.stages.base import Run, Stage
@@ -13,7 +13,7 @@ from dynadepth.stages.base import Run, Stage
 
 def settings(run: Run) -> dict:
     options = run.options
-    spec = parse_flow(options.flow)
+    spec = options.flow_spec
     out = {"estimator": options.flow, "gaps": list(run.gaps)} | spec.kind.settings(spec.arg, options.flow_size)
     if spec.arg and Path(spec.arg).is_file():  # other weights under the same name are noticed
         out["weights"] = content_digest(Path(spec.arg))
@@ -23,7 +23,7 @@ def settings(run: Run) -> dict:
 
 
 def compute(run: Run) -> None:
-    if parse_flow(run.options.flow).kind.from_input:
+    if run.options.flow_spec.kind.from_input:
         ground_truth_flow(run.source, run.ws.path("flow"), run.sources, run.gaps, run.frames.shape[1:3])
     else:
         flow_io.compute_flow(run.frames, run.ws.path("flow"), run.options.flow, run.gaps, run.device,

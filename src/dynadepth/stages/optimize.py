@@ -26,7 +26,6 @@ from dynadepth.optimize.depth_models import build_depth_model
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import Trainer
-from dynadepth.prepare.camera_sources import parse_cameras
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
 
@@ -48,7 +47,7 @@ def compute(run: Run) -> None:
     depth_blend = Blend(blend_weights(ranges, clip.frames, ramp), log_space=True)
     flow_weights = blend_weights(ranges, clip.frames, ramp, provides=lambda k, i: i + 1 in ranges[k])
     flow_blend = Blend(flow_weights, log_space=False)
-    scoring = clip.gt_depth is not None and parse_cameras(options.cameras)[0].exact and options.score_scene_flow
+    scoring = clip.gt_depth is not None and options.camera_spec[0].exact and options.score_scene_flow
     flow_scores = None
     if scoring and options.gt is not None:
         scale = json.loads(ws.path("scale.json").read_text())["scale"]

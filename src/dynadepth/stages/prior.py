@@ -20,7 +20,7 @@ def _context(run: Run, frames: bool = True) -> priors.PriorContext:
 
 def settings(run: Run) -> dict:
     options = run.options
-    kind, arg = priors.parse_prior(options.prior)
+    kind, arg = options.prior_spec
     return {"spec": options.prior, "kind": options.prior_kind or "depth"} | kind.settings(arg, _context(run, False))
 
 
@@ -29,7 +29,7 @@ def after(run: Run) -> tuple[str, ...]:
 
 
 def compute(run: Run) -> None:
-    kind, arg = priors.parse_prior(run.options.prior)
+    kind, arg = run.options.prior_spec
     relative = kind.compute(arg, _context(run))
     atomic_write_json(run.ws.path("prior", priors.PRIOR_INFO), {"spec": run.options.prior, "relative": relative})
 
