@@ -174,5 +174,6 @@ def test_a_camera_source_is_added_with_one_registry_entry(room_folder, tmp_path,
                      "cameras"]) == 0
         cams = load_json(ws / "sfm" / "cameras_raw.json")
         assert len(cams) == 12 and np.allclose(cams.K[:, 0, 0], focal) and np.allclose(cams.world_from_cam, np.eye(4))
+        assert cams.extra["masks"] == "masks"  # no SfM pass refined the masks stage's
         record = json.loads((ws / "stages.json").read_text())["cameras"]
         assert record["settings"]["focal"] == focal and record["finished"]

@@ -40,3 +40,23 @@ def test_user_masks_are_matched_by_name_and_resized(tmp_path):
     assert masks.shape == (2, 10, 20)
     assert masks[0, :, 5:10].all() and not masks[0, :, 10:].any()
     assert masks[1, :, 10:15].all()
+
+
+def test_the_final_masks_are_the_ones_the_cameras_record(tmp_path):
+    """The cameras name the masks they were made with; a workspace whose cameras name none (made by an earlier
+    version) falls back to the refined masks where they exist."""
+    import json
+
+    from dynadepth.prepare.cameras import Cameras
+    from dynadepth.prepare.masks import MASKS_KEY, final_masks, write_masks
+
+    names = ["frame_0001", "frame_0002"]
+    write_masks(tmp_path / "masks", names, np.zeros((2, 6, 8), bool))
+    write_masks(tmp_path / "sfm" / "masks", names, np.ones((2, 6, 8), bool))
+    cams = Cameras(np.repeat(np.eye(3)[None], 2, axis=0), np.repeat(np.eye(4)[None], 2, axis=0), names, 8, 6)
+    for recorded, moving in (("masks", False), ("sfm/masks", True), (None, True)):
+        cams.extra = {} if recorded is None else {MASKS_KEY: recorded}
+        cams.save(tmp_path / "cameras.json")
+        assert json.loads((tmp_path / "cameras.json").read_text()).get(MASKS_KEY) == recorded
+        masks = final_masks(tmp_path, names)
+        assert masks is not None and bool(masks.all()) is moving and bool(masks.any()) is moving, recorded

@@ -12,6 +12,7 @@ content out of SfM's features and, with ``--static-mask``, feed L_static.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from dynadepth.io.errors import FormatError, MissingInput
 from dynadepth.io.flow_files import require_flow
 from dynadepth.io.images import MASK_SUFFIXES, read_mask, read_user_mask, write_image
 from dynadepth.prepare.flow import vector_length
+from dynadepth.prepare.workspace import cameras_path
 
 log = logging.getLogger(__name__)
 
@@ -269,13 +271,29 @@ def read_masks(folder: Path, names: list[str]) -> np.ndarray:
     return np.stack([read_mask(folder / f"{n}.png") for n in names])
 
 
+MASKS_KEY = "masks"
+"""The key of the cameras' JSON that names the folder of the masks they were made with (relative to WS)."""
+
+
 def final_masks(root: Path, names: list[str]) -> np.ndarray | None:
-    """A workspace's moving-region masks as training used them: the refined masks (after SfM) when they
-    exist, else the masks stage's; None when neither covers every name."""
-    for folder in (root / "sfm" / "masks", root / "masks"):
+    """A workspace's moving-region masks as the cameras and the training used them: the folder the cameras
+    record (WS/sfm/masks where SfM's second pass refined the masks stage's, else WS/masks); for a workspace
+    whose cameras record none, the refined masks where they exist, else the masks stage's. None when the
+    folder does not cover every name."""
+    recorded = _recorded_masks(root)
+    for folder in [root / recorded] if recorded else [root / "sfm" / "masks", root / "masks"]:
         if folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names):
             return read_masks(folder, names)
     return None
+
+
+def _recorded_masks(root: Path) -> str | None:
+    path = cameras_path(root)
+    try:
+        value = json.loads(path.read_text()).get(MASKS_KEY) if path.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, str) and ".." not in Path(value).parts else None
 
 
 OVERLAY_FILE = "overlay.png"

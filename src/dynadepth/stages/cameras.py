@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 
 from dynadepth.prepare import cameras as cam_io
+from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare.camera_sources import CameraContext
 from dynadepth.prepare.workspace import RAW_CAMERAS_FILE
 from dynadepth.stages.base import Run, Stage
@@ -43,7 +44,9 @@ def compute(run: Run) -> None:
     if first > 0 or last < len(names):
         log.warning("cameras: frames %s-%s are not registered at the ends of the clip and are trimmed",
                     ", ".join(names[:first]) or "-", ", ".join(names[last:]) or "-")
-    cams.extra = {"trim": [first, last], "registered_count": registered} | (
+    refined = run.ws.path("sfm", "masks")  # SfM's second pass sharpened the masks stage's: the run's masks from here on
+    masks = "sfm/masks" if refined.is_dir() and all((refined / f"{n}.png").is_file() for n in names) else "masks"
+    cams.extra = {"trim": [first, last], "registered_count": registered, mask_io.MASKS_KEY: masks} | (
         {"camera_motion": cams.extra["camera_motion"]} if "camera_motion" in cams.extra else {})
     cams.names = list(names)
     cams.save(run.ws.path(RAW_CAMERAS_FILE))
