@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dynadepth.io.errors import FormatError
-from dynadepth.pipeline import RunOptions
+from dynadepth.io.flow_files import load_flow, pair_path
 from dynadepth.prepare.flow import (
     SCALE_CHECK_RANGE,
     DISRefiner,
@@ -14,12 +14,11 @@ from dynadepth.prepare.flow import (
     compute_flow,
     consistency,
     frame_pairs,
-    load_flow,
-    pair_path,
     save_pair,
 )
 from dynadepth.prepare.flow_estimators import DISFlow, RAFTFlow, make_estimator, refinement
 from dynadepth.stages import flow as flow_stage
+from dynadepth.stages.base import ResolvedOptions
 
 
 def test_dis_flow_matches_the_exact_flow(room_video_clip, seed):
@@ -93,7 +92,7 @@ def test_learned_flows_are_refined_by_default_and_the_choice_is_part_of_the_flow
         refinement("raft", "bogus")
 
     def settings(**options):
-        return flow_stage.settings(SimpleNamespace(options=RunOptions(**options), gaps=(1, 2)))
+        return flow_stage.settings(SimpleNamespace(options=ResolvedOptions(**options), gaps=(1, 2)))
 
     assert "refine" not in settings(flow="dis")  # DIS workspaces keep their fingerprints
     assert settings(flow="raft")["refine"] == "dis"

@@ -101,7 +101,7 @@ def field_metrics(depth: np.ndarray, gt: np.ndarray, dynamic: np.ndarray | None,
 
 
 def ground_truth_flows(folder: Path, meta: dict, keep: list[int], size: tuple[int, int]) -> list:
-    """Flow i -> i + 1 and visibility of the kept frames at the working size (prepare.flow.GroundTruthFlow:
+    """Flow i -> i + 1 and visibility of the kept frames at the working size (prepare.flow_truth.GroundTruthFlow:
     a synthetic scene's exact flow, or a Sintel folder's .flo files resized); None for frames whose next
     frame was not selected or that have no flow file."""
     sources = [meta["frames"][i]["source_index"] for i in keep]
