@@ -135,7 +135,7 @@ def _run_locked(source: Path, ws: Workspace, config: TrainConfig, preset: str, r
         return {}
     if state.metrics is not None:
         return state.metrics
-    metrics_path = ws.path("metrics.json")  # the optimize stage was up to date
+    metrics_path = ws.metrics_file  # the optimize stage was up to date
     return json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
 
 

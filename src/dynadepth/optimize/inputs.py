@@ -209,7 +209,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     not valid: the logo is not the scene), the motion masks L_static trusts and, with ``gt`` (a
     Sintel-layout folder), the ground truth to score against. Frames, priors and flow are read lazily
     into caches of the budgets given."""
-    meta = json.loads(ws.path("frames", "frames.json").read_text())
+    meta = json.loads((ws.frames_dir / "frames.json").read_text())
     names = [record["name"] for record in meta["frames"]]
     height, width = meta["size"]
     cams = cam_io.load_json(ws.path("cameras.json"))
@@ -218,12 +218,12 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
         keep = keep[frames.start:frames.stop]
     kept_names = [names[i] for i in keep]
     prior_folder = priors.starting_prior_folder(ws.root, kept_names)
-    for path in (ws.path("frames", f"{kept_names[0]}.png"), prior_folder / f"{kept_names[0]}.npy"):
+    for path in ((ws.frames_dir / f"{kept_names[0]}.png"), prior_folder / f"{kept_names[0]}.npy"):
         if not path.is_file():
             raise MissingInput(f"{path}: missing; rerun the pipeline with --force {path.parent.name}")
 
     def image(n: int) -> Tensor:
-        pixels = np.array(read_image(ws.path("frames", f"{kept_names[n]}.png")))  # a writable copy
+        pixels = np.array(read_image(ws.frames_dir / f"{kept_names[n]}.png"))  # a writable copy
         return torch.from_numpy(pixels).permute(2, 0, 1).float() / 255.0
 
     def prior(n: int) -> Tensor:
@@ -231,7 +231,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
 
     overlay = mask_io.read_overlay(ws.root)
     overlay = overlay if overlay is not None and overlay.any() else None
-    folder = ws.path("flow")
+    folder = ws.flow_dir
 
     def pair(a: int, b: int) -> tuple[Tensor, Tensor]:
         flow, valid = flow_files.load_flow(folder, keep[a], keep[b])  # type: ignore[misc]

@@ -125,23 +125,23 @@ def _computed(arg: str | None, ctx: CameraContext) -> cam_io.Cameras:
     adjusted (prepare/sfm.py: refit_sfm); then the poses refined with the flow's
     tracks (prepare/refine.py). Rotating or static cameras: prepare/rotation.py (no SfM)."""
     ws, names, size, gaps, K_hint = ctx.ws, ctx.names, ctx.size, ctx.gaps, ctx.K_hint
-    masks = mask_io.read_masks(ws.path("masks"), names)
-    motion = camera_motion_record(ws.path("masks"))["camera_motion"]
+    masks = mask_io.read_masks(ws.masks_dir, names)
+    motion = camera_motion_record(ws.masks_dir)["camera_motion"]
     if motion["kind"] != "translating":
         return _rotation_cameras(ctx, masks, motion)
     focal = None
     if K_hint is None:
-        K_guess = self_calibrated(ws.path("flow"), names, size, gaps, masks)
+        K_guess = self_calibrated(ws.flow_dir, names, size, gaps, masks)
         focal = None if K_guess is None else float(K_guess[0, 0])
-    cams = run_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, focal=focal,
+    cams = run_sfm(ws.frames_dir, names, masks, ws.sfm_dir, size, K=K_hint, focal=focal,
                    threads=colmap_threads(), parallel=colmap_workers())
     if not ctx.masks_given:
         masks = _refine_masks(ctx, masks, cams)
         log.info("sfm: second pass with the refined masks, from the first pass's poses")
-        cams = refit_sfm(ws.path("frames"), names, masks, ws.path("sfm"), size, K=K_hint, threads=colmap_threads(),
+        cams = refit_sfm(ws.frames_dir, names, masks, ws.sfm_dir, size, K=K_hint, threads=colmap_threads(),
                          parallel=colmap_workers())
     if ctx.refine:
-        cams = refine_cameras(ws.path("sfm"), names, ws.path("flow"), masks, gaps, K_hint is None, cams)
+        cams = refine_cameras(ws.sfm_dir, names, ws.flow_dir, masks, gaps, K_hint is None, cams)
     cams.extra["camera_motion"] = motion
     return cams
 
@@ -155,7 +155,7 @@ def _rotation_cameras(ctx: CameraContext, masks: np.ndarray, motion: dict) -> ca
                          "--prior onnx:FILE), or --camera-motion translating if the camera does travel")
     log.info("cameras: a %s camera: focal length and rotations from the flow's homographies, no SfM", motion["kind"])
     prior = priors.load_prior(ctx.ws, ctx.names, aligned=False)
-    cams, record = rotation_cameras(ctx.ws.path("flow"), ctx.names, ctx.size, masks, ctx.gaps, motion["kind"],
+    cams, record = rotation_cameras(ctx.ws.flow_dir, ctx.names, ctx.size, masks, ctx.gaps, motion["kind"],
                                     ctx.K_hint, prior)
     cams.extra["camera_motion"] = motion | {"fit": record}
     return cams
@@ -166,7 +166,7 @@ def _refine_masks(ctx: CameraContext, masks: np.ndarray, cams: cam_io.Cameras) -
     ws, names = ctx.ws, ctx.names
     prior = None if ctx.prior_after_cameras else priors.load_prior(ws, names, aligned=False)
     poses = list(zip(cams.K, cams.world_from_cam, strict=True))
-    refined = mask_io.motion_masks(ws.path("flow"), len(names), ctx.size, ctx.gaps, prior=prior, K=cams.K[0],
+    refined = mask_io.motion_masks(ws.flow_dir, len(names), ctx.size, ctx.gaps, prior=prior, K=cams.K[0],
                                    cameras=poses)
     overlay = mask_io.read_overlay(ws.root)
     if overlay is not None:
@@ -179,7 +179,7 @@ def _refine_masks(ctx: CameraContext, masks: np.ndarray, cams: cam_io.Cameras) -
     else:
         log.info("masks refined with the first poses: %.1f%% moving (was %.1f%%)", 100 * refined.mean(),
                  100 * masks.mean())
-    mask_io.write_masks(ws.path("sfm", "masks"), names, refined)
+    mask_io.write_masks((ws.sfm_dir / "masks"), names, refined)
     return refined
 
 

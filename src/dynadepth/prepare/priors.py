@@ -410,14 +410,14 @@ PRIOR_INFO = "prior.json"
 
 
 def prior_is_relative(ws: Workspace) -> bool:
-    path = ws.path("prior", PRIOR_INFO)
+    path = (ws.prior_dir / PRIOR_INFO)
     return bool(json.loads(path.read_text()).get("relative")) if path.is_file() else False
 
 
 def load_prior(ws: Workspace, names: list[str], aligned: bool = True) -> np.ndarray:
     """The prior the training starts from: WS/prior_aligned/ when the scale stage aligned it in scale and
     shift (``aligned``), else WS/prior/."""
-    folder = starting_prior_folder(ws.root, names) if aligned else ws.path("prior")
+    folder = starting_prior_folder(ws.root, names) if aligned else ws.prior_dir
     return np.stack([np.load(folder / f"{n}.npy") for n in names])
 
 

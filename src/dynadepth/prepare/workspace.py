@@ -370,6 +370,61 @@ class Workspace:
         return changed
 
     @property
+    def frames_dir(self) -> Path:
+        """WS/frames."""
+        return self.root / "frames"
+
+    @property
+    def flow_dir(self) -> Path:
+        """WS/flow."""
+        return self.root / "flow"
+
+    @property
+    def sfm_dir(self) -> Path:
+        """WS/sfm."""
+        return self.root / "sfm"
+
+    @property
+    def masks_dir(self) -> Path:
+        """WS/masks."""
+        return self.root / "masks"
+
+    @property
+    def prior_dir(self) -> Path:
+        """WS/prior."""
+        return self.root / "prior"
+
+    @property
+    def aligned_prior_dir(self) -> Path:
+        """WS/prior_aligned."""
+        return self.root / "prior_aligned"
+
+    @property
+    def scene_flow_dir(self) -> Path:
+        """WS/scene_flow."""
+        return self.root / "scene_flow"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        """WS/checkpoints."""
+        return self.root / "checkpoints"
+
+    @property
+    def scale_file(self) -> Path:
+        """WS/scale.json."""
+        return self.root / "scale.json"
+
+    @property
+    def metrics_file(self) -> Path:
+        """WS/metrics.json."""
+        return self.root / "metrics.json"
+
+    @property
+    def runtime_file(self) -> Path:
+        """WS/runtime.json."""
+        return self.root / "runtime.json"
+
+    @property
     def cameras(self) -> Path:
         """:func:`cameras_path`: the newest cameras."""
         return cameras_path(self.root)

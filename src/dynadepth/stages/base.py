@@ -103,11 +103,11 @@ class Run:
     @cached_property
     def meta(self) -> dict:
         """WS/frames/frames.json."""
-        return json.loads(self.ws.path("frames", "frames.json").read_text())
+        return json.loads((self.ws.frames_dir / "frames.json").read_text())
 
     @cached_property
     def _frames(self) -> tuple[np.ndarray, list[str]]:
-        return load_frames(self.ws.path("frames"))
+        return load_frames(self.ws.frames_dir)
 
     @property
     def frames(self) -> np.ndarray:

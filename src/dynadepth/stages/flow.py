@@ -24,9 +24,9 @@ def settings(run: Run) -> dict:
 
 def compute(run: Run) -> None:
     if run.options.flow_spec.kind.from_input:
-        ground_truth_flow(run.source, run.ws.path("flow"), run.sources, run.gaps, run.frames.shape[1:3])
+        ground_truth_flow(run.source, run.ws.flow_dir, run.sources, run.gaps, run.frames.shape[1:3])
     else:
-        flow_io.compute_flow(run.frames, run.ws.path("flow"), run.options.flow, run.gaps, run.device,
+        flow_io.compute_flow(run.frames, run.ws.flow_dir, run.options.flow, run.gaps, run.device,
                              run.options.flow_size, run.options.flow_refine)
 
 

@@ -15,7 +15,7 @@ def settings(run: Run) -> dict:
 
 
 def compute(run: Run) -> None:
-    extract_frames(run.source, run.ws.path("frames"), run.options.selection)
+    extract_frames(run.source, run.ws.frames_dir, run.options.selection)
 
 
 STAGE = Stage("frames", settings, after=lambda run: (), compute=compute,

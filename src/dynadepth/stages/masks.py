@@ -39,7 +39,7 @@ def after(run: Run) -> tuple[str, ...]:
 
 def compute(run: Run) -> None:
     options, ws, names, gaps = run.options, run.ws, run.names, run.gaps
-    size, flow = run.size, ws.path("flow")
+    size, flow = run.size, ws.flow_dir
     if options.overlay_mask == "none":
         overlay, overlay_record = np.zeros(size, bool), {"method": "none", "fraction": 0.0}
     elif options.overlay_mask == "auto":
@@ -67,9 +67,9 @@ def compute(run: Run) -> None:
             masks = mask_io.motion_masks(flow, len(names), size, gaps, prior=prior, K=K)
     moving = float(masks.mean())
     masks |= overlay
-    mask_io.write_masks(ws.path("masks"), names, masks)
-    write_image(ws.path("masks", mask_io.OVERLAY_FILE), overlay.astype(np.uint8) * 255)
-    atomic_write_json(ws.path("masks", camera_motion.RECORD_FILE), {"camera_motion": motion, "overlay": overlay_record})
+    mask_io.write_masks(ws.masks_dir, names, masks)
+    write_image((ws.masks_dir / mask_io.OVERLAY_FILE), overlay.astype(np.uint8) * 255)
+    atomic_write_json((ws.masks_dir / camera_motion.RECORD_FILE), {"camera_motion": motion, "overlay": overlay_record})
     log.info("masks: %.1f%% of pixels marked moving, %.2f%% overlay", 100 * moving, 100 * overlay.mean())
 
 

@@ -50,7 +50,7 @@ def compute(run: Run) -> None:
     scoring = clip.gt_depth is not None and options.camera_spec[0].exact and options.score_scene_flow
     flow_scores = None
     if scoring and options.gt is not None:
-        scale = json.loads(ws.path("scale.json").read_text())["scale"]
+        scale = json.loads(ws.scale_file.read_text())["scale"]
         flow_scores = SceneFlowScores(Path(options.gt), run.meta, clip, ranges, ramp, scale)
     depth = np.empty((clip.frames, *clip.size), np.float32)
     history: list[dict] = []
@@ -66,7 +66,7 @@ def compute(run: Run) -> None:
         depth_model = build_depth_model(inputs, config, ws.root, options.prior, f"prior_network{suffix}.pt",
                                         onnx_options, first_frame=frames.start)
         trainer = Trainer(inputs, config, depth_model=depth_model)
-        checkpoint = ws.path("checkpoints", "last.pt" if single else f"segment{suffix}.pt")
+        checkpoint = (ws.checkpoints_dir / ("last.pt" if single else f"segment{suffix}.pt"))
         if run.require_checkpoint and k == 0 and not checkpoint.is_file():
             raise MissingInput(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
         if checkpoint.is_file():
@@ -82,7 +82,7 @@ def compute(run: Run) -> None:
                             aside.name)
         if not runtime:
             runtime = {"machine": machine_info(trainer.device), "precision": trainer.precision.to_dict()}
-            atomic_write_json(ws.path("runtime.json"), runtime)
+            atomic_write_json(ws.runtime_file, runtime)
         if not single:
             log.info("optimize: segment %d of %d, frames %d-%d", k + 1, len(ranges), frames.start, frames.stop - 1)
         trainer.train(checkpoint=checkpoint)
@@ -95,7 +95,7 @@ def compute(run: Run) -> None:
         for j, value in enumerate(trainer.iter_scene_flow(segment_depth)):
             blended = flow_blend.add(k, frames.start + j, value)
             if blended is not None:
-                save_npz(ws.path("scene_flow", f"{clip.names[frames.start + j]}.npz"), scene_flow=blended)
+                save_npz((ws.scene_flow_dir / f"{clip.names[frames.start + j]}.npz"), scene_flow=blended)
         if flow_scores is not None:
             flow_scores.add(k, trainer, segment_depth)
         del trainer, inputs, segment_depth  # before the next segment's: one segment's caches in memory at a time
@@ -109,7 +109,7 @@ def compute(run: Run) -> None:
         metrics |= {"seconds": time.perf_counter() - run.start, "stage_seconds": ws.seconds(), "preset": run.preset,
                     "config": config.to_dict(), "flow": options.flow, "cameras": options.cameras,
                     "prior": options.prior, "segments": [[r.start, r.stop] for r in ranges]} | runtime
-        atomic_write_json(ws.path("metrics.json"), metrics)
+        atomic_write_json(ws.metrics_file, metrics)
     run.metrics = metrics
 
 

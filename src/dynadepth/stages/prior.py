@@ -14,7 +14,7 @@ def _context(run: Run, frames: bool = True) -> priors.PriorContext:
     options = run.options
     return priors.PriorContext(run.frames if frames else None, run.names if frames else [],
                                run.sources if frames else [], run.size if frames else (0, 0),
-                               run.device if frames else "cpu", run.ws.path("prior"), run.ws.root, run.source,
+                               run.device if frames else "cpu", run.ws.prior_dir, run.ws.root, run.source,
                                options.prior_kind, options.prior_size, options.prior_normalize)
 
 
@@ -31,7 +31,7 @@ def after(run: Run) -> tuple[str, ...]:
 def compute(run: Run) -> None:
     kind, arg = run.options.prior_spec
     relative = kind.compute(arg, _context(run))
-    atomic_write_json(run.ws.path("prior", priors.PRIOR_INFO), {"spec": run.options.prior, "relative": relative})
+    atomic_write_json((run.ws.prior_dir / priors.PRIOR_INFO), {"spec": run.options.prior, "relative": relative})
 
 
 STAGE = Stage("prior", settings, after, compute, version=2)

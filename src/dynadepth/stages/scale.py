@@ -44,24 +44,24 @@ def compute(run: Run) -> None:
         if shift:
             log.warning("scale: a %s camera gives no parallax to align a relative prior's shift with; its "
                         "depth is used as the network gave it (up to one scale for the clip)", kind)
-        atomic_write_json(ws.path("scale.json"), {"scale": 1.0, "points": f"none: a {kind} camera, whose "
+        atomic_write_json(ws.scale_file, {"scale": 1.0, "points": f"none: a {kind} camera, whose "
                           "translation was fitted with the prior's depth held", "frames_used": 0})
         cams.save(ws.path(CAMERAS_FILE))
         return
     prior = priors.load_prior(ws, names, aligned=False)
     moving = mask_io.final_masks(ws.root, names)
-    sparse_dir = ws.path("sfm", "sparse")
+    sparse_dir = (ws.sfm_dir / "sparse")
     if cams.source == "sfm" and sparse_dir.is_dir():
         sparse = [read_sparse_depth(sparse_dir, n) if cams.registered[i] else None for i, n in enumerate(names)]
         origin = "SfM points"
     else:
-        sparse = triangulated_points(ws.path("flow"), cams, moving)
+        sparse = triangulated_points(ws.flow_dir, cams, moving)
         origin = "static pixels triangulated from the flow"
     alignment_record = None
     if shift:
         prior, alignment_record = align_disparity(prior, sparse, moving)
         for name, depth in zip(names, prior, strict=True):
-            save_npy(ws.path("prior_aligned", f"{name}.npy"), depth)
+            save_npy((ws.aligned_prior_dir / f"{name}.npy"), depth)
     result: dict[str, Any]
     try:
         result = calibrate(prior, sparse, moving) | {"points": origin}
@@ -78,13 +78,13 @@ def compute(run: Run) -> None:
     if alignment_record is not None:
         result["alignment"] = {"method": "scale and shift of each frame's disparity", "per_frame": alignment_record}
     cams.scaled(result["scale"]).save(ws.path(CAMERAS_FILE))
-    atomic_write_json(ws.path("scale.json"), result)
+    atomic_write_json(ws.scale_file, result)
 
 
 def _camera_class(ws: Workspace, cams: cam_io.Cameras) -> str:
     """What the camera does: the cameras' own record, else the masks stage's classification of the flow."""
     kind = cams.extra.get("camera_motion", {}).get("kind")
-    return kind or camera_motion_record(ws.path("masks"))["camera_motion"].get("kind") or "translating"
+    return kind or camera_motion_record(ws.masks_dir)["camera_motion"].get("kind") or "translating"
 
 
 STAGE = Stage("scale", settings, after=lambda run: ("cameras", "prior", "flow"), compute=compute,
