@@ -201,7 +201,8 @@ def _plain_reference(trainer, start):
             uv, z = project(points + flow3d, data.K[j], data.world_from_cam[j])
             target = grid + data.flows[(i, j)]
             depth_j, inside = backward_warp(depth[j][None, None], target[None])
-            valid = data.valid[(i, j)] & inside[0]
+            # a point carried onto or behind camera j's plane has no finite loss: not scored (as in the trainer)
+            valid = data.valid[(i, j)] & inside[0] & (z > trainer.near)
             sums["flow_2d"] += float((uv - target).abs().sum(-1)[valid].sum())
             r = trainer.normalizer.radius
             if cfg.losses.disparity_form == "log":  # scale-free form, in units of the disparity at the median depth
