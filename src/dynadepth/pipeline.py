@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 def stage_order(options: ResolvedOptions) -> list[Stage]:
     """The stages in the order they run."""
-    if options.prior == "sfm":  # it densifies the cameras' sparse points
+    if options.prior_spec[0].after_cameras:  # the sfm prior densifies the cameras' sparse points
         return [frames.STAGE, flow.STAGE, masks.STAGE, cameras.STAGE, prior.STAGE, scale.STAGE, optimize.STAGE]
     return [frames.STAGE, flow.STAGE, prior.STAGE, masks.STAGE, cameras.STAGE, scale.STAGE, optimize.STAGE]
 
@@ -65,8 +65,7 @@ def resolve_options(options: RunOptions, source: Path) -> ResolvedOptions:
                  + [f"--prior {out.prior}"] * out.prior_spec[0].needs_sintel)
         if needs:
             raise UsageError(f"{source}: {' and '.join(needs)} {'needs' if len(needs) == 1 else 'need'} a "
-                             "Sintel-layout folder "
-                             "(with clean/ and camdata_left/, as `dynadepth synth` writes)")
+                             "Sintel-layout folder (with clean/ and camdata_left/, as `dynadepth synth` writes)")
     if out.until != "frames":  # nothing is computed for a flow or prior that cannot run
         flows.check_available(out.flow)
         flows.refinement(out.flow, out.flow_refine)

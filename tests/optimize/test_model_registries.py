@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from dynadepth.cli import main
+from dynadepth.config import make_config
 from dynadepth.model import motion
 from dynadepth.optimize import depth_models
 
@@ -37,11 +38,16 @@ class _ScaledPrior(nn.Module):
         return prior * torch.exp(self.log_scale[frame_indices]).view(-1, 1, 1, 1)
 
 
-def test_a_motion_model_is_added_with_one_registry_entry(room_folder, tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(motion.MOTION_MODELS, "drift", _Drift)
+def _run_help(capsys) -> str:
+    """`dynadepth run --help`, its whitespace folded."""
     with pytest.raises(SystemExit):
         main(["run", "--help"])
-    assert "drift: a constant drift" in " ".join(capsys.readouterr().out.split())
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_a_motion_model_is_added_with_one_registry_entry(room_folder, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(motion.MOTION_MODELS, "drift", _Drift)
+    assert "drift: a constant drift" in _run_help(capsys)
     ws = tmp_path / "ws"
     assert main(["run", str(room_folder), "-o", str(ws), "--motion", "drift", "--preset", "smoke"]) == 0
     flow = np.load(ws / "scene_flow" / "frame_0003.npz")["scene_flow"]
@@ -49,8 +55,6 @@ def test_a_motion_model_is_added_with_one_registry_entry(room_folder, tmp_path, 
     record = json.loads((ws / "stages.json").read_text())["optimize"]["settings"]["config"]
     assert record["motion"] == "drift"
     steps = len(json.loads((ws / "loss_curves.json").read_text()))
-    from dynadepth.config import make_config
-
     config = make_config("smoke", motion="drift").for_clip(12)
     assert steps == config.total_steps(False) < config.total_steps(True)  # no warm-up without parameters
 
@@ -59,9 +63,7 @@ def test_a_depth_model_is_added_with_one_registry_entry(room_folder, tmp_path, m
     kind = depth_models.DepthModelKind("scaled", "the prior times a factor per frame",
                                        lambda ctx: _ScaledPrior(ctx.inputs.frames))
     monkeypatch.setitem(depth_models.DEPTH_MODELS, "scaled", kind)
-    with pytest.raises(SystemExit):
-        main(["run", "--help"])
-    assert "scaled: the prior times a factor per frame" in " ".join(capsys.readouterr().out.split())
+    assert "scaled: the prior times a factor per frame" in _run_help(capsys)
     ws = tmp_path / "ws"
     assert main(["run", str(room_folder), "-o", str(ws), "--depth-model", "scaled", "--preset", "smoke"]) == 0
     start = ws / "prior_aligned" if (ws / "prior_aligned").is_dir() else ws / "prior"

@@ -218,7 +218,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
         keep = keep[frames.start:frames.stop]
     kept_names = [names[i] for i in keep]
     prior_folder = priors.starting_prior_folder(ws.root, kept_names)
-    for path in ((ws.frames_dir / f"{kept_names[0]}.png"), prior_folder / f"{kept_names[0]}.npy"):
+    for path in (ws.frames_dir / f"{kept_names[0]}.png", prior_folder / f"{kept_names[0]}.npy"):
         if not path.is_file():
             raise MissingInput(f"{path}: missing; rerun the pipeline with --force {path.parent.name}")
 

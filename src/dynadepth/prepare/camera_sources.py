@@ -88,10 +88,6 @@ def register_camera_source(source: CameraSource) -> CameraSource:
     return source
 
 
-def camera_choices() -> str:
-    return " | ".join(s.syntax for s in CAMERA_SOURCES.values())
-
-
 def camera_help() -> str:
     """The --cameras choices with what each is, for the CLI's help."""
     return "; ".join(f"{s.syntax}: {s.help}" for s in CAMERA_SOURCES.values())
@@ -179,7 +175,7 @@ def _refine_masks(ctx: CameraContext, masks: np.ndarray, cams: cam_io.Cameras) -
     else:
         log.info("masks refined with the first poses: %.1f%% moving (was %.1f%%)", 100 * refined.mean(),
                  100 * masks.mean())
-    mask_io.write_masks((ws.sfm_dir / "masks"), names, refined)
+    mask_io.write_masks(ws.sfm_dir / "masks", names, refined)
     return refined
 
 

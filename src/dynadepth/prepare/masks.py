@@ -282,9 +282,14 @@ def final_masks(root: Path, names: list[str]) -> np.ndarray | None:
     folder does not cover every name."""
     recorded = _recorded_masks(root)
     for folder in [root / recorded] if recorded else [root / "sfm" / "masks", root / "masks"]:
-        if folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names):
+        if covers(folder, names):
             return read_masks(folder, names)
     return None
+
+
+def covers(folder: Path, names: list[str]) -> bool:
+    """Whether ``folder`` holds a mask for every frame name."""
+    return folder.is_dir() and all((folder / f"{n}.png").is_file() for n in names)
 
 
 def _recorded_masks(root: Path) -> str | None:

@@ -410,7 +410,7 @@ PRIOR_INFO = "prior.json"
 
 
 def prior_is_relative(ws: Workspace) -> bool:
-    path = (ws.prior_dir / PRIOR_INFO)
+    path = ws.prior_dir / PRIOR_INFO
     return bool(json.loads(path.read_text()).get("relative")) if path.is_file() else False
 
 

@@ -244,6 +244,17 @@ def fingerprint(obj: object) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+class _Named:
+    """A named path of the workspace, WS/``rel`` (read-only)."""
+
+    def __init__(self, rel: str) -> None:
+        self.rel = rel
+        self.__doc__ = f"WS/{rel}."
+
+    def __get__(self, ws: Workspace, owner: type | None = None) -> Path:
+        return ws.root / self.rel
+
+
 class Workspace:
     """Paths of one workspace and the record of its stages."""
 
@@ -369,65 +380,18 @@ class Workspace:
                 changed.append(rel)
         return changed
 
-    @property
-    def frames_dir(self) -> Path:
-        """WS/frames."""
-        return self.root / "frames"
-
-    @property
-    def flow_dir(self) -> Path:
-        """WS/flow."""
-        return self.root / "flow"
-
-    @property
-    def sfm_dir(self) -> Path:
-        """WS/sfm."""
-        return self.root / "sfm"
-
-    @property
-    def masks_dir(self) -> Path:
-        """WS/masks."""
-        return self.root / "masks"
-
-    @property
-    def prior_dir(self) -> Path:
-        """WS/prior."""
-        return self.root / "prior"
-
-    @property
-    def aligned_prior_dir(self) -> Path:
-        """WS/prior_aligned."""
-        return self.root / "prior_aligned"
-
-    @property
-    def scene_flow_dir(self) -> Path:
-        """WS/scene_flow."""
-        return self.root / "scene_flow"
-
-    @property
-    def checkpoints_dir(self) -> Path:
-        """WS/checkpoints."""
-        return self.root / "checkpoints"
-
-    @property
-    def scale_file(self) -> Path:
-        """WS/scale.json."""
-        return self.root / "scale.json"
-
-    @property
-    def metrics_file(self) -> Path:
-        """WS/metrics.json."""
-        return self.root / "metrics.json"
-
-    @property
-    def runtime_file(self) -> Path:
-        """WS/runtime.json."""
-        return self.root / "runtime.json"
-
-    @property
-    def cameras(self) -> Path:
-        """:func:`cameras_path`: the newest cameras."""
-        return cameras_path(self.root)
+    # named paths of the workspace (what the stages write; OUTPUTS lists each stage's)
+    frames_dir = _Named("frames")
+    flow_dir = _Named("flow")
+    sfm_dir = _Named("sfm")
+    masks_dir = _Named("masks")
+    prior_dir = _Named("prior")
+    aligned_prior_dir = _Named("prior_aligned")
+    scene_flow_dir = _Named("scene_flow")
+    checkpoints_dir = _Named("checkpoints")
+    scale_file = _Named("scale.json")
+    metrics_file = _Named("metrics.json")
+    runtime_file = _Named("runtime.json")
 
     def clear(self, name: str) -> None:
         """Remove what stage ``name`` wrote."""

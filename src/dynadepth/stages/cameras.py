@@ -45,7 +45,7 @@ def compute(run: Run) -> None:
         log.warning("cameras: frames %s-%s are not registered at the ends of the clip and are trimmed",
                     ", ".join(names[:first]) or "-", ", ".join(names[last:]) or "-")
     refined = (run.ws.sfm_dir / "masks")  # SfM's second pass sharpened the masks stage's: the run's masks from here on
-    masks = "sfm/masks" if refined.is_dir() and all((refined / f"{n}.png").is_file() for n in names) else "masks"
+    masks = "sfm/masks" if mask_io.covers(refined, names) else "masks"
     cams.extra = {"trim": [first, last], "registered_count": registered, mask_io.MASKS_KEY: masks} | (
         {"camera_motion": cams.extra["camera_motion"]} if "camera_motion" in cams.extra else {})
     cams.names = list(names)

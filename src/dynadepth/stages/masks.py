@@ -68,8 +68,8 @@ def compute(run: Run) -> None:
     moving = float(masks.mean())
     masks |= overlay
     mask_io.write_masks(ws.masks_dir, names, masks)
-    write_image((ws.masks_dir / mask_io.OVERLAY_FILE), overlay.astype(np.uint8) * 255)
-    atomic_write_json((ws.masks_dir / camera_motion.RECORD_FILE), {"camera_motion": motion, "overlay": overlay_record})
+    write_image(ws.masks_dir / mask_io.OVERLAY_FILE, overlay.astype(np.uint8) * 255)
+    atomic_write_json(ws.masks_dir / camera_motion.RECORD_FILE, {"camera_motion": motion, "overlay": overlay_record})
     log.info("masks: %.1f%% of pixels marked moving, %.2f%% overlay", 100 * moving, 100 * overlay.mean())
 
 

@@ -66,7 +66,7 @@ def compute(run: Run) -> None:
         depth_model = build_depth_model(inputs, config, ws.root, options.prior, f"prior_network{suffix}.pt",
                                         onnx_options, first_frame=frames.start)
         trainer = Trainer(inputs, config, depth_model=depth_model)
-        checkpoint = (ws.checkpoints_dir / ("last.pt" if single else f"segment{suffix}.pt"))
+        checkpoint = ws.checkpoints_dir / ("last.pt" if single else f"segment{suffix}.pt")
         if run.require_checkpoint and k == 0 and not checkpoint.is_file():
             raise MissingInput(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
         if checkpoint.is_file():
@@ -95,7 +95,7 @@ def compute(run: Run) -> None:
         for j, value in enumerate(trainer.iter_scene_flow(segment_depth)):
             blended = flow_blend.add(k, frames.start + j, value)
             if blended is not None:
-                save_npz((ws.scene_flow_dir / f"{clip.names[frames.start + j]}.npz"), scene_flow=blended)
+                save_npz(ws.scene_flow_dir / f"{clip.names[frames.start + j]}.npz", scene_flow=blended)
         if flow_scores is not None:
             flow_scores.add(k, trainer, segment_depth)
         del trainer, inputs, segment_depth  # before the next segment's: one segment's caches in memory at a time

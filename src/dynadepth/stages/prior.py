@@ -31,7 +31,7 @@ def after(run: Run) -> tuple[str, ...]:
 def compute(run: Run) -> None:
     kind, arg = run.options.prior_spec
     relative = kind.compute(arg, _context(run))
-    atomic_write_json((run.ws.prior_dir / priors.PRIOR_INFO), {"spec": run.options.prior, "relative": relative})
+    atomic_write_json(run.ws.prior_dir / priors.PRIOR_INFO, {"spec": run.options.prior, "relative": relative})
 
 
 STAGE = Stage("prior", settings, after, compute, version=2)

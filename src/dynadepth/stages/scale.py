@@ -50,7 +50,7 @@ def compute(run: Run) -> None:
         return
     prior = priors.load_prior(ws, names, aligned=False)
     moving = mask_io.final_masks(ws.root, names)
-    sparse_dir = (ws.sfm_dir / "sparse")
+    sparse_dir = ws.sfm_dir / "sparse"
     if cams.source == "sfm" and sparse_dir.is_dir():
         sparse = [read_sparse_depth(sparse_dir, n) if cams.registered[i] else None for i, n in enumerate(names)]
         origin = "SfM points"
@@ -61,7 +61,7 @@ def compute(run: Run) -> None:
     if shift:
         prior, alignment_record = align_disparity(prior, sparse, moving)
         for name, depth in zip(names, prior, strict=True):
-            save_npy((ws.aligned_prior_dir / f"{name}.npy"), depth)
+            save_npy(ws.aligned_prior_dir / f"{name}.npy", depth)
     result: dict[str, Any]
     try:
         result = calibrate(prior, sparse, moving) | {"points": origin}
