@@ -11,6 +11,7 @@ from dynadepth.cli import main
 from dynadepth.config import make_config
 from dynadepth.model import motion
 from dynadepth.optimize import depth_models
+from dynadepth.optimize.trainer import Trainer
 
 
 class _Drift(motion.MotionModel):
@@ -25,6 +26,20 @@ class _Drift(motion.MotionModel):
 
     def step(self, points, t):
         return torch.tensor(self.STEP, dtype=points.dtype, device=points.device).expand_as(points).clone()
+
+
+class _Halfway(motion.MotionModel):
+    """Half of the analytic baseline's scene flow: a model that reads its scene flow off the input flow."""
+
+    name = "halfway"
+    help = "half the flow's scene flow"
+    reads_flow = True
+
+    def scene_flow(self, points, i, j, target_points):
+        return 0.5 * (target_points - points)
+
+    def step(self, points, t):
+        return None
 
 
 class _ScaledPrior(nn.Module):
@@ -80,3 +95,22 @@ def test_unknown_models_stop_the_run_before_any_stage(room_folder, tmp_path, cap
     assert main(["run", str(room_folder), "-o", str(ws), "--set", "depth_model=unet"]) == 2
     assert "depth model 'unet': use residual or finetune" in capsys.readouterr().err
     assert not (ws / "frames").exists()
+
+
+def test_a_model_reading_the_flow_gives_its_own_scene_flow(room_folder, clip_inputs, monkeypatch):
+    """The trainer hands a flow-reading model the flow targets' points and uses what it returns, in
+    L_prior's second step and in the dense scene flow: half the analytic model's scene flow gives half
+    its L_prior and half its dense scene flow (the trainer computed the analytic formula itself before)."""
+    monkeypatch.setitem(motion.MOTION_MODELS, "halfway", _Halfway)
+    inputs = clip_inputs(room_folder, (1, 2))
+    trainers = {name: Trainer(inputs, make_config("smoke", motion=name, gaps=(1, 2), window=5, pixels=0))
+                for name in ("analytic", "halfway")}
+    with torch.no_grad():
+        prior = {name: float(t.window_losses(0, train_depth=False, beta=1.0)["prior"])
+                 for name, t in trainers.items()}
+    assert prior["analytic"] > 1e-4
+    assert prior["halfway"] == pytest.approx(0.5 * prior["analytic"], rel=1e-5)
+    depth = trainers["analytic"].predict_depth()
+    flows = {name: np.stack(list(t.iter_scene_flow(depth))) for name, t in trainers.items()}
+    assert np.abs(flows["analytic"]).max() > 1e-3
+    np.testing.assert_allclose(flows["halfway"], 0.5 * flows["analytic"], rtol=1e-5, atol=1e-7)

@@ -44,8 +44,9 @@ class MotionModel(nn.Module, ABC):
     learned: bool = False
     """True when the model has parameters that the training fits (the MLP)."""
     reads_flow: bool = False
-    """True when the scene flow is read off the input flow and the depths (the analytic baseline): its
-    L_prior second step then comes from the flow too, and it has no dense scene flow of its own."""
+    """True when the scene flow is read off the input flow and the depths (the analytic baseline): the
+    trainer then calls :meth:`scene_flow` with the flow targets' points for L_prior's second step and for
+    the dense output too (where :meth:`step` gives None), so the model alone says what it does with them."""
 
     @abstractmethod
     def scene_flow(self, points: Tensor, i: int, j: int, target_points: Tensor) -> Tensor:

@@ -220,7 +220,7 @@ class Objective:
             flow3d = win.steps[k - 1][sel_t]
         else:
             target_points = unproject_points(target_uv, depth_j, K_j, pose_j)  # X_j(p_ij(x))
-            # analytic and static motion depend only on the points, not on the frame indices
+            # a model without an unrolling is a function of the points (and, reading the flow, of the targets')
             flow3d = self.motion.scene_flow(points, win.anchors[0], win.anchors[0] + k, target_points)
         projected, z = project(points + flow3d, K_j, pose_j)
         valid = valid & (z > self.near)  # on (or behind) the camera plane: no finite loss to score
@@ -263,7 +263,7 @@ class Objective:
                 nxt = win.steps[1][sel] - win.steps[0][sel]
                 ok = torch.ones(len(sel), dtype=torch.bool, device=self.device)
             else:
-                nxt, ok = self._analytic_next(win, pairs)
+                nxt, ok = self._flow_next(win, pairs)
             if nxt is not None and ok.any():
                 per_pixel = losses.constant_velocity_per_pixel(now, nxt, radius)[ok]
                 sums["prior"] = sums["prior"] + per_pixel.sum()
@@ -275,8 +275,10 @@ class Objective:
             sums["static"] = sums["static"] + (losses.static_per_pixel(now, radius) * mask).sum()
             counts["static"] = counts["static"] + mask.sum()
 
-    def _analytic_next(self, win: Window, pairs: Pairs):
-        """Analytic S_{i+1->i+2} at p_{i->i+1}(x), where frames i+1 and i+2 and their flow exist."""
+    def _flow_next(self, win: Window, pairs: Pairs):
+        """S_{i+1->i+2} at p_{i->i+1}(x) from a model that reads its scene flow off the input flow
+        (``reads_flow``): frame i+1's points there and frame i+2's at the flow's next target, where
+        frames i+1 and i+2 and their flow exist; (None, ok) for any other model."""
         data, anchors, local = self.inputs, win.anchors, win.local
         ok = torch.tensor([anchors[n] + 2 in local and (anchors[n] + 1, anchors[n] + 2) in data.flows
                            for n in pairs.sel], device=self.device)
@@ -295,5 +297,5 @@ class Objective:
             d2, _ = sample_map(win.depth[local[a + 2]], uv2)
             x1 = unproject_points(uv1, d1[:, 0], data.K[a + 1], data.world_from_cam[a + 1])
             x2 = unproject_points(uv2, d2[:, 0], data.K[a + 2], data.world_from_cam[a + 2])
-            rows.append(x2 - x1)
+            rows.append(self.motion.scene_flow(x1, a + 1, a + 2, x2))
         return torch.stack(rows), ok

@@ -263,8 +263,8 @@ class Trainer(Objective):
     @torch.no_grad()
     def predict_scene_flow_over(self, depth: np.ndarray, i: int, k: int) -> np.ndarray | None:
         """(H, W, 3) S_{i->i+k} in world units: frame i's points carried k steps by the scene-flow MLP
-        (X_i, then X + G(X, i), X + G(X, i + 1), ...), zero for the static model, None for the analytic
-        baseline (its scene flow exists only between frames joined by flow)."""
+        (X_i, then X + G(X, i), X + G(X, i + 1), ...), zero for the static model, None for a model that
+        reads its scene flow off the input flow (it exists only between frames joined by flow)."""
         data = self.inputs
         points = unproject(torch.from_numpy(depth[i]).to(self.device), data.K[i], data.world_from_cam[i])
         points = points.reshape(-1, 3)
@@ -288,8 +288,9 @@ class Trainer(Objective):
             flow3d = self.motion.step(points, float(i))
             if flow3d is None and (i, i + 1) not in data.flows:
                 flow3d = torch.zeros_like(points)
-            elif flow3d is None:  # the analytic baseline: read off the flow and the next frame's depth
+            elif flow3d is None:  # a model reading the flow: frame i + 1's points at the flow's targets
                 target_uv = self.grid + data.flows[(i, i + 1)].reshape(-1, 2)
                 d_next, _ = sample_map(torch.from_numpy(depth[i + 1]).to(self.device)[None], target_uv)
-                flow3d = unproject_points(target_uv, d_next[:, 0], data.K[i + 1], data.world_from_cam[i + 1]) - points
+                target = unproject_points(target_uv, d_next[:, 0], data.K[i + 1], data.world_from_cam[i + 1])
+                flow3d = self.motion.scene_flow(points, i, i + 1, target)
             yield flow3d.reshape(height, width, 3).float().cpu().numpy()
