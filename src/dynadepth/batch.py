@@ -20,7 +20,7 @@ from dynadepth.engine import Task, run_tasks, start, stop
 from dynadepth.io.atomic import atomic_write_bytes, atomic_write_json
 from dynadepth.io.errors import FormatError, MissingInput, UsageError
 from dynadepth.prepare.frames import IMAGE_SUFFIXES, sintel_frames_dir
-from dynadepth.prepare.workspace import cameras_path
+from dynadepth.prepare.workspace import WorkspaceLayout
 
 log = logging.getLogger(__name__)
 
@@ -85,13 +85,14 @@ def workspace_names(clips: list[Path]) -> list[str]:
 def summarize(ws: Path) -> dict:
     """Frames, registered cameras and stage seconds of a workspace (what it has so far)."""
     out: dict = {}
-    frames = ws / "frames" / "frames.json"
+    layout = WorkspaceLayout(ws)
+    frames = layout.frames_file
     if frames.is_file():
         out["frames"] = len(json.loads(frames.read_text())["frames"])
-    cameras = cameras_path(ws)
+    cameras = layout.cameras_file
     if cameras.is_file():
         out["registered"] = sum(bool(f.get("registered", True)) for f in json.loads(cameras.read_text())["frames"])
-    stages = ws / "stages.json"
+    stages = layout.stages_file
     if stages.is_file():
         out["stage_seconds"] = {k: v.get("seconds") for k, v in json.loads(stages.read_text()).items()
                                 if v.get("seconds") is not None}

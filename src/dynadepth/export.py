@@ -34,7 +34,7 @@ from dynadepth.io.formats import write_exr, write_ply
 from dynadepth.io.images import read_image, write_png16
 from dynadepth.prepare.cameras import export as export_cameras
 from dynadepth.prepare.cameras import load_json
-from dynadepth.prepare.workspace import CAMERAS_FILE, cameras_path
+from dynadepth.prepare.workspace import WorkspaceLayout
 
 log = logging.getLogger(__name__)
 
@@ -55,21 +55,22 @@ class Results:
 
 def load_results(ws: str | Path) -> Results:
     ws = Path(ws)
-    depth_dir = ws / "depth"
+    layout = WorkspaceLayout(ws)
+    depth_dir = layout.depth_dir
     if not depth_dir.is_dir() or not any(depth_dir.glob("*.npz")):
         raise MissingInput(f"{depth_dir}: no depth yet; finish `dynadepth run INPUT -o {ws}` first")
     names = sorted(p.stem for p in depth_dir.glob("*.npz"))
-    cams = load_json(ws / CAMERAS_FILE)
+    cams = load_json(layout.scaled_cameras_file)
     index = {n: i for i, n in enumerate(cams.names)}
     missing = [n for n in names if n not in index]
     if missing:
-        raise UsageError(f"{ws / CAMERAS_FILE}: no camera for {', '.join(missing[:5])}; rerun the workspace")
+        raise UsageError(f"{layout.scaled_cameras_file}: no camera for {', '.join(missing[:5])}; rerun the workspace")
     keep = [index[n] for n in names]
     depth = np.stack([np.load(depth_dir / f"{n}.npz")["depth"] for n in names]).astype(np.float32)
-    images = np.stack([read_image(ws / "frames" / f"{n}.png") for n in names])
+    images = np.stack([read_image(layout.frames_dir / f"{n}.png") for n in names])
     if images.dtype != np.uint8:
         images = np.rint(np.clip(images, 0, 1) * 255).astype(np.uint8)
-    flows = [ws / "scene_flow" / f"{n}.npz" for n in names[:-1]]
+    flows = [layout.scene_flow_dir / f"{n}.npz" for n in names[:-1]]
     scene_flow = np.stack([np.load(p)["scene_flow"] for p in flows]) if flows and all(p.is_file() for p in flows) \
         else None
     return Results(names, images, depth, cams.K[keep], cams.world_from_cam[keep], scene_flow)
@@ -223,18 +224,19 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
 
 
 def _export_cameras(ws: Path, fmt: str, out: str | Path | None) -> Path:
-    path = cameras_path(ws)
+    layout = WorkspaceLayout(ws)
+    path = layout.cameras_file
     if not path.is_file():
         raise MissingInput(f"{path}: no cameras yet; run `dynadepth run INPUT -o {ws} --until cameras` (or "
                            "`--until scale` for cameras in the depth's units)")
-    if path.name != CAMERAS_FILE:
+    if path != layout.scaled_cameras_file:
         log.warning("export: %s holds the cameras stage's cameras, in their own units (SfM's scale): the scale "
                     "stage brings them to the depth's units (`--until scale`)", path)
     cams = load_json(path)
     default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[fmt]
     target = Path(out) if out else ws / "export" / default
     times = None
-    frames_json = ws / "frames" / "frames.json"
+    frames_json = layout.frames_file
     if frames_json.is_file():
         times = [r["time"] for r in json.loads(frames_json.read_text())["frames"]][: len(cams)]
     return export_cameras(cams, fmt, target, times)

@@ -10,7 +10,7 @@ import pytest
 
 from dynadepth.cli import main
 from dynadepth.io.atomic import atomic_path, atomic_write_json, save_npz
-from dynadepth.prepare.workspace import Workspace
+from dynadepth.prepare.workspace import OUTPUTS, Workspace, WorkspaceLayout, _Named
 
 
 def _run(ws: Workspace, name: str, settings: dict, after=(), log=None) -> bool:
@@ -191,3 +191,17 @@ def test_cameras_exported_after_the_cameras_stage_and_after_the_scale_stage(room
     np.testing.assert_allclose(scaled.world_from_cam[:, :3, :3], raw.world_from_cam[:, :3, :3], atol=1e-9)
     stages = json.loads((ws / "stages.json").read_text())
     assert "cameras.json" in stages["scale"]["outputs"] and "cameras.json" not in stages["cameras"]["outputs"]
+
+
+def test_every_named_path_of_the_layout_has_exactly_one_writing_stage(tmp_path):
+    """Each named path lies under what one stage lists as its outputs (so a stage that starts over clears
+    it and its digest is verified), but the record of the stages itself; naming the layout touches nothing."""
+    named = {name: value.rel for name, value in vars(WorkspaceLayout).items() if isinstance(value, _Named)}
+    assert {"frames_dir", "depth_dir", "scale_file", "runtime_file", "stages_file"} <= set(named)
+    for name, rel in named.items():
+        writers = [stage for stage, outputs in OUTPUTS.items()
+                   if any(rel == out or rel.startswith(out + "/") for out in outputs)]
+        assert len(writers) == (0 if name == "stages_file" else 1), (name, rel, writers)
+    layout = WorkspaceLayout(tmp_path / "ws")
+    assert layout.depth_dir == tmp_path / "ws" / "depth" and layout.cameras_file == tmp_path / "ws" / "cameras.json"
+    assert not (tmp_path / "ws").exists()

@@ -38,7 +38,7 @@ from dynadepth.io.errors import UsageError
 from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.frames import Selection
-from dynadepth.prepare.workspace import fingerprint, share_preprocessing
+from dynadepth.prepare.workspace import WorkspaceLayout, fingerprint, share_preprocessing
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +93,8 @@ def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
 
 
 def _prep_fingerprints(ws: Path) -> dict:
-    record = json.loads((ws / "stages.json").read_text()) if (ws / "stages.json").is_file() else {}
+    stages = WorkspaceLayout(ws).stages_file
+    record = json.loads(stages.read_text()) if stages.is_file() else {}
     return {k: v.get("fingerprint") for k, v in record.items() if k != "optimize"}
 
 

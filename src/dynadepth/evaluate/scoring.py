@@ -24,25 +24,27 @@ from dynadepth.metrics.temporal import temporal_error
 from dynadepth.optimize.inputs import load_ground_truth
 from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
 from dynadepth.prepare.flow_truth import GroundTruthFlow
+from dynadepth.prepare.workspace import WorkspaceLayout
 
 log = logging.getLogger(__name__)
 
 
 def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_only: bool = False) -> dict:
     """Metrics of a workspace's depth (or its prior, with ``prior_only``) against the sequence's truth."""
-    meta = json.loads((ws / "frames" / "frames.json").read_text())
+    layout = WorkspaceLayout(ws)
+    meta = json.loads(layout.frames_file.read_text())
     names = [frame_name(i) for i in range(len(meta["frames"]))]
-    cams = load_json(ws / "cameras.json")
+    cams = load_json(layout.scaled_cameras_file)
     first, last = cams.extra.get("trim", [0, len(names)])
     keep = list(range(first, last))
     size = tuple(meta["size"])
     if prior_only:
-        depth = np.stack([np.load(ws / "prior" / f"{names[i]}.npy") for i in keep])
+        depth = np.stack([np.load(layout.prior_dir / f"{names[i]}.npy") for i in keep])
     else:
-        depth = np.stack([np.load(ws / "depth" / f"{names[i]}.npz")["depth"] for i in keep])
+        depth = np.stack([np.load(layout.depth_dir / f"{names[i]}.npz")["depth"] for i in keep])
     gt, dynamic = load_ground_truth(folder, meta, keep, size)
     if scale == "calibration":
-        s = json.loads((ws / "scale.json").read_text())["scale"]
+        s = json.loads(layout.scale_file.read_text())["scale"]
         factor: float | str = 1.0 / s
     elif scale == "median":
         factor = "median"
@@ -59,7 +61,7 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
         out[region] = {k: result[region][k] for k in ("l1_rel", "log_rmse", "rmse", "delta1", "count")}
         out[region]["temporal"] = temporal.get(region)
     out["scale"] = result["scale"]
-    metrics_file = ws / "metrics.json"
+    metrics_file = layout.metrics_file
     if not prior_only and metrics_file.is_file():  # the run's own score of its scene flow (--cameras gt)
         scene_flow = json.loads(metrics_file.read_text()).get("scene_flow")
         if scene_flow:

@@ -212,7 +212,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     meta = json.loads((ws.frames_dir / "frames.json").read_text())
     names = [record["name"] for record in meta["frames"]]
     height, width = meta["size"]
-    cams = cam_io.load_json(ws.path("cameras.json"))
+    cams = cam_io.load_json(ws.scaled_cameras_file)
     keep = list(trained_range(cams))
     if frames is not None:
         keep = keep[frames.start:frames.stop]

@@ -40,7 +40,7 @@ from dynadepth.model.onnx_torch import convert
 from dynadepth.model.pretrained import hf_cache, hf_depth_models, load_network
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.sfm.sparse import read_sparse_depth
-from dynadepth.prepare.workspace import Workspace, content_digest
+from dynadepth.prepare.workspace import Workspace, WorkspaceLayout, content_digest
 from dynadepth.progress import Progress
 
 log = logging.getLogger(__name__)
@@ -452,7 +452,7 @@ def _folder(arg: str | None, ctx: PriorContext) -> bool:
 
 
 def _sfm(arg: str | None, ctx: PriorContext) -> bool:
-    sfm = ctx.root / "sfm"
+    sfm = WorkspaceLayout(ctx.root).sfm_dir
     if not (sfm / "sparse").is_dir():
         raise UsageError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
     # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)

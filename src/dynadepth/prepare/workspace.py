@@ -23,6 +23,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import overload
 
 from dynadepth.io.atomic import atomic_write_json, file_mode, is_temporary
 from dynadepth.io.errors import DynadepthError, UsageError
@@ -36,7 +37,7 @@ STAGES = ("frames", "flow", "prior", "masks", "cameras", "scale", "optimize")
 OUTPUTS = {"frames": ["frames"], "flow": ["flow"], "masks": ["masks"], "cameras": ["sfm"],
            "prior": ["prior"], "scale": ["scale.json", "cameras.json", "prior_aligned"],
            "optimize": ["checkpoints", "depth", "scene_flow", "disparity", "preview", "loss_curves.json",
-                        "metrics.json"]}
+                        "metrics.json", "runtime.json"]}
 """What each stage writes, relative to the workspace (removed when the stage starts over): each file has one
 writer."""
 
@@ -251,20 +252,59 @@ class _Named:
         self.rel = rel
         self.__doc__ = f"WS/{rel}."
 
-    def __get__(self, ws: Workspace, owner: type | None = None) -> Path:
-        return ws.root / self.rel
+    @overload
+    def __get__(self, ws: None, owner: type | None = None) -> _Named: ...
+
+    @overload
+    def __get__(self, ws: WorkspaceLayout, owner: type | None = None) -> Path: ...
+
+    def __get__(self, ws: WorkspaceLayout | None, owner: type | None = None) -> Path | _Named:
+        return self if ws is None else ws.root / self.rel
 
 
-class Workspace:
+class WorkspaceLayout:
+    """The named paths of a workspace folder, WS/..., without touching it: what the stages write (OUTPUTS
+    lists each stage's) and what readers of a finished workspace (export, viz, the report, eval) open."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    frames_dir = _Named("frames")
+    frames_file = _Named("frames/frames.json")
+    flow_dir = _Named("flow")
+    sfm_dir = _Named("sfm")
+    masks_dir = _Named("masks")
+    prior_dir = _Named("prior")
+    aligned_prior_dir = _Named("prior_aligned")
+    depth_dir = _Named("depth")
+    disparity_dir = _Named("disparity")
+    preview_dir = _Named("preview")
+    scene_flow_dir = _Named("scene_flow")
+    checkpoints_dir = _Named("checkpoints")
+    scale_file = _Named("scale.json")
+    metrics_file = _Named("metrics.json")
+    runtime_file = _Named("runtime.json")
+    loss_curves_file = _Named("loss_curves.json")
+    stages_file = _Named("stages.json")
+    scaled_cameras_file = _Named(CAMERAS_FILE)
+    raw_cameras_file = _Named(RAW_CAMERAS_FILE)
+
+    @property
+    def cameras_file(self) -> Path:
+        """The newest cameras (:func:`cameras_path`)."""
+        return cameras_path(self.root)
+
+
+class Workspace(WorkspaceLayout):
     """Paths of one workspace and the record of its stages."""
 
     def __init__(self, root: str | Path, force: str | None = None) -> None:
-        self.root = Path(root)
+        super().__init__(root)
         self.root.mkdir(parents=True, exist_ok=True)
         if force is not None and force not in STAGES:
             raise UsageError(f"--force {force}: unknown stage; stages: {', '.join(STAGES)}")
         self.force_from = STAGES.index(force) if force else len(STAGES)
-        self.record_path = self.root / "stages.json"
+        self.record_path = self.stages_file
         self.record: dict[str, dict] = {}
         if self.record_path.is_file():
             try:
@@ -379,19 +419,6 @@ class Workspace:
             if not path.is_file() or file_digest(path) != digest:
                 changed.append(rel)
         return changed
-
-    # named paths of the workspace (what the stages write; OUTPUTS lists each stage's)
-    frames_dir = _Named("frames")
-    flow_dir = _Named("flow")
-    sfm_dir = _Named("sfm")
-    masks_dir = _Named("masks")
-    prior_dir = _Named("prior")
-    aligned_prior_dir = _Named("prior_aligned")
-    scene_flow_dir = _Named("scene_flow")
-    checkpoints_dir = _Named("checkpoints")
-    scale_file = _Named("scale.json")
-    metrics_file = _Named("metrics.json")
-    runtime_file = _Named("runtime.json")
 
     def clear(self, name: str) -> None:
         """Remove what stage ``name`` wrote."""

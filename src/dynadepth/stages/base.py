@@ -26,7 +26,7 @@ from dynadepth.prepare import priors
 from dynadepth.prepare.camera_sources import CameraSource, parse_cameras
 from dynadepth.prepare.flow_estimators import FlowSpec, parse_flow
 from dynadepth.prepare.frames import Selection, load_frames
-from dynadepth.prepare.workspace import CAMERAS_FILE, Workspace
+from dynadepth.prepare.workspace import Workspace
 from dynadepth.runtime import resolve_device
 
 log = logging.getLogger(__name__)
@@ -141,7 +141,7 @@ class Run:
     def train_config(self) -> TrainConfig:
         """The config the optimize stage fingerprints and trains with: ``config`` resolved for the cameras and
         the clip's length (:func:`dynadepth.optimize.train_config.trained_config`); read once the cameras exist."""
-        return trained_config(self.config, cam_io.load_json(self.ws.path(CAMERAS_FILE)), self.options.fields_set)
+        return trained_config(self.config, cam_io.load_json(self.ws.scaled_cameras_file), self.options.fields_set)
 
     @property
     def prior_after_cameras(self) -> bool:

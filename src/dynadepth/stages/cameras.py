@@ -10,7 +10,6 @@ import logging
 from dynadepth.prepare import cameras as cam_io
 from dynadepth.prepare import masks as mask_io
 from dynadepth.prepare.camera_sources import CameraContext
-from dynadepth.prepare.workspace import RAW_CAMERAS_FILE
 from dynadepth.stages.base import Run, Stage
 
 log = logging.getLogger(__name__)
@@ -49,7 +48,7 @@ def compute(run: Run) -> None:
     cams.extra = {"trim": [first, last], "registered_count": registered, mask_io.MASKS_KEY: masks} | (
         {"camera_motion": cams.extra["camera_motion"]} if "camera_motion" in cams.extra else {})
     cams.names = list(names)
-    cams.save(run.ws.path(RAW_CAMERAS_FILE))
+    cams.save(run.ws.raw_cameras_file)
 
 
 STAGE = Stage("cameras", settings, after, compute, version=3)  # 3: the second pass triangulates from the first's poses

@@ -26,6 +26,7 @@ from dynadepth.optimize.depth_models import build_depth_model
 from dynadepth.optimize.inputs import ClipInputs, load_workspace
 from dynadepth.optimize.segments import Blend, blend_weights, ramp_frames, segment_ranges
 from dynadepth.optimize.trainer import Trainer
+from dynadepth.prepare.workspace import WorkspaceLayout
 from dynadepth.runtime import machine_info
 from dynadepth.stages.base import Run, Stage
 
@@ -100,7 +101,7 @@ def compute(run: Run) -> None:
             flow_scores.add(k, trainer, segment_depth)
         del trainer, inputs, segment_depth  # before the next segment's: one segment's caches in memory at a time
         gc.collect()
-    write_outputs(ws.root, clip.names, depth, history)
+    write_outputs(ws, clip.names, depth, history)
     metrics = {}
     if clip.gt_depth is not None:
         metrics = evaluate(clip, depth)
@@ -219,7 +220,7 @@ class SceneFlowScores:
         return {f"gap_{k}": score.result() for k, score in self.scores.items()}
 
 
-def write_outputs(ws: Path, names: list[str], depth: np.ndarray, history: list[dict]) -> None:
+def write_outputs(layout: WorkspaceLayout, names: list[str], depth: np.ndarray, history: list[dict]) -> None:
     """depth/*.npz (key depth), disparity/*.png (16-bit), preview/*.png (colour-mapped depth, one colour
     scale for the whole clip), loss_curves.json; scene_flow/*.npz (key scene_flow, S_{i->i+1}) are written
     by :func:`compute` as each frame's is known."""
@@ -230,14 +231,14 @@ def write_outputs(ws: Path, names: list[str], depth: np.ndarray, history: list[d
     near, far = (float(np.percentile(scratch, q, overwrite_input=True)) for q in (1, 99))
     del scratch
     for i, name in enumerate(names):
-        save_npz(ws / "depth" / f"{name}.npz", depth=depth[i])
+        save_npz(layout.depth_dir / f"{name}.npz", depth=depth[i])
         disparity = 1.0 / np.maximum(depth[i], 1e-6)
         levels = np.clip(disparity / disparity_max, 0, 1) * 65535
-        write_png16(ws / "disparity" / f"{name}.png", np.rint(levels).astype(np.uint16))
-        write_image(ws / "preview" / f"{name}.png", colorize_depth(depth[i], near, far))
-    atomic_write_json(ws / "disparity" / "scale.json", {"disparity_at_65535": disparity_max,
+        write_png16(layout.disparity_dir / f"{name}.png", np.rint(levels).astype(np.uint16))
+        write_image(layout.preview_dir / f"{name}.png", colorize_depth(depth[i], near, far))
+    atomic_write_json(layout.disparity_dir / "scale.json", {"disparity_at_65535": disparity_max,
                                                         "note": "disparity = value / 65535 * disparity_at_65535"})
-    atomic_write_json(ws / "loss_curves.json", history)
+    atomic_write_json(layout.loss_curves_file, history)
 
 
 STAGE = Stage("optimize", settings, after=lambda run: ("frames", "flow", "prior", "masks", "scale"), compute=compute)

@@ -15,7 +15,7 @@ from dynadepth.prepare import priors
 from dynadepth.prepare.camera_motion import camera_motion_record
 from dynadepth.prepare.scale import align_disparity, calibrate, triangulated_points
 from dynadepth.prepare.sfm.sparse import read_sparse_depth
-from dynadepth.prepare.workspace import CAMERAS_FILE, RAW_CAMERAS_FILE, SCALED_FROM, Workspace, file_digest
+from dynadepth.prepare.workspace import SCALED_FROM, Workspace, file_digest
 from dynadepth.stages.base import Run, Stage
 
 log = logging.getLogger(__name__)
@@ -36,8 +36,8 @@ def settings(run: Run) -> dict:
 
 def compute(run: Run) -> None:
     ws, names, shift = run.ws, run.names, _shift(run)
-    cams = cam_io.load_json(ws.path(RAW_CAMERAS_FILE))
-    cams.extra[SCALED_FROM] = file_digest(ws.path(RAW_CAMERAS_FILE))  # cameras_path tells a stale copy by it
+    cams = cam_io.load_json(ws.raw_cameras_file)
+    cams.extra[SCALED_FROM] = file_digest(ws.raw_cameras_file)  # cameras_path tells a stale copy by it
     kind = cams.extra.get("camera_motion", {}).get("kind", "translating")
     if cams.source == "rotation":
         # The translation was fitted with the prior's own depth: the cameras are in its units already.
@@ -46,7 +46,7 @@ def compute(run: Run) -> None:
                         "depth is used as the network gave it (up to one scale for the clip)", kind)
         atomic_write_json(ws.scale_file, {"scale": 1.0, "points": f"none: a {kind} camera, whose "
                           "translation was fitted with the prior's depth held", "frames_used": 0})
-        cams.save(ws.path(CAMERAS_FILE))
+        cams.save(ws.scaled_cameras_file)
         return
     prior = priors.load_prior(ws, names, aligned=False)
     moving = mask_io.final_masks(ws.root, names)
@@ -77,7 +77,7 @@ def compute(run: Run) -> None:
                   "triangulate", "frames_used": 0}
     if alignment_record is not None:
         result["alignment"] = {"method": "scale and shift of each frame's disparity", "per_frame": alignment_record}
-    cams.scaled(result["scale"]).save(ws.path(CAMERAS_FILE))
+    cams.scaled(result["scale"]).save(ws.scaled_cameras_file)
     atomic_write_json(ws.scale_file, result)
 
 

@@ -34,6 +34,7 @@ from dynadepth.metrics.temporal import pair_disagreement
 from dynadepth.prepare.flow import sample
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.priors import starting_prior_folder
+from dynadepth.prepare.workspace import WorkspaceLayout
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +108,7 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
     out: dict = {"pairs": [[a, b] for a, b in zip(results.names[:-1], results.names[1:], strict=True)],
                  "prior": [], "ours": []}
     for i in range(len(results.names) - 1):
-        pair = load_flow(ws / "flow", index[i], index[i + 1])
+        pair = load_flow(WorkspaceLayout(ws).flow_dir, index[i], index[i + 1])
         valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])
         for key, depth in (("prior", prior), ("ours", results.depth)):
             if depth is None or pair is None or valid is None or not valid.any():
@@ -157,7 +158,8 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         raise UsageError(f"--reference {reference}: frames are 0-{n - 1}")
     video("reprojected", reproject(results, reference))
     # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
-    all_names = sorted(p.stem for p in (ws / "frames").glob("frame_*.png"))
+    layout = WorkspaceLayout(ws)
+    all_names = sorted(p.stem for p in layout.frames_dir.glob("frame_*.png"))
     index = [all_names.index(name) for name in results.names]
     per_frame = static_consistency(ws, results, prior, index)
     atomic_write_json(out / "consistency.json", per_frame)
@@ -167,7 +169,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         for i in range(n - 1):
             ours_px = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i],
                                            results.world_from_cam[i])
-            pair = load_flow(ws / "flow", index[i], index[i + 1])
+            pair = load_flow(layout.flow_dir, index[i], index[i + 1])
             optical = pair[0] if pair is not None else np.zeros((height, width, 2), np.float32)
             from_prior = np.zeros_like(ours_px)
             if prior is not None and pair is not None:

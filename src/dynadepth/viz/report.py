@@ -19,7 +19,8 @@ import numpy as np
 
 from dynadepth.io.atomic import atomic_write_bytes
 from dynadepth.optimize.objective import TERMS
-from dynadepth.prepare.workspace import cameras_path
+from dynadepth.prepare import camera_motion
+from dynadepth.prepare.workspace import WorkspaceLayout
 from dynadepth.runtime import Precision, describe_machine
 
 COLOURS = {"total": "#222222", "flow_2d": "#1f77b4", "disparity": "#2ca02c", "prior": "#d62728", "static": "#9467bd",
@@ -181,11 +182,12 @@ def _metrics_table(metrics: dict) -> str:
 
 def summary(ws: Path) -> dict:
     """The facts the report opens with, from the workspace's files (absent ones are left out)."""
-    stages = _read(ws / "stages.json", {})
-    frames = _read(ws / "frames" / "frames.json", {})
-    cameras = _read(cameras_path(ws), {})
-    runtime = _read(ws / "runtime.json", {})
-    metrics = _read(ws / "metrics.json", {})
+    layout = WorkspaceLayout(ws)
+    stages = _read(layout.stages_file, {})
+    frames = _read(layout.frames_file, {})
+    cameras = _read(layout.cameras_file, {})
+    runtime = _read(layout.runtime_file, {})
+    metrics = _read(layout.metrics_file, {})
     out: dict = {"input": stages.get("frames", {}).get("notes", {}).get("input") or frames.get("source")}
     if frames.get("frames"):
         height, width = frames.get("size", [None, None])
@@ -199,7 +201,7 @@ def summary(ws: Path) -> dict:
         out["registered"] = sum(bool(f.get("registered", True)) for f in cameras["frames"])
         out["cameras"] = len(cameras["frames"])
         out["camera_source"] = cameras.get("source")
-    motion = _read(ws / "masks" / "camera_motion.json", {})
+    motion = _read(layout.masks_dir / camera_motion.RECORD_FILE, {})
     if motion:
         out["camera_motion"] = motion["camera_motion"]["kind"]
         out["overlay"] = motion["overlay"].get("fraction", 0.0)
@@ -255,9 +257,10 @@ def write_report(ws: str | Path, outputs: dict[str, Path]) -> Path:
         return (f'<figure><video src="{rel(outputs[name])}" controls loop muted preload="auto"></video>'
                 f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
-    history = _read(ws / "loss_curves.json", [])
-    metrics = _read(ws / "metrics.json", {})
-    stages = _read(ws / "stages.json", {})
+    layout = WorkspaceLayout(ws)
+    history = _read(layout.loss_curves_file, [])
+    metrics = _read(layout.metrics_file, {})
+    stages = _read(layout.stages_file, {})
     settings = {name: entry.get("settings") for name, entry in stages.items()}
     per_frame = _read(outputs["consistency"], {}) if "consistency" in outputs else {}
     stills = [outputs[k] for k in sorted(outputs) if k.startswith("still_")]
@@ -270,7 +273,7 @@ def write_report(ws: str | Path, outputs: dict[str, Path]) -> Path:
                 f"{html.escape(p.stem)}: input | prior | ours (turbo: red near, blue far)</figcaption></figure>"
                 for p in stills),
         "<h2>Cameras and consistency</h2><div class='row'>",
-        camera_path_svg(_read(cameras_path(ws), {})), consistency_svg(per_frame), "</div>",
+        camera_path_svg(_read(layout.cameras_file, {})), consistency_svg(per_frame), "</div>",
         "<h2>Videos</h2>",
         video("side_by_side", "input | prior | ours (one colour range)"), video("input", "input frames"),
         video("depth", "our depth (turbo: red near, blue far)"), video("disparity", "our disparity (white near)"),
