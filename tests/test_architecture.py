@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import itertools
+import re
 from pathlib import Path
 
 import dynadepth
@@ -84,3 +85,38 @@ def test_no_stage_imports_another_stage():
     crossing = sorted((a, b) for a, b, _ in _imports() if _room(a) == "stages" and _room(b) == "stages"
                       and a != b and b not in ("dynadepth.stages", "dynadepth.stages.base"))
     assert not crossing, crossing
+
+
+def test_library_messages_name_options_not_flags():
+    """Errors, log lines and the extras' needs outside the CLI name an option as `name=value` (what a Python
+    caller passes; the CLI shows the flag): no ``--flag`` but inside a backticked shell command."""
+    flag = re.compile(r"--[a-z]")
+    command = re.compile(r"`[^`]*`")
+    found = []
+    for path in PACKAGE.rglob("*.py"):
+        if path.relative_to(PACKAGE).parts[0] == "cli":
+            continue
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            message = None
+            if isinstance(node, ast.Raise) and node.exc is not None:
+                message = node.exc
+            elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and \
+                    node.func.attr in ("debug", "info", "warning", "error") and \
+                    isinstance(node.func.value, ast.Name) and node.func.value.id == "log":
+                message = node
+            if message is None:
+                continue
+            inner = {id(v) for part in ast.walk(message) if isinstance(part, ast.JoinedStr) for v in part.values}
+            for part in ast.walk(message):
+                if id(part) in inner:
+                    continue
+                if isinstance(part, ast.JoinedStr):  # an f-string: its literal parts, a placeholder between
+                    text = "".join(v.value if isinstance(v, ast.Constant) else "{}" for v in part.values)
+                elif isinstance(part, ast.Constant) and isinstance(part.value, str):
+                    text = part.value
+                else:
+                    continue
+                if flag.search(command.sub("", text)):
+                    found.append(f"{path.relative_to(PACKAGE)}:{part.lineno}: {text[:60]!r}")
+    assert not found, "\n".join(found)

@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from dynadepth.cli import main
 from dynadepth.io.images import read_image
@@ -58,3 +59,34 @@ def test_our_errors_are_one_line_and_anything_else_shows_its_traceback(monkeypat
         err = capsys.readouterr().err
         assert "Traceback" in err and "fault of dynadepth" in err, err
     assert issubclass(UsageError, ValueError) and issubclass(FormatError, ValueError)  # `except ValueError` holds
+
+
+def test_options_named_in_library_messages_become_the_command_lines_flags():
+    from dynadepth.cli import build_parser
+    from dynadepth.cli.common import OptionFlags
+
+    flags = OptionFlags(build_parser())
+    flags.command = "run"
+    assert flags.render("`prior_size=320`: a fixed input; leave `prior_size` out") == \
+        "--prior-size 320: a fixed input; leave --prior-size out"
+    assert flags.render("run without `resume`") == "run without --resume"
+    assert flags.render("use `device=cpu`") == "use --set device=cpu"  # a config field, no flag of its own
+    assert flags.render("`motion=mlp`") == "--motion mlp"  # a flag and a field: the flag
+    assert flags.render("`keyframe_masks=DIR`") == "--keyframe-masks DIR"  # another command's flag
+    kept = "run `dynadepth run INPUT -o WS --until cameras`, not `frobnicate`"
+    assert flags.render(kept) == kept
+
+
+def test_a_library_error_names_the_option_and_the_cli_shows_its_flag(room_folder, tmp_path, capsys):
+    """`prior=sfm` with exact cameras: the library's message names the options as a Python caller passes
+    them, the CLI's the flags."""
+    from dynadepth.config import make_config
+    from dynadepth.io.errors import UsageError
+    from dynadepth.pipeline import RunOptions, run
+
+    with pytest.raises(UsageError) as info:
+        run(room_folder, tmp_path / "api", make_config("smoke"), options=RunOptions(prior="sfm", cameras="gt"))
+    assert "`prior=sfm`" in str(info.value) and "`cameras=sfm`" in str(info.value) and "--" not in str(info.value)
+    assert main(["run", str(room_folder), "-o", str(tmp_path / "cli"), "--prior", "sfm", "--cameras", "gt"]) == 2
+    err = capsys.readouterr().err
+    assert "--prior sfm needs SfM cameras (--cameras sfm)" in err and "`" not in err, err

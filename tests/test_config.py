@@ -23,9 +23,9 @@ def test_set_takes_flat_and_dotted_names_and_refuses_others():
     config = make_config("fast", ["alpha=0.5", "schedule.pixels=64", "motion=static"])
     assert config.losses.alpha == 0.5 and config.schedule.pixels == 64 and config.motion.model == "static"
     assert config.losses.beta == PRESETS["fast"]["beta"]  # the preset's value where nothing was set
-    with pytest.raises(ValueError, match="--set 'nonsense=1'"):
+    with pytest.raises(ValueError, match="`set='nonsense=1'`"):
         make_config("fast", ["nonsense=1"])
-    with pytest.raises(ValueError, match=r"--set 'losses\.pixels=1'"):
+    with pytest.raises(ValueError, match=r"`set='losses\.pixels=1'`"):
         make_config("fast", ["losses.pixels=1"])  # a real field, but not in that section
 
 

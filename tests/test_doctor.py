@@ -46,7 +46,7 @@ def test_weights_in_the_caches_and_files_given_are_found(caches):
     assert info["flows"]["raft"] == {"ready": True, "note": str(raft)}
     assert not info["flows"]["raft-small"]["ready"]
     given = {w["path"]: w for w in info["weights_given"]}
-    assert given[str(onnx_file)]["found"] and given[str(onnx_file)]["use"] == f"--prior onnx:{onnx_file}"
+    assert given[str(onnx_file)]["found"] and given[str(onnx_file)]["use"] == f"`prior=onnx:{onnx_file}`"
     assert not given[str(missing)]["found"]
     assert not info["flows"]["gmflow:FILE"]["ready"]  # the GMFlow file given does not exist
     text = doctor.format_report(info)
@@ -102,7 +102,7 @@ def test_the_cli_prints_json_and_warns_of_low_disk(caches, capsys, monkeypatch):
 
 
 @pytest.mark.needs("onnx")
-def test_doctor_says_whether_an_onnx_network_can_be_fine_tuned(tmp_path, real_model):
+def test_doctor_says_whether_an_onnx_network_can_be_fine_tuned(tmp_path, real_model, capsys):
     from dynadepth import doctor
 
     junk = tmp_path / "junk.onnx"
@@ -120,4 +120,10 @@ def test_doctor_says_whether_an_onnx_network_can_be_fine_tuned(tmp_path, real_mo
     expected = f"yes ({len(model.graph.node)} nodes, {sum(sizes[name] for name in trained):,} weights)"
     assert given[str(fastdepth)]["finetune"] == expected
     assert given[str(junk)]["finetune"].startswith("no: ") and "junk.onnx" in given[str(junk)]["finetune"]
-    assert f"--depth-model finetune: {expected}" in doctor.format_report(info)
+    assert f"`depth_model=finetune`: {expected}" in doctor.format_report(info)
+    from dynadepth.cli import main
+
+    assert main(["doctor", "--no-probe", "-o", str(tmp_path), "--weights", str(fastdepth)]) == 0
+    printed = capsys.readouterr().out  # the CLI shows the flags
+    assert f"use as --prior onnx:{fastdepth}" in printed and f"--depth-model finetune: {expected}" in printed
+

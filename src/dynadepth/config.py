@@ -337,7 +337,7 @@ def make_config(preset: str = "fast", overrides: list[str] | None = None, adjust
             spec = None
         if not sep or spec is None:
             names = ", ".join(TrainConfig().to_dict())
-            raise UsageError(f"--set {item!r}: expected key=value with key one of {names} (or section.field)") from None
+            raise UsageError(f"`set={item!r}`: expected key=value with key one of {names} (or section.field)") from None
         values[flat_name(*locate(key))] = _parse(key, text, spec)
         chosen.add(flat_name(*locate(key)))
     model = values.get("depth_model", DepthSettings.model)
@@ -360,7 +360,7 @@ def _parse(key: str, text: str, spec: dataclasses.Field) -> object:
             return tuple(int(x) for x in text.split(","))
         return text
     except ValueError:
-        raise UsageError(f"--set {key}={text}: not a valid {kind}") from None
+        raise UsageError(f"`set={key}={text}`: not a valid {kind}") from None
 
 
 __all__ = ["CAMERA_MOTION_ADJUSTMENTS", "PRESETS", "RUNTIME_FIELDS", "SECTIONS", "DepthSettings",

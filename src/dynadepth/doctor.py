@@ -105,8 +105,8 @@ def _weights_file(path: Path) -> dict:
     if not path.is_file():
         return {"path": str(path), "found": False, "use": None}
     suffix = path.suffix.lower()
-    use = {".onnx": f"--prior onnx:{path}", ".pkl": f"--flow gmflow:{path}", ".pth": f"--flow gmflow:{path} "
-           f"(GMFlow) or --flow raft:{path} (RAFT)", ".pt": f"--prior midas:{path}"}.get(suffix)
+    use = {".onnx": f"`prior=onnx:{path}`", ".pkl": f"`flow=gmflow:{path}`", ".pth": f"`flow=gmflow:{path}` "
+           f"(GMFlow) or `flow=raft:{path}` (RAFT)", ".pt": f"`prior=midas:{path}`"}.get(suffix)
     out = {"path": str(path), "found": True, "size_mb": round(path.stat().st_size / 2**20, 1), "use": use}
     if suffix == ".onnx":
         out["finetune"] = _finetunable(path)
@@ -199,7 +199,7 @@ def format_report(info: dict) -> str:
         d = info[key]
         warn = f"  LOW: under {MIN_FREE_GIB} GiB" if d["low"] else ""
         lines.append(f"  {d['folder']}: {d['free_gib']} GiB free{warn}")
-    for title, rows in (("priors (--prior)", info["priors"]), ("flow (--flow)", info["flows"])):
+    for title, rows in (("priors (`prior`)", info["priors"]), ("flow (`flow`)", info["flows"])):
         lines += ["", title]
         lines += [f"  {'ready  ' if r['ready'] else 'missing'} {name:18s} {r['note']}" for name, r in rows.items()]
     if info["weights_given"]:
@@ -208,7 +208,7 @@ def format_report(info: dict) -> str:
             lines.append(f"  {w['path']}: " + (f"{w['size_mb']} MB" + (f", use as {w['use']}" if w["use"] else "")
                                                if w["found"] else "NOT FOUND"))
             if w.get("finetune"):
-                lines.append(f"    --depth-model finetune: {w['finetune']}")
+                lines.append(f"    `depth_model=finetune`: {w['finetune']}")
     lines += ["", "to install"]
     if info["missing_extras"]:
         lines += [f"  {install_hint(extra)}  ({', '.join(dists)})" for extra, dists in info["missing_extras"].items()]

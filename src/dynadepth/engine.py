@@ -45,7 +45,7 @@ class Task:
 def start(address: str | None = None, cpus: int | None = None) -> bool:
     """Connect to Ray (``address``) or start it embedded with ``cpus`` (default: this process's cores).
     Returns whether this call started it (and so should shut it down)."""
-    ray = require("ray", "running many videos at once (dynadepth batch, eval --jobs)")
+    ray = require("ray", "running many videos at once (dynadepth batch, eval `jobs`)")
     if ray.is_initialized():
         return False
     if threading.current_thread() is threading.main_thread():  # ray.init installs its own; stop() puts them back
@@ -108,7 +108,7 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], wh
     """Run every task on Ray (start() first), calling ``on_result(task, result)`` in this process as each
     finishes; a result is {"status": "done" | "failed" | "interrupted", "seconds", ...}. Ctrl-C cancels
     what has not finished (a cancelled optimisation keeps its last checkpoint) and re-raises."""
-    ray = require("ray", "running many videos at once (dynadepth batch, eval --jobs)")
+    ray = require("ray", "running many videos at once (dynadepth batch, eval `jobs`)")
     remote = ray.remote(_call)
     level = logging.getLogger().getEffectiveLevel()
     pending = {}

@@ -188,7 +188,7 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
     """Write one format (module docstring); returns the file or folder written."""
     ws = Path(ws)
     if fmt not in FORMATS:
-        raise UsageError(f"--format {fmt}: use one of {', '.join(FORMATS)}")
+        raise UsageError(f"`format={fmt}`: use one of {', '.join(FORMATS)}")
     if fmt in ("colmap", "tum", "json"):
         return _export_cameras(ws, fmt, out)
     results = load_results(ws)
@@ -209,7 +209,7 @@ def export(ws: str | Path, fmt: str, out: str | Path | None = None, clean_edges:
                                                   "in the workspace's units (cameras.json); 0 = no depth"})
     elif fmt == "ply":
         if stride < 1:
-            raise UsageError(f"--stride {stride}: must be at least 1")
+            raise UsageError(f"`stride={stride}`: must be at least 1")
         target = root / "points"
         for i, name in enumerate(results.names):
             X = world_points(depth[i], results.K[i], results.world_from_cam[i])[::stride, ::stride]
@@ -231,7 +231,7 @@ def _export_cameras(ws: Path, fmt: str, out: str | Path | None) -> Path:
                            "`--until scale` for cameras in the depth's units)")
     if path != layout.scaled_cameras_file:
         log.warning("export: %s holds the cameras stage's cameras, in their own units (SfM's scale): the scale "
-                    "stage brings them to the depth's units (`--until scale`)", path)
+                    "stage brings them to the depth's units (`until=scale`)", path)
     cams = load_json(path)
     default = {"colmap": "colmap", "tum": "cameras_tum.txt", "json": "cameras.json"}[fmt]
     target = Path(out) if out else ws / "export" / default

@@ -18,13 +18,13 @@ from dynadepth.io.errors import DynadepthError
 EXTRAS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "hf": (("transformers", "transformers", "Depth Anything V2 / DPT priors"),
            ("timm", "timm", "MiDaS priors")),
-    "onnx": (("onnxruntime", "onnxruntime", "--prior onnx:FILE (onnxruntime-gpu instead for CUDA)"),
-             ("onnx", "onnx", "fine-tuning an ONNX network (--prior onnx:FILE --depth-model finetune)")),
+    "onnx": (("onnxruntime", "onnxruntime", "`prior=onnx:FILE` (onnxruntime-gpu instead for CUDA)"),
+             ("onnx", "onnx", "fine-tuning an ONNX network (`prior=onnx:FILE` `depth_model=finetune`)")),
     "viewer": (("rerun", "rerun-sdk", "dynadepth view (4D recordings)"),),
     "apps": (("trimesh", "trimesh", "mesh files for apps insert"),
              ("yaml", "pyyaml", "YAML proxy and trajectory files")),
-    "batch": (("ray", "ray", "dynadepth batch and eval --jobs (Ray)"),),
-    "render": (("mitsuba", "mitsuba", "physically rendered scenes (dynadepth synth, synth-suite --kind photoreal)"),
+    "batch": (("ray", "ray", "dynadepth batch and eval `jobs` (Ray)"),),
+    "render": (("mitsuba", "mitsuba", "physically rendered scenes (dynadepth synth, synth-suite `kind=photoreal`)"),
                ("pyoidn", "pyoidn", "denoising the physically rendered frames")),
 }
 

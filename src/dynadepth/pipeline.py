@@ -56,13 +56,13 @@ def resolve_options(options: RunOptions, source: Path) -> ResolvedOptions:
     if options.masks is None and sintel and (source / "dynamic_mask").is_dir():
         out.masks = str(source / "dynamic_mask")  # a Sintel-layout folder's motion masks
     if options.camera_motion not in ("auto", *camera_motion.KINDS[:2]):
-        raise UsageError(f"--camera-motion {options.camera_motion}: use auto, translating or rotating")
+        raise UsageError(f"`camera_motion={options.camera_motion}`: use auto, translating or rotating")
     if options.until is not None and options.until not in STAGES:
-        raise UsageError(f"--until {options.until}: unknown stage; stages: {', '.join(STAGES)}")
+        raise UsageError(f"`until={options.until}`: unknown stage; stages: {', '.join(STAGES)}")
     if not sintel:
-        needs = ([f"--cameras {out.cameras}"] * out.camera_spec[0].needs_sintel
-                 + [f"--flow {out.flow}"] * out.flow_spec.kind.from_input
-                 + [f"--prior {out.prior}"] * out.prior_spec[0].needs_sintel)
+        needs = ([f"`cameras={out.cameras}`"] * out.camera_spec[0].needs_sintel
+                 + [f"`flow={out.flow}`"] * out.flow_spec.kind.from_input
+                 + [f"`prior={out.prior}`"] * out.prior_spec[0].needs_sintel)
         if needs:
             raise UsageError(f"{source}: {' and '.join(needs)} {'needs' if len(needs) == 1 else 'need'} a "
                              "Sintel-layout folder (with clean/ and camdata_left/, as `dynadepth synth` writes)")

@@ -75,7 +75,7 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"device {name!r} requested but CUDA is not available here; use --set device=cpu")
+        raise UsageError(f"device {name!r} requested but CUDA is not available here; use `device=cpu`")
     try:
         device = torch.device(name)
     except RuntimeError as exc:
@@ -108,7 +108,7 @@ def set_threads(threads: int | None) -> int:
     too and which the automatic measurement then respects), or None: every available core, COLMAP one."""
     global _explicit_threads
     if threads is not None and threads < 1:
-        raise UsageError(f"--threads {threads}: give 1 or more")
+        raise UsageError(f"`threads={threads}`: give 1 or more")
     _explicit_threads = threads
     count = threads or available_cores()
     torch.set_num_threads(count)

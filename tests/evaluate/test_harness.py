@@ -179,7 +179,7 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
     with open(tmp_path / "two" / "table.csv") as handle:
         order = [r["sequence"] for r in csv.DictReader(handle) if r["method"] == "cvd"]
     assert order == ["mean", room_folder.name, "twin"]
-    with pytest.raises(ValueError, match="--jobs 0"):
+    with pytest.raises(ValueError, match="`jobs=0`"):
         evaluate_all([room_folder], tmp_path / "three", settings, jobs=0)
 
 

@@ -92,7 +92,7 @@ def test_models_that_do_not_fit_name_their_inputs_and_outputs(tmp_path):
 
 def test_negative_depth_output_suggests_disparity(tmp_path):
     net = OnnxDepth(channel_mean_model(tmp_path / "n.onnx", offset=-5.0))
-    with pytest.raises(FormatError, match="--prior-kind disparity"):
+    with pytest.raises(FormatError, match="`prior_kind=disparity`"):
         net(flat_image())
 
 

@@ -185,7 +185,7 @@ def test_unsupported_operators_are_all_named(tmp_path):
     x = g.node("Mod", [g.node("Round", [x]), g.weight(values=2.0)], fmod=1)
     x = g.node("Round", [x])
     path = g.save(tmp_path / "odd.onnx", x, 13, depth=False)
-    with pytest.raises(FormatError, match=r"odd\.onnx.*Mod \(1x\), Round \(2x\).*--depth-model residual"):
+    with pytest.raises(FormatError, match=r"odd\.onnx.*Mod \(1x\), Round \(2x\).*`depth_model=residual`"):
         convert(path)
 
 

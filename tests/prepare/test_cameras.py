@@ -87,7 +87,7 @@ def test_trajectory_errors_ignore_a_similarity_and_see_a_perturbation():
 def test_tum_needs_intrinsics_and_eight_fields(tmp_path):
     path = tmp_path / "t.txt"
     path.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n")
-    with pytest.raises(ValueError, match="--intrinsics"):
+    with pytest.raises(ValueError, match="`intrinsics="):
         load_tum(path, ["a", "b"], [1.0, 2.0], None, (10, 10))
     with pytest.raises(FormatError, match="line 2 has 7 fields"):
         load_tum(path, ["a", "b"], [1.0, 2.0], np.eye(3), (10, 10))

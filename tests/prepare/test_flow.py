@@ -86,9 +86,9 @@ def test_learned_flows_are_refined_by_default_and_the_choice_is_part_of_the_flow
     assert refinement("gmflow:weights.pkl") == refinement("raft") == refinement("raft-small:w.pth") == "dis"
     assert refinement("dis") == refinement("dis-medium") == refinement("gt") == "none"
     assert refinement("gmflow:weights.pkl", "none") == "none"
-    with pytest.raises(ValueError, match="--flow-refine dis refines a learned flow"):
+    with pytest.raises(ValueError, match="`flow_refine=dis` refines a learned flow"):
         refinement("dis", "dis")
-    with pytest.raises(ValueError, match="--flow-refine bogus"):
+    with pytest.raises(ValueError, match="`flow_refine=bogus`"):
         refinement("raft", "bogus")
 
     def settings(**options):
@@ -242,7 +242,7 @@ def test_raft_loads_a_weights_file_through_the_user_path(tmp_path):
 
 
 def test_raft_errors_name_the_file_and_suggest_dis(tmp_path):
-    with pytest.raises(FileNotFoundError, match="--flow dis"):
+    with pytest.raises(FileNotFoundError, match="`flow=dis`"):
         make_estimator(f"raft:{tmp_path / 'missing.pth'}")
     (tmp_path / "bad.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(FormatError, match=r"bad\.pth"):

@@ -146,7 +146,7 @@ def test_finetuning_starts_at_the_network_prior_and_trains_its_weights(tmp_path)
 @pytest.mark.needs("transformers")
 def test_a_missing_hf_model_says_what_to_do(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    with pytest.raises(RuntimeError, match="--prior sfm"):
+    with pytest.raises(RuntimeError, match="`prior=sfm`"):
         NetworkPrior("hf", str(tmp_path / "no-such-model"))
 
 

@@ -80,7 +80,7 @@ def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):
         write_image(tmp_path / "frames" / f"{name}.png", image)
     with pytest.raises(SfMError) as info:
         run_sfm(tmp_path / "frames", names, None, tmp_path / "sfm", (96, 160), focal=150.0)
-    assert "--camera-motion rotating" in str(info.value) and "--cameras FILE" in str(info.value)
+    assert "`camera_motion=rotating`" in str(info.value) and "`cameras=FILE`" in str(info.value)
     # COLMAP's own log lines go to the workspace, not the terminal.
     assert ".cc:" not in capfd.readouterr().err
     assert "feature" in (tmp_path / "sfm" / "colmap.log").read_text().lower()

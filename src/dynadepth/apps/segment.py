@@ -178,7 +178,7 @@ def read_keyframe_masks(folder: str | Path, names: list[str],
     index) as ``{object: {frame index: (H, W) bool}}``, resized to the workspace's size."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise MissingInput(f"--keyframe-masks {folder}: no such folder (one sub-folder per object, "
+        raise MissingInput(f"`keyframe_masks={folder}`: no such folder (one sub-folder per object, "
                                 "holding a mask image per keyframe named like the frame)")
     index = {name: k for k, name in enumerate(names)}
     out: dict[str, dict[int, np.ndarray]] = {}

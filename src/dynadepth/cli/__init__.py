@@ -9,6 +9,7 @@ import traceback
 
 from dynadepth.cli import data, doctor, evaluation, results
 from dynadepth.cli import run as run_command
+from dynadepth.cli.common import FlagsInMessages, OptionFlags
 from dynadepth.cli.run import run_clip
 from dynadepth.io.errors import DynadepthError
 from dynadepth.progress import HideProgressOnTerminal
@@ -50,8 +51,13 @@ def main(argv: list[str] | None = None) -> int:
         args.run_args = run_args
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    if sys.stderr.isatty():  # the bars show the progress; its log lines go to WS/run.log only
-        for handler in logging.getLogger().handlers:
+    flags = args.flags = OptionFlags(parser)
+    flags.command = args.command if args.command != "apps" else f"apps {getattr(args, 'app', '')}"
+    for handler in logging.getLogger().handlers:
+        for old in [f for f in handler.filters if isinstance(f, FlagsInMessages)]:  # an earlier main() in this process
+            handler.removeFilter(old)
+        handler.addFilter(FlagsInMessages(flags))
+        if sys.stderr.isatty():  # the bars show the progress; its log lines go to WS/run.log only
             handler.addFilter(HideProgressOnTerminal())
     try:
         if args.command in ("run", "bench", "demo"):
@@ -60,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except (DynadepthError, OSError) as exc:  # what the user can fix (a missing file, a full disk, a bad option)
         log.debug("failed", exc_info=True)
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {flags.render(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted; files already written are complete (atomic writes), and a stopped optimisation left a "

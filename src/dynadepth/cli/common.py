@@ -1,9 +1,80 @@
-"""What several commands share: argument types, the synthetic-scene options, --threads."""
+"""What several commands share: argument types, the synthetic-scene options, --threads, and the flags in
+library messages."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import re
 from pathlib import Path
+
+from dynadepth.config import TrainConfig
+
+OPTION_MARK = re.compile(r"`([a-z][a-z0-9_]*)(?:=([^`]*))?`")
+"""How library messages name an option: `name` or `name=value` in backticks (a RunOptions field, a
+command's argument or a config field), the keyword a Python caller passes."""
+
+
+class OptionFlags:
+    """Turns the options library messages name into the command line's flags: `prior_size=320` becomes
+    ``--prior-size 320``, `resume` ``--resume``, a config field `device=cpu` ``--set device=cpu``; the
+    running command's own flags first, then ``run``'s, then the config's fields, then any other command's."""
+
+    def __init__(self, parser: argparse.ArgumentParser) -> None:
+        self.commands = {name: _flags(sub) for name, sub in _subcommands(parser)}
+        self.every = {dest: flag for flags in self.commands.values() for dest, flag in flags.items()}
+        self.fields = set(TrainConfig().to_dict())
+        self.command: str | None = None
+
+    def render(self, text: str) -> str:
+        own = self.commands.get("run", {}) | self.commands.get(self.command or "", {})
+
+        def flag(match: re.Match) -> str:
+            name, value = match.group(1), match.group(2)
+            if name in own or (name not in self.fields and name in self.every):
+                option = own.get(name) or self.every[name]
+                return option if value is None else f"{option} {value}"
+            if name in self.fields:
+                return f"--set {name}={'VALUE' if value is None else value}"
+            return match.group(0)
+
+        return OPTION_MARK.sub(flag, text)
+
+
+def _subcommands(parser: argparse.ArgumentParser):
+    """(name, parser) of every command and nested command (``apps segment``) under ``parser``."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield name, sub
+                yield from ((f"{name} {inner}", parser) for inner, parser in _subcommands(sub))
+
+
+def _flags(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """dest -> the longest option string of every optional argument of ``parser``."""
+    return {action.dest: max(action.option_strings, key=len) for action in parser._actions
+            if action.option_strings and action.dest != "help"}
+
+
+def render_flags(args: argparse.Namespace, text: str) -> str:
+    """``text`` with the options it names as the command line's flags (as the ``OptionFlags`` that main()
+    put on ``args``; unchanged for a handler called without it)."""
+    flags = getattr(args, "flags", None)
+    return flags.render(text) if flags is not None else text
+
+
+class FlagsInMessages(logging.Filter):
+    """For the CLI's console handler: the options named in log lines shown as the command line's flags."""
+
+    def __init__(self, flags: OptionFlags) -> None:
+        super().__init__()
+        self.flags = flags
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if "`" in message:
+            record.msg, record.args = self.flags.render(message), None
+        return True
 
 
 def _size(text: str) -> tuple[int, int]:

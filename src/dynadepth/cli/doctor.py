@@ -7,6 +7,7 @@ import json
 import logging
 from pathlib import Path
 
+from dynadepth.cli.common import render_flags
 from dynadepth.doctor import collect, format_report
 
 log = logging.getLogger("dynadepth")
@@ -25,5 +26,5 @@ def add_doctor(sub) -> None:
 
 def cmd_doctor(args: argparse.Namespace) -> int:
     info = collect(args.output, args.weights, probe=not args.no_probe)
-    print(json.dumps(info, indent=2) if args.json else format_report(info))
+    print(render_flags(args, json.dumps(info, indent=2) if args.json else format_report(info)))
     return 0

@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 
 from dynadepth.batch import add_arguments, batch, summarize
-from dynadepth.cli.common import add_threads
+from dynadepth.cli.common import add_threads, render_flags
 from dynadepth.io.errors import UsageError
 from dynadepth.model.motion import MOTION_MODELS
 from dynadepth.optimize.depth_models import DEPTH_MODELS
@@ -155,7 +155,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     check_run_args(args.run_args)
     rows = batch(args.inputs, args.output, args.run_args, run_clip, args.address, args.cpus_per_video,
                  args.gpus_per_video, args.retries)
-    print((args.output / "batch.md").read_text())
+    print(render_flags(args, (args.output / "batch.md").read_text()))
     failed = [r for r in rows if r.get("status") != "done"]
     print(f"{len(rows) - len(failed)} of {len(rows)} clips done; summary in {args.output / 'batch.json'}")
     return 1 if failed else 0

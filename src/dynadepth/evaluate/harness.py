@@ -129,9 +129,9 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     """
     unknown = [m for m in settings.methods if m not in METHODS]
     if unknown:
-        raise UsageError(f"--methods: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
+        raise UsageError(f"`methods`: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
     if jobs < 1 or (threads is not None and threads < 1):
-        raise UsageError(f"--jobs {jobs} --threads {threads}: give 1 or more")
+        raise UsageError(f"`jobs={jobs}` `threads={threads}`: give 1 or more")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sequences = find_sequences(paths, out, settings.frames)

@@ -49,7 +49,7 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
     elif scale == "median":
         factor = "median"
     else:
-        raise UsageError(f"--scale {scale}: use calibration or median")
+        raise UsageError(f"`scale={scale}`: use calibration or median")
     result = evaluate_sequence(depth, gt, dynamic, scale=factor)
     flows = ground_truth_flows(folder, meta, keep, size)
     regions = {"full": np.ones_like(gt, bool)}

@@ -34,7 +34,7 @@ def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[
             raise MissingInput(f"{path}: no such folder (give Sintel-layout sequence folders or an MPI Sintel "
                                     "split such as MPI-Sintel/training)")
         if frames not in ("clean", "final"):
-            raise UsageError(f"--frames {frames}: use clean or final")
+            raise UsageError(f"`frames={frames}`: use clean or final")
         images = path / frames if (path / frames).is_dir() else path / ("final" if frames == "clean" else "clean")
         if images.is_dir() and any(p.suffix.lower() == ".png" for p in images.iterdir()):
             _add(found, path.name, path)

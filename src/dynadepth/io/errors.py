@@ -5,6 +5,9 @@ Every error dynadepth raises for bad input, a bad option or a machine it cannot 
 a fault of dynadepth (or of a library under it) and is shown with its traceback. Each class also derives
 from the built-in error a caller would expect (ValueError, FileNotFoundError, ...), so ``except ValueError``
 still catches a bad option.
+
+A message names an option as a Python caller passes it, in backticks (`prior_size=320`, `resume`, a config
+field `device=cpu`); the CLI shows those as its flags (``--prior-size 320``).
 """
 
 from pathlib import Path

@@ -31,7 +31,7 @@ def require_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`load_flow` of a pair that the flow stage wrote; its absence is a MissingInput naming the file."""
     pair = load_flow(folder, i, j)
     if pair is None:
-        raise MissingInput(f"{pair_path(folder, i, j)}: no such flow file; run again with --force flow")
+        raise MissingInput(f"{pair_path(folder, i, j)}: no such flow file; run again with `force=flow`")
     return pair
 
 
@@ -45,8 +45,8 @@ def load_flow(folder: Path, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | N
             flow, valid = data["flow"].astype(np.float32), data["valid"]
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
         raise FormatError(path, f"not a flow file ({type(exc).__name__}: {exc})",
-                          "delete it, or run again with --force flow") from exc
+                          "delete it, or run again with `force=flow`") from exc
     if flow.ndim != 3 or flow.shape[-1] != 2 or valid.shape != flow.shape[:2]:
         raise FormatError(path, f"flow of shape {flow.shape} with validity {valid.shape}, not (H, W, 2) and (H, W)",
-                          "delete it, or run again with --force flow")
+                          "delete it, or run again with `force=flow`")
     return flow, valid.astype(bool)

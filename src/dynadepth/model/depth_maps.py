@@ -25,8 +25,8 @@ def disparity_to_depth(disparity: np.ndarray) -> np.ndarray:
 def check_depth(depth: np.ndarray, where: Path | str) -> np.ndarray:
     if not np.all(np.isfinite(depth)):
         raise FormatError(where, f"the prior has {int((~np.isfinite(depth)).sum())} NaN or inf values",
-                          "recompute it, or use another --prior")
+                          "recompute it, or use another `prior`")
     if np.any(depth <= 0):
         raise FormatError(where, "the prior has zero or negative depth",
-                          "if the file holds disparity use --prior-kind disparity")
+                          "if the file holds disparity use `prior_kind=disparity`")
     return depth

@@ -33,7 +33,7 @@ STD = (0.229, 0.224, 0.225)
 
 WEIGHTS_HELP = ("GMFlow weights are not bundled: download gmflow_with_refine_things-36579974.pth or "
                 "gmflow_with_refine_sintel-3ed1cf48.pth from the official GMFlow release (github.com/haofeixu/"
-                "gmflow, 'pretrained models') and pass --flow gmflow:FILE")
+                "gmflow, 'pretrained models') and pass `flow=gmflow:FILE`")
 
 MASKED = -100.0
 """Score added between positions of different regions of a shifted attention window (Swin's value)."""
@@ -360,7 +360,7 @@ def load_gmflow(path: str | Path) -> GMFlow:
     {"model": state dict} (names with a "module." prefix from multi-GPU training are accepted)."""
     path = Path(path)
     if not path.is_file():
-        raise MissingInput(f"--flow gmflow:{path}: no such file ({WEIGHTS_HELP})")
+        raise MissingInput(f"`flow=gmflow:{path}`: no such file ({WEIGHTS_HELP})")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle, zip and runtime errors for a file of another kind
@@ -405,7 +405,7 @@ class GMFlowEstimator:
     def __init__(self, weights: str | Path | None, device: str = "cpu", batch: int | None = None,
                  min_side: int | None = None) -> None:
         if not weights:
-            raise UsageError(f"--flow gmflow needs a weights file: --flow gmflow:FILE ({WEIGHTS_HELP})")
+            raise UsageError(f"`flow=gmflow` needs a weights file: `flow=gmflow:FILE` ({WEIGHTS_HELP})")
         self.device = torch.device(device)
         self.model = load_gmflow(weights).to(self.device)
         self.batch = batch or (4 if self.device.type == "cuda" else 1)

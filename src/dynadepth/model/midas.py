@@ -115,7 +115,7 @@ def detect_arch(state: dict) -> str:
 def load_midas(path: Path) -> tuple[MiDaS, int]:
     """Build the architecture the checkpoint holds and load it; returns (model, input size)."""
     if not path.is_file():
-        raise MissingInput(f"--prior midas:{path}: no such checkpoint (download midas_v21_small_256.pt or "
+        raise MissingInput(f"`prior=midas:{path}`: no such checkpoint (download midas_v21_small_256.pt or "
                                 "model.pt (MiDaS v2) from the MiDaS releases on GitHub)")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)

@@ -93,9 +93,9 @@ class OnnxDepth:
                  kind: str | None = None, device: str = "cpu", threads: int | None = None) -> None:
         self.path = Path(path)
         if not self.path.is_file():
-            raise MissingInput(f"--prior onnx:{path}: no such file; give the path of a depth model exported "
+            raise MissingInput(f"`prior=onnx:{path}`: no such file; give the path of a depth model exported "
                                     "to ONNX (e.g. Depth Anything, MiDaS or DPT exports)")
-        ort = require("onnxruntime", f"--prior onnx:{path}")
+        ort = require("onnxruntime", f"`prior=onnx:{path}`")
         options = ort.SessionOptions()
         options.log_severity_level = 3  # unused-initialiser notices of exported graphs are not the user's business
         if threads:
@@ -133,8 +133,8 @@ class OnnxDepth:
         self.fixed: tuple[int, int] | None = None
         if fixed[0] is not None and fixed[1] is not None:
             if size is not None and size != min(fixed[0], fixed[1]):
-                raise UsageError(f"--prior-size {size}: {self.path} has a fixed {fixed[1]}x{fixed[0]} input; "
-                                 "leave --prior-size out")
+                raise UsageError(f"`prior_size={size}`: {self.path} has a fixed {fixed[1]}x{fixed[0]} input; "
+                                 "leave `prior_size` out")
             self.fixed = (fixed[0], fixed[1])
         self.short = int(size or meta.get("input_size", DYNAMIC_SHORT_SIDE))
         self.multiple = int(meta.get("multiple", 32))
@@ -145,11 +145,11 @@ class OnnxDepth:
         else:
             self.normalize = (normalize or meta.get("normalize", "none")).lower()
             if self.normalize not in NORMALIZATIONS:
-                raise UsageError(f"--prior-normalize {self.normalize}: use none or imagenet")
+                raise UsageError(f"`prior_normalize={self.normalize}`: use none or imagenet")
             self.mean, self.std = NORMALIZATIONS[self.normalize]
         self.kind = (kind or meta.get("kind", "depth")).lower()
         if self.kind not in ("depth", "disparity"):
-            raise UsageError(f"--prior-kind {self.kind}: use depth or disparity")
+            raise UsageError(f"`prior_kind={self.kind}`: use depth or disparity")
         self.output_name = outputs[0].name
         log.info("prior onnx: %s (%s), input %s %s %s, normalize %s, output %s %s as %s", self.path.name,
                  self.provider, spec.name, layout, f"{fixed[1]}x{fixed[0]}" if self.fixed else
@@ -184,7 +184,7 @@ class OnnxDepth:
             bad = int((~np.isfinite(out) | (out <= 0)).sum())
             if bad > out.size // 2:
                 raise FormatError(self.path, f"{bad} of {out.size} output values are not positive depths",
-                                  "if the model predicts disparity (inverse depth) use --prior-kind disparity")
+                                  "if the model predicts disparity (inverse depth) use `prior_kind=disparity`")
             good = out[np.isfinite(out) & (out > 0)]
             out = np.where(np.isfinite(out) & (out > 0), out, float(np.min(good))).astype(np.float32)
         depth = 1.0 / _resize(1.0 / out, rows, cols)

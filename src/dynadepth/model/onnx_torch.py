@@ -112,7 +112,7 @@ class OnnxGraph(nn.Module):
             what = f"operators not supported for fine-tuning: {listed}" if missing else ""
             if others:
                 what += ("; " if what else "") + f"custom operator domains {', '.join(others)}"
-            raise FormatError(self.path, what, "use it as a prior only (--depth-model residual), or re-export "
+            raise FormatError(self.path, what, "use it as a prior only (`depth_model=residual`), or re-export "
                               "the network with standard ONNX operators")
         read = {name for node in self.nodes for name in node.inputs}
         initial = {t.name: numpy_helper.to_array(t) for t in graph.initializer if t.name in read}
@@ -171,7 +171,7 @@ class OnnxGraph(nn.Module):
 
     def _fail(self, node: _Node, problem: str) -> FormatError:
         return FormatError(self.path, f"node {node.name or node.op} ({node.op}): {problem}",
-                           "use it as a prior only (--depth-model residual)")
+                           "use it as a prior only (`depth_model=residual`)")
 
     # -- convolution and normalisation --------------------------------------------------------------
     def _pads(self, node: _Node, x: Tensor, kernel: list[int], strides: list[int], dilations: list[int]) -> list[int]:
@@ -665,7 +665,7 @@ SUPPORTED = frozenset(name[4:] for name in dir(OnnxGraph) if name.startswith("_o
 def convert(path: str | Path) -> OnnxGraph:
     """Read an ONNX file and return it as a trainable torch module (raises FormatError naming
     unsupported operators, or what else is wrong with the file)."""
-    onnx = require("onnx", f"fine-tuning --prior onnx:{path}")
+    onnx = require("onnx", f"fine-tuning `prior=onnx:{path}`")
     path = Path(path)
     try:
         model = onnx.load(str(path))

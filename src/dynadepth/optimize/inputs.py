@@ -220,7 +220,7 @@ def load_workspace(ws: Workspace, gaps: tuple[int, ...], gt: str | None = None, 
     prior_folder = priors.starting_prior_folder(ws.root, kept_names)
     for path in (ws.frames_dir / f"{kept_names[0]}.png", prior_folder / f"{kept_names[0]}.npy"):
         if not path.is_file():
-            raise MissingInput(f"{path}: missing; rerun the pipeline with --force {path.parent.name}")
+            raise MissingInput(f"{path}: missing; rerun the pipeline with `force={path.parent.name}`")
 
     def image(n: int) -> Tensor:
         pixels = np.array(read_image(ws.frames_dir / f"{kept_names[n]}.png"))  # a writable copy
@@ -277,7 +277,7 @@ def load_ground_truth(folder: Path, meta: dict, keep: list[int], size: tuple[int
     """GT depth (and motion masks when present) of the kept frames, resized (nearest) to the working size."""
     files = sorted((folder / "depth").glob("*.dpt"))
     if not files:
-        raise MissingInput(f"--gt {folder}: no depth/*.dpt files (a Sintel-layout folder)")
+        raise MissingInput(f"`gt={folder}`: no depth/*.dpt files (a Sintel-layout folder)")
     depth, masks = [], []
     for i in keep:
         index = meta["frames"][i]["source_index"]

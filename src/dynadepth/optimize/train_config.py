@@ -46,6 +46,6 @@ def trained_config(config: TrainConfig, cams: Cameras, fields_set: tuple[str, ..
         kind = cams.extra.get("camera_motion", {}).get("kind", "rotating")
         config, changes = camera_motion_adjustment(config, kind, fields_set)
         if changes:
-            log.info("optimize: a %s camera gives no parallax to place moving objects by: %s (--set overrides)",
+            log.info("optimize: a %s camera gives no parallax to place moving objects by: %s (`set` overrides)",
                      kind, ", ".join(f"{k}={v}" for k, v in changes.items()))
     return config.for_clip(len(trained_range(cams)))

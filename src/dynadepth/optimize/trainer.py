@@ -218,7 +218,7 @@ class Trainer(Objective):
         if then != now:  # a field left out of one identity (at its usual value) counts as that value
             changed = sorted(k for k in then.keys() | now.keys() if then.get(k, usual[k]) != now.get(k, usual[k]))
             raise UsageError(f"{path}: checkpoint was made with another config ({', '.join(changed)} differ); "
-                             "rerun without --resume or delete the checkpoint")
+                             "rerun without `resume` or delete the checkpoint")
         now = self.config.to_dict()
         moved = {k: (saved.get(k), now[k]) for k in RUNTIME_FIELDS if saved.get(k) != now[k]}
         if moved:

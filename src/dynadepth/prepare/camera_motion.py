@@ -145,7 +145,7 @@ def _clean_overlay(mask: np.ndarray) -> np.ndarray:
 def read_overlay_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
     """``--overlay-mask FILE``: one image for the whole clip, white = overlay, resized to the working size."""
     if not path.is_file():
-        raise MissingInput(f"--overlay-mask {path}: no such file (one image, white where a logo, timestamp "
+        raise MissingInput(f"`overlay_mask={path}`: no such file (one image, white where a logo, timestamp "
                                 "or border covers the frame; or 'auto' / 'none')")
     return read_user_mask(path, size, "white = overlay")
 

@@ -146,9 +146,9 @@ def _rotation_cameras(ctx: CameraContext, masks: np.ndarray, motion: dict) -> ca
     if ctx.prior_after_cameras:
         raise UsageError(f"{ctx.ws.root}: the camera "
                          f"{'only turns' if motion['kind'] == 'rotating' else 'stands still'}"
-                         " (see WS/masks/camera_motion.json), so SfM has no parallax to triangulate and --prior sfm "
+                         " (see WS/masks/camera_motion.json), so SfM has no parallax to triangulate and `prior=sfm` "
                          "has no points to densify; use a depth network prior (the default hf prior, or "
-                         "--prior onnx:FILE), or --camera-motion translating if the camera does travel")
+                         "`prior=onnx:FILE`), or `camera_motion=translating` if the camera does travel")
     log.info("cameras: a %s camera: focal length and rotations from the flow's homographies, no SfM", motion["kind"])
     prior = priors.load_prior(ctx.ws, ctx.names, aligned=False)
     cams, record = rotation_cameras(ctx.ws.flow_dir, ctx.names, ctx.size, masks, ctx.gaps, motion["kind"],
@@ -193,7 +193,7 @@ def _imported(arg: str | None, ctx: CameraContext) -> cam_io.Cameras:
     path, names, meta = Path(str(arg)), ctx.names, ctx.meta
     if not path.exists():
         named = ", ".join(s.syntax for s in CAMERA_SOURCES.values() if s.name != FILE)
-        raise MissingInput(f"--cameras {path}: no such file or folder ({named}, a cameras.json, a COLMAP model "
+        raise MissingInput(f"`cameras={path}`: no such file or folder ({named}, a cameras.json, a COLMAP model "
                            "folder or a TUM trajectory)")
     if path.is_dir():
         stems = [Path(r["source_file"]).stem for r in meta["frames"] if r.get("source_file")]
@@ -206,7 +206,7 @@ def _imported(arg: str | None, ctx: CameraContext) -> cam_io.Cameras:
                                tuple(meta["original_size"]))
     if len(cams) != len(names):
         raise FormatError(path, f"{len(cams)} cameras for {len(names)} frames",
-                          "give one camera per selected frame (check --start/--end/--stride)")
+                          "give one camera per selected frame (check `start`/`end`/`stride`)")
     return cams.resized(*ctx.size)
 
 

@@ -115,12 +115,12 @@ def _intrinsics_values(text: str | None) -> list[float] | None:
     except ValueError:
         values = []
     if not all(np.isfinite(values)):
-        raise UsageError(f"--intrinsics {text!r}: every value must be a finite number")
+        raise UsageError(f"`intrinsics={text!r}`: every value must be a finite number")
     if len(values) not in (4, 8, 9):
-        raise UsageError(f"--intrinsics {text!r}: expected fx,fy,cx,cy (e.g. 520.9,521.0,325.1,249.7), optionally "
+        raise UsageError(f"`intrinsics={text!r}`: expected fx,fy,cx,cy (e.g. 520.9,521.0,325.1,249.7), optionally "
                          "followed by the distortion k1,k2,p1,p2[,k3]")
     if values[0] <= 0 or values[1] <= 0:
-        raise UsageError(f"--intrinsics {text!r}: focal lengths must be positive")
+        raise UsageError(f"`intrinsics={text!r}`: focal lengths must be positive")
     return values
 
 
@@ -154,7 +154,7 @@ def load_sintel_cameras(folder: Path, stems: list[str], names: list[str] | None 
     for stem in stems:
         path = folder / "camdata_left" / f"{stem}.cam"
         if not path.is_file():
-            raise MissingInput(f"{path}: no camera file for --cameras gt (use --cameras sfm)")
+            raise MissingInput(f"{path}: no camera file for `cameras=gt` (use `cameras=sfm`)")
         k, cam_from_world = read_cam(path)
         full = np.eye(4)
         full[:3] = cam_from_world
@@ -286,7 +286,7 @@ def load_tum(path: Path, names: list[str], times: list[float], K: np.ndarray | N
     given the pose nearest its time (``times``, s) within TUM_TOLERANCE; frames with none are interpolated
     (registered False: the ends trimmed by the cameras stage) and named in a warning."""
     if K is None:
-        raise UsageError(f"--cameras {path}: a TUM trajectory has no intrinsics; add --intrinsics fx,fy,cx,cy")
+        raise UsageError(f"`cameras={path}`: a TUM trajectory has no intrinsics; add `intrinsics=fx,fy,cx,cy`")
     rows = []
     hint = "TUM format is 'timestamp tx ty tz qx qy qz qw'"
     try:
@@ -405,7 +405,7 @@ def export(cams: Cameras, fmt: str, out: Path, times: list[float] | None = None)
     elif fmt == "json":
         cams.save(out)
     else:
-        raise UsageError(f"--format {fmt}: use colmap, tum or json")
+        raise UsageError(f"`format={fmt}`: use colmap, tum or json")
     return out
 
 

@@ -191,7 +191,7 @@ def check_against_dis(frames: np.ndarray, out: Path, spec: str) -> float | None:
         log.info("flow: too little motion at gap 1 to compare %s with DIS", spec)
     elif not SCALE_CHECK_RANGE[0] <= ratio <= SCALE_CHECK_RANGE[1]:
         log.warning("flow: %s's motions are %.2fx as long as DIS's on the same frames (median of %d gap-1 pairs, "
-                    "%s): the network %s; check its weights, or run with --flow dis (%s)", spec, ratio, len(ratios),
+                    "%s): the network %s; check its weights, or run with `flow=dis` (%s)", spec, ratio, len(ratios),
                     ", ".join(f"{r:.2f}" for r in ratios.values()),
                     "reads motions short" if ratio < 1 else "reads motions long", out / "dis_check.json")
     else:
@@ -293,7 +293,7 @@ def chain_check(out: Path, n: int, gaps: tuple[int, ...], threshold: float = CHA
 def save_pair(out: Path, i: int, j: int, forward: np.ndarray, backward: np.ndarray, dtype=np.float16,
               valid_ij: np.ndarray | None = None, valid_ji: np.ndarray | None = None) -> None:
     if not (np.all(np.isfinite(forward)) and np.all(np.isfinite(backward))):
-        raise FormatError(pair_path(out, i, j), "the flow estimator returned NaN or inf", "try --flow dis")
+        raise FormatError(pair_path(out, i, j), "the flow estimator returned NaN or inf", "try `flow=dis`")
     if valid_ij is None:
         valid_ij = consistency(forward, backward)
     if valid_ji is None:

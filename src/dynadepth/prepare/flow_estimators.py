@@ -85,8 +85,8 @@ class DISFlow:
 
 RAFT_WEIGHTS_HELP = ("download the torchvision RAFT weights once where there is internet "
                      "(python -c 'import torchvision; torchvision.models.optical_flow.raft_large(weights=\"DEFAULT\")' "
-                     "fills ~/.cache/torch/hub/checkpoints), pass a weights file with --flow raft:FILE, "
-                     "or use --flow dis, which needs no weights")
+                     "fills ~/.cache/torch/hub/checkpoints), pass a weights file with `flow=raft:FILE`, "
+                     "or use `flow=dis`, which needs no weights")
 
 
 class RAFTFlow:
@@ -205,7 +205,7 @@ def parse_flow(spec: str) -> FlowSpec:
     """
     name, _, arg = spec.partition(":")
     if name not in FLOWS:
-        raise UsageError(f"--flow {spec}: unknown estimator; use {flow_choices()}")
+        raise UsageError(f"`flow={spec}`: unknown estimator; use {flow_choices()}")
     return FlowSpec(FLOWS[name], arg or None, spec)
 
 
@@ -214,9 +214,9 @@ def check_available(spec: str) -> None:
     parsed = parse_flow(spec)
     kind = parsed.kind
     if kind.weights == "required" and not parsed.arg:
-        raise UsageError(f"--flow {kind.name} needs a weights file, --flow {kind.name}:FILE ({kind.weights_help})")
+        raise UsageError(f"`flow={kind.name}` needs a weights file, `flow={kind.name}:FILE` ({kind.weights_help})")
     if kind.weights != "none" and parsed.arg and not Path(parsed.arg).is_file():
-        raise MissingInput(f"--flow {spec}: no such file ({kind.weights_help})")
+        raise MissingInput(f"`flow={spec}`: no such file ({kind.weights_help})")
 
 
 def make_estimator(spec: str, device: str = "cpu", size: int | None = None) -> FlowEstimator:
@@ -224,7 +224,7 @@ def make_estimator(spec: str, device: str = "cpu", size: int | None = None) -> F
     :data:`dynadepth.model.gmflow.MIN_SIDE`)."""
     parsed = parse_flow(spec)
     if parsed.kind.build is None:
-        raise UsageError(f"--flow {spec} is read from the input folder, not estimated")
+        raise UsageError(f"`flow={spec}` is read from the input folder, not estimated")
     return parsed.kind.build(parsed.arg, device, size)
 
 
@@ -242,14 +242,14 @@ def refinement(spec: str, refine: str = "auto") -> str:
     (docs/experiments.md, "Refining a learned flow by DIS").
     """
     if refine not in REFINEMENTS:
-        raise UsageError(f"--flow-refine {refine}: use one of {', '.join(REFINEMENTS)}")
+        raise UsageError(f"`flow_refine={refine}`: use one of {', '.join(REFINEMENTS)}")
     learned = parse_flow(spec).kind.learned
     if refine == "auto":
         return "dis" if learned else "none"
     if refine == "dis" and not learned:
         names = " or ".join(k.name for k in FLOWS.values() if k.learned)
-        raise UsageError(f"--flow-refine dis refines a learned flow (--flow {names}); "
-                         f"--flow {spec} is not one: leave --flow-refine out")
+        raise UsageError(f"`flow_refine=dis` refines a learned flow (`flow={names}`); "
+                         f"`flow={spec}` is not one: leave `flow_refine` out")
     return refine
 
 
@@ -268,7 +268,7 @@ def _raft_ready(variant: str) -> Callable[[list[Path]], tuple[bool, str]]:
         if path is not None:
             return True, str(path)
         return False, (f"torchvision weights not in the torch hub cache ({Path(torch.hub.get_dir()) / 'checkpoints'}); "
-                       f"or --flow raft{'-small' if variant == 'small' else ''}:FILE")
+                       f"or `flow=raft{'-small' if variant == 'small' else ''}:FILE`")
     return ready
 
 

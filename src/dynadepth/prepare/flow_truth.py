@@ -35,11 +35,11 @@ class GroundTruthFlow:
         self.exact = self.source / EXACT_FLOW_DIR
         self.exact_size = _rendered_size(self.source) if self.exact.is_dir() else None
         if self.exact_size is not None and self.exact_size != self.size and not resize:
-            raise UsageError(f"--flow gt: {source} is {self.exact_size[1]}x{self.exact_size[0]} but the working "
-                             f"size is {size[1]}x{size[0]}; raise --max-size to {max(self.exact_size)}")
+            raise UsageError(f"`flow=gt`: {source} is {self.exact_size[1]}x{self.exact_size[0]} but the working "
+                             f"size is {size[1]}x{size[0]}; raise `max_size` to {max(self.exact_size)}")
         self.files = sorted((self.source / "flow").glob("*.flo"))
         if self.exact_size is None and not self.files:
-            raise MissingInput(f"{self.source / 'flow'}: no .flo files for --flow gt; use --flow dis")
+            raise MissingInput(f"{self.source / 'flow'}: no .flo files for `flow=gt`; use `flow=dis`")
 
     @property
     def every_pair(self) -> bool:
@@ -62,8 +62,8 @@ class GroundTruthFlow:
         visible = ~read_mask(occlusion) if occlusion.is_file() else np.ones(flow.shape[:2], bool)
         if flow.shape[:2] != self.size:
             if not self.resize:
-                raise UsageError(f"--flow gt: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
-                                 f"{self.size[1]}x{self.size[0]}; raise --max-size or use --flow dis")
+                raise UsageError(f"`flow=gt`: {path} is {flow.shape[1]}x{flow.shape[0]}, the working size "
+                                 f"{self.size[1]}x{self.size[0]}; raise `max_size` or use `flow=dis`")
             sy, sx = self.size[0] / flow.shape[0], self.size[1] / flow.shape[1]
             flow = resize_nearest(flow, self.size) * np.array([sx, sy], np.float32)
             visible = resize_nearest(visible, self.size)

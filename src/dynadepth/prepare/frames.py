@@ -182,7 +182,7 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
     """Decode, select and resize; write ``out/frame_0001.png ...`` and ``out/frames.json``."""
     kind = input_kind(path)
     if selection.stride < 1 or selection.start < 0:
-        raise UsageError(f"--stride must be >= 1 and --start >= 0, got {selection.stride} and {selection.start}")
+        raise UsageError(f"`stride` must be >= 1 and `start` >= 0, got {selection.stride} and {selection.start}")
     first: dict = {}
 
     def to_working(image: np.ndarray, where: str) -> np.ndarray:
@@ -212,7 +212,7 @@ def extract_frames(path: Path, out: Path, selection: Selection) -> dict:
         times = [float(i) for i in indices]
     if not images:
         raise FormatError(path, f"no frames selected (start {selection.start}, end {selection.end}, "
-                          f"stride {selection.stride})", "check --start/--end/--stride against the input's length")
+                          f"stride {selection.stride})", "check `start`/`end`/`stride` against the input's length")
     if len(images) < 2:
         raise FormatError(path, "only one frame", "dynadepth needs a video of at least 2 frames (10 or more "
                           "for useful results)")

@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 def read_user_masks(folder: Path, names: list[str], source_indices: list[int], size: tuple[int, int]) -> np.ndarray:
     """Masks from a user folder, one image per frame: by frame name, else by position in sorted order."""
     if not folder.is_dir():
-        raise MissingInput(f"--masks {folder}: no such folder (one mask image per frame, white = moving)")
+        raise MissingInput(f"`masks={folder}`: no such folder (one mask image per frame, white = moving)")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MASK_SUFFIXES)
     by_stem = {p.stem: p for p in files}
     chosen = []

@@ -139,10 +139,10 @@ def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
     """
     name, _, arg = spec.partition(":")
     if name not in PRIORS:
-        raise UsageError(f"--prior {spec}: unknown prior; use {prior_choices()}")
+        raise UsageError(f"`prior={spec}`: unknown prior; use {prior_choices()}")
     kind = PRIORS[name]
     if kind.example is not None and not arg:
-        raise UsageError(f"--prior {spec}: {name} needs an argument, e.g. {name}:{kind.example}")
+        raise UsageError(f"`prior={spec}`: {name} needs an argument, e.g. {name}:{kind.example}")
     return kind, arg or None
 
 
@@ -170,36 +170,36 @@ def check_available(spec: str) -> None:
 
 def _check_midas(arg: str | None, spec: str) -> None:
     arg = _given(arg)
-    require("timm", f"--prior {spec}")
+    require("timm", f"`prior={spec}`")
     if not Path(arg).is_file():
-        raise MissingInput(f"--prior {spec}: no checkpoint file {arg}; download the MiDaS weights (README, "
+        raise MissingInput(f"`prior={spec}`: no checkpoint file {arg}; download the MiDaS weights (README, "
                                 "priors) and give their path")
 
 
 def _check_onnx(arg: str | None, spec: str) -> None:
     arg = _given(arg)
     if not Path(arg).is_file():
-        raise MissingInput(f"--prior {spec}: no such file; give the path of a depth model exported to ONNX")
-    require("onnxruntime", f"--prior {spec}")
+        raise MissingInput(f"`prior={spec}`: no such file; give the path of a depth model exported to ONNX")
+    require("onnxruntime", f"`prior={spec}`")
 
 
 def _check_folder(arg: str | None, spec: str) -> None:
     arg = _given(arg)
     if not Path(arg).is_dir():
-        raise MissingInput(f"--prior {spec}: no folder {arg}")
+        raise MissingInput(f"`prior={spec}`: no folder {arg}")
 
 
 def _check_hf(arg: str | None, spec: str) -> None:
     arg = _given(arg)
-    require("transformers", f"--prior {spec}")
+    require("transformers", f"`prior={spec}`")
     local = Path(arg)
     if local.is_dir():
         if not (local / "config.json").is_file():
-            raise MissingInput(f"--prior {spec}: {local} has no config.json; it should be a folder saved with "
+            raise MissingInput(f"`prior={spec}`: {local} has no config.json; it should be a folder saved with "
                                     "save_pretrained (or downloaded from the Hugging Face hub)")
         return
     if arg.startswith((".", "/", "~")):
-        raise MissingInput(f"--prior {spec}: no folder {arg}")
+        raise MissingInput(f"`prior={spec}`: no folder {arg}")
     try:
         from huggingface_hub import hf_hub_download, try_to_load_from_cache
 
@@ -207,10 +207,10 @@ def _check_hf(arg: str | None, spec: str) -> None:
             return  # downloaded before: no network needed
         hf_hub_download(arg, "config.json")  # a small download
     except Exception as exc:  # offline, unknown model, no access: say so now, not after the flow stage
-        raise CannotRun(f"--prior {spec}: the model's files cannot be had here ({type(exc).__name__}: "
+        raise CannotRun(f"`prior={spec}`: the model's files cannot be had here ({type(exc).__name__}: "
                            f"{str(exc).splitlines()[0][:200]}); on a machine with internet run "
-                           f"`huggingface-cli download {arg} --local-dir DIR` and pass --prior hf:DIR, or use "
-                           "--prior sfm (no network) or --prior folder:DIR") from None
+                           f"`huggingface-cli download {arg} --local-dir DIR` and pass `prior=hf:DIR`, or use "
+                           "`prior=sfm` (no network) or `prior=folder:DIR`") from None
 
 
 def read_depth_file(path: Path) -> np.ndarray:
@@ -254,9 +254,9 @@ def read_exr(path: Path) -> np.ndarray:
 
 def folder_prior(folder: Path, names: list[str], source_indices: list[int], kind: str) -> list[tuple[Path, np.ndarray]]:
     if kind not in ("depth", "disparity"):
-        raise UsageError(f"--prior-kind {kind}: use depth or disparity")
+        raise UsageError(f"`prior_kind={kind}`: use depth or disparity")
     if not folder.is_dir():
-        raise MissingInput(f"--prior folder:{folder}: no such folder")
+        raise MissingInput(f"`prior=folder:{folder}`: no such folder")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in DEPTH_SUFFIXES)
     if not files:
         raise FormatError(folder, "no depth files (npy, npz, png, exr, pfm, tif)", "check the folder")
@@ -275,7 +275,7 @@ def folder_prior(folder: Path, names: list[str], source_indices: list[int], kind
         data = read_depth_file(path)
         if not np.all(np.isfinite(data)):
             raise FormatError(path, f"the prior has {int((~np.isfinite(data)).sum())} NaN or inf values",
-                              "recompute it, or use another --prior")
+                              "recompute it, or use another `prior`")
         out.append((path, disparity_to_depth(data) if kind == "disparity" else check_depth(data, path)))
     return out
 
@@ -301,10 +301,10 @@ class NetworkPrior:
             local = Path(arg).is_dir()
             where = "the folder" if local else "the Hugging Face hub (or your HF cache)"
             raise CannotRun(
-                f"--prior hf:{arg}: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
+                f"`prior=hf:{arg}`: cannot load the model from {where} ({str(exc).splitlines()[0][:200]}). "
                 "Download it once where there is internet (huggingface-cli download "
-                f"{arg if not local else 'MODEL'}, or save_pretrained to a folder and give --prior hf:FOLDER), "
-                "or use --prior sfm, which needs no network") from exc
+                f"{arg if not local else 'MODEL'}, or save_pretrained to a folder and give `prior=hf:FOLDER`), "
+                "or use `prior=sfm`, which needs no network") from exc
         self.device = device
 
     @torch.no_grad()
@@ -392,7 +392,7 @@ def sfm_prior(frames: np.ndarray, names: list[str], sparse_dir: Path, masks: np.
     available = {n: points for n in names if (points := read_sparse_depth(sparse_dir, n)) is not None}
     registered = [n for n in names if n in available and len(available[n][1]) >= 3]
     if not registered:
-        raise UsageError(f"--prior sfm: no frame has sparse SfM depth in {sparse_dir}; it needs --cameras sfm")
+        raise UsageError(f"`prior=sfm`: no frame has sparse SfM depth in {sparse_dir}; it needs `cameras=sfm`")
     todo = [i for i, name in enumerate(names) if not (out / f"{name}.npy").is_file()]
     with Progress("prior (sfm)", len(todo), "frames", log) as bar:
         for i in todo:
@@ -440,7 +440,7 @@ def _given_maps(folder: Path, kind: str, ctx: PriorContext) -> None:
 def _simulated(arg: str | None, ctx: PriorContext) -> bool:
     folder = ctx.source / "prior"
     if not folder.is_dir():
-        raise MissingInput(f"{folder}: no simulated prior here; --prior simulated is for folders written "
+        raise MissingInput(f"{folder}: no simulated prior here; `prior=simulated` is for folders written "
                                 "by `dynadepth synth`")
     _given_maps(folder, "depth", ctx)
     return False
@@ -454,7 +454,7 @@ def _folder(arg: str | None, ctx: PriorContext) -> bool:
 def _sfm(arg: str | None, ctx: PriorContext) -> bool:
     sfm = WorkspaceLayout(ctx.root).sfm_dir
     if not (sfm / "sparse").is_dir():
-        raise UsageError("--prior sfm needs SfM cameras (--cameras sfm): it densifies their sparse points")
+        raise UsageError("`prior=sfm` needs SfM cameras (`cameras=sfm`): it densifies their sparse points")
     # with the pose refinement, its widely triangulated flow-track points too (prepare/refine.py)
     points = "sparse_tracks" if (sfm / "sparse_tracks").is_dir() else "sparse"
     sfm_prior(ctx.images, ctx.names, sfm / points, final_masks(ctx.root, ctx.names), ctx.out)

@@ -349,7 +349,7 @@ def refine_cameras(work: Path, names: list[str], flow_dir: Path, masks: np.ndarr
     shutil.rmtree(work / "sparse_tracks", ignore_errors=True)
     write_sparse_depth(refined, names, work / "sparse_tracks", keep=sift_ids | wide)
     log.info("cameras: %d of %d flow-track points triangulated at least %.0f degrees wide join the SfM points "
-             "for --prior sfm", len(wide - sift_ids), refined.num_points3D() - len(sift_ids), PRIOR_MIN_ANGLE)
+             "for `prior=sfm`", len(wide - sift_ids), refined.num_points3D() - len(sift_ids), PRIOR_MIN_ANGLE)
     out = from_reconstruction(refined, names, source=cams.source)
     out.registered = cams.registered.copy()
     return out

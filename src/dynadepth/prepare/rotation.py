@@ -177,7 +177,7 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
             hold = f0 if kind == "static" else None
             record["focal_from"] = "a guess (1.2 x the longest side): the camera turns too little to measure it"
             log.warning("cameras: the camera turns too little to measure the focal length; guessing %.0f px "
-                        "(give --intrinsics fx,fy,cx,cy if known)", f0)
+                        "(give `intrinsics=fx,fy,cx,cy` if known)", f0)
     R0 = _initial_rotations(n, corr["homographies"], centred_K(f0, size) if K_hint is None else K_hint)
     x = np.concatenate([Rotation.from_matrix(R0[1:]).as_rotvec().ravel()] + ([] if hold else [[np.log(f0)]]))
     centre = ((w - 1) / 2, (h - 1) / 2) if K_hint is None else (float(K_hint[0, 2]), float(K_hint[1, 2]))

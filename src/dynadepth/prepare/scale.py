@@ -134,7 +134,7 @@ def align_disparity(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray
             fits[i] = (a, b, len(d), inliers)
     if not fits:
         raise UsageError("scale: no frame has enough static sparse points to align the prior's disparity; "
-                         "use --prior-alignment scale, or cameras with more points")
+                         "use `prior_alignment=scale`, or cameras with more points")
     fitted = np.array(sorted(fits))
     aligned = np.empty_like(prior, dtype=np.float32)
     record = {}
@@ -162,7 +162,7 @@ def calibrate(prior: np.ndarray, sparse: list[tuple[np.ndarray, np.ndarray] | No
         per_frame[i] = float(np.median(sample_depth(prior[i], uv) / d))
     if not per_frame:
         raise UsageError("scale: no frame has enough sparse points to calibrate the scale; the cameras may have "
-                         "too little translation (try --cameras sfm, or check the camera file)")
+                         "too little translation (try `cameras=sfm`, or check the camera file)")
     values = np.array(list(per_frame.values()))
     s = float(values.mean())
     log.info("scale: s = %.4g from %d frames (per-frame spread %.1f%%)", s, len(values), 100 * values.std() / s)

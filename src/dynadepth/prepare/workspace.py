@@ -302,7 +302,7 @@ class Workspace(WorkspaceLayout):
         super().__init__(root)
         self.root.mkdir(parents=True, exist_ok=True)
         if force is not None and force not in STAGES:
-            raise UsageError(f"--force {force}: unknown stage; stages: {', '.join(STAGES)}")
+            raise UsageError(f"`force={force}`: unknown stage; stages: {', '.join(STAGES)}")
         self.force_from = STAGES.index(force) if force else len(STAGES)
         self.record_path = self.stages_file
         self.record: dict[str, dict] = {}

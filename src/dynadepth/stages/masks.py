@@ -54,7 +54,7 @@ def compute(run: Run) -> None:
     motion = camera_motion.classify_camera_motion(flow, len(names), size, masks | overlay, gaps)
     if options.camera_motion != "auto":
         if motion["kind"] != options.camera_motion:
-            log.info("camera motion: the flow looks %s; --camera-motion %s is followed", motion["kind"],
+            log.info("camera motion: the flow looks %s; `camera_motion=%s` is followed", motion["kind"],
                      options.camera_motion)
         motion |= {"measured": motion["kind"], "kind": options.camera_motion}
     log.info("camera motion: %s (%s)", motion["kind"], ", ".join(

@@ -69,7 +69,7 @@ def compute(run: Run) -> None:
         trainer = Trainer(inputs, config, depth_model=depth_model)
         checkpoint = ws.checkpoints_dir / ("last.pt" if single else f"segment{suffix}.pt")
         if run.require_checkpoint and k == 0 and not checkpoint.is_file():
-            raise MissingInput(f"{checkpoint}: no checkpoint to resume; run without --resume to start")
+            raise MissingInput(f"{checkpoint}: no checkpoint to resume; run without `resume` to start")
         if checkpoint.is_file():
             try:
                 trainer.load(checkpoint)

@@ -26,7 +26,7 @@ ALIGNMENTS = ("auto", "scale", "scale-shift")
 def _shift(run: Run) -> bool:
     alignment = run.options.prior_alignment
     if alignment not in ALIGNMENTS:
-        raise UsageError(f"--prior-alignment {alignment}: use auto, scale or scale-shift")
+        raise UsageError(f"`prior_alignment={alignment}`: use auto, scale or scale-shift")
     return alignment == "scale-shift" or (alignment == "auto" and priors.prior_is_relative(run.ws))
 
 

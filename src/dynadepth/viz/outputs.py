@@ -60,7 +60,7 @@ def side_by_side(tiles: list[np.ndarray], gap: int = 4) -> np.ndarray:
 def xt_slice(frames: np.ndarray, row: int) -> np.ndarray:
     """(N, W, 3): row ``row`` of every frame, frame 0 at the top."""
     if not 0 <= row < frames.shape[1]:
-        raise UsageError(f"--row {row}: the frames have rows 0-{frames.shape[1] - 1}")
+        raise UsageError(f"`row={row}`: the frames have rows 0-{frames.shape[1] - 1}")
     return frames[:, row]
 
 
@@ -155,7 +155,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         written[f"still_{k}"] = path
     reference = n // 2 if reference is None else reference
     if not 0 <= reference < n:
-        raise UsageError(f"--reference {reference}: frames are 0-{n - 1}")
+        raise UsageError(f"`reference={reference}`: frames are 0-{n - 1}")
     video("reprojected", reproject(results, reference))
     # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
     layout = WorkspaceLayout(ws)

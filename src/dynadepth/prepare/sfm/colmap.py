@@ -10,11 +10,11 @@ from pathlib import Path
 
 from dynadepth.io.errors import DynadepthError
 
-SFM_HELP = ("what to try: if the camera mostly turns or stands still, --camera-motion rotating (no SfM: "
-            "rotations and focal length from the flow's homographies), give the intrinsics with --intrinsics "
-            "fx,fy,cx,cy, give moving-object masks "
-            "with --masks DIR if large parts of the frame move, use --stride 2 for more baseline between "
-            "frames, or bring your own poses with --cameras FILE (COLMAP model, TUM trajectory or cameras.json)")
+SFM_HELP = ("what to try: if the camera mostly turns or stands still, `camera_motion=rotating` (no SfM: "
+            "rotations and focal length from the flow's homographies), give the intrinsics with "
+            "`intrinsics=fx,fy,cx,cy`, give moving-object masks "
+            "with `masks=DIR` if large parts of the frame move, use `stride=2` for more baseline between "
+            "frames, or bring your own poses with `cameras=FILE` (COLMAP model, TUM trajectory or cameras.json)")
 
 
 @contextlib.contextmanager
