@@ -268,3 +268,23 @@ def test_shifted_filter_is_a_one_channel_correlation_forward_and_backward():
     one = torch.zeros(5, 5)
     one[0, 4] = 1.0
     assert torch.equal(shifted_filter(padded, one)[0, 0], padded[0, 0, 0:16, 4:27])
+
+
+def test_normalised_space_keeps_the_scene_as_it_is_and_squeezes_what_lies_beyond_it():
+    """Coordinates within SPACE_LINEAR are (X - centre) / radius exactly; farther ones (the sky at 100x the
+    radius) stay within SPACE_BOUND, in order and without a jump, so the periodic encoding never wraps them
+    onto the scene (period 2: a coordinate of 1.5 would encode as -0.5)."""
+    from dynadepth.model.scene_flow import SPACE_BOUND, SPACE_LINEAR
+
+    normalizer = SceneNormalizer(centre=(1.0, -2.0, 3.0), radius=4.0, frames=10)
+    centre = torch.tensor(normalizer.centre, dtype=torch.float64)
+    inside = centre + 4.0 * (torch.rand(200, 3, dtype=torch.float64) * 1.8 - 0.9)
+    assert torch.equal(normalizer.points(inside), (inside - centre) / 4.0)
+    offsets = torch.tensor([0.9 - 1e-7, 0.9 + 1e-7, 0.95, 1.0, 1.5, 3.0, 100.0], dtype=torch.float64)
+    far = centre + 4.0 * torch.stack([offsets, -offsets, torch.zeros_like(offsets)], dim=-1)
+    x = normalizer.points(far)
+    steps = x[:, 0].diff()  # in order; tanh saturates in float64 far out
+    assert torch.all(steps[:4] > 0) and torch.all(steps >= 0)
+    assert torch.equal(x[:, 1], -x[:, 0]) and torch.all(x[:, 2] == 0)
+    assert x[:, 0].max() <= SPACE_BOUND and abs(float(x[1, 0] - x[0, 0])) < 1e-6  # no jump at SPACE_LINEAR
+    assert x[-1, 0] > SPACE_LINEAR + 0.99 * (SPACE_BOUND - SPACE_LINEAR)

@@ -469,3 +469,20 @@ def test_a_resume_continues_with_the_checkpoints_threads_whatever_this_start_cho
     resumed.train()
     for a, b in zip(straight.mlp.state_dict().values(), resumed.mlp.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_a_sky_does_not_set_the_scenes_radius(room_folder, clip_inputs):
+    """The top eighth of every frame pushed 300x away (a sky dome over the room): the scene-flow MLP's
+    centre and radius stay within 10% of the room's (they were set by the sky before: 40x the radius)."""
+    import dataclasses
+
+    from dynadepth.optimize.objective import scene_normalizer
+
+    room = clip_inputs(room_folder, (1, 2)).in_memory()
+    prior = room.prior.clone()
+    prior[:, :, : prior.shape[2] // 8] *= 300.0
+    with_sky = dataclasses.replace(room, prior=prior)
+    plain, sky = scene_normalizer(room), scene_normalizer(with_sky)
+    assert sky.radius == pytest.approx(plain.radius, rel=0.1), (plain.radius, sky.radius)
+    shift = float(torch.tensor(sky.centre).sub(torch.tensor(plain.centre)).norm())
+    assert shift < 0.1 * plain.radius, (shift, plain.radius)

@@ -12,6 +12,13 @@ from dynadepth.model.encoding import positional_encoding
 TIME_MARGIN = 0.8
 """Normalised time spans [-TIME_MARGIN, TIME_MARGIN]: well inside the encoding's period of 2."""
 
+SPACE_LINEAR = 0.9
+"""Normalised coordinates up to this magnitude are used as they are; beyond it they are squeezed smoothly
+below SPACE_BOUND, so that a point outside the scene's radius (the sky, a far background, a point carried
+far off) never wraps around the encoding's period onto the scene's own points."""
+
+SPACE_BOUND = 0.98
+
 
 @dataclass(frozen=True)
 class SceneNormalizer:
@@ -19,7 +26,9 @@ class SceneNormalizer:
 
     X_n = (X - centre) / radius, t_n = TIME_MARGIN (2 t / (frames - 1) - 1), in [-0.8, 0.8] over the clip:
     the encoding has period 2, so over [-1, 1] the last frame would encode exactly as the first and
-    near-end times would be tied to near-start ones (space keeps its points inside +-0.8 likewise).
+    near-end times would be tied to near-start ones. Space keeps the scene's points inside +-0.8 likewise
+    (the radius) and squeezes each coordinate beyond SPACE_LINEAR into (SPACE_LINEAR, SPACE_BOUND):
+    c -> sign(c) (l + w tanh((|c| - l) / w)), l = SPACE_LINEAR, w = SPACE_BOUND - l (continuous, slope 1 at l).
     """
 
     centre: tuple[float, float, float]
@@ -27,7 +36,10 @@ class SceneNormalizer:
     frames: int
 
     def points(self, points: Tensor) -> Tensor:
-        return (points - points.new_tensor(self.centre)) / self.radius
+        x = (points - points.new_tensor(self.centre)) / self.radius
+        magnitude, width = x.abs(), SPACE_BOUND - SPACE_LINEAR
+        squeezed = torch.sign(x) * (SPACE_LINEAR + width * torch.tanh((magnitude - SPACE_LINEAR) / width))
+        return torch.where(magnitude <= SPACE_LINEAR, x, squeezed)
 
     def time(self, t: Tensor | float, like: Tensor) -> Tensor:
         t = torch.as_tensor(t, dtype=like.dtype, device=like.device)

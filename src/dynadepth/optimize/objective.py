@@ -30,14 +30,24 @@ log = logging.getLogger(__name__)
 TERMS = ("total", "flow_2d", "disparity", "prior", "static", "anchor")
 
 
+FAR_RATIO = 10.0
+"""Prior depths beyond this multiple of the clip's median depth (the sky, a far background, a relative
+prior's clamped far end) are left out of the scene's centre and radius: kept in, an outdoor clip's sky
+(8.7% of the park's pixels, at 20-150x its median depth) set the radius and squeezed everything else into
+a seventh of the encoding (docs/experiments.md, "Sky and far background")."""
+
+
 def scene_normalizer(inputs: ClipInputs, stride: int = 4) -> SceneNormalizer:
-    """Centre = median of the prior's world points; radius = 1.25 x their 99th-percentile distance to it."""
+    """Centre = median of the prior's world points; radius = 1.25 x their 99th-percentile distance to it;
+    over the points whose prior depth is at most FAR_RATIO x the clip's median (farther ones are squeezed
+    by :meth:`SceneNormalizer.points`)."""
     depth = inputs.prior[:, 0, ::stride, ::stride]
+    near = depth <= FAR_RATIO * depth.median()
     points = []
     for i in range(inputs.frames):
         K = inputs.K[i].clone()
         K[:2] /= stride
-        points.append(unproject(depth[i], K, inputs.world_from_cam[i]).reshape(-1, 3))
+        points.append(unproject(depth[i], K, inputs.world_from_cam[i]).reshape(-1, 3)[near[i].flatten()])
     cloud = torch.cat(points)
     centre = cloud.median(dim=0).values
     # the encoding is periodic (period 2 in normalised units): keep every point well inside [-1, 1]
