@@ -241,4 +241,5 @@ def write_outputs(layout: WorkspaceLayout, names: list[str], depth: np.ndarray, 
     atomic_write_json(layout.loss_curves_file, history)
 
 
-STAGE = Stage("optimize", settings, after=lambda run: ("frames", "flow", "prior", "masks", "scale"), compute=compute)
+STAGE = Stage("optimize", settings, after=lambda run: ("frames", "flow", "prior", "masks", "scale"), compute=compute,
+              version=2)  # 2: the sky and far background out of the scene-flow MLP's radius
