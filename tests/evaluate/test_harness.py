@@ -220,3 +220,17 @@ def test_the_fields_metrics_are_those_of_the_written_depth(evaluated, room_folde
     assert field["tae"] == pytest.approx(np.mean(per_pair), rel=1e-5), f"seed {seed}"
     assert field["cameras"]["ate_rmse"] < 1e-6  # the data's own cameras, scaled and aligned back
     assert "## The field's metrics" in (out / "table.md").read_text()
+
+
+def test_finished_runs_are_reused_only_under_the_same_settings_and_method_version(monkeypatch):
+    from dynadepth.evaluate.harness import results_key
+    from dynadepth.stages import optimize
+
+    key = results_key(SMOKE)
+    assert results_key(EvalSettings(methods=("ours",), flow="dis", preset="smoke")) == key  # the list is not
+    assert results_key(EvalSettings(methods=SMOKE.methods, flow="gt", preset="smoke")) != key
+    import dataclasses
+
+    newer = dataclasses.replace(optimize.STAGE, version=(optimize.STAGE.version or 0) + 1)
+    monkeypatch.setattr(optimize, "STAGE", newer)
+    assert results_key(SMOKE) != key

@@ -39,6 +39,7 @@ from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import WorkspaceLayout, fingerprint, share_preprocessing
+from dynadepth.stages import optimize as optimize_stage
 
 log = logging.getLogger(__name__)
 
@@ -136,7 +137,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     out.mkdir(parents=True, exist_ok=True)
     sequences = find_sequences(paths, out, settings.frames)
     runs = out / "runs"
-    key = fingerprint(settings.to_dict() | {"methods": None})
+    key = results_key(settings)
     results: dict = {"methods": {m: {"mean": {}, "sequences": {}} for m in settings.methods},
                      "settings": settings.to_dict() | {"sequences": {k: str(v) for k, v in sequences.items()}}}
     started = time.perf_counter()
@@ -155,6 +156,12 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     results["settings"]["seconds"] = time.perf_counter() - started
     write_tables(results, out)
     return results
+
+
+def results_key(settings: EvalSettings) -> str:
+    """What a finished run's result.json is reused under: the settings (but the method list) and the
+    optimize stage's version (a run of an earlier method is trained again)."""
+    return fingerprint(settings.to_dict() | {"methods": None, "optimize_version": optimize_stage.STAGE.version})
 
 
 def _sequence_tasks(seq: str, folder: Path, runs: Path, settings: EvalSettings, key: str, results: dict) -> list:
