@@ -71,7 +71,10 @@ class FlagsInMessages(logging.Filter):
         self.flags = flags
 
     def filter(self, record: logging.LogRecord) -> bool:
-        message = record.getMessage()
+        try:
+            message = record.getMessage()
+        except (TypeError, ValueError):  # a malformed record: logging reports it when the handler formats it
+            return True
         if "`" in message:
             record.msg, record.args = self.flags.render(message), None
         return True
