@@ -1,6 +1,7 @@
 """`dynadepth eval` on tiny sequences: the table's numbers against metrics computed here, independently."""
 
 import csv
+import dataclasses
 import json
 import shutil
 
@@ -121,6 +122,30 @@ def test_finished_runs_are_not_run_again(evaluated, room_folder, monkeypatch):
     assert "error" in again["methods"]["ours"]["sequences"][broken.name]
 
 
+def test_another_scale_scores_the_finished_runs_again_without_training_them(evaluated, room_folder, monkeypatch):
+    """--scale median after a table with the calibration: no run trains again, and each method's figures
+    are those of its written depth under one median scale."""
+    out, _, results = evaluated
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished (sequence, method) ran again")
+
+    monkeypatch.setattr(harness, "run_method", refuse)
+    median = dataclasses.replace(SMOKE, scale="median")
+    again = evaluate_all([room_folder], out, median)
+    seq = room_folder.name
+    gt, moving = _truth(room_folder)
+    depth = np.stack([np.load(p)["depth"] for p in sorted((out / "runs" / seq / "ours" / "depth").glob("*.npz"))])
+    use = (gt > 0) & (gt <= 80)
+    scaled = depth * np.median(gt[use] / depth[use])
+    expected = _metrics_by_hand(scaled, gt, np.ones_like(moving))["l1_rel"]
+    assert again["methods"]["ours"]["sequences"][seq]["full"]["l1_rel"] == pytest.approx(expected, rel=1e-4)
+    calibrated = results["methods"]["ours"]["sequences"][seq]["full"]["l1_rel"]
+    assert abs(calibrated - expected) > 1e-4  # the two scales differ here, so the figure did change
+    assert evaluate_all([room_folder], out, median)["methods"]["ours"]["sequences"][seq] == \
+        again["methods"]["ours"]["sequences"][seq]  # and is kept under the new scale
+
+
 def test_an_mpi_sintel_split_is_found_and_scored_like_the_same_sequence_in_sintel_layout(evaluated, room_folder,
                                                                                            tmp_path):
     _, _, results = evaluated
@@ -229,8 +254,6 @@ def test_finished_runs_are_reused_only_under_the_same_settings_and_method_versio
     key = results_key(SMOKE)
     assert results_key(EvalSettings(methods=("ours",), flow="dis", preset="smoke")) == key  # the list is not
     assert results_key(EvalSettings(methods=SMOKE.methods, flow="gt", preset="smoke")) != key
-    import dataclasses
-
     newer = dataclasses.replace(optimize.STAGE, version=(optimize.STAGE.version or 0) + 1)
     monkeypatch.setattr(optimize, "STAGE", newer)
     assert results_key(SMOKE) != key

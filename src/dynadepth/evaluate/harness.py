@@ -108,10 +108,14 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
             share_preprocessing(prep, ws)
         run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))
-    else:
-        ws = prep
-    return score_workspace(ws, folder, settings.scale if settings.cameras == "gt" else "median",
-                           prior_only=METHODS[method] is None)
+    return score_method(seq, folder, method, prep, runs, settings)
+
+
+def score_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, settings: EvalSettings) -> dict:
+    """The metrics of one method's finished workspace on one sequence (the prior's: the pre-processing)."""
+    prior_only = METHODS[method] is None
+    return score_workspace(prep if prior_only else runs / seq / method, folder,
+                           settings.scale if settings.cameras == "gt" else "median", prior_only=prior_only)
 
 
 # -- the whole table -------------------------------------------------------------------------------
@@ -148,7 +152,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
             with _torch_threads(threads):
                 for task in todo:
                     _record(results, runs, task, _timed_method(task[0], sequences[task[0]], task[1], task[2],
-                                                               runs, settings))
+                                                               runs, settings), settings.scale)
             todo.clear()
             write_tables(results, out)
     if todo:
@@ -159,9 +163,11 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
 
 
 def results_key(settings: EvalSettings) -> str:
-    """What a finished run's result.json is reused under: the settings (but the method list) and the
-    optimize stage's version (a run of an earlier method is trained again)."""
-    return fingerprint(settings.to_dict() | {"methods": None, "optimize_version": optimize_stage.STAGE.version})
+    """What a finished run's result.json is reused under: the settings but the method list and the scale
+    (a finished run is scored again under another one, not trained again), and the optimize stage's
+    version (a run of an earlier method is trained again)."""
+    return fingerprint(settings.to_dict() | {"methods": None, "scale": None,
+                                             "optimize_version": optimize_stage.STAGE.version})
 
 
 def _sequence_tasks(seq: str, folder: Path, runs: Path, settings: EvalSettings, key: str, results: dict) -> list:
@@ -182,9 +188,15 @@ def _sequence_tasks(seq: str, folder: Path, runs: Path, settings: EvalSettings, 
         done = _result_path(runs, seq, method)
         if done.is_file() and seq_key:
             cached = json.loads(done.read_text())
-            if cached.get("key") == seq_key:
-                entry[seq] = cached["metrics"]
-                log.info("eval: %s / %s: done before", seq, method)
+            if cached.get("key") == seq_key and prep is not None:
+                if cached.get("scale") == settings.scale:
+                    entry[seq] = cached["metrics"]
+                    log.info("eval: %s / %s: done before", seq, method)
+                else:  # trained before, scored under another --scale: scored again, not trained again
+                    metrics = score_method(seq, folder, method, prep, runs, settings)
+                    metrics["seconds"] = cached["metrics"].get("seconds")
+                    _record(results, runs, (seq, method, prep, seq_key), metrics, settings.scale)
+                    log.info("eval: %s / %s: done before, scored again with scale %s", seq, method, settings.scale)
                 continue
         if prep_error:
             entry[seq] = {"error": prep_error}
@@ -212,11 +224,11 @@ def _result_path(runs: Path, seq: str, method: str) -> Path:
     return runs / seq / method / "result.json"
 
 
-def _record(results: dict, runs: Path, task: tuple, metrics: dict) -> None:
+def _record(results: dict, runs: Path, task: tuple, metrics: dict, scale: str) -> None:
     seq, method, _, seq_key = task
     results["methods"][method]["sequences"][seq] = metrics
     if "error" not in metrics:
-        atomic_write_json(_result_path(runs, seq, method), {"key": seq_key, "metrics": metrics})
+        atomic_write_json(_result_path(runs, seq, method), {"key": seq_key, "scale": scale, "metrics": metrics})
 
 
 COST = {"prior": 0, "cvd": 1, "analytic": 1, "ours-noprior": 2, "ours": 2, "ours-mask": 2}
@@ -256,7 +268,7 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
         if status == "failed":  # _timed_method reports a run's own failure as {"error"}; this is the worker's
             result = {"error": result.get("error", "worker failed")}
             log.error("eval: %s / %s: %s", task.key[0], task.key[1], result["error"])
-        _record(results, runs, task.key, result)
+        _record(results, runs, task.key, result, settings.scale)
         write_tables(results, out)
 
     started = engine.start(cpus=jobs * threads)
