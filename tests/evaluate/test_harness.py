@@ -257,3 +257,18 @@ def test_finished_runs_are_reused_only_under_the_same_settings_and_method_versio
     newer = dataclasses.replace(optimize.STAGE, version=(optimize.STAGE.version or 0) + 1)
     monkeypatch.setattr(optimize, "STAGE", newer)
     assert results_key(SMOKE) != key
+
+
+def test_a_table_written_while_runs_go_on_says_which_are_not_run_yet(evaluated, room_folder, tmp_path):
+    import copy
+
+    _, broken, results = evaluated
+    partial = copy.deepcopy(results)
+    del partial["methods"]["ours"]["sequences"][room_folder.name]
+    tables.write_tables(partial, tmp_path)
+    text = (tmp_path / "table.md").read_text()
+    section = text.split(f"## {room_folder.name}\n")[1].split("\n## ")[0]
+    ours = next(line for line in section.splitlines() if line.startswith("| ours |"))
+    assert "not run yet" in ours and "failed" not in ours
+    assert "failed" in text.split(f"## {broken.name}\n")[1].split("\n## ")[0]  # a real failure still says so
+    assert "(estimated by the flow stage)" in text  # this table's flow is DIS

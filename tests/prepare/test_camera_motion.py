@@ -202,7 +202,7 @@ def test_a_given_overlay_mask_and_a_forced_camera_motion_are_followed(pan, pan_f
     assert np.array_equal(read_mask(ws / "masks" / "overlay.png"), given > 0)
     record = json.loads((ws / "masks" / "camera_motion.json").read_text())
     assert record["camera_motion"]["kind"] == "translating" and record["camera_motion"]["measured"] == "rotating"
-    with pytest.raises(FileNotFoundError, match="overlay-mask"):
+    with pytest.raises(FileNotFoundError, match="`overlay_mask="):
         run(pan_folder / "video.mp4", tmp_path / "ws2", make_config("smoke"), preset="smoke",
             options=RunOptions(prior=f"folder:{pan_folder / 'prior'}", overlay_mask=str(tmp_path / "missing.png"),
                                until="masks"))

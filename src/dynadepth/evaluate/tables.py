@@ -41,7 +41,13 @@ def _fmt(value) -> str:
     return f"{value:.4f}" if abs(value) < 10 else f"{value:.3f}"
 
 
+NOT_RUN = {"pending": True}
+"""A (sequence, method) with no result yet: a table written while the runs go on says so."""
+
+
 def _row(metrics: dict) -> list[str]:
+    if metrics.get("pending"):
+        return ["not run yet"] + [""] * (len(REGIONS) * len(METRICS) - 1)
     if "error" in metrics:
         return [f"failed: {metrics['error'][:60]}"] + [""] * (len(REGIONS) * len(METRICS) - 1)
     return [_fmt(metrics.get(r, {}).get(m)) for r in REGIONS for m in METRICS]
@@ -125,7 +131,9 @@ def write_tables(results: dict, out: Path) -> None:
         method["scored"] = sum("error" not in m for m in method["sequences"].values())
     header = ["method"] + [f"{r.capitalize()} {LABELS[m]}" for r in REGIONS for m in METRICS]
     lines = [f"# Depth accuracy ({len(settings['sequences'])} sequences)", "",
-             f"Input flow: **{settings['flow']}** (estimated by the flow stage); cameras: **{settings['cameras']}**; "
+             f"Input flow: **{settings['flow']}** "
+             f"({'exact, from the data' if settings['flow'] == 'gt' else 'estimated by the flow stage'}); "
+             f"cameras: **{settings['cameras']}**; "
              f"preset: **{settings['preset']}** {' '.join(settings['overrides'])}; "
              f"one scale per sequence: **{settings['scale'] if settings['cameras'] == 'gt' else 'median'}**; "
              "ground truth beyond 80 m excluded; Dynamic/Static from the motion masks. Lower is better except "
@@ -142,7 +150,7 @@ def write_tables(results: dict, out: Path) -> None:
                     for name, v in methods.items()])
     for seq in settings["sequences"]:
         lines += [f"## {seq}", ""]
-        lines += table([[name, *_row(v["sequences"].get(seq, {"error": "not run"}))] for name, v in methods.items()])
+        lines += table([[name, *_row(v["sequences"].get(seq, NOT_RUN))] for name, v in methods.items()])
     lines += _scene_flow_table(methods, settings["sequences"])
     lines += _field_table(methods, settings["sequences"])
     atomic_write_bytes(out / "table.md", "\n".join(lines).encode())

@@ -135,7 +135,7 @@ def parse_prior(spec: str) -> tuple[PriorKind, str | None]:
     ('onnx', 'depth.onnx', False)
     >>> parse_prior("onnx")
     Traceback (most recent call last):
-    dynadepth.io.errors.UsageError: --prior onnx: onnx needs an argument, e.g. onnx:depth_model.onnx
+    dynadepth.io.errors.UsageError: `prior=onnx`: onnx needs an argument, e.g. onnx:depth_model.onnx
     """
     name, _, arg = spec.partition(":")
     if name not in PRIORS:
