@@ -47,7 +47,7 @@ def _subcommands(parser: argparse.ArgumentParser):
         if isinstance(action, argparse._SubParsersAction):
             for name, sub in action.choices.items():
                 yield name, sub
-                yield from ((f"{name} {inner}", parser) for inner, parser in _subcommands(sub))
+                yield from ((f"{name} {inner}", nested) for inner, nested in _subcommands(sub))
 
 
 def _flags(parser: argparse.ArgumentParser) -> dict[str, str]:
