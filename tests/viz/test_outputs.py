@@ -136,6 +136,25 @@ def test_per_frame_consistency_is_near_zero_for_exact_depth_and_high_for_the_pri
     assert min(per_frame["prior"]) > 5 * max(per_frame["ours"]), f"seed {seed}: {per_frame}"
 
 
+def test_the_spatial_noise_of_ours_and_the_prior_is_recorded_from_the_clip(truth_workspace, room_clip):
+    """consistency.json's roughness: that of the clip's exact depth (what 'ours' holds here) and of its
+    simulated prior, from the clip's own arrays, over its static pixels; the report says both."""
+    import json
+
+    from dynadepth.metrics.roughness import log_depth_roughness
+
+    assert main(["viz", str(truth_workspace)]) == 0
+    rough = json.loads((truth_workspace / "out" / "viz" / "consistency.json").read_text())["roughness"]
+    clip = room_clip
+    frames = np.rint(np.clip(clip.rgb, 0, 1) * 255).astype(np.uint8)  # as the workspace's PNG frames hold them
+    exact = log_depth_roughness(clip.depth.astype(np.float32), frames, clip.dynamic_mask)
+    prior = log_depth_roughness(clip.prior.astype(np.float32), frames, clip.dynamic_mask)
+    assert rough["ours"] == pytest.approx(exact, rel=1e-3) and rough["prior"] == pytest.approx(prior, rel=1e-3)
+    assert rough["ours"] != pytest.approx(rough["prior"], rel=0.05)
+    report = (truth_workspace / "report.html").read_text()
+    assert f"ours {rough['ours']:.4f}, the prior {rough['prior']:.4f}" in report
+
+
 def _poses(centres, forward=(0.0, 0.0, 1.0)):
     """Cameras at ``centres`` (RDF: x right, y down, z ahead), all looking along ``forward``."""
     z = np.asarray(forward, float) / np.linalg.norm(forward)

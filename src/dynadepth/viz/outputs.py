@@ -30,6 +30,7 @@ from dynadepth.io.errors import UsageError
 from dynadepth.io.flow_files import load_flow
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
+from dynadepth.metrics.roughness import log_depth_roughness
 from dynadepth.metrics.temporal import pair_disagreement
 from dynadepth.prepare.flow import sample
 from dynadepth.prepare.masks import final_masks
@@ -103,10 +104,13 @@ def prior_scene_flow(prior: np.ndarray, flow: np.ndarray, valid: np.ndarray, K_i
 def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, index: list[int]) -> dict:
     """Median relative disagreement per pair (i, i + 1) over static pixels the flow sees in both frames, for
     the prior (in the cameras' units: the scale stage calibrated the cameras to it) and ours; None where a
-    pair has no flow or no static pixel."""
+    pair has no flow or no static pixel. ``roughness``: the spatial noise of each
+    (:func:`dynadepth.metrics.roughness.log_depth_roughness`, static pixels where the image is flat)."""
     moving = final_masks(ws, results.names)
     out: dict = {"pairs": [[a, b] for a, b in zip(results.names[:-1], results.names[1:], strict=True)],
-                 "prior": [], "ours": []}
+                 "prior": [], "ours": [],
+                 "roughness": {key: None if depth is None else log_depth_roughness(depth, results.images, moving)
+                               for key, depth in (("prior", prior), ("ours", results.depth))}}
     for i in range(len(results.names) - 1):
         pair = load_flow(WorkspaceLayout(ws).flow_dir, index[i], index[i + 1])
         valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])

@@ -113,8 +113,12 @@ def consistency_svg(per_frame: dict) -> str:
     chart = line_chart({k: [(i, 100 * v if v is not None else None) for i, v in enumerate(per_frame.get(k, []))]
                         for k in ("prior", "ours")}, "frame i (pair i, i + 1)", "static disagreement (%)",
                        "static consistency")
+    rough = per_frame.get("roughness") or {}
+    noise = "" if rough.get("ours") is None else (
+        f" Spatial noise of log depth where the image is flat (static pixels; lower is smoother): ours "
+        f"{rough['ours']:.4f}" + ("" if rough.get("prior") is None else f", the prior {rough['prior']:.4f}") + ".")
     return chart and (chart + "<p>Median relative depth disagreement of static pixels moved along the flow into the "
-                      "next camera (lower is more consistent; a flickering prior is high).</p>")
+                      "next camera (lower is more consistent; a flickering prior is high)." + noise + "</p>")
 
 
 def camera_path_svg(cameras: dict, width: int = 420, height: int = 320) -> str:
