@@ -36,6 +36,13 @@ def test_scale_and_shift_hand_computed():
     assert (a, b) == (pytest.approx(0.2), pytest.approx(0.3))
 
 
+def test_a_negative_fit_is_scored_at_the_evaluations_farthest_depth():
+    # a = 2, b = -0.3: pred 10 has aligned disparity 2 / 10 - 0.3 = -0.1, so depth max_depth; pred 2 gives 1 / 0.7
+    aligned = align_scale_shift_disparity(np.array([10.0, 2.0]), 2.0, -0.3, max_depth=80.0)
+    np.testing.assert_allclose(aligned, [80.0, 1.0 / 0.7], rtol=1e-12)
+    assert abs_rel_delta1(aligned, np.array([4.0, 1.0 / 0.7]))["abs_rel"] == pytest.approx((80 - 4) / 4 / 2)
+
+
 def test_abs_rel_and_delta1_hand_computed():
     pred = np.array([1.0, 3.0, 2.2, 90.0])
     gt = np.array([2.0, 2.0, 2.0, 85.0])  # the last beyond 80 m: left out

@@ -1,7 +1,10 @@
 """The metrics of the video-depth and scene-flow literature, beside the paper's (:mod:`dynadepth.metrics.errors`).
 
 - **Scale and shift in disparity** (Video Depth Anything, DepthCrafter): one (a, b) per sequence minimising
-  sum (a / d + b - 1 / d*)^2 over every valid pixel of the sequence; the depth scored is 1 / (a / d + b).
+  sum (a / d + b - 1 / d*)^2 over every valid pixel of the sequence; the depth scored is 1 / (a / d + b),
+  within the evaluation's range (at most max_depth, as those works clip their aligned predictions): a
+  negative shift, which a few very near pixels pull the fit to, would otherwise send the far pixels to
+  1e6.
   Scored with Abs Rel (= L1 rel, mean |d - d*| / d*) and delta < 1.25 (max(d / d*, d* / d) < 1.25).
 - **TAE**, the temporal alignment error: each frame's depth lifted with the exact camera and moved into the
   next frame (and the next into the previous), its z there compared with that frame's depth at the landing
@@ -19,9 +22,6 @@ import numpy as np
 
 from dynadepth.io.errors import UsageError
 from dynadepth.metrics.temporal import pair_disagreement
-
-DISPARITY_FLOOR = 1e-6
-"""Aligned disparities below this (a far or negative fit) are clamped: depth at most 1e6."""
 
 
 def _valid(pred: np.ndarray, gt: np.ndarray, max_depth: float) -> np.ndarray:
@@ -44,9 +44,10 @@ def fit_scale_shift_disparity(pred: np.ndarray, gt: np.ndarray, max_depth: float
     return float(a), float(b)
 
 
-def align_scale_shift_disparity(pred: np.ndarray, a: float, b: float) -> np.ndarray:
-    """Depth 1 / (a / pred + b) (float64), the aligned disparity clamped at :data:`DISPARITY_FLOOR`."""
-    return 1.0 / np.maximum(a / pred.astype(np.float64) + b, DISPARITY_FLOOR)
+def align_scale_shift_disparity(pred: np.ndarray, a: float, b: float, max_depth: float = 80.0) -> np.ndarray:
+    """Depth 1 / (a / pred + b) (float64), the aligned disparity at least 1 / max_depth (a far or negative
+    fit is scored as the evaluation's farthest depth)."""
+    return 1.0 / np.maximum(a / pred.astype(np.float64) + b, 1.0 / max_depth)
 
 
 def abs_rel_delta1(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None,
