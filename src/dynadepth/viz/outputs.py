@@ -111,8 +111,9 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
                  "prior": [], "ours": [],
                  "roughness": {key: None if depth is None else log_depth_roughness(depth, results.images, moving)
                                for key, depth in (("prior", prior), ("ours", results.depth))}}
+    flow_dir = WorkspaceLayout(ws).flow_dir
     for i in range(len(results.names) - 1):
-        pair = load_flow(WorkspaceLayout(ws).flow_dir, index[i], index[i + 1])
+        pair = load_flow(flow_dir, index[i], index[i + 1])
         valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])
         for key, depth in (("prior", prior), ("ours", results.depth)):
             if depth is None or pair is None or valid is None or not valid.any():
