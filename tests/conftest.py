@@ -83,6 +83,18 @@ def room_folder(room_clip, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def room_video_clip(seed):
+    """A room clip large enough for SIFT and DIS (20 frames, 128x224)."""
+    return render_clip(make_scene("room", frames=20, height=128, width=224, seed=seed))
+
+
+@pytest.fixture(scope="session")
+def room_video_folder(room_video_clip, tmp_path_factory):
+    """The 20-frame room in Sintel layout with its video."""
+    return write_sintel_folder(room_video_clip, tmp_path_factory.mktemp("room_video"))
+
+
+@pytest.fixture(scope="session")
 def clip_inputs(tmp_path_factory):
     """clip_inputs(folder, gaps) -> ClipInputs of a Sintel-layout folder as every run trains on it: the
     pipeline's stages up to the scale stage, then the one workspace loader. Cached per (folder, gaps)."""

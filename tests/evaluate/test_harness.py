@@ -272,3 +272,29 @@ def test_a_table_written_while_runs_go_on_says_which_are_not_run_yet(evaluated, 
     assert "not run yet" in ours and "failed" not in ours
     assert "failed" in text.split(f"## {broken.name}\n")[1].split("\n## ")[0]  # a real failure still says so
     assert "(estimated by the flow stage)" in text  # this table's flow is DIS
+
+
+def test_from_the_video_alone_the_frames_are_the_mp4s_and_the_datas_masks_are_not_read(room_video_folder, tmp_path):
+    from dynadepth.io.images import read_image
+
+    settings = EvalSettings(methods=("prior",), flow="dis", cameras="sfm", prior="sfm", preset="smoke",
+                            frames="video")
+    results = evaluate_all([room_video_folder], tmp_path, settings)
+    assert "error" not in results["methods"]["prior"]["sequences"][room_video_folder.name]
+    prep = tmp_path / "runs" / room_video_folder.name / "prep"
+    stages = json.loads((prep / "stages.json").read_text())
+    assert stages["masks"]["settings"]["masks"] == "auto"  # estimated, not the data's dynamic_mask/
+    decoded = np.stack([read_image(p) for p in sorted((prep / "frames").glob("*.png"))]).astype(np.float64)
+    clean = np.stack([read_image(p) for p in sorted((room_video_folder / "clean").glob("*.png"))]).astype(np.float64)
+    difference = np.abs(decoded - clean).mean()
+    assert 0 < difference < 8, difference  # the video's lossy frames: near the clean ones, not equal to them
+
+
+def test_from_the_video_alone_the_datas_truth_is_refused_as_an_input_before_any_run(room_folder, tmp_path):
+    with pytest.raises(ValueError, match="`cameras=sfm`"):
+        evaluate_all([room_folder], tmp_path, EvalSettings(methods=("prior",), frames="video", flow="dis"))
+    assert not (tmp_path / "runs").exists()
+    bare = tmp_path / "bare"
+    shutil.copytree(room_folder, bare, ignore=shutil.ignore_patterns("video.mp4"))
+    with pytest.raises(FileNotFoundError, match=r"bare/video\.mp4: no such file"):
+        find_sequences([bare], tmp_path / "out", "video")

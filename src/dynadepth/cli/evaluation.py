@@ -52,7 +52,9 @@ def add_eval(sub) -> None:
     ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     ev.add_argument("--prior", help="prior SPEC (default: the data's simulated prior when present, else "
                     "hf:depth-anything/Depth-Anything-V2-Small-hf)")
-    ev.add_argument("--frames", default="clean", choices=["clean", "final"], help="MPI Sintel pass (default clean)")
+    ev.add_argument("--frames", default="clean", choices=["clean", "final", "video"],
+                    help="MPI Sintel pass (default clean), or video: each sequence's video.mp4 alone (the data's "
+                    "motion masks unread; give --cameras sfm and an estimated --flow)")
     ev.add_argument("--scale", default="calibration", choices=["calibration", "median"],
                     help="one scale per sequence: the pre-processing calibration (default, the paper) or the "
                     "median ratio to ground truth")

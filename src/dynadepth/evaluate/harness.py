@@ -31,7 +31,7 @@ from pathlib import Path
 from dynadepth import engine
 from dynadepth.config import make_config
 from dynadepth.evaluate.scoring import score_workspace
-from dynadepth.evaluate.sequences import find_sequences
+from dynadepth.evaluate.sequences import VIDEO, find_sequences
 from dynadepth.evaluate.tables import write_tables
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import UsageError
@@ -61,7 +61,7 @@ class EvalSettings:
     preset: str = "fast"
     overrides: list[str] = field(default_factory=list)
     prior: str | None = None  # default: the data's simulated prior when present, else the pipeline default
-    frames: str = "clean"  # which frames of real Sintel: clean | final
+    frames: str = "clean"  # clean | final (the Sintel pass) | video (the sequence's video.mp4 alone)
     scale: str = "calibration"  # calibration | median
     max_size: int = 448
 
@@ -78,10 +78,17 @@ class EvalSettings:
 
 
 def _prep_options(folder: Path, settings: EvalSettings):
+    """A sequence's run options. From its video alone (``frames=video``) the data's motion masks are not
+    read: the masks, like the cameras and the flow, are then estimated, and the data is only scored against."""
     masks = folder / "dynamic_mask"
     return RunOptions(cameras=settings.cameras, flow=settings.flow, prior=settings.prior, gt=str(folder),
-                      masks=str(masks) if masks.is_dir() else None,
+                      masks=str(masks) if masks.is_dir() and settings.frames != "video" else None,
                       selection=Selection(max_size=settings.max_size))
+
+
+def run_input(folder: Path, settings: EvalSettings) -> Path:
+    """What a sequence's runs read: its folder, or with ``frames=video`` its video.mp4."""
+    return folder / VIDEO if settings.frames == "video" else folder
 
 
 def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
@@ -89,7 +96,8 @@ def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
     prep = runs / seq / "prep"
     options = _prep_options(folder, settings)
     options.until = "scale"
-    run(folder, prep, make_config(settings.preset, settings.overrides), preset=settings.preset, options=options)
+    run(run_input(folder, settings), prep, make_config(settings.preset, settings.overrides), preset=settings.preset,
+        options=options)
     return prep
 
 
@@ -107,7 +115,7 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
         config = requested_config(settings.preset, settings.overrides, prior=settings.prior, **fields)
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
             share_preprocessing(prep, ws)
-        run(folder, ws, config, preset=settings.preset, options=_prep_options(folder, settings))
+        run(run_input(folder, settings), ws, config, preset=settings.preset, options=_prep_options(folder, settings))
     return score_method(seq, folder, method, prep, runs, settings)
 
 
@@ -135,6 +143,12 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     unknown = [m for m in settings.methods if m not in METHODS]
     if unknown:
         raise UsageError(f"`methods`: unknown {', '.join(unknown)}; methods: {', '.join(METHODS)}")
+    if settings.frames == "video" and (settings.cameras == "gt" or settings.flow == "gt"
+                                       or settings.prior == "simulated"):
+        raise UsageError(f"`frames=video` runs from each sequence's video alone, so the data's cameras, flow and "
+                         f"simulated prior are not there (`cameras={settings.cameras}` `flow={settings.flow}` "
+                         f"`prior={settings.prior}`): give `cameras=sfm`, an estimated flow (`flow=dis`) and a "
+                         "network's prior (`prior=onnx:FILE`)")
     if jobs < 1 or (threads is not None and threads < 1):
         raise UsageError(f"`jobs={jobs}` `threads={threads}`: give 1 or more")
     out = Path(out)

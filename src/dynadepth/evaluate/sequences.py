@@ -18,6 +18,9 @@ MASK_FOLDERS = ("dynamic_mask", "motion_mask", "motion_masks", "rigidity")
 
 """Where a sequence's motion masks are looked for (white / non-zero = moving)."""
 
+VIDEO = "video.mp4"
+"""A sequence's video (``dynadepth synth`` writes one): what ``frames=video`` runs from."""
+
 
 def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[str, Path]:
     """Sintel-layout sequence folders by name.
@@ -33,8 +36,14 @@ def find_sequences(paths: list[Path], out: Path, frames: str = "clean") -> dict[
         if not path.is_dir():
             raise MissingInput(f"{path}: no such folder (give Sintel-layout sequence folders or an MPI Sintel "
                                     "split such as MPI-Sintel/training)")
-        if frames not in ("clean", "final"):
-            raise UsageError(f"`frames={frames}`: use clean or final")
+        if frames not in ("clean", "final", "video"):
+            raise UsageError(f"`frames={frames}`: use clean, final or video")
+        if frames == "video":
+            if not (path / VIDEO).is_file():
+                raise MissingInput(f"{path / VIDEO}: no such file (`frames=video` runs from each sequence's "
+                                   "video, as `dynadepth synth` writes it); use `frames=clean`")
+            _add(found, path.name, path)
+            continue
         images = path / frames if (path / frames).is_dir() else path / ("final" if frames == "clean" else "clean")
         if images.is_dir() and any(p.suffix.lower() == ".png" for p in images.iterdir()):
             _add(found, path.name, path)
