@@ -129,3 +129,30 @@ def test_ray_leaves_the_signal_handlers_as_it_found_them():
     assert engine.start(cpus=1)
     engine.stop()
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def _answer(value):
+    return {"value": value} if value else {"error": "no value"}
+
+
+def test_the_progress_lines_name_each_task_by_its_label_and_say_how_it_ended(monkeypatch, caplog):
+    """A caller that takes the status out of a result (eval keeps only the metrics) still has it logged, and a
+    task keyed by a tuple is named by its label."""
+    from dynadepth import engine, progress
+
+    monkeypatch.setattr(progress, "PROGRESS_SECONDS", 0)
+    tasks = [engine.Task(("room", "ours", 1), _answer, (1,), info={"label": "room / ours"}),
+             engine.Task(("cube", "ours", 2), _answer, (0,), info={"label": "cube / ours"}),
+             engine.Task(("hall", "ours", 3), _answer, (3,), info={"label": "hall / ours"})]
+    seen = {}
+    assert engine.start(cpus=1)
+    try:
+        with caplog.at_level("INFO", logger="dynadepth.engine"):
+            engine.run_tasks(tasks, lambda task, result: seen.update({task.key[0]: result.pop("status")}))
+    finally:
+        engine.stop()
+    assert seen == {"room": "done", "cube": "done", "hall": "done"}  # a task's own error is still its answer
+    lines = [r.getMessage() for r in caplog.records if " / 3 tasks" in r.getMessage()]
+    assert len(lines) == 2, lines  # every task but the last (the closing line stands for it)
+    named = {line.split("(")[-1].rstrip(")") for line in lines}
+    assert named <= {"room / ours: done", "cube / ours: failed", "hall / ours: done"}, named

@@ -40,6 +40,7 @@ class Task:
     """How often a task whose worker died is started again (an exception raised by the task is not retried:
     it is the task's answer)."""
     info: dict = field(default_factory=dict)
+    """Anything the caller keeps with the task; ``label`` names it in the progress lines (default: ``key``)."""
 
 
 def start(address: str | None = None, cpus: int | None = None) -> bool:
@@ -141,8 +142,9 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[Task, dict], None], wh
                                 task.key, count + 1, task.retries)
                     pending[submit(task)] = task
                     continue
+                status = "failed" if result.get("error") else result.get("status")  # on_result may take it
                 on_result(task, result)
-                bar.update(1, f"{task.key}: {result.get('status')}")
+                bar.update(1, f"{task.info.get('label', task.key)}: {status}")
     except KeyboardInterrupt:
         log.warning("%s: interrupted; cancelling %d unfinished (checkpoints and finished stages are kept: run the "
                     "same command again to continue)", what, len(pending))

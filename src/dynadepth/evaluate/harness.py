@@ -273,7 +273,7 @@ def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, set
     log.info("eval: %d runs, %d at once, %d thread(s) each", len(todo), jobs, threads)
     order = sorted(todo, key=lambda task: -COST.get(task[1], 2))
     tasks = [engine.Task(task, _timed_method, (task[0], sequences[task[0]], task[1], task[2], runs, settings),
-                         cpus=threads) for task in order]
+                         cpus=threads, info={"label": f"{task[0]} / {task[1]}"}) for task in order]
 
     def record(task: engine.Task, result: dict) -> None:
         status = result.pop("status", None)
