@@ -298,3 +298,13 @@ def test_from_the_video_alone_the_datas_truth_is_refused_as_an_input_before_any_
     shutil.copytree(room_folder, bare, ignore=shutil.ignore_patterns("video.mp4"))
     with pytest.raises(FileNotFoundError, match=r"bare/video\.mp4: no such file"):
         find_sequences([bare], tmp_path / "out", "video")
+
+
+def test_the_cli_names_a_failed_sequences_fix_as_its_own_flag(room_folder, tmp_path, capsys):
+    from dynadepth.cli import main
+
+    broken = tmp_path / "no_cameras"
+    shutil.copytree(room_folder, broken, ignore=shutil.ignore_patterns("camdata_left"))
+    assert main(["eval", str(broken), "-o", str(tmp_path / "out"), "--methods", "prior", "--preset", "smoke"]) == 1
+    failure = [line for line in capsys.readouterr().err.splitlines() if line.startswith("failed: no_cameras")]
+    assert len(failure) == 1 and "(use --cameras sfm)" in failure[0] and "`" not in failure[0], failure

@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from dynadepth.cli.common import _size, add_threads
+from dynadepth.cli.common import _size, add_threads, render_flags
 from dynadepth.config import make_config
 from dynadepth.evaluate import bench
 from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
@@ -75,7 +75,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print((args.output / "table.md").read_text())
     failed = [(m, s) for m, v in results["methods"].items() for s, r in v["sequences"].items() if "error" in r]
     for method, seq in failed:
-        print(f"failed: {seq} / {method}: {results['methods'][method]['sequences'][seq]['error']}", file=sys.stderr)
+        error = render_flags(args, results["methods"][method]["sequences"][seq]["error"])
+        print(f"failed: {seq} / {method}: {error}", file=sys.stderr)
     print(f"wrote {args.output}/table.md, table.csv, results.json ({results['settings']['seconds']:.0f} s)")
     return 1 if failed else 0
 
