@@ -86,7 +86,7 @@ def _prep_options(folder: Path, settings: EvalSettings):
                       selection=Selection(max_size=settings.max_size))
 
 
-def run_input(folder: Path, settings: EvalSettings) -> Path:
+def _run_input(folder: Path, settings: EvalSettings) -> Path:
     """What a sequence's runs read: its folder, or with ``frames=video`` its video.mp4."""
     return folder / VIDEO if settings.frames == "video" else folder
 
@@ -96,7 +96,7 @@ def prepare(seq: str, folder: Path, runs: Path, settings: EvalSettings) -> Path:
     prep = runs / seq / "prep"
     options = _prep_options(folder, settings)
     options.until = "scale"
-    run(run_input(folder, settings), prep, make_config(settings.preset, settings.overrides), preset=settings.preset,
+    run(_run_input(folder, settings), prep, make_config(settings.preset, settings.overrides), preset=settings.preset,
         options=options)
     return prep
 
@@ -115,7 +115,7 @@ def run_method(seq: str, folder: Path, method: str, prep: Path, runs: Path, sett
         config = requested_config(settings.preset, settings.overrides, prior=settings.prior, **fields)
         if _prep_fingerprints(ws) != _prep_fingerprints(prep):  # new, or the pre-processing changed since
             share_preprocessing(prep, ws)
-        run(run_input(folder, settings), ws, config, preset=settings.preset, options=_prep_options(folder, settings))
+        run(_run_input(folder, settings), ws, config, preset=settings.preset, options=_prep_options(folder, settings))
     return score_method(seq, folder, method, prep, runs, settings)
 
 
