@@ -208,6 +208,20 @@ def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder
         evaluate_all([room_folder], tmp_path / "three", settings, jobs=0)
 
 
+def test_a_thread_count_given_to_eval_is_the_runs_explicit_choice():
+    # An explicit count, as --threads sets it: the trainer's precision step keeps it instead of the machine's
+    # measured (cached) choice, and the flow's side-by-side workers follow it too.
+    import torch
+
+    from dynadepth import runtime
+
+    before, explicit = torch.get_num_threads(), runtime.explicit_threads()
+    with harness._run_threads(1):
+        assert runtime.explicit_threads() == 1
+        assert torch.get_num_threads() == 1 and runtime.cpu_workers() == 1
+    assert runtime.explicit_threads() == explicit and torch.get_num_threads() == before
+
+
 def test_the_fields_metrics_are_those_of_the_written_depth(evaluated, room_folder, seed):
     """Scale and shift in disparity fitted here with numpy's own least squares, TAE from the .cam and
     exact-flow files with scipy's sampling: the table's values."""

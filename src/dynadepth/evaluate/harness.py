@@ -28,7 +28,7 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dynadepth import engine
+from dynadepth import engine, runtime
 from dynadepth.config import make_config
 from dynadepth.evaluate.scoring import score_workspace
 from dynadepth.evaluate.sequences import VIDEO, find_sequences
@@ -163,7 +163,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
     for seq, folder in sequences.items():
         todo += _sequence_tasks(seq, folder, runs, settings, key, results)
         if jobs == 1:  # one after the other, the table written after every sequence
-            with _torch_threads(threads):
+            with _run_threads(threads):
                 for task in todo:
                     _record(results, runs, task, _timed_method(task[0], sequences[task[0]], task[1], task[2],
                                                                runs, settings), settings.scale)
@@ -250,17 +250,23 @@ COST = {"prior": 0, "cvd": 1, "analytic": 1, "ours-noprior": 2, "ours": 2, "ours
 
 
 @contextlib.contextmanager
-def _torch_threads(threads: int | None):
-    """torch's intra-op thread count set to ``threads`` for a while (None: left as it is)."""
+def _run_threads(threads: int | None):
+    """The runs' threads set to ``threads`` for a while, as ``--threads`` sets them (None: left as they are).
+
+    An explicit count, not torch's alone: without one, the trainer's precision step would take its thread
+    count from the machine's own measurement (all cores), so that runs side by side would each use every core.
+    """
     import torch
 
-    before = torch.get_num_threads()
+    before, explicit = torch.get_num_threads(), runtime.explicit_threads()
     if threads is not None:
-        torch.set_num_threads(threads)
+        runtime.set_threads(threads)
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        if threads is not None:
+            runtime.set_threads(explicit)
+            torch.set_num_threads(before)
 
 
 def _run_parallel(todo: list[tuple], sequences: dict[str, Path], runs: Path, settings: EvalSettings, jobs: int,
