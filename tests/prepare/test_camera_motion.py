@@ -91,6 +91,25 @@ def test_the_classifier_tells_a_pan_from_a_dolly_and_a_tripod(pan, pan_flow, roo
     assert np.abs(cams.world_from_cam[:, :3, 3]).max() == 0.0
 
 
+def test_a_camera_that_turns_too_little_keeps_the_guessed_focal_length_under_a_noisy_flow(seed, tmp_path):
+    # A tripod judged rotating (a slight turn, as the classifier judges a tripod with drift): nothing in the
+    # flow measures the focal length, so the adjustments must keep the guess rather than fit the flow's
+    # noise with it (a free focal length ran from the guess to a tenth of it on a denoised render).
+    tripod = _render("pan", seed, camera=Trajectory(rotation=(0.02, 0.1, 0.0)))
+    folder = _exact_flow(tripod, tmp_path / "tripod")
+    rng = np.random.default_rng(seed)
+    for path in sorted(folder.glob("*.npz")):
+        with np.load(path) as data:
+            flow, valid = data["flow"], data["valid"]
+        noise = ndimage.gaussian_filter(rng.normal(0.0, 3.0, flow.shape), (4, 4, 0))  # smooth, ~0.3 px
+        save_npz(path, flow=(flow + noise).astype(np.float32), valid=valid)
+    names = [f"frame_{i + 1:04d}" for i in range(tripod.frames)]
+    cams, record = rotation_cameras(folder, names, SIZE, tripod.dynamic_mask, GAPS, "rotating", prior=tripod.prior)
+    assert record["focal_from"].startswith("a guess"), record
+    assert cams.K[0, 0, 0] == pytest.approx(1.2 * max(SIZE)), record
+    assert record["rotation_only"]["focal"] == pytest.approx(1.2 * max(SIZE))
+
+
 def test_a_pan_gets_its_focal_length_and_rotations_from_the_homographies(pan, pan_flow):
     names = [f"frame_{i + 1:04d}" for i in range(pan.frames)]
     cams, record = rotation_cameras(pan_flow, names, SIZE, pan.dynamic_mask, GAPS, "rotating", prior=pan.prior)

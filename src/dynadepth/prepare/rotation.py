@@ -7,7 +7,8 @@ length and the rotations without any depth. The path (chosen by :mod:`dynadepth.
 1. Static correspondences (outside the motion and overlay masks) from the flow of every computed pair,
    filtered by a RANSAC fundamental matrix (the moving pixels that escaped the masks).
 2. A focal start from the widest pairs' homographies (camera_motion.rotation_focal: the focal length that makes
-   K^-1 H K most like a rotation), or the one given with ``--intrinsics`` (then held).
+   K^-1 H K most like a rotation), or the one given with ``--intrinsics`` (then held); when the camera
+   turns too little to measure it (under about a degree), a guess of 1.2 x the longest side, held too.
 3. Rotation-only bundle adjustment: one shared focal length and every frame's rotation, minimising the
    robust (soft L1) reprojection error of all correspondences through the pure-rotation homographies.
 4. The small translation, if any, with the depth prior held: pixels are lifted with the prior's depth
@@ -173,8 +174,9 @@ def rotation_cameras(flow_dir: Path, names: list[str], size: tuple[int, int], ma
         f0 = rotation_focal(wide_h, size) if kind == "rotating" else None
         record["focal_from"] = "homographies"
         if f0 is None:
-            f0 = 1.2 * max(h, w)
-            hold = f0 if kind == "static" else None
+            # Held: what cannot measure the focal length cannot fit it either (a free one fits the flow's
+            # noise: a tripod judged rotating, its denoised frames flickering, ran from 538 px to 24 px).
+            f0 = hold = 1.2 * max(h, w)
             record["focal_from"] = "a guess (1.2 x the longest side): the camera turns too little to measure it"
             log.warning("cameras: the camera turns too little to measure the focal length; guessing %.0f px "
                         "(give `intrinsics=fx,fy,cx,cy` if known)", f0)
