@@ -203,6 +203,39 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
             options=RunOptions(prior="sfm", until="cameras"))
 
 
+def test_a_pan_misjudged_as_translating_falls_back_to_the_rotation_path_when_sfm_fails(pan_folder, tmp_path,
+                                                                                      monkeypatch):
+    # The classifier's parallax can be the flow's own errors added up (a hand-held pan on a denoised render:
+    # 2.3 degrees, homographies winning 20 of 30 pairs). SfM then has nothing to triangulate; the cameras come
+    # from the rotation path, with the judgement recorded. Where the homographies did not win, SfM's error stands.
+    import json
+
+    from dynadepth.config import make_config
+    from dynadepth.pipeline import RunOptions, run
+    from dynadepth.prepare.sfm.colmap import SfMError
+    from dynadepth.stages import masks as masks_stage
+
+    measured = masks_stage.camera_motion.classify_camera_motion
+    for wins, name in ((1.0, "ws"), (0.2, "ws_lost")):
+        def misjudged(*args, share=wins, **kwargs):
+            record = measured(*args, **kwargs)
+            return record | {"kind": "translating", "parallax_deg": 2.3,
+                             "homography_wins": round(share * record["judged_pairs"])}
+
+        monkeypatch.setattr(masks_stage.camera_motion, "classify_camera_motion", misjudged)
+        options = RunOptions(prior=f"folder:{pan_folder / 'prior'}", until="scale")
+        if wins < 0.5:
+            with pytest.raises(SfMError, match="registered only"):
+                run(pan_folder / "video.mp4", tmp_path / name, make_config("smoke"), preset="smoke", options=options)
+            continue
+        run(pan_folder / "video.mp4", tmp_path / name, make_config("smoke"), preset="smoke", options=options)
+        cams = json.loads((tmp_path / name / "cameras.json").read_text())
+        assert cams["source"] == "rotation", cams["source"]
+        assert cams["camera_motion"]["kind"] == "rotating" and cams["camera_motion"]["judged"] == "translating"
+        assert "registered only" in cams["camera_motion"]["sfm_failed"]
+        assert all(f["registered"] for f in cams["frames"])
+
+
 def test_a_given_overlay_mask_and_a_forced_camera_motion_are_followed(pan, pan_folder, tmp_path):
     import json
 
