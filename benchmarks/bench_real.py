@@ -11,6 +11,10 @@
   temporal consistency of the static background (outside the motion masks) for the prior and the final
   depth, and seconds per stage.
 
+For both, as `dynadepth viz` writes them into consistency.json: the temporal alignment error (TAE) along the
+run's own cameras and flow, both ways, and the spatial noise of log depth where the image is flat
+(:mod:`dynadepth.metrics.roughness`), each for the prior and the final depth (lower is better).
+
 Defaults: FastDepth (``shared/models/fastdepth_7.onnx`` beside the checkout) and GMFlow with refinement
 (``shared/models/gmflow-with-refine.pkl``), fast preset. GMFlow is slow on a CPU (README, Flow): the
 stage seconds are part of the output. Prints JSON, then a Markdown table.
@@ -34,6 +38,7 @@ from dynadepth.prepare.cameras import load_json, load_tum, trajectory_errors
 from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import Workspace, cameras_path
 from dynadepth.runtime import describe_machine, machine_info
+from dynadepth.viz.outputs import workspace_consistency
 from shared_options import add_common_options, set_up
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -49,7 +54,8 @@ def consistency(ws: Path, masks: np.ndarray | None) -> dict:
     masks = np.zeros(depth.shape, bool) if masks is None else masks
     before = temporal_consistency(prior, cams.K, cams.world_from_cam, flows, masks)
     after = temporal_consistency(depth, cams.K, cams.world_from_cam, flows, masks)
-    return {"temporal_prior": before, "temporal_final": after}
+    viz = workspace_consistency(ws)  # the prior training started from, the trained range, the run's masks
+    return {"temporal_prior": before, "temporal_final": after, "tae": viz["tae"], "roughness": viz["roughness"]}
 
 
 def bench(clip: str, root: Path, args) -> dict:
@@ -71,6 +77,11 @@ def bench(clip: str, root: Path, args) -> dict:
     else:
         out |= consistency(ws, final_masks(Path(ws), cams.names))
     return out
+
+
+def _pair(values: dict) -> str:
+    """'prior -> ours' of a consistency.json entry, '-' for a missing side."""
+    return " -> ".join("-" if values.get(k) is None else f"{values[k]:.4f}" for k in ("prior", "ours"))
 
 
 def main() -> int:
@@ -95,13 +106,14 @@ def main() -> int:
         args.json.write_text(text)
     print(f"\nreal clips with {args.prior} and {args.flow} on {describe_machine(result['machine'])}\n")
     print("| clip | registered | cameras ATE / path, rotation | temporal prior -> final (median, share > 5%) | "
-          "seconds (flow, optimize) |\n|---|---|---|---|---|")
+          "TAE prior -> final | roughness prior -> final | seconds (flow, optimize) |\n|---|---|---|---|---|---|---|")
     for clip, r in result["clips"].items():
         c = r.get("cameras")
         cam = f"{c['ate_fraction_of_path']:.2%}, {c['rotation_error_deg_mean']:.2f} deg" if c else "-"
         tp, tf = r["temporal_prior"], r["temporal_final"]
         print(f"| {clip} | {r['registered']}/{r['frames']} | {cam} | {tp['median']:.4f} / {tp['above_5pct']:.3f} -> "
-              f"{tf['median']:.4f} / {tf['above_5pct']:.3f} | {r['stage_seconds'].get('flow', 0):.0f}, "
+              f"{tf['median']:.4f} / {tf['above_5pct']:.3f} | {_pair(r['tae'])} | {_pair(r['roughness'])} | "
+              f"{r['stage_seconds'].get('flow', 0):.0f}, "
               f"{r['stage_seconds'].get('optimize', 0):.0f} |")
     return 0
 

@@ -155,6 +155,21 @@ def test_the_spatial_noise_of_ours_and_the_prior_is_recorded_from_the_clip(truth
     assert f"ours {rough['ours']:.4f}, the prior {rough['prior']:.4f}" in report
 
 
+def test_the_temporal_alignment_error_is_near_zero_for_exact_depth_and_high_for_the_prior(truth_workspace,
+                                                                                          room_clip):
+    """consistency.json's tae: exact depth, cameras and flow agree both ways up to bilinear lookups at depth
+    edges; the simulated prior, distorted differently in every frame, does not; the report says both."""
+    import json
+
+    assert main(["viz", str(truth_workspace)]) == 0
+    tae = json.loads((truth_workspace / "out" / "viz" / "consistency.json").read_text())["tae"]
+    assert tae["ours"] < 5e-3, tae
+    # the clip's prior is the truth times a smooth per-frame distortion of a few percent
+    assert tae["prior"] > 5 * tae["ours"] and tae["prior"] > 0.01, tae
+    report = (truth_workspace / "report.html").read_text()
+    assert f"ours {tae['ours']:.4f}, the prior {tae['prior']:.4f}" in report
+
+
 def _poses(centres, forward=(0.0, 0.0, 1.0)):
     """Cameras at ``centres`` (RDF: x right, y down, z ahead), all looking along ``forward``."""
     z = np.asarray(forward, float) / np.linalg.norm(forward)

@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from dynadepth.io.errors import UsageError
@@ -61,7 +63,7 @@ def abs_rel_delta1(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = N
             "count": int(p.size)}
 
 
-def temporal_alignment_error(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, flows: dict,
+def temporal_alignment_error(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, flows: Mapping,
                              moving: np.ndarray | None = None) -> float | None:
     """TAE of (N, H, W) depth (module docstring): ``flows[(i, j)]`` = (exact flow (H, W, 2), visible (H, W))
     for j = i + 1 and i - 1; K (N, 3, 3), world_from_cam (N, 4, 4); ``moving`` (N, H, W) kept out."""

@@ -13,12 +13,15 @@
   without playing a video);
 - ``consistency.json``: per frame pair (i, i + 1), the median relative disagreement of the static scene's
   depth moved along the flow into the next camera (:mod:`dynadepth.metrics.temporal`), for the prior and
-  for ours: how much each flickers, frame by frame.
+  for ours: how much each flickers, frame by frame; ``tae``: the temporal alignment error of each
+  (:func:`dynadepth.metrics.field.temporal_alignment_error`: the static scene moved along the flow both ways,
+  mean relative disagreement, along the clip's own cameras); ``roughness``: the spatial noise of each.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +30,10 @@ from dynadepth.export import Results, load_results, projected_scene_flow, world_
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.colormap import colorize_depth, colorize_flow
 from dynadepth.io.errors import UsageError
-from dynadepth.io.flow_files import load_flow
+from dynadepth.io.flow_files import load_flow, pair_path
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
+from dynadepth.metrics.field import temporal_alignment_error
 from dynadepth.metrics.roughness import log_depth_roughness
 from dynadepth.metrics.temporal import pair_disagreement
 from dynadepth.prepare.flow import sample
@@ -101,11 +105,42 @@ def prior_scene_flow(prior: np.ndarray, flow: np.ndarray, valid: np.ndarray, K_i
     return np.where(valid[..., None], target - X_i, 0.0)
 
 
+class _FlowPairs(Mapping):
+    """The workspace's flow files as (trimmed i, trimmed j) -> (flow, valid), read when asked for (a long
+    clip's flows do not fit in memory at once)."""
+
+    def __init__(self, flow_dir: Path, index: list[int]) -> None:
+        self.flow_dir, self.index = flow_dir, index
+
+    def _pairs(self) -> list[tuple[int, int]]:
+        n = len(self.index)
+        return [(a, b) for i in range(n - 1) for a, b in ((i, i + 1), (i + 1, i))
+                if pair_path(self.flow_dir, self.index[a], self.index[b]).is_file()]
+
+    def __getitem__(self, key: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        pair = load_flow(self.flow_dir, self.index[key[0]], self.index[key[1]])
+        if pair is None:
+            raise KeyError(key)
+        return pair
+
+    def __contains__(self, key: object) -> bool:
+        if not (isinstance(key, tuple) and len(key) == 2 and all(0 <= k < len(self.index) for k in key)):
+            return False
+        return pair_path(self.flow_dir, self.index[key[0]], self.index[key[1]]).is_file()
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        return iter(self._pairs())
+
+    def __len__(self) -> int:
+        return len(self._pairs())
+
+
 def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, index: list[int]) -> dict:
     """Median relative disagreement per pair (i, i + 1) over static pixels the flow sees in both frames, for
     the prior (in the cameras' units: the scale stage calibrated the cameras to it) and ours; None where a
     pair has no flow or no static pixel. ``roughness``: the spatial noise of each
-    (:func:`dynadepth.metrics.roughness.log_depth_roughness`, static pixels where the image is flat)."""
+    (:func:`dynadepth.metrics.roughness.log_depth_roughness`, static pixels where the image is flat); ``tae``:
+    the temporal alignment error of each along the flow both ways (None without flow)."""
     moving = final_masks(ws, results.names)
     out: dict = {"pairs": [[a, b] for a, b in zip(results.names[:-1], results.names[1:], strict=True)],
                  "prior": [], "ours": [],
@@ -122,7 +157,32 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
             values = pair_disagreement(depth[i], depth[i + 1], results.K[i], results.K[i + 1],
                                        results.world_from_cam[i], results.world_from_cam[i + 1], pair[0], valid)
             out[key].append(float(np.median(values)) if len(values) else None)
+    flows = _FlowPairs(flow_dir, index)
+    out["tae"] = {key: None if depth is None else
+                  temporal_alignment_error(depth, results.K, results.world_from_cam, flows, moving)
+                  for key, depth in (("prior", prior), ("ours", results.depth))}
     return out
+
+
+def _starting_prior(ws: Path, results: Results) -> np.ndarray | None:
+    """(N, H, W) the prior training started from for the results' frames, or None where it is gone."""
+    folder = starting_prior_folder(ws, results.names)
+    prior_files = [folder / f"{name}.npy" for name in results.names]
+    return np.stack([np.load(p) for p in prior_files]) if all(p.is_file() for p in prior_files) else None
+
+
+def _flow_index(ws: Path, results: Results) -> list[int]:
+    """The workspace's untrimmed frame index of each result frame (flow files use it; results are trimmed
+    to the registered range)."""
+    all_names = sorted(p.stem for p in WorkspaceLayout(ws).frames_dir.glob("frame_*.png"))
+    return [all_names.index(name) for name in results.names]
+
+
+def workspace_consistency(ws: str | Path) -> dict:
+    """consistency.json's content (:func:`static_consistency`) of a finished workspace, without writing it."""
+    ws = Path(ws)
+    results = load_results(ws)
+    return static_consistency(ws, results, _starting_prior(ws, results), _flow_index(ws, results))
 
 
 def write_viz(ws: str | Path, row: int | None = None, reference: int | None = None) -> dict[str, Path]:
@@ -132,9 +192,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     out = ws / "out" / "viz"
     n, height, width = results.depth.shape
     near, far = depth_range(results.depth)
-    folder = starting_prior_folder(ws, results.names)  # the prior training started from
-    prior_files = [folder / f"{name}.npy" for name in results.names]
-    prior = np.stack([np.load(p) for p in prior_files]) if all(p.is_file() for p in prior_files) else None
+    prior = _starting_prior(ws, results)
     ours = np.stack([colorize_depth(d, near, far) for d in results.depth])
     prior_coloured = None if prior is None else np.stack([colorize_depth(p, near, far) for p in prior])
     written: dict[str, Path] = {}
@@ -162,10 +220,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
     if not 0 <= reference < n:
         raise UsageError(f"`reference={reference}`: frames are 0-{n - 1}")
     video("reprojected", reproject(results, reference))
-    # Results are trimmed to the registered range; flow files use the workspace's untrimmed indices.
-    layout = WorkspaceLayout(ws)
-    all_names = sorted(p.stem for p in layout.frames_dir.glob("frame_*.png"))
-    index = [all_names.index(name) for name in results.names]
+    index = _flow_index(ws, results)
     per_frame = static_consistency(ws, results, prior, index)
     atomic_write_json(out / "consistency.json", per_frame)
     written["consistency"] = out / "consistency.json"
@@ -174,7 +229,7 @@ def write_viz(ws: str | Path, row: int | None = None, reference: int | None = No
         for i in range(n - 1):
             ours_px = projected_scene_flow(results.scene_flow[i], results.depth[i], results.K[i],
                                            results.world_from_cam[i])
-            pair = load_flow(layout.flow_dir, index[i], index[i + 1])
+            pair = load_flow(WorkspaceLayout(ws).flow_dir, index[i], index[i + 1])
             optical = pair[0] if pair is not None else np.zeros((height, width, 2), np.float32)
             from_prior = np.zeros_like(ours_px)
             if prior is not None and pair is not None:

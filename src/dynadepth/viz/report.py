@@ -117,6 +117,10 @@ def consistency_svg(per_frame: dict) -> str:
     noise = "" if rough.get("ours") is None else (
         f" Spatial noise of log depth where the image is flat (static pixels; lower is smoother): ours "
         f"{rough['ours']:.4f}" + ("" if rough.get("prior") is None else f", the prior {rough['prior']:.4f}") + ".")
+    tae = per_frame.get("tae") or {}
+    noise += "" if tae.get("ours") is None else (
+        f" Temporal alignment error (the static scene moved along the flow both ways, mean relative disagreement): "
+        f"ours {tae['ours']:.4f}" + ("" if tae.get("prior") is None else f", the prior {tae['prior']:.4f}") + ".")
     return chart and (chart + "<p>Median relative depth disagreement of static pixels moved along the flow into the "
                       "next camera (lower is more consistent; a flickering prior is high)." + noise + "</p>")
 
