@@ -31,3 +31,25 @@ def test_only_flat_static_image_regions_count():
     moving = np.zeros((1, 20, 30), bool)
     moving[0, :, :15] = True  # every flat pixel moves
     assert log_depth_roughness(everywhere[None], image[None], moving) is None
+
+
+def test_blotches_a_block_wide_show_at_their_scale_and_little_at_the_pixels():
+    """A +-a checkerboard of 8 x 8 blocks on log depth: inside a block log depth is flat; at a block's edge a
+    pixel has one neighbour across (2a), at its corner two (4a): per block (4 * 4a + 24 * 2a) / 64 = a at
+    scale 1. Averaged over 8 x 8 blocks it is a checkerboard of blocks, 8a at every interior block."""
+    a, blocks = 0.05, 6
+    # scale 1: blocks start at pixel 1, so that the interior (pixels 1 .. 8 * blocks) holds whole blocks
+    x, y = _coords(8 * blocks + 2, 8 * blocks + 2)
+    checker = np.where(((x - 1) // 8 + (y - 1) // 8) % 2 == 0, 1.0, -1.0)
+    image = np.full((1, *checker.shape), 0.5)
+    assert abs(log_depth_roughness(np.exp(a * checker)[None], image) - a) < 1e-9
+    # scale 8: blocks aligned with the averaging
+    x, y = _coords(8 * blocks, 8 * blocks)
+    checker = np.where((x // 8 + y // 8) % 2 == 0, 1.0, -1.0)
+    image = np.full((1, *checker.shape), 0.5)
+    assert abs(log_depth_roughness(np.exp(a * checker)[None], image, scale=8) - 8 * a) < 1e-9
+    # a block with any moving pixel is left out: one moving pixel in every block leaves nothing
+    moving = np.zeros((1, *checker.shape), bool)
+    moving[0, ::8, ::8] = True
+    assert log_depth_roughness(np.exp(a * checker)[None], image, moving, scale=8) is None
+    assert log_depth_roughness(np.exp(a * checker)[None], image, moving) is not None  # at the pixels it counts

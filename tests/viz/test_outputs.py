@@ -153,6 +153,10 @@ def test_the_spatial_noise_of_ours_and_the_prior_is_recorded_from_the_clip(truth
     assert rough["ours"] != pytest.approx(rough["prior"], rel=0.05)
     report = (truth_workspace / "report.html").read_text()
     assert f"ours {rough['ours']:.4f}, the prior {rough['prior']:.4f}" in report
+    blocks = json.loads((truth_workspace / "out" / "viz" / "consistency.json").read_text())["roughness_blocks"]
+    coarse = log_depth_roughness(clip.prior.astype(np.float32), frames, clip.dynamic_mask, scale=4)
+    assert coarse is not None and blocks["4"]["prior"] == pytest.approx(coarse, rel=1e-3), blocks
+    assert set(blocks) == {"4", "8"}
 
 
 def test_the_temporal_alignment_error_is_near_zero_for_exact_depth_and_high_for_the_prior(truth_workspace,

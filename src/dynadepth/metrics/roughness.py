@@ -7,6 +7,10 @@ The measure is the mean absolute 4-neighbour Laplacian of log depth,
 whose grey level differs from each of its four neighbours' by less than ``flat`` (intensity in [0, 1]) and,
 when masks are given, that are not moving. It is scale-free (log depth), 0 for a depth whose log is
 linear in the pixel coordinates, and 8 a for a +-a checkerboard on log depth.
+
+At ``scale`` s > 1 the same is measured on s x s blocks: log depth and the image averaged over each block, a
+block moving where any of its pixels is. Blotches a few pixels wide (a fine deformation grid or a coarse
+decoder following the flow's errors) bend little from one pixel to the next and show at s = 4 or 8.
 """
 
 from __future__ import annotations
@@ -34,8 +38,16 @@ def flat_pixels(image: np.ndarray, flat: float = FLAT) -> np.ndarray:
     return np.logical_and.reduce([np.abs(n - centre) < flat for n in around])
 
 
+def _blocks(a: np.ndarray, scale: int) -> np.ndarray:
+    """Mean of each ``scale`` x ``scale`` block of an (H, W, ...) array (rows and columns past the last whole
+    block dropped)."""
+    h, w = a.shape[0] // scale * scale, a.shape[1] // scale * scale
+    a = a[:h, :w]
+    return a.reshape(h // scale, scale, w // scale, scale, *a.shape[2:]).mean(axis=(1, 3))
+
+
 def log_depth_roughness(depth: np.ndarray, images: np.ndarray, moving: np.ndarray | None = None,
-                        flat: float = FLAT) -> float | None:
+                        flat: float = FLAT, scale: int = 1) -> float | None:
     """Mean |Laplacian of log depth| over the flat, static interior pixels of every frame (module docstring).
 
     Args:
@@ -43,15 +55,24 @@ def log_depth_roughness(depth: np.ndarray, images: np.ndarray, moving: np.ndarra
         images: (N, H, W, 3) or (N, H, W) frames, uint8 or float in [0, 1].
         moving: (N, H, W) bool, True on moving pixels (left out), or None.
         flat: the image flatness threshold.
+        scale: side of the blocks measured (1: pixels).
 
     Returns None where no pixel qualifies.
     """
+    if scale < 1:
+        raise ValueError(f"scale={scale}: use a block side of 1 or more pixels")
     total, count = 0.0, 0
     for i in range(len(depth)):
-        centre, *around = _neighbours(np.log(np.maximum(depth[i].astype(np.float64), 1e-12)))
-        use = flat_pixels(images[i], flat)
-        if moving is not None:
-            use &= ~moving[i][1:-1, 1:-1]
+        log_depth = np.log(np.maximum(depth[i].astype(np.float64), 1e-12))
+        image = _grey(images[i])
+        still = None if moving is None else ~moving[i].astype(bool)
+        if scale > 1:
+            log_depth, image = _blocks(log_depth, scale), _blocks(image, scale)
+            still = None if still is None else _blocks(still.astype(np.float64), scale) == 1.0
+        centre, *around = _neighbours(log_depth)
+        use = flat_pixels(image, flat)
+        if still is not None:
+            use &= still[1:-1, 1:-1]
         laplacian = np.abs(sum(around) - 4.0 * centre)
         total += float(laplacian[use].sum())
         count += int(use.sum())

@@ -15,7 +15,8 @@
   depth moved along the flow into the next camera (:mod:`dynadepth.metrics.temporal`), for the prior and
   for ours: how much each flickers, frame by frame; ``tae``: the temporal alignment error of each
   (:func:`dynadepth.metrics.field.temporal_alignment_error`: the static scene moved along the flow both ways,
-  mean relative disagreement, along the clip's own cameras); ``roughness``: the spatial noise of each.
+  mean relative disagreement, along the clip's own cameras); ``roughness``: the spatial noise of each, at the
+  pixels and (``roughness_blocks``) on blocks of 4 and 8 pixels.
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ from dynadepth.prepare.priors import starting_prior_folder
 from dynadepth.prepare.workspace import WorkspaceLayout
 
 log = logging.getLogger(__name__)
+
+ROUGHNESS_BLOCKS = (4, 8)
+"""Block sides (pixels) at which consistency.json also measures the spatial noise."""
 
 
 def depth_range(depth: np.ndarray) -> tuple[float, float]:
@@ -139,13 +143,18 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
     """Median relative disagreement per pair (i, i + 1) over static pixels the flow sees in both frames, for
     the prior (in the cameras' units: the scale stage calibrated the cameras to it) and ours; None where a
     pair has no flow or no static pixel. ``roughness``: the spatial noise of each
-    (:func:`dynadepth.metrics.roughness.log_depth_roughness`, static pixels where the image is flat); ``tae``:
+    (:func:`dynadepth.metrics.roughness.log_depth_roughness`, static pixels where the image is flat), and in
+    ``roughness_blocks`` the same on blocks of 4 and 8 pixels (blotches a few pixels wide); ``tae``:
     the temporal alignment error of each along the flow both ways (None without flow)."""
     moving = final_masks(ws, results.names)
     out: dict = {"pairs": [[a, b] for a, b in zip(results.names[:-1], results.names[1:], strict=True)],
                  "prior": [], "ours": [],
                  "roughness": {key: None if depth is None else log_depth_roughness(depth, results.images, moving)
-                               for key, depth in (("prior", prior), ("ours", results.depth))}}
+                               for key, depth in (("prior", prior), ("ours", results.depth))},
+                 "roughness_blocks": {str(scale): {key: None if depth is None else
+                                                   log_depth_roughness(depth, results.images, moving, scale=scale)
+                                                   for key, depth in (("prior", prior), ("ours", results.depth))}
+                                      for scale in ROUGHNESS_BLOCKS}}
     flow_dir = WorkspaceLayout(ws).flow_dir
     for i in range(len(results.names) - 1):
         pair = load_flow(flow_dir, index[i], index[i + 1])

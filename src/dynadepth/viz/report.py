@@ -117,6 +117,10 @@ def consistency_svg(per_frame: dict) -> str:
     noise = "" if rough.get("ours") is None else (
         f" Spatial noise of log depth where the image is flat (static pixels; lower is smoother): ours "
         f"{rough['ours']:.4f}" + ("" if rough.get("prior") is None else f", the prior {rough['prior']:.4f}") + ".")
+    coarse = (per_frame.get("roughness_blocks") or {}).get("8") or {}
+    noise += "" if coarse.get("ours") is None else (
+        f" On blocks of 8 pixels (blotches): ours {coarse['ours']:.4f}"
+        + ("" if coarse.get("prior") is None else f", the prior {coarse['prior']:.4f}") + ".")
     tae = per_frame.get("tae") or {}
     noise += "" if tae.get("ours") is None else (
         f" Temporal alignment error (the static scene moved along the flow both ways, mean relative disagreement): "
