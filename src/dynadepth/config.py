@@ -312,6 +312,27 @@ CAMERA_MOTION_ADJUSTMENTS: dict[str, dict] = {
 prepare/rotation.py), unless set by hand (--set)."""
 
 
+ESTIMATED_FLOW_ADJUSTMENTS: dict[str, dict] = {
+    # A 24 x 42 grid has cells of 10 pixels at 448 wide: each frame's grid then follows an estimated flow's
+    # errors, which are correlated over a DIS patch, and the depth of plain surfaces turns blotchy (lady-running
+    # with DIS: log depth's noise on 8-pixel blocks 0.083 against the prior's 0.041, 0.042 with 6 x 10; the
+    # temporal alignment error 0.333 against 0.282; docs/experiments.md, "Blotches on real footage").
+    # With exact flow the fine grid removes more of the prior's per-frame distortion, so it stays there.
+    "paper": {"deformation_grid": (6, 10)},
+    "fast": {"deformation_grid": (6, 10)},
+}
+"""Fields a preset changes when the flow is estimated (any --flow but gt), unless set by hand (--set)."""
+
+
+def estimated_flow_adjustment(config: TrainConfig, preset: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig,
+                                                                                                      dict]:
+    """``config`` with ESTIMATED_FLOW_ADJUSTMENTS[preset] applied to the fields not in ``keep``, and what changed."""
+    current = config.to_dict()
+    changes = {k: v for k, v in ESTIMATED_FLOW_ADJUSTMENTS.get(preset, {}).items()
+               if k not in keep and current[k] != (list(v) if isinstance(v, tuple) else v)}
+    return (config.replace(**changes) if changes else config), changes
+
+
 def camera_motion_adjustment(config: TrainConfig, kind: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig, dict]:
     """``config`` with CAMERA_MOTION_ADJUSTMENTS[kind] applied to the fields not in ``keep``, and what changed."""
     current = config.to_dict()

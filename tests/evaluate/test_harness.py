@@ -322,3 +322,19 @@ def test_the_cli_names_a_failed_sequences_fix_as_its_own_flag(room_folder, tmp_p
     assert main(["eval", str(broken), "-o", str(tmp_path / "out"), "--methods", "prior", "--preset", "smoke"]) == 1
     failure = [line for line in capsys.readouterr().err.splitlines() if line.startswith("failed: no_cameras")]
     assert len(failure) == 1 and "(use --cameras sfm)" in failure[0] and "`" not in failure[0], failure
+
+
+def test_fields_set_by_hand_reach_the_runs_so_no_automatic_adjustment_replaces_them(tmp_path):
+    # `eval --set deformation_grid=24,42 --flow dis`: the estimated flow's coarser grid must not replace it
+    from dynadepth.optimize.train_config import trained_config
+    from dynadepth.prepare.cameras import Cameras
+
+    settings = EvalSettings(methods=("ours",), flow="dis", overrides=["deformation_grid=24,42", "losses.beta=10"])
+    options = harness._prep_options(tmp_path, settings)
+    cams = Cameras(np.repeat(np.eye(3)[None], 4, 0), np.repeat(np.eye(4)[None], 4, 0),
+                   [f"frame_{i + 1:04d}" for i in range(4)], 64, 48, source="sfm")
+    config = harness.requested_config(settings.preset, settings.overrides)
+    trained = trained_config(config, cams, options.fields_set, settings.flow, settings.preset)
+    assert tuple(trained.depth.deformation_grid) == (24, 42)
+    plain = trained_config(harness.requested_config(settings.preset, []), cams, (), settings.flow, settings.preset)
+    assert tuple(plain.depth.deformation_grid) != (24, 42)  # the adjustment is real: it applies without the --set

@@ -83,7 +83,8 @@ def _prep_options(folder: Path, settings: EvalSettings):
     masks = folder / "dynamic_mask"
     return RunOptions(cameras=settings.cameras, flow=settings.flow, prior=settings.prior, gt=str(folder),
                       masks=str(masks) if masks.is_dir() and settings.frames != "video" else None,
-                      selection=Selection(max_size=settings.max_size))
+                      selection=Selection(max_size=settings.max_size),
+                      fields_set=tuple(item.partition("=")[0] for item in settings.overrides or ()))
 
 
 def _run_input(folder: Path, settings: EvalSettings) -> Path:

@@ -4,9 +4,10 @@
    changes for the kind of prior (its registry entry's ``adjustments``), the fields given (``--motion``,
    ``--depth-model``, ...), ``--set``, then what the preset changes for the depth model (its entry's
    ``adjustments``), except fields set by hand.
-2. :func:`trained_config` (once the cameras exist): what a camera without parallax changes
-   (:data:`dynadepth.config.CAMERA_MOTION_ADJUSTMENTS`, except fields set by hand), then the clip's length
-   (:meth:`TrainConfig.for_clip` over the trained frames).
+2. :func:`trained_config` (once the cameras exist): what an estimated flow changes
+   (:data:`dynadepth.config.ESTIMATED_FLOW_ADJUSTMENTS`) and what a camera without parallax changes
+   (:data:`dynadepth.config.CAMERA_MOTION_ADJUSTMENTS`), both except fields set by hand, then the clip's
+   length (:meth:`TrainConfig.for_clip` over the trained frames).
 
 The optimize stage fingerprints the result of step 2 and trains with exactly it; a clip trained in
 segments gives each segment ``for_clip`` of its own length (the trainer's only change).
@@ -16,11 +17,12 @@ from __future__ import annotations
 
 import logging
 
-from dynadepth.config import TrainConfig, camera_motion_adjustment, make_config
+from dynadepth.config import TrainConfig, camera_motion_adjustment, estimated_flow_adjustment, make_config
 from dynadepth.optimize.depth_models import DEPTH_MODELS
 from dynadepth.optimize.inputs import trained_range
 from dynadepth.prepare import priors
 from dynadepth.prepare.cameras import Cameras
+from dynadepth.prepare.flow_estimators import parse_flow
 
 log = logging.getLogger(__name__)
 
@@ -39,9 +41,15 @@ def requested_config(preset: str = "fast", overrides: list[str] | None = None, p
                        **fields)
 
 
-def trained_config(config: TrainConfig, cams: Cameras, fields_set: tuple[str, ...] = ()) -> TrainConfig:
+def trained_config(config: TrainConfig, cams: Cameras, fields_set: tuple[str, ...] = (), flow: str = "gt",
+                   preset: str = "fast") -> TrainConfig:
     """The config the optimize stage fingerprints and trains with (step 2 above), for the cameras
-    ``cams`` (WS/cameras.json)."""
+    ``cams`` (WS/cameras.json) and the run's resolved ``flow`` (a --flow SPEC) under ``preset``."""
+    if not parse_flow(flow).kind.from_input:
+        config, changes = estimated_flow_adjustment(config, preset, fields_set)
+        if changes:
+            log.info("optimize: with an estimated flow (%s): %s (`set` overrides)", flow,
+                     ", ".join(f"{k}={v}" for k, v in changes.items()))
     if cams.source == "rotation":
         kind = cams.extra.get("camera_motion", {}).get("kind", "rotating")
         config, changes = camera_motion_adjustment(config, kind, fields_set)

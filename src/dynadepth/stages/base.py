@@ -141,7 +141,8 @@ class Run:
     def train_config(self) -> TrainConfig:
         """The config the optimize stage fingerprints and trains with: ``config`` resolved for the cameras and
         the clip's length (:func:`dynadepth.optimize.train_config.trained_config`); read once the cameras exist."""
-        return trained_config(self.config, cam_io.load_json(self.ws.scaled_cameras_file), self.options.fields_set)
+        return trained_config(self.config, cam_io.load_json(self.ws.scaled_cameras_file), self.options.fields_set,
+                              self.options.flow, self.preset)
 
     @property
     def prior_after_cameras(self) -> bool:
