@@ -212,9 +212,16 @@ def test_a_pan_misjudged_as_translating_falls_back_to_the_rotation_path_when_sfm
 
     from dynadepth.config import make_config
     from dynadepth.pipeline import RunOptions, run
+    from dynadepth.prepare import camera_sources
     from dynadepth.prepare.sfm.colmap import SfMError
     from dynadepth.stages import masks as masks_stage
 
+    # COLMAP on this pan registers too few frames on a quiet machine, but not always under load (its threads'
+    # order): the failure is given, in the words SfM uses, so that the test is of the fallback alone
+    def sfm_fails(frames_dir, names, *args, **kwargs):
+        raise SfMError(f"{frames_dir}: COLMAP registered only 5 of {len(names)} frames (fewer than half)")
+
+    monkeypatch.setattr(camera_sources, "run_sfm", sfm_fails)
     measured = masks_stage.camera_motion.classify_camera_motion
     for wins, name in ((1.0, "ws"), (0.2, "ws_lost")):
         def misjudged(*args, share=wins, **kwargs):
