@@ -13,7 +13,8 @@
 
 For both, as `dynadepth viz` writes them into consistency.json: the temporal alignment error (TAE) along the
 run's own cameras and flow, both ways, and the spatial noise of log depth where the image is flat
-(:mod:`dynadepth.metrics.roughness`), each for the prior and the final depth (lower is better).
+(:mod:`dynadepth.metrics.roughness`; at the pixels and on 4- and 8-pixel blocks, where blotches show), each
+for the prior and the final depth (lower is better).
 
 Defaults: FastDepth (``shared/models/fastdepth_7.onnx`` beside the checkout) and GMFlow with refinement
 (``shared/models/gmflow-with-refine.pkl``), fast preset. GMFlow is slow on a CPU (README, Flow): the
@@ -55,7 +56,8 @@ def consistency(ws: Path, masks: np.ndarray | None) -> dict:
     before = temporal_consistency(prior, cams.K, cams.world_from_cam, flows, masks)
     after = temporal_consistency(depth, cams.K, cams.world_from_cam, flows, masks)
     viz = workspace_consistency(ws)  # the prior training started from, the trained range, the run's masks
-    return {"temporal_prior": before, "temporal_final": after, "tae": viz["tae"], "roughness": viz["roughness"]}
+    return {"temporal_prior": before, "temporal_final": after, "tae": viz["tae"], "roughness": viz["roughness"],
+            "roughness_blocks": viz["roughness_blocks"]}
 
 
 def bench(clip: str, root: Path, args) -> dict:
@@ -106,13 +108,15 @@ def main() -> int:
         args.json.write_text(text)
     print(f"\nreal clips with {args.prior} and {args.flow} on {describe_machine(result['machine'])}\n")
     print("| clip | registered | cameras ATE / path, rotation | temporal prior -> final (median, share > 5%) | "
-          "TAE prior -> final | roughness prior -> final | seconds (flow, optimize) |\n|---|---|---|---|---|---|---|")
+          "TAE prior -> final | roughness prior -> final (pixels; 8-px blocks) | seconds (flow, optimize) |\n"
+          "|---|---|---|---|---|---|---|")
     for clip, r in result["clips"].items():
         c = r.get("cameras")
         cam = f"{c['ate_fraction_of_path']:.2%}, {c['rotation_error_deg_mean']:.2f} deg" if c else "-"
         tp, tf = r["temporal_prior"], r["temporal_final"]
         print(f"| {clip} | {r['registered']}/{r['frames']} | {cam} | {tp['median']:.4f} / {tp['above_5pct']:.3f} -> "
-              f"{tf['median']:.4f} / {tf['above_5pct']:.3f} | {_pair(r['tae'])} | {_pair(r['roughness'])} | "
+              f"{tf['median']:.4f} / {tf['above_5pct']:.3f} | {_pair(r['tae'])} | {_pair(r['roughness'])}; "
+              f"{_pair(r['roughness_blocks']['8'])} | "
               f"{r['stage_seconds'].get('flow', 0):.0f}, "
               f"{r['stage_seconds'].get('optimize', 0):.0f} |")
     return 0
