@@ -324,20 +324,24 @@ ESTIMATED_FLOW_ADJUSTMENTS: dict[str, dict] = {
 """Fields a preset changes when the flow is estimated (any --flow but gt), unless set by hand (--set)."""
 
 
-def estimated_flow_adjustment(config: TrainConfig, preset: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig,
-                                                                                                      dict]:
-    """``config`` with ESTIMATED_FLOW_ADJUSTMENTS[preset] applied to the fields not in ``keep``, and what changed."""
+def _adjusted(config: TrainConfig, fields: dict, keep: tuple[str, ...]) -> tuple[TrainConfig, dict]:
+    """``config`` with ``fields`` applied except those in ``keep``, and what changed (tuples compared as
+    to_dict() holds them, lists)."""
     current = config.to_dict()
-    changes = {k: v for k, v in ESTIMATED_FLOW_ADJUSTMENTS.get(preset, {}).items()
+    changes = {k: v for k, v in fields.items()
                if k not in keep and current[k] != (list(v) if isinstance(v, tuple) else v)}
     return (config.replace(**changes) if changes else config), changes
 
 
+def estimated_flow_adjustment(config: TrainConfig, preset: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig,
+                                                                                                      dict]:
+    """``config`` with ESTIMATED_FLOW_ADJUSTMENTS[preset] applied to the fields not in ``keep``, and what changed."""
+    return _adjusted(config, ESTIMATED_FLOW_ADJUSTMENTS.get(preset, {}), keep)
+
+
 def camera_motion_adjustment(config: TrainConfig, kind: str, keep: tuple[str, ...] = ()) -> tuple[TrainConfig, dict]:
     """``config`` with CAMERA_MOTION_ADJUSTMENTS[kind] applied to the fields not in ``keep``, and what changed."""
-    current = config.to_dict()
-    changes = {k: v for k, v in CAMERA_MOTION_ADJUSTMENTS.get(kind, {}).items() if k not in keep and current[k] != v}
-    return (config.replace(**changes) if changes else config), changes
+    return _adjusted(config, CAMERA_MOTION_ADJUSTMENTS.get(kind, {}), keep)
 
 
 def make_config(preset: str = "fast", overrides: list[str] | None = None, adjustments: dict | None = None,
