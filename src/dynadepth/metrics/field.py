@@ -18,8 +18,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import numpy as np
 
 from dynadepth.io.errors import UsageError
@@ -63,24 +61,26 @@ def abs_rel_delta1(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = N
             "count": int(p.size)}
 
 
-def temporal_alignment_error(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, flows: Mapping,
+def temporal_alignment_error(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, flows: dict,
                              moving: np.ndarray | None = None) -> float | None:
     """TAE of (N, H, W) depth (module docstring): ``flows[(i, j)]`` = (exact flow (H, W, 2), visible (H, W))
     for j = i + 1 and i - 1; K (N, 3, 3), world_from_cam (N, 4, 4); ``moving`` (N, H, W) kept out."""
-    per_pair = []
-    for i in range(len(depth) - 1):
-        for a, b in ((i, i + 1), (i + 1, i)):
-            if (a, b) not in flows:
-                continue
-            flow, visible = flows[(a, b)]
-            valid = visible & (depth[a] > 0) & np.isfinite(depth[a])
-            if moving is not None:
-                valid &= ~moving[a]
-            values = pair_disagreement(depth[a], depth[b], K[a], K[b], world_from_cam[a], world_from_cam[b], flow,
-                                       valid)
-            if values.size:
-                per_pair.append(float(values.mean()))
-    return float(np.mean(per_pair)) if per_pair else None
+    per_pair = [pair_alignment_error(depth, K, world_from_cam, a, b, flows[(a, b)][0], flows[(a, b)][1], moving)
+                for i in range(len(depth) - 1) for a, b in ((i, i + 1), (i + 1, i)) if (a, b) in flows]
+    scored = [e for e in per_pair if e is not None]
+    return float(np.mean(scored)) if scored else None
+
+
+def pair_alignment_error(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, a: int, b: int,
+                         flow: np.ndarray, visible: np.ndarray, moving: np.ndarray | None = None) -> float | None:
+    """One pair's term of the TAE: the mean relative disagreement of frame a's depth moved along ``flow`` into
+    camera b with frame b's depth there, over a's visible, valid and (with ``moving``) static pixels; None
+    where none is left."""
+    valid = visible & (depth[a] > 0) & np.isfinite(depth[a])
+    if moving is not None:
+        valid &= ~moving[a]
+    values = pair_disagreement(depth[a], depth[b], K[a], K[b], world_from_cam[a], world_from_cam[b], flow, valid)
+    return float(values.mean()) if values.size else None
 
 
 THRESHOLDS = {"acc3d_strict": (0.05, 0.05), "acc3d_relaxed": (0.1, 0.1), "outliers3d": (0.3, 0.1)}

@@ -22,7 +22,6 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +30,10 @@ from dynadepth.export import Results, load_results, projected_scene_flow, world_
 from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.colormap import colorize_depth, colorize_flow
 from dynadepth.io.errors import UsageError
-from dynadepth.io.flow_files import load_flow, pair_path
+from dynadepth.io.flow_files import load_flow
 from dynadepth.io.images import write_image
 from dynadepth.io.video import write_video
-from dynadepth.metrics.field import temporal_alignment_error
+from dynadepth.metrics.field import pair_alignment_error
 from dynadepth.metrics.roughness import log_depth_roughness
 from dynadepth.metrics.temporal import pair_disagreement
 from dynadepth.prepare.flow import sample
@@ -109,36 +108,6 @@ def prior_scene_flow(prior: np.ndarray, flow: np.ndarray, valid: np.ndarray, K_i
     return np.where(valid[..., None], target - X_i, 0.0)
 
 
-class _FlowPairs(Mapping):
-    """The workspace's flow files as (trimmed i, trimmed j) -> (flow, valid), read when asked for (a long
-    clip's flows do not fit in memory at once)."""
-
-    def __init__(self, flow_dir: Path, index: list[int]) -> None:
-        self.flow_dir, self.index = flow_dir, index
-
-    def _pairs(self) -> list[tuple[int, int]]:
-        n = len(self.index)
-        return [(a, b) for i in range(n - 1) for a, b in ((i, i + 1), (i + 1, i))
-                if pair_path(self.flow_dir, self.index[a], self.index[b]).is_file()]
-
-    def __getitem__(self, key: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        pair = load_flow(self.flow_dir, self.index[key[0]], self.index[key[1]])
-        if pair is None:
-            raise KeyError(key)
-        return pair
-
-    def __contains__(self, key: object) -> bool:
-        if not (isinstance(key, tuple) and len(key) == 2 and all(0 <= k < len(self.index) for k in key)):
-            return False
-        return pair_path(self.flow_dir, self.index[key[0]], self.index[key[1]]).is_file()
-
-    def __iter__(self) -> Iterator[tuple[int, int]]:
-        return iter(self._pairs())
-
-    def __len__(self) -> int:
-        return len(self._pairs())
-
-
 def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, index: list[int]) -> dict:
     """Median relative disagreement per pair (i, i + 1) over static pixels the flow sees in both frames, for
     the prior (in the cameras' units: the scale stage calibrated the cameras to it) and ours; None where a
@@ -156,20 +125,30 @@ def static_consistency(ws: Path, results: Results, prior: np.ndarray | None, ind
                                                    for key, depth in (("prior", prior), ("ours", results.depth))}
                                       for scale in ROUGHNESS_BLOCKS}}
     flow_dir = WorkspaceLayout(ws).flow_dir
+    depths = {key: depth for key, depth in (("prior", prior), ("ours", results.depth)) if depth is not None}
+    alignment: dict[str, list[float]] = {key: [] for key in depths}  # the TAE's per-pair terms
     for i in range(len(results.names) - 1):
-        pair = load_flow(flow_dir, index[i], index[i + 1])
-        valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])
-        for key, depth in (("prior", prior), ("ours", results.depth)):
-            if depth is None or pair is None or valid is None or not valid.any():
-                out[key].append(None)
+        # each flow file read once (a long clip's flows do not fit in memory together)
+        for a, b in ((i, i + 1), (i + 1, i)):
+            pair = load_flow(flow_dir, index[a], index[b])
+            if a < b:  # the per-pair median, forward pairs
+                valid = None if pair is None else pair[1] & (True if moving is None else ~moving[i])
+                for key in ("prior", "ours"):
+                    if key not in depths or pair is None or valid is None or not valid.any():
+                        out[key].append(None)
+                        continue
+                    depth = depths[key]
+                    values = pair_disagreement(depth[i], depth[i + 1], results.K[i], results.K[i + 1],
+                                               results.world_from_cam[i], results.world_from_cam[i + 1], pair[0],
+                                               valid)
+                    out[key].append(float(np.median(values)) if len(values) else None)
+            if pair is None:
                 continue
-            values = pair_disagreement(depth[i], depth[i + 1], results.K[i], results.K[i + 1],
-                                       results.world_from_cam[i], results.world_from_cam[i + 1], pair[0], valid)
-            out[key].append(float(np.median(values)) if len(values) else None)
-    flows = _FlowPairs(flow_dir, index)
-    out["tae"] = {key: None if depth is None else
-                  temporal_alignment_error(depth, results.K, results.world_from_cam, flows, moving)
-                  for key, depth in (("prior", prior), ("ours", results.depth))}
+            for key, depth in depths.items():
+                term = pair_alignment_error(depth, results.K, results.world_from_cam, a, b, pair[0], pair[1], moving)
+                if term is not None:
+                    alignment[key].append(term)
+    out["tae"] = {key: float(np.mean(alignment[key])) if alignment.get(key) else None for key in ("prior", "ours")}
     return out
 
 
