@@ -182,9 +182,15 @@ def test_static_flow_files_agree_with_depth_and_cameras(photoreal_clip, photorea
 
 def test_surface_points_carried_forward_and_back_return_to_themselves(photoreal_clip, seed):
     """Frame i's surface points moved to frame j by their own object's motion, found again there by a ray
-    cast through where they land, and moved back, project onto their own pixel centres (1e-4 px)."""
+    cast through where they land, and moved back, project onto their own pixel centres (1e-4 px). Besides two
+    fixed pairs, the frame where the moving objects cover most pixels goes to its neighbour, so that moving
+    points are checked whatever the seed puts in view."""
     scene = photoreal_clip.scene
-    for i, j in ((0, 4), (3, 1)):
+    covered = [int(scene.dynamic_mask(k).sum()) for k in range(scene.frames)]
+    busiest = int(np.argmax(covered))
+    pairs = ((0, 4), (3, 1), (busiest, busiest - 1 if busiest > 0 else 1))
+    moving = 0
+    for i, j in pairs:
         flow, visible = scene.flow(i, j)
         centres = scene.pixel_centres()
         hits = scene.cast(j, (centres + flow.reshape(-1, 2))[visible.ravel()])
@@ -197,8 +203,8 @@ def test_surface_points_carried_forward_and_back_return_to_themselves(photoreal_
         uv = (cam / cam[:, 2:]) @ scene.K.T
         error = np.linalg.norm(uv[:, :2] - centres[visible.ravel()], axis=1)
         assert visible.mean() > 0.5 and error.max() <= 1e-4, f"seed {seed}, {i}->{j}: {error.max():.2e} px"
-        dynamic = scene.dynamic_mask(i).ravel()[visible.ravel()]
-        assert dynamic.sum() > 5, f"seed {seed}: no moving point checked"
+        moving += int(scene.dynamic_mask(i).ravel()[visible.ravel()].sum())
+    assert moving > 20, f"seed {seed}: {moving} moving points checked in {pairs}"
 
 
 def test_the_renderers_geometry_is_the_ray_casts(photoreal_clip, seed):
