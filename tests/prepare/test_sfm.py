@@ -437,3 +437,39 @@ def test_a_database_copied_over_one_a_killed_writer_left_is_the_copy(tmp_path):
     with contextlib.closing(sqlite3.connect(target)) as db:
         assert db.execute("pragma integrity_check").fetchone() == ("ok",)
         assert db.execute("select count(*), min(v) = max(v), min(v) from t").fetchone() == (3000, 1, bytes([2]) * 500)
+
+
+def test_plain_frames_are_extracted_again_at_a_lower_peak_threshold(room_video_clip, tmp_path, monkeypatch):
+    """Frames of faint texture (the room at a tenth of its contrast, like plain painted walls) give COLMAP's
+    default SIFT few keypoints; they are extracted again at the lower threshold and keep several times as
+    many, while the room itself is extracted once at the default."""
+    clip = room_video_clip
+    names = [f"frame_{i + 1:04d}.png" for i in range(4)]
+    plain = (0.45 + 0.1 * (clip.rgb[:4].astype(np.float32) - 0.5)).clip(0, 1)
+    for name, image in zip(names, plain, strict=True):
+        write_image(tmp_path / "plain" / name, image)
+        write_image(tmp_path / "room" / name, clip.rgb[names.index(name)])
+    thresholds = []
+    extract = pycolmap.extract_features
+    monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: (
+        thresholds.append(k["extraction_options"].sift.peak_threshold), extract(*a, **k))[1])
+    reader = sfm_db.reader_options(None, 200.0, (111.5, 63.5))
+
+    def median_keypoints(database):
+        db = pycolmap.Database.open(str(database))
+        try:
+            return np.median([db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()])
+        finally:
+            db.close()
+
+    sfm_db.feature_database(tmp_path / "room", names, None, tmp_path / "sfm_room", reader, 1)
+    assert thresholds == [pytest.approx(0.0067)]
+    database = sfm_db.feature_database(tmp_path / "plain", names, None, tmp_path / "sfm_plain", reader, 1)
+    assert thresholds[1:] == [pytest.approx(0.0067), pytest.approx(0.002)]
+    with monkeypatch.context() as only_default:
+        only_default.setattr(sfm_db, "SIFT_PEAK_THRESHOLDS", (0.0067,))
+        at_default = median_keypoints(sfm_db.feature_database(tmp_path / "plain", names, None,
+                                                              tmp_path / "sfm_default", reader, 1))
+    enough = sfm_db.FEW_KEYPOINTS_PER_MEGAPIXEL * plain.shape[1] * plain.shape[2] / 1e6
+    assert at_default < enough  # the case: plain frames
+    assert median_keypoints(database) >= 2.5 * at_default, (median_keypoints(database), at_default)

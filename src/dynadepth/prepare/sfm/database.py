@@ -39,11 +39,27 @@ def reader_options(K: np.ndarray | None, focal: float | None, centre: tuple[floa
     return reader
 
 
-FEATURES_VERSION = 3
+FEATURES_VERSION = 4
 
 
 """Part of the feature database's key: bumped when extraction or matching options change (2: loop pairs,
-3: masked from one unmasked extraction)."""
+3: masked from one unmasked extraction, 4: the lower peak threshold on plain frames)."""
+
+
+SIFT_PEAK_THRESHOLDS = (0.0067, 0.002)
+
+
+"""SIFT's peak (contrast) thresholds, tried in turn while the frames have too few keypoints: COLMAP's
+default, then one that also keeps the faint extrema of plain walls and floors."""
+
+
+FEW_KEYPOINTS_PER_MEGAPIXEL = 4000
+
+
+"""Fewer SIFT keypoints than this on the median frame (per million pixels; about 460 at 448x256) means
+plain surfaces, and the features are extracted again at the next, lower peak threshold. Real footage at
+that size gives 1000-1400 at the default threshold; rooms with plain painted walls 150-300, on which
+COLMAP registered 9 of 48 frames at the default and all 48 at 0.002."""
 
 
 SEQUENTIAL_OVERLAP = 10
@@ -182,9 +198,8 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
     (its parameters are set per use). The features are extracted on ``extraction_threads``; the frames
     are entered into the database in order first, so that the ids do not depend on which thread
     finishes first: the database is then the same to the last bit as one thread's (the 60-frame room at
-    224x384: extraction 10.0 -> 5.3 s on 2 threads)."""
-    import pycolmap
-
+    224x384: extraction 10.0 -> 5.3 s on 2 threads). Frames of plain surfaces, whose median keypoint count
+    is below FEW_KEYPOINTS_PER_MEGAPIXEL, are extracted again at the next of SIFT_PEAK_THRESHOLDS."""
     key = hashlib.blake2b(json.dumps([FEATURES_VERSION, frame_files, reader.camera_model,
                                       bool(reader.camera_params)]).encode(), digest_size=12).hexdigest()
     image_names = [name for name, *_ in frame_files]
@@ -193,19 +208,47 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
         return cached
     work.mkdir(parents=True, exist_ok=True)
     partial = work / "features_unmasked.partial.db"
-    remove_database(partial)
+    pixels = _frame_pixels(frames_dir, image_names[0])
+    for n, threshold in enumerate(SIFT_PEAK_THRESHOLDS):
+        remove_database(partial)
+        median = _extract(partial, frames_dir, image_names, reader, extraction_threads, threshold)
+        enough = FEW_KEYPOINTS_PER_MEGAPIXEL * pixels / 1e6
+        if median >= enough or n == len(SIFT_PEAK_THRESHOLDS) - 1:
+            break
+        log.info("sfm: %d SIFT keypoints on the median frame (fewer than %d: plain surfaces); extracting again "
+                 "at peak threshold %g", median, round(enough), SIFT_PEAK_THRESHOLDS[n + 1])
+    log.info("sfm: %d SIFT keypoints on the median frame (peak threshold %g)", median, threshold)
+    _store_database(partial, cached, record, key)
+    return cached
+
+
+def _frame_pixels(frames_dir: Path, name: str) -> int:
+    image = read_image(frames_dir / name)
+    return int(image.shape[0] * image.shape[1])
+
+
+def _extract(database: Path, frames_dir: Path, image_names: list[str], reader, extraction_threads: int,
+             peak_threshold: float) -> int:
+    """Frames and their SIFT features into a new ``database``; returns the median frame's keypoint count."""
+    import pycolmap
+
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = extraction_threads
     extraction.sift.max_num_features = 4096
-    pycolmap.Database.open(str(partial)).close()  # an empty database, for the frames to be entered in order
-    with colmap_log(work / "colmap.log"):
-        pycolmap.import_images(partial, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names,
+    extraction.sift.peak_threshold = peak_threshold
+    pycolmap.Database.open(str(database)).close()  # an empty database, for the frames to be entered in order
+    with colmap_log(database.parent / "colmap.log"):
+        pycolmap.import_images(database, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names,
                                options=reader)
-        pycolmap.extract_features(partial, frames_dir, image_names=image_names,
+        pycolmap.extract_features(database, frames_dir, image_names=image_names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
-    _store_database(partial, cached, record, key)
-    return cached
+    db = pycolmap.Database.open(str(database))
+    try:
+        counts = [db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()]
+    finally:
+        db.close()
+    return int(np.median(counts)) if counts else 0
 
 
 def _drop_masked_features(db, image_names: list[str], masks: np.ndarray) -> None:
