@@ -453,6 +453,7 @@ def test_plain_frames_are_extracted_again_at_a_lower_peak_threshold(room_video_c
     extract = pycolmap.extract_features
     monkeypatch.setattr(pycolmap, "extract_features", lambda *a, **k: (
         thresholds.append(k["extraction_options"].sift.peak_threshold), extract(*a, **k))[1])
+    default = pycolmap.FeatureExtractionOptions().sift.peak_threshold  # COLMAP's: 0.02 / 3
     reader = sfm_db.reader_options(None, 200.0, (111.5, 63.5))
 
     def median_keypoints(database):
@@ -463,11 +464,11 @@ def test_plain_frames_are_extracted_again_at_a_lower_peak_threshold(room_video_c
             db.close()
 
     sfm_db.feature_database(tmp_path / "room", names, None, tmp_path / "sfm_room", reader, 1)
-    assert thresholds == [pytest.approx(0.0067)]
+    assert thresholds == [default]
     database = sfm_db.feature_database(tmp_path / "plain", names, None, tmp_path / "sfm_plain", reader, 1)
-    assert thresholds[1:] == [pytest.approx(0.0067), pytest.approx(0.002)]
+    assert thresholds[1:] == [default, pytest.approx(0.002)]
     with monkeypatch.context() as only_default:
-        only_default.setattr(sfm_db, "SIFT_PEAK_THRESHOLDS", (0.0067,))
+        only_default.setattr(sfm_db, "SIFT_PEAK_THRESHOLDS", (None,))
         at_default = median_keypoints(sfm_db.feature_database(tmp_path / "plain", names, None,
                                                               tmp_path / "sfm_default", reader, 1))
     enough = sfm_db.FEW_KEYPOINTS_PER_MEGAPIXEL * plain.shape[1] * plain.shape[2] / 1e6

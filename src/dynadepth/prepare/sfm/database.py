@@ -46,11 +46,11 @@ FEATURES_VERSION = 4
 3: masked from one unmasked extraction, 4: the lower peak threshold on plain frames)."""
 
 
-SIFT_PEAK_THRESHOLDS = (0.0067, 0.002)
+SIFT_PEAK_THRESHOLDS: tuple[float | None, ...] = (None, 0.002)
 
 
 """SIFT's peak (contrast) thresholds, tried in turn while the frames have too few keypoints: COLMAP's
-default, then one that also keeps the faint extrema of plain walls and floors."""
+default (None: 0.02 / 3, about 0.0067), then one that also keeps the faint extrema of plain walls and floors."""
 
 
 FEW_KEYPOINTS_PER_MEGAPIXEL = 4000
@@ -217,7 +217,8 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
             break
         log.info("sfm: %d SIFT keypoints on the median frame (fewer than %d: plain surfaces); extracting again "
                  "at peak threshold %g", median, round(enough), SIFT_PEAK_THRESHOLDS[n + 1])
-    log.info("sfm: %d SIFT keypoints on the median frame (peak threshold %g)", median, threshold)
+    log.info("sfm: %d SIFT keypoints on the median frame (peak threshold %s)", median,
+             "COLMAP's default" if threshold is None else f"{threshold:g}")
     _store_database(partial, cached, record, key)
     return cached
 
@@ -228,14 +229,16 @@ def _frame_pixels(frames_dir: Path, name: str) -> int:
 
 
 def _extract(database: Path, frames_dir: Path, image_names: list[str], reader, extraction_threads: int,
-             peak_threshold: float) -> int:
-    """Frames and their SIFT features into a new ``database``; returns the median frame's keypoint count."""
+             peak_threshold: float | None) -> int:
+    """Frames and their SIFT features into a new ``database`` (``peak_threshold`` None: COLMAP's default);
+    returns the median frame's keypoint count."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = extraction_threads
     extraction.sift.max_num_features = 4096
-    extraction.sift.peak_threshold = peak_threshold
+    if peak_threshold is not None:
+        extraction.sift.peak_threshold = peak_threshold
     pycolmap.Database.open(str(database)).close()  # an empty database, for the frames to be entered in order
     with colmap_log(database.parent / "colmap.log"):
         pycolmap.import_images(database, frames_dir, camera_mode=pycolmap.CameraMode.SINGLE, image_names=image_names,
