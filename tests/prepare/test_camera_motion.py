@@ -203,11 +203,11 @@ def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path
             options=RunOptions(prior="sfm", until="cameras"))
 
 
-def test_a_pan_misjudged_as_translating_falls_back_to_the_rotation_path_when_sfm_fails(pan_folder, tmp_path,
-                                                                                      monkeypatch):
+def test_a_pan_misjudged_as_translating_takes_the_rotation_path_without_sfm(pan_folder, tmp_path, monkeypatch):
     # The classifier's parallax can be the flow's own errors added up (a hand-held pan on a denoised render:
-    # 2.3 degrees, homographies winning 20 of 30 pairs). SfM then has nothing to triangulate; the cameras come
-    # from the rotation path, with the judgement recorded. Where the homographies did not win, SfM's error stands.
+    # 2.3 degrees, homographies winning 20 of 30 pairs). Where the homographies win most pairs, the cameras come
+    # from the rotation path and SfM is not run, the judgement recorded; where they did not win, SfM runs (and
+    # here its error stands).
     import json
 
     from dynadepth.config import make_config
@@ -216,9 +216,10 @@ def test_a_pan_misjudged_as_translating_falls_back_to_the_rotation_path_when_sfm
     from dynadepth.prepare.sfm.colmap import SfMError
     from dynadepth.stages import masks as masks_stage
 
-    # COLMAP on this pan registers too few frames on a quiet machine, but not always under load (its threads'
-    # order): the failure is given, in the words SfM uses, so that the test is of the fallback alone
-    def sfm_fails(frames_dir, names, *args, **kwargs):
+    calls = []
+
+    def sfm_fails(frames_dir, names, *args, **kwargs):  # COLMAP's own outcome on this pan varies with load
+        calls.append(frames_dir)
         raise SfMError(f"{frames_dir}: COLMAP registered only 5 of {len(names)} frames (fewer than half)")
 
     monkeypatch.setattr(camera_sources, "run_sfm", sfm_fails)
@@ -234,12 +235,13 @@ def test_a_pan_misjudged_as_translating_falls_back_to_the_rotation_path_when_sfm
         if wins < 0.5:
             with pytest.raises(SfMError, match="registered only"):
                 run(pan_folder / "video.mp4", tmp_path / name, make_config("smoke"), preset="smoke", options=options)
+            assert len(calls) == 1
             continue
         run(pan_folder / "video.mp4", tmp_path / name, make_config("smoke"), preset="smoke", options=options)
+        assert calls == []  # no SfM
         cams = json.loads((tmp_path / name / "cameras.json").read_text())
         assert cams["source"] == "rotation", cams["source"]
         assert cams["camera_motion"]["kind"] == "rotating" and cams["camera_motion"]["judged"] == "translating"
-        assert "registered only" in cams["camera_motion"]["sfm_failed"]
         assert all(f["registered"] for f in cams["frames"])
 
 

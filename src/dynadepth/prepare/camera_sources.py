@@ -32,7 +32,6 @@ from dynadepth.prepare.camera_motion import camera_motion_record
 from dynadepth.prepare.refine import refine_cameras
 from dynadepth.prepare.rotation import rotation_cameras
 from dynadepth.prepare.sfm import refit_sfm, run_sfm
-from dynadepth.prepare.sfm.colmap import SfMError
 from dynadepth.prepare.workspace import Workspace, content_digest
 from dynadepth.runtime import colmap_threads, colmap_workers
 
@@ -121,27 +120,26 @@ def _computed(arg: str | None, ctx: CameraContext) -> cam_io.Cameras:
     refined with those poses, the points triangulated again with the refined masks from those poses and
     adjusted (prepare/sfm.py: refit_sfm); then the poses refined with the flow's
     tracks (prepare/refine.py). Rotating or static cameras: prepare/rotation.py (no SfM); so too a clip
-    judged translating whose SfM fails while a homography explains most of its pairs (:func:`_mostly_turns`)."""
+    judged translating while a homography explains most of its pairs (:func:`_mostly_turns`): SfM on such a
+    pan registered every frame of a plain-walled render with a 108-point model whose depth came out 2.7x worse
+    than the rotation path's."""
     ws, names, size, gaps, K_hint = ctx.ws, ctx.names, ctx.size, ctx.gaps, ctx.K_hint
     masks = mask_io.read_masks(ws.masks_dir, names)
     motion = camera_motion_record(ws.masks_dir)["camera_motion"]
     if motion["kind"] != "translating":
         return _rotation_cameras(ctx, masks, motion)
+    if _mostly_turns(motion) and not ctx.prior_after_cameras:
+        log.warning("cameras: judged translating by its parallax, but the flow's homographies explain %d of %d "
+                    "frame pairs, so the camera mostly turns: cameras from the rotation path (its depth-aware "
+                    "adjustment keeps a translation that pays for itself; `camera_motion=translating` forces SfM)",
+                    motion["homography_wins"], motion["judged_pairs"])
+        return _rotation_cameras(ctx, masks, motion | {"kind": "rotating", "judged": "translating"})
     focal = None
     if K_hint is None:
         K_guess = self_calibrated(ws.flow_dir, names, size, gaps, masks)
         focal = None if K_guess is None else float(K_guess[0, 0])
-    try:
-        cams = run_sfm(ws.frames_dir, names, masks, ws.sfm_dir, size, K=K_hint, focal=focal,
-                       threads=colmap_threads(), parallel=colmap_workers())
-    except SfMError as exc:
-        if not _mostly_turns(motion) or ctx.prior_after_cameras:
-            raise
-        log.warning("cameras: %s; the flow's homographies explain %d of %d frame pairs, so the camera mostly "
-                    "turns: cameras from the rotation path instead (its depth-aware adjustment keeps a small "
-                    "translation)", exc, motion["homography_wins"], motion["judged_pairs"])
-        return _rotation_cameras(ctx, masks, motion | {"kind": "rotating", "judged": "translating",
-                                                       "sfm_failed": str(exc)})
+    cams = run_sfm(ws.frames_dir, names, masks, ws.sfm_dir, size, K=K_hint, focal=focal,
+                   threads=colmap_threads(), parallel=colmap_workers())
     if not ctx.masks_given:
         masks = _refine_masks(ctx, masks, cams)
         log.info("sfm: second pass with the refined masks, from the first pass's poses")
@@ -156,7 +154,7 @@ def _computed(arg: str | None, ctx: CameraContext) -> cam_io.Cameras:
 def _mostly_turns(motion: dict) -> bool:
     """The classifier judged the clip translating by its parallax, yet a homography explained at least half of
     its frame pairs (a hand-held pan whose flow errors add up to parallax), and nobody forced the judgement
-    (``--camera-motion``): when SfM then fails, the rotation path is the better guess."""
+    (``--camera-motion``): the rotation path is the better guess."""
     judged = motion.get("judged_pairs", 0)
     return "measured" not in motion and judged > 0 and motion.get("homography_wins", 0) >= 0.5 * judged
 
