@@ -121,7 +121,7 @@ def _computed(arg: str | None, ctx: CameraContext) -> cam_io.Cameras:
     adjusted (prepare/sfm.py: refit_sfm); then the poses refined with the flow's
     tracks (prepare/refine.py). Rotating or static cameras: prepare/rotation.py (no SfM); so too a clip
     judged translating while a homography explains most of its pairs (:func:`_mostly_turns`): SfM on such a
-    pan registered every frame of a plain-walled render with a 108-point model whose depth came out 2.7x worse
+    pan registered every frame of a plain-walled render with a 108-point model whose depth came out 2.8x worse
     than the rotation path's."""
     ws, names, size, gaps, K_hint = ctx.ws, ctx.names, ctx.size, ctx.gaps, ctx.K_hint
     masks = mask_io.read_masks(ws.masks_dir, names)
