@@ -1,5 +1,7 @@
 """Every loss is ~0 at ground-truth depth and scene flow, and grows when depth is perturbed."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -111,3 +113,18 @@ def test_anchor_cost_is_the_square_or_a_smooth_absolute_value():
     torch.testing.assert_close(l1[small], d[small] ** 2 / (2 * e), rtol=1e-3, atol=0)  # quadratic near 0
     # beyond e a constant pull: within e^2 / (2 |d|) of |d| - e
     assert torch.all((l1[large] - (d[large].abs() - e)).abs() <= e * e / (2 * d[large].abs()) + 1e-12)
+
+
+def test_robust_prior_cost_is_l1_for_small_residuals_and_fades_for_large_ones():
+    from dynadepth.losses import robust
+
+    c = 1e-3
+    r = torch.tensor([0.0, 1e-6, 1e-5, 1e-3, 1e-2, 1e-1], dtype=torch.float64, requires_grad=True)
+    cost = robust(r, c)
+    cost.sum().backward()
+    assert cost[0] == 0
+    torch.testing.assert_close(cost[1:3], r[1:3].detach(), rtol=1e-2, atol=0)  # L1 well below the scale
+    torch.testing.assert_close(cost[3], torch.tensor(c * math.log(2.0), dtype=torch.float64))  # by hand: c ln 2
+    torch.testing.assert_close(r.grad, 1.0 / (1.0 + r.detach() / c))  # the pull: 1 / (1 + r / c)
+    assert r.grad[-1] < 0.011 and r.grad[1] > 0.99
+    assert torch.equal(robust(r.detach(), 0.0), r.detach())  # off: the paper's L1

@@ -64,6 +64,10 @@ class LossSettings:
     |log D_{i->j} - log D_j| times radius / the prior's median depth)."""
     beta: float = 1.0
     """Weight of L_prior (constant velocity); 0 disables it (ablation 'w/o L_prior')."""
+    prior_robust: float = 0.0
+    """> 0: L_prior charges each pixel's residual r (normalised units) as c log(1 + r / c), c this: the paper's L1
+    for small residuals (the static scene, noise), a pull that fades as c / r for large ones (an object's
+    real acceleration, a bounce); 0 = L1 (the paper)."""
     gamma: float = 100.0
     """Weight of L_static, used only with static masks."""
     anchor: float = 0.0

@@ -59,6 +59,14 @@ def constant_velocity_per_pixel(flow_now: Tensor, flow_next: Tensor, radius: flo
     return (flow_now - flow_next).abs().sum(dim=-1) / radius
 
 
+def robust(residual: Tensor, scale: float) -> Tensor:
+    """A residual r >= 0 charged scale * log(1 + r / scale) (the Cauchy form of L1): r itself while r << scale,
+    a pull fading as scale / r beyond it; scale <= 0 gives r unchanged."""
+    if scale <= 0:
+        return residual
+    return scale * (residual / scale).log1p()
+
+
 def constant_velocity(flow_now: Tensor, flow_next: Tensor, radius: float, valid: Tensor | None = None) -> Tensor:
     """L_prior: |S_{i->i+1}(x) - G(X_i + S_{i->i+1}, i+1)|_1 in normalised units.
 

@@ -275,7 +275,8 @@ class Objective:
             else:
                 nxt, ok = self._flow_next(win, pairs)
             if nxt is not None and ok.any():
-                per_pixel = losses.constant_velocity_per_pixel(now, nxt, radius)[ok]
+                per_pixel = losses.robust(losses.constant_velocity_per_pixel(now, nxt, radius)[ok],
+                                          cfg.losses.prior_robust)
                 sums["prior"] = sums["prior"] + per_pixel.sum()
                 counts["prior"] = counts["prior"] + per_pixel.numel()
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
