@@ -58,7 +58,7 @@ FEW_KEYPOINTS_PER_MEGAPIXEL = 4000
 
 """Fewer SIFT keypoints than this on the median frame (per million pixels; about 460 at 448x256) means
 plain surfaces, and the features are extracted again at the next, lower peak threshold. Real footage at
-that size gives 1000-1400 at the default threshold; rooms with plain painted walls 150-300, on which
+that size gives 1000-1400 at the default threshold; rendered rooms with plain painted walls 140-360, on which
 COLMAP registered 9 of 48 frames at the default and all 48 at 0.002."""
 
 
