@@ -208,10 +208,9 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
         return cached
     work.mkdir(parents=True, exist_ok=True)
     partial = work / "features_unmasked.partial.db"
-    pixels = _frame_pixels(frames_dir, image_names[0])
     for n, threshold in enumerate(SIFT_PEAK_THRESHOLDS):
         remove_database(partial)
-        median = _extract(partial, frames_dir, image_names, reader, extraction_threads, threshold)
+        median, pixels = _extract(partial, frames_dir, image_names, reader, extraction_threads, threshold)
         enough = FEW_KEYPOINTS_PER_MEGAPIXEL * pixels / 1e6
         if median >= enough or n == len(SIFT_PEAK_THRESHOLDS) - 1:
             break
@@ -223,15 +222,10 @@ def _unmasked_features(frames_dir: Path, frame_files: list, work: Path, reader, 
     return cached
 
 
-def _frame_pixels(frames_dir: Path, name: str) -> int:
-    image = read_image(frames_dir / name)
-    return int(image.shape[0] * image.shape[1])
-
-
 def _extract(database: Path, frames_dir: Path, image_names: list[str], reader, extraction_threads: int,
-             peak_threshold: float | None) -> int:
+             peak_threshold: float | None) -> tuple[int, int]:
     """Frames and their SIFT features into a new ``database`` (``peak_threshold`` None: COLMAP's default);
-    returns the median frame's keypoint count."""
+    returns the median frame's keypoint count and the frames' pixel count (from the shared camera)."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
@@ -249,9 +243,10 @@ def _extract(database: Path, frames_dir: Path, image_names: list[str], reader, e
     db = pycolmap.Database.open(str(database))
     try:
         counts = [db.num_keypoints_for_image(image.image_id) for image in db.read_all_images()]
+        camera = db.read_all_cameras()[0]
     finally:
         db.close()
-    return int(np.median(counts)) if counts else 0
+    return (int(np.median(counts)) if counts else 0), int(camera.width * camera.height)
 
 
 def _drop_masked_features(db, image_names: list[str], masks: np.ndarray) -> None:
