@@ -338,3 +338,18 @@ def test_fields_set_by_hand_reach_the_runs_so_no_automatic_adjustment_replaces_t
     assert tuple(trained.depth.deformation_grid) == (24, 42)
     plain = trained_config(harness.requested_config(settings.preset, []), cams, (), settings.flow, settings.preset)
     assert tuple(plain.depth.deformation_grid) != (24, 42)  # the adjustment is real: it applies without the --set
+
+
+def test_the_flows_refinement_and_size_reach_the_runs_and_key_the_results(tmp_path):
+    from dynadepth.evaluate.harness import results_key
+
+    given = EvalSettings(methods=("ours",), flow="gmflow:weights.pkl", flow_refine="none", flow_size=256)
+    options = harness._prep_options(tmp_path, given)
+    assert (options.flow, options.flow_refine, options.flow_size) == ("gmflow:weights.pkl", "none", 256)
+    plain = EvalSettings(methods=("ours",), flow="gmflow:weights.pkl")
+    keys = {results_key(s) for s in (plain, given, dataclasses.replace(given, flow_size=None))}
+    assert len(keys) == 3  # each setting keys the results: a run with the other flow is not reused
+    # a refinement that does not fit the flow is refused before any run, naming both
+    with pytest.raises(ValueError, match=r"`flow_refine=dis`.*`flow=dis`"):
+        evaluate_all([tmp_path], tmp_path / "out", EvalSettings(flow="dis", flow_refine="dis"))
+    assert not (tmp_path / "out").exists()

@@ -13,7 +13,7 @@ from dynadepth.cli.common import _size, add_threads, render_flags
 from dynadepth.config import make_config
 from dynadepth.evaluate import bench
 from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
-from dynadepth.prepare.flow_estimators import flow_choices
+from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
 from dynadepth.runtime import cpu_times, machine_info, steal_share
 
 log = logging.getLogger("dynadepth")
@@ -47,6 +47,9 @@ def add_eval(sub) -> None:
     ev.add_argument("--methods", help="comma-separated subset of prior,cvd,analytic,ours-noprior,ours,ours-mask "
                     "(default all)")
     ev.add_argument("--flow", default="dis", help=f"{flow_choices()} (default dis)")
+    ev.add_argument("--flow-refine", choices=list(REFINEMENTS), default="auto",
+                    help="what refines a learned flow: dis, none, or auto (default: dis after raft or gmflow)")
+    ev.add_argument("--flow-size", type=int, metavar="PX", help="gmflow: short side it runs at (default 384)")
     ev.add_argument("--cameras", default="gt", choices=["gt", "sfm"], help="default gt (the data's .cam files)")
     ev.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
     ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
@@ -70,7 +73,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else tuple(METHODS)
     settings = EvalSettings(methods=methods, flow=args.flow, cameras=args.cameras, preset=args.preset,
                             overrides=args.set, prior=args.prior, frames=args.frames, scale=args.scale,
-                            max_size=args.max_size)
+                            max_size=args.max_size, flow_refine=args.flow_refine, flow_size=args.flow_size)
     results = evaluate_all(args.data, args.output, settings, jobs=args.jobs, threads=args.threads)
     print((args.output / "table.md").read_text())
     failed = [(m, s) for m, v in results["methods"].items() for s, r in v["sequences"].items() if "error" in r]

@@ -37,6 +37,7 @@ from dynadepth.io.atomic import atomic_write_json
 from dynadepth.io.errors import UsageError
 from dynadepth.optimize.train_config import requested_config
 from dynadepth.pipeline import RunOptions, run
+from dynadepth.prepare.flow_estimators import refinement
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.workspace import WorkspaceLayout, fingerprint, share_preprocessing
 from dynadepth.stages import optimize as optimize_stage
@@ -64,11 +65,20 @@ class EvalSettings:
     frames: str = "clean"  # clean | final (the Sintel pass) | video (the sequence's video.mp4 alone)
     scale: str = "calibration"  # calibration | median
     max_size: int = 448
+    flow_refine: str = "auto"  # what refines a learned flow (RunOptions.flow_refine)
+    flow_size: int | None = None  # gmflow: the short side it runs at (RunOptions.flow_size)
 
     def to_dict(self) -> dict:
-        return {"methods": list(self.methods), "flow": self.flow, "cameras": self.cameras, "preset": self.preset,
-                "overrides": list(self.overrides), "prior": self.prior, "frames": self.frames,
-                "scale": self.scale, "max_size": self.max_size}
+        given = {"methods": list(self.methods), "flow": self.flow, "cameras": self.cameras, "preset": self.preset,
+                 "overrides": list(self.overrides), "prior": self.prior, "frames": self.frames,
+                 "scale": self.scale, "max_size": self.max_size}
+        # the flow's two settings only where they are not the defaults: results kept under the keys of the
+        # other settings alone stay valid
+        if self.flow_refine != "auto":
+            given["flow_refine"] = self.flow_refine
+        if self.flow_size is not None:
+            given["flow_size"] = self.flow_size
+        return given
 
 
 # -- sequences -------------------------------------------------------------------------------------
@@ -82,6 +92,7 @@ def _prep_options(folder: Path, settings: EvalSettings):
     read: the masks, like the cameras and the flow, are then estimated, and the data is only scored against."""
     masks = folder / "dynamic_mask"
     return RunOptions(cameras=settings.cameras, flow=settings.flow, prior=settings.prior, gt=str(folder),
+                      flow_refine=settings.flow_refine, flow_size=settings.flow_size,
                       masks=str(masks) if masks.is_dir() and settings.frames != "video" else None,
                       selection=Selection(max_size=settings.max_size),
                       fields_set=tuple(item.partition("=")[0] for item in settings.overrides or ()))
@@ -150,6 +161,7 @@ def evaluate_all(paths: list[Path], out: Path, settings: EvalSettings, jobs: int
                          f"simulated prior are not there (`cameras={settings.cameras}` `flow={settings.flow}` "
                          f"`prior={settings.prior}`): give `cameras=sfm`, an estimated flow (`flow=dis`) and a "
                          "network's prior (`prior=onnx:FILE`)")
+    refinement(settings.flow, settings.flow_refine)  # an unknown flow or a refinement that does not fit it: UsageError
     if jobs < 1 or (threads is not None and threads < 1):
         raise UsageError(f"`jobs={jobs}` `threads={threads}`: give 1 or more")
     out = Path(out)
