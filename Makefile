@@ -33,8 +33,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/mypy
 
+# Two worker processes (pytest-xdist), handed one test at a time, the slow ones first: most tests keep one
+# core busy at most (one-thread runs, child processes, Ray), so two at once halve the suite's time on 2 cores.
+# TEST_WORKERS=auto uses every core; TEST_WORKERS=0 runs the tests in this process, one after the other.
+TEST_WORKERS ?= 2
 test: $(STAMP) lint browser
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --maxschedchunk 1
 
 # The report test opens WS/report.html in headless Chromium (Debian packages chromium, chromium-driver).
 # As root, or under CI=true with password-less sudo, it is installed; otherwise the test is skipped with a message.

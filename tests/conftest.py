@@ -191,7 +191,6 @@ ALLOWED_SKIPS = ("cuda",)
 """Markers of the tests that may skip under CI=true: CI machines have no GPU."""
 
 
-_ALLOWED_IDS = pytest.StashKey[set]()
 
 
 def _ci() -> bool:
@@ -202,8 +201,9 @@ _SKIPPED = pytest.StashKey[list]()
 
 
 def pytest_collection_modifyitems(config, items):
-    config.stash[_ALLOWED_IDS] = {item.nodeid for item in items
-                                  if any(item.get_closest_marker(m) for m in ALLOWED_SKIPS)}
+    """The tests marked slow first (in their own order), so that the workers of ``pytest -n N`` (handed one
+    test at a time: ``--maxschedchunk 1``) do not end with one of them alone."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 _CONFIG: list = []
@@ -211,6 +211,9 @@ _CONFIG: list = []
 
 def pytest_configure(config):
     _CONFIG[:] = [config]
+    # One seed for the run: drawn here, before pytest-xdist starts its workers, which inherit it
+    if not hasattr(config, "workerinput") and "DYNADEPTH_TEST_SEED" not in os.environ:
+        os.environ["DYNADEPTH_TEST_SEED"] = str(_fresh_seed())
 
 
 def pytest_runtest_logreport(report):
@@ -222,10 +225,10 @@ def pytest_runtest_logreport(report):
 def pytest_sessionfinish(session, exitstatus):
     """Under CI=true every part (extras, real networks, the browser) must be there: a skipped test other
     than a GPU test fails the run, naming what was missing."""
-    if not _ci():
+    if not _ci() or hasattr(session.config, "workerinput"):  # pytest-xdist: its controller checks the workers' reports
         return
-    allowed = session.config.stash.get(_ALLOWED_IDS, set())
-    skipped = [r for r in session.config.stash.get(_SKIPPED, []) if r.nodeid not in allowed]
+    # the report's keywords hold its markers: the reports of pytest-xdist's workers come without their items
+    skipped = [r for r in session.config.stash.get(_SKIPPED, []) if not any(m in r.keywords for m in ALLOWED_SKIPS)]
     if skipped:
         reporter = session.config.pluginmanager.get_plugin("terminalreporter")
         for r in skipped:

@@ -1,8 +1,11 @@
 """Killed anywhere, rerun, same result: a few SIGKILLs of a run from an mp4 (benchmarks/bench_faults.py does 40+)."""
 
+import pytest
+
 from tests.benchmark_module import load_benchmark
 
 
+@pytest.mark.slow
 def test_kills_while_writing_mapping_and_checkpointing_each_rerun_to_the_uninterrupted_result(tmp_path, seed):
     bench = load_benchmark("bench_faults")
     video = bench.make_clip(tmp_path, frames=16, seed=seed % 1000)

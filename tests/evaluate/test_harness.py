@@ -177,6 +177,7 @@ def test_unknown_methods_and_folders_are_refused_with_the_names(tmp_path):
         find_sequences([tmp_path], tmp_path / "out")
 
 
+@pytest.mark.slow
 @pytest.mark.needs("ray")
 def test_runs_in_parallel_give_the_same_table_as_one_after_the_other(room_folder, tmp_path):
     # Two sequences (the room and a renamed copy) and two trained methods: four runs, finishing in an

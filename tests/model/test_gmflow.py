@@ -152,6 +152,7 @@ def test_real_gmflow_against_exact_flow_and_its_own_backward_flow(gmflow_estimat
     np.testing.assert_allclose(single, forward, atol=1e-2)
 
 
+@pytest.mark.slow
 def test_real_gmflow_refined_by_dis_through_the_flow_stage(gmflow_estimator, real_model, tmp_path):
     """--flow gmflow:FILE as a run computes it (refined by DIS by default): these weights read motions short
     (a 1-pixel shift as 0.15 px); the written flow is sub-pixel on static pixels, where the network's own is not."""

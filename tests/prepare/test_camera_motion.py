@@ -170,6 +170,7 @@ def pan_folder(pan, tmp_path_factory):
     return write_sintel_folder(pan, tmp_path_factory.mktemp("pan_folder"))
 
 
+@pytest.mark.slow
 def test_a_panning_video_runs_to_its_scale_without_sfm(pan, pan_folder, tmp_path):
     import json
 

@@ -13,6 +13,7 @@ from dynadepth.prepare.cameras import load_colmap, load_json, trajectory_errors
 from dynadepth.synthetic import make_scene, render_clip, write_sintel_folder
 
 
+@pytest.mark.slow
 def test_video_to_depth_end_to_end_and_resumable(room_video_clip, room_video_folder, tmp_path, seed):
     """Intrinsics and motion masks are given here (the --masks path): on 20 frames of a mostly forward-moving
     camera the self-calibrated focal length and the automatic masks are not reliable at every seed (one
@@ -262,6 +263,7 @@ def test_run_settings_do_not_rerun_a_finished_optimisation(room_folder, tmp_path
     assert json.loads((ws / "stages.json").read_text())["optimize"] != finished
 
 
+@pytest.mark.slow
 @pytest.mark.needs("onnxruntime")
 def test_real_networks_from_the_cli_onnx_prior_and_gmflow(room_folder, tmp_path, real_model):
     """--prior onnx:FILE and --flow gmflow:FILE through the stages: the prior files are FastDepth's maps of
@@ -373,6 +375,7 @@ def test_damaged_intermediate_files_are_noticed_and_computed_again_to_the_same_r
     assert main(args) == 0 and "changed or went missing" not in caplog.text  # the new files' digests recorded
 
 
+@pytest.mark.slow
 def test_the_readme_path_from_an_mp4_with_the_defaults_and_the_sfm_prior(tmp_path, seed):
     """`dynadepth run clip.mp4 --prior sfm` as the README gives it: self-calibrated focal length, automatic
     masks, two-pass SfM, the flow-track refinement, a shortened `fast` training (150 steps instead of 800);

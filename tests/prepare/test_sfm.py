@@ -25,6 +25,7 @@ from dynadepth.prepare.sfm import database as sfm_db
 from dynadepth.prepare.sfm import mapping as sfm_mapping
 
 
+@pytest.mark.slow
 def test_sfm_with_masked_movers_recovers_the_trajectory_and_focal(room_video_clip, tmp_path, seed, caplog):
     caplog.set_level(logging.INFO, logger="dynadepth.prepare.sfm")
     clip = room_video_clip
@@ -86,6 +87,7 @@ def test_a_camera_that_does_not_move_is_refused_with_advice(tmp_path, capfd):
     assert "feature" in (tmp_path / "sfm" / "colmap.log").read_text().lower()
 
 
+@pytest.mark.slow
 def test_focal_starts_reuse_one_feature_database(room_video_clip, tmp_path, seed, monkeypatch):
     import pycolmap
 
