@@ -131,6 +131,23 @@ def test_ray_leaves_the_signal_handlers_as_it_found_them():
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 
+def _niceness():
+    return os.nice(0)
+
+
+def test_an_embedded_clusters_workers_run_at_the_users_priority():
+    # Ray's default puts its workers at niceness 15, where any other busy program takes their CPU
+    import ray
+
+    from dynadepth import engine
+
+    assert engine.start(cpus=1)
+    try:
+        assert ray.get(ray.remote(_niceness).remote()) == os.nice(0)
+    finally:
+        engine.stop()
+
+
 def _answer(value):
     return {"value": value} if value else {"error": "no value"}
 

@@ -54,8 +54,11 @@ def start(address: str | None = None, cpus: int | None = None) -> bool:
     if address:
         ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
     else:  # each task logs into its own workspace (WS/run.log); here, the progress over tasks
+        # Ray starts its workers at niceness 15 (below the driver); here the workers do all of the work and the
+        # driver waits, so at 15 any other program on the machine took their CPU (a batch's training steps 9x
+        # slower beside one busy process): they run at the user's own priority instead
         ray.init(num_cpus=cpus or available_cores(), include_dashboard=False, logging_level=logging.WARNING,
-                 log_to_driver=False)
+                 log_to_driver=False, _system_config={"worker_niceness": 0})
     resources = ray.cluster_resources()
     log.info("ray: %s, %g CPUs, %g GPUs", f"cluster at {address}" if address else "embedded on this machine",
              resources.get("CPU", 0), resources.get("GPU", 0))
