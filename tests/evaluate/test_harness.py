@@ -259,6 +259,7 @@ def test_the_fields_metrics_are_those_of_the_written_depth(evaluated, room_folde
             per_pair.append(np.mean(np.abs(z - target) / target))
     assert field["tae"] == pytest.approx(np.mean(per_pair), rel=1e-5), f"seed {seed}"
     assert field["cameras"]["ate_rmse"] < 1e-6  # the data's own cameras, scaled and aligned back
+    assert field["masks"] == {"precision": 1.0, "recall": 1.0, "iou": 1.0}  # the data's own masks, given
     assert "## The field's metrics" in (out / "table.md").read_text()
 
 
@@ -303,6 +304,17 @@ def test_from_the_video_alone_the_frames_are_the_mp4s_and_the_datas_masks_are_no
     clean = np.stack([read_image(p) for p in sorted((room_video_folder / "clean").glob("*.png"))]).astype(np.float64)
     difference = np.abs(decoded - clean).mean()
     assert 0 < difference < 8, difference  # the video's lossy frames: near the clean ones, not equal to them
+    # the masks the cameras used, against the data's: counted here from the two folders' PNGs
+    recorded = json.loads((prep / "cameras.json").read_text()).get("masks") or "masks"
+    used = np.stack([read_image(p) > 127 for p in sorted((prep / recorded).glob("frame_*.png"))])
+    used = used if used.ndim == 3 else used[..., 0]
+    _, moving = _truth(room_video_folder)
+    both = (used & moving).sum()
+    agreement = results["methods"]["prior"]["sequences"][room_video_folder.name]["field"]["masks"]
+    assert agreement["precision"] == pytest.approx(both / used.sum()), recorded
+    assert agreement["recall"] == pytest.approx(both / moving.sum())
+    assert agreement["iou"] == pytest.approx(both / (used | moving).sum())
+    assert agreement["recall"] < 1  # estimated: not the data's masks
 
 
 def test_from_the_video_alone_the_datas_truth_is_refused_as_an_input_before_any_run(room_folder, tmp_path):

@@ -9,6 +9,7 @@ from dynadepth.metrics.field import (
     abs_rel_delta1,
     align_scale_shift_disparity,
     fit_scale_shift_disparity,
+    mask_agreement,
     temporal_alignment_error,
 )
 from dynadepth.prepare.cameras import relative_pose_errors, trajectory_errors
@@ -115,3 +116,17 @@ def test_rpe_hand_computed_and_blind_to_a_similarity(seed):
     step_12 = np.linalg.inv(bent[1]) @ bent[2]  # 1.3 along x seen from a frame turned 2 degrees
     expected_12 = np.linalg.norm(step_12[:3, 3] - np.array([1.0, 0.0, 0.0]))
     assert t == pytest.approx(np.sqrt((0 + expected_12**2 + 0.3**2) / 3), rel=1e-6)
+
+
+def test_mask_agreement_counts_marked_and_moving_pixels_by_hand():
+    truth = np.zeros((2, 3, 4), bool)
+    truth[0, 0, :2] = truth[1, 2, :] = True  # 6 moving pixels
+    marked = np.zeros_like(truth)
+    marked[0, 0, 1:3] = True  # 1 of them and 1 still pixel
+    marked[1, 2, :3] = True  # 3 of them
+    # 4 marked and moving, 5 marked, 6 moving, 7 in either
+    assert mask_agreement(marked, truth) == {"precision": pytest.approx(4 / 5), "recall": pytest.approx(4 / 6),
+                                              "iou": pytest.approx(4 / 7)}
+    assert mask_agreement(np.zeros_like(truth), truth) == {"precision": None, "recall": 0.0, "iou": 0.0}
+    with pytest.raises(ValueError, match="shape"):
+        mask_agreement(marked[:1], truth)

@@ -18,12 +18,14 @@ from dynadepth.metrics.field import (
     abs_rel_delta1,
     align_scale_shift_disparity,
     fit_scale_shift_disparity,
+    mask_agreement,
     temporal_alignment_error,
 )
 from dynadepth.metrics.temporal import temporal_error
 from dynadepth.optimize.inputs import load_ground_truth
 from dynadepth.prepare.cameras import load_json, load_sintel_cameras, trajectory_errors
 from dynadepth.prepare.flow_truth import GroundTruthFlow
+from dynadepth.prepare.masks import final_masks
 from dynadepth.prepare.workspace import WorkspaceLayout
 
 log = logging.getLogger(__name__)
@@ -68,6 +70,9 @@ def score_workspace(ws: Path, folder: Path, scale: str = "calibration", prior_on
             out["scene_flow"] = scene_flow
     out["field"] = field_metrics(depth * result["scale"], gt, dynamic, folder, meta, keep, size,
                                  np.stack([cams.world_from_cam[i] for i in keep]))
+    masks = final_masks(layout.root, [names[i] for i in keep])
+    if masks is not None and dynamic is not None:  # the motion masks the cameras (and L_static) used
+        out["field"]["masks"] = mask_agreement(masks, dynamic)
     return out
 
 

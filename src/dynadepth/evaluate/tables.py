@@ -87,6 +87,8 @@ FIELD_COLUMNS = (
     ("ATE / path", lambda m: m.get("field", {}).get("cameras", {}).get("ate_fraction_of_path")),
     ("RPE t", lambda m: m.get("field", {}).get("cameras", {}).get("rpe_translation_rmse")),
     ("RPE r (deg)", lambda m: m.get("field", {}).get("cameras", {}).get("rpe_rotation_deg_rmse")),
+    ("masks P", lambda m: m.get("field", {}).get("masks", {}).get("precision")),
+    ("masks R", lambda m: m.get("field", {}).get("masks", {}).get("recall")),
 )
 
 
@@ -115,7 +117,8 @@ def _field_table(methods: dict, sequences: list[str]) -> list[str]:
             "δ<1.25); TAE: Abs Rel of each frame's depth moved into the next along the exact cameras and flow, both "
             "ways, static pixels; scene flow S_{i->i+1} on moving pixels, in scene units (EPE3D; Acc3DS: error < 0.05 "
             "or < 5%; Acc3DR: < 0.1 or < 10%; Outliers3D: > 0.3 or > 10%); cameras after a Sim(3) alignment (ATE as "
-            "a share of the path, RPE between neighbouring frames).", "",
+            "a share of the path, RPE between neighbouring frames); the motion masks the cameras used against the "
+            "truth's (P: the share of pixels marked moving that move; R: the share of moving pixels marked).", "",
             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
         ["| " + " | ".join(r) + " |" for r in rows] + [""]
 

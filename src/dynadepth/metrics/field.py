@@ -61,6 +61,18 @@ def abs_rel_delta1(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = N
             "count": int(p.size)}
 
 
+def mask_agreement(estimated: np.ndarray, truth: np.ndarray) -> dict:
+    """Moving-region masks against the truth's, over every pixel of every frame: precision (the share of
+    pixels marked moving that move), recall (the share of moving pixels marked) and IoU. None where a share
+    has nothing to count (no pixel marked, or none moving)."""
+    if estimated.shape != truth.shape:
+        raise UsageError(f"masks of shape {estimated.shape} against truth of shape {truth.shape}")
+    est, true = estimated.astype(bool), truth.astype(bool)
+    both, marked, moving, either = (est & true).sum(), est.sum(), true.sum(), (est | true).sum()
+    return {"precision": float(both / marked) if marked else None, "recall": float(both / moving) if moving else None,
+            "iou": float(both / either) if either else None}
+
+
 def temporal_alignment_error(depth: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray, flows: dict,
                              moving: np.ndarray | None = None) -> float | None:
     """TAE of (N, H, W) depth (module docstring): ``flows[(i, j)]`` = (exact flow (H, W, 2), visible (H, W))
