@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 from dynadepth.config import TrainConfig
+from dynadepth.prepare.flow_estimators import REFINEMENTS
 
 OPTION_MARK = re.compile(r"`([a-z][a-z0-9_]*)(?:=([^`]*))?`")
 """How library messages name an option: `name` or `name=value` in backticks (a RunOptions field, a
@@ -110,6 +111,17 @@ def _gaps(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"{text!r}: frame gaps are 1 or more")
     return gaps
 
+
+
+def add_flow_options(parser: argparse.ArgumentParser) -> None:
+    """--flow-size and --flow-refine: how a learned flow runs (dynadepth run and eval)."""
+    parser.add_argument("--flow-size", type=int, metavar="PX",
+                        help="gmflow: short side it runs at; smaller frames are upsampled for it (default 384: "
+                        "sub-pixel precision; 256 is about 2x faster)")
+    parser.add_argument("--flow-refine", choices=list(REFINEMENTS), default="auto",
+                        help="what refines a learned flow (raft, gmflow): dis (DIS on the motion the network's flow "
+                        "leaves: its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis "
+                        "after a learned flow, nothing after dis or gt")
 
 
 def add_threads(parser: argparse.ArgumentParser) -> None:

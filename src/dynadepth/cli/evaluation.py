@@ -9,11 +9,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from dynadepth.cli.common import _size, add_threads, render_flags
+from dynadepth.cli.common import _size, add_flow_options, add_threads, render_flags
 from dynadepth.config import make_config
 from dynadepth.evaluate import bench
 from dynadepth.evaluate.harness import METHODS, EvalSettings, evaluate_all
-from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
+from dynadepth.prepare.flow_estimators import flow_choices
 from dynadepth.runtime import cpu_times, machine_info, steal_share
 
 log = logging.getLogger("dynadepth")
@@ -47,9 +47,7 @@ def add_eval(sub) -> None:
     ev.add_argument("--methods", help="comma-separated subset of prior,cvd,analytic,ours-noprior,ours,ours-mask "
                     "(default all)")
     ev.add_argument("--flow", default="dis", help=f"{flow_choices()} (default dis)")
-    ev.add_argument("--flow-refine", choices=list(REFINEMENTS), default="auto",
-                    help="what refines a learned flow: dis, none, or auto (default: dis after raft or gmflow)")
-    ev.add_argument("--flow-size", type=int, metavar="PX", help="gmflow: short side it runs at (default 384)")
+    add_flow_options(ev)
     ev.add_argument("--cameras", default="gt", choices=["gt", "sfm"], help="default gt (the data's .cam files)")
     ev.add_argument("--preset", default="fast", help="paper | fast | smoke (default fast)")
     ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")

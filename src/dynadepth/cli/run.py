@@ -7,14 +7,14 @@ import logging
 from pathlib import Path
 
 from dynadepth.batch import add_arguments, batch, summarize
-from dynadepth.cli.common import add_threads, render_flags
+from dynadepth.cli.common import add_flow_options, add_threads, render_flags
 from dynadepth.io.errors import UsageError
 from dynadepth.model.motion import MOTION_MODELS
 from dynadepth.optimize.depth_models import DEPTH_MODELS
 from dynadepth.optimize.train_config import prior_adjustment, requested_config
 from dynadepth.pipeline import RunOptions, run
 from dynadepth.prepare.camera_sources import camera_help
-from dynadepth.prepare.flow_estimators import REFINEMENTS, flow_choices
+from dynadepth.prepare.flow_estimators import flow_choices
 from dynadepth.prepare.frames import Selection
 from dynadepth.prepare.priors import DEFAULT_VIDEO_PRIOR, prior_choices
 from dynadepth.prepare.workspace import STAGES
@@ -49,13 +49,7 @@ def add_run(sub) -> None:
                      "the scale and the losses: auto (default: found from zero flow and fixed colour while the "
                      "camera moves), none, or one image, white = overlay")
     run.add_argument("--flow", help=f"{flow_choices()} (default gt for Sintel-layout input, else dis)")
-    run.add_argument("--flow-size", type=int, metavar="PX",
-                     help="gmflow: short side it runs at; smaller frames are upsampled for it (default 384: "
-                     "sub-pixel precision; 256 is about 2x faster)")
-    run.add_argument("--flow-refine", choices=list(REFINEMENTS), default="auto",
-                     help="what refines a learned flow (raft, gmflow): dis (DIS on the motion the network's flow "
-                     "leaves: its long-range matches with DIS's sub-pixel fit) or none; auto (default): dis "
-                     "after a learned flow, nothing after dis or gt")
+    add_flow_options(run)
     run.add_argument("--prior", help=f"{prior_choices()} (default simulated for synthetic input, else "
                      f"{DEFAULT_VIDEO_PRIOR})")
     run.add_argument("--prior-kind", choices=["depth", "disparity"],
