@@ -476,3 +476,21 @@ def test_plain_frames_are_extracted_again_at_a_lower_peak_threshold(room_video_c
     enough = sfm_db.FEW_KEYPOINTS_PER_MEGAPIXEL * plain.shape[1] * plain.shape[2] / 1e6
     assert at_default < enough  # the case: plain frames
     assert median_keypoints(database) >= 2.5 * at_default, (median_keypoints(database), at_default)
+
+
+def test_a_model_that_ran_off_is_refused_not_ranked(room_mapping, tmp_path, monkeypatch):
+    """A bundle adjustment that diverges leaves a model registering every frame with a mean reprojection
+    error of 1e183 px: ranked by frames registered it would beat every sound attempt."""
+    monkeypatch.setattr(sfm_mapping, "init_pairs", lambda n: [None])  # COLMAP's own mapping alone
+    job, database = room_mapping
+    recon = sfm_mapping.best_mapping(job, database, tmp_path / "map", refine_focal=False)
+    _, error = sfm._written(job, recon, tmp_path / "sound")
+    assert error < 2.0
+    rng = np.random.default_rng(0)
+    extent = np.ptp(np.array([point.xyz for point in recon.points3D.values()]), axis=0).max()
+    for point in recon.points3D.values():  # each point thrown a thousand scene extents away
+        point.xyz = point.xyz + rng.normal(size=3) * 1e3 * extent
+    recon.update_point_3d_errors()
+    assert recon.num_reg_images() >= len(job.names) / 2  # not refused for the frames it registers
+    with pytest.raises(SfMError, match="diverged"):
+        sfm._written(job, recon, tmp_path / "ran_off")

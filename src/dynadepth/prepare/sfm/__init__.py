@@ -128,13 +128,27 @@ def _run_sfm_once(job: SfMJob, K: np.ndarray | None, focal: float | None, refine
     if recon is None:
         raise SfMError(f"{job.work}: COLMAP reconstructed nothing from {len(job.names)} frames ({SFM_HELP})")
     if K is None and not refine_focal:  # the focal held during mapping is refined once, at the end
-        adjustment = pycolmap.BundleAdjustmentOptions()
-        adjustment.refine_focal_length = True
-        adjustment.print_summary = False
         with colmap_log(job.work / "colmap.log"):
-            pycolmap.bundle_adjustment(recon, adjustment)
-        recon.update_point_3d_errors()
+            _final_adjustment(job, recon, refine_focal=True)
     return _written(job, recon, out)
+
+
+def _final_adjustment(job: SfMJob, recon, refine_focal: bool) -> None:
+    """One bundle adjustment of ``recon``'s poses, points and (``refine_focal``) focal length, then, as
+    COLMAP's mapper does after each adjustment, the points that ran off (one at 7e153 px on a 16-frame
+    room), stand behind a camera or on too narrow an angle leave the model and the others' errors are
+    updated."""
+    import pycolmap
+
+    adjustment = pycolmap.BundleAdjustmentOptions()
+    adjustment.refine_focal_length = refine_focal
+    adjustment.refine_principal_point = adjustment.refine_extra_params = False
+    adjustment.print_summary = False
+    pycolmap.bundle_adjustment(recon, adjustment)
+    mapper = sfm_mapping.mapper_options(job, refine_focal=False)
+    pycolmap.ObservationManager(recon).filter_all_points3D(mapper.mapper.filter_max_reproj_error,
+                                                           mapper.mapper.filter_min_tri_angle)
+    recon.update_point_3d_errors()
 
 
 def _written(job: SfMJob, recon, out: Path) -> tuple[Cameras, float]:
@@ -148,12 +162,17 @@ def _written(job: SfMJob, recon, out: Path) -> tuple[Cameras, float]:
     shutil.rmtree(out / "sparse", ignore_errors=True)
     write_sparse_depth(recon, job.names, out / "sparse")
     count, n = int(cams.registered.sum()), len(job.names)
+    error = float(recon.compute_mean_reprojection_error())
     log.info("sfm: %d of %d frames registered, %d points, mean reprojection error %.2f px", count, n,
-             recon.num_points3D(), recon.compute_mean_reprojection_error())
+             recon.num_points3D(), error)
     if count < n / 2:
         raise SfMError(f"{job.work}: COLMAP registered only {count} of {n} frames (fewer than half), too few "
                        f"to trust the poses ({SFM_HELP})")
-    return cams, float(recon.compute_mean_reprojection_error())
+    most = sfm_mapping.mapper_options(job, refine_focal=False).mapper.filter_max_reproj_error
+    if not np.isfinite(error) or error > most:  # COLMAP's mapper keeps no point above this: the model diverged
+        raise SfMError(f"{job.work}: COLMAP's model diverged (mean reprojection error {error:.3g} px, where its "
+                       f"mapper keeps no point above {most:g} px) ({SFM_HELP})")
+    return cams, error
 
 
 def refit_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work: Path, size: tuple[int, int],
@@ -193,22 +212,16 @@ def refit_sfm(frames_dir: Path, names: list[str], masks: np.ndarray | None, work
         with colmap_log(work / "colmap.log"):
             recon = pycolmap.triangulate_points(first, database, frames_dir, out / "triangulated", clear_points=True,
                                                 options=sfm_mapping.mapper_options(job, refine_focal=False))
-            adjustment = pycolmap.BundleAdjustmentOptions()
-            adjustment.refine_focal_length = K is None
-            adjustment.refine_principal_point = adjustment.refine_extra_params = False
-            adjustment.print_summary = False
-            pycolmap.bundle_adjustment(recon, adjustment)
-        # as COLMAP's mapper does after each adjustment: points that ran off (one at 7e153 px on a 16-frame
-        # room) or stand behind a camera or on too narrow an angle leave the model, the others' errors updated
-        mapper = sfm_mapping.mapper_options(job, refine_focal=False)
-        pycolmap.ObservationManager(recon).filter_all_points3D(mapper.mapper.filter_max_reproj_error,
-                                                               mapper.mapper.filter_min_tri_angle)
-        recon.update_point_3d_errors()
+            _final_adjustment(job, recon, refine_focal=K is None)
     except Exception as exc:  # a database COLMAP cannot triangulate from: map the clip again instead
         shutil.rmtree(out, ignore_errors=True)
         return again(f"triangulating from the first poses failed ({exc})")
     log.info("sfm: points triangulated again from the first poses with the sharper masks, then adjusted")
-    cams, _ = _written(job, recon, work)
+    try:
+        cams, _ = _written(job, recon, work)
+    except SfMError as exc:  # the adjustment diverged: map the clip again instead
+        shutil.rmtree(out, ignore_errors=True)
+        return again(str(exc).split(" (")[0])
     shutil.rmtree(out, ignore_errors=True)
     return cams
 

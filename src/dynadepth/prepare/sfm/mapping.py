@@ -5,6 +5,7 @@ side, and the best model kept."""
 from __future__ import annotations
 
 import logging
+import math
 import os
 import pickle
 import shutil
@@ -163,6 +164,8 @@ def best_mapping(job: SfMJob, database: Path, work: Path, refine_focal: bool):
         for recon in results[k].values():
             key = (recon.num_reg_images(), -recon.compute_mean_reprojection_error())
             log.debug("sfm: init pair %s: %d registered, %.3f px", pair or "auto", key[0], -key[1])
+            if not math.isfinite(key[1]):  # a model that ran off; NaN would also break the ranking
+                continue
             if best_key is None or key > best_key:
                 best, best_key = recon, key
     return best
