@@ -80,6 +80,10 @@ class LossSettings:
     or l2 (d^2, which also blocks the large corrections an observable motion calls for)."""
     static_mask: bool = False
     """Use the motion masks' static regions for L_static (the paper's 'w/ mask')."""
+    observability_gate: str = "none"
+    """none; anchor: L_anchor only on the moving objects whose distance the flow and cameras do not fix
+    (a constant-velocity fit of their tracks misses the rays or is free along them,
+    :mod:`dynadepth.optimize.observability`); anchor+prior: and L_prior off on those objects too."""
 
 
 @dataclass
@@ -163,6 +167,8 @@ class TrainConfig:
             raise UsageError(f"mlp_width={self.motion.mlp_width!r}: use a whole number of at least 8 (paper: 256)")
         if losses.anchor_form not in ("l1", "l2"):
             raise UsageError(f"anchor_form={losses.anchor_form!r}: use l1 or l2")
+        if losses.observability_gate not in ("none", "anchor", "anchor+prior"):
+            raise UsageError(f"observability_gate={losses.observability_gate!r}: use none, anchor or anchor+prior")
         if losses.disparity_form not in ("disparity", "log"):
             raise UsageError(f"disparity_form={losses.disparity_form!r}: use disparity (the paper's L_disp) or log")
         if depth.detail_kernel < 0 or (depth.detail_kernel and depth.detail_kernel % 2 == 0):

@@ -131,6 +131,7 @@ class Objective:
     generator: torch.Generator
     precision: Precision
     _frozen_depth: Tensor | None  # every frame's depth while the warm-up holds it fixed
+    observable: Tensor | None  # (N, H, W) 1 where a pixel's distance is fixed by flow and cameras (observability_gate)
 
     # -- one window --------------------------------------------------------------------------------
     def _autocast(self, enabled: bool):
@@ -259,6 +260,8 @@ class Objective:
             reference = correction[f][~moving[f]].detach().median()
             deviation = correction[f][moving[f]] - reference
             cost = losses.anchor_per_pixel(deviation, self.config.losses.anchor_form)
+            if self.observable is not None:  # held only where the flow and cameras leave the distance free
+                cost = cost * (1 - self.observable[int(idx[f])][moving[f]])
             total = total + cost.sum()
             count = count + deviation.numel()
         return total, count
@@ -275,8 +278,12 @@ class Objective:
             else:
                 nxt, ok = self._flow_next(win, pairs)
             if nxt is not None and ok.any():
-                per_pixel = losses.robust(losses.constant_velocity_per_pixel(now, nxt, radius)[ok],
+                per_pixel = losses.robust(losses.constant_velocity_per_pixel(now, nxt, radius),
                                           cfg.losses.prior_robust)
+                if self.observable is not None and cfg.losses.observability_gate == "anchor+prior":
+                    gate = torch.stack([self.observable[win.anchors[n]] for n in sel]).flatten(1).gather(1, pairs.pix)
+                    per_pixel = per_pixel * gate
+                per_pixel = per_pixel[ok]
                 sums["prior"] = sums["prior"] + per_pixel.sum()
                 counts["prior"] = counts["prior"] + per_pixel.numel()
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask

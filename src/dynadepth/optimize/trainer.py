@@ -73,6 +73,18 @@ class Trainer(Objective):
         self.precision = self._choose_precision()
         self.motion.use_bf16(self.precision.mlp_bf16)
         self._frozen_depth: Tensor | None = None  # every frame's depth while the warm-up holds it fixed
+        self.observable = self._observability()
+
+    def _observability(self) -> Tensor | None:
+        """The observability map of the motion masks' objects when ``observability_gate`` asks for it."""
+        data = self.inputs
+        moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
+        if self.config.losses.observability_gate == "none" or moving is None:
+            return None
+        from dynadepth.optimize.observability import observability_map
+
+        gate = observability_map(data, moving.cpu().numpy(), self.config.schedule.gaps, self.config.schedule.seed)
+        return torch.from_numpy(gate).to(self.device)
 
     def _choose_precision(self) -> Precision:
         """bf16 or fp32 for the MLP and the depth model (config ``bf16``, ``bf16_depth``: auto
