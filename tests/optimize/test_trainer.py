@@ -423,6 +423,33 @@ def test_anchor_holds_moving_regions_at_the_priors_depth_relative_to_their_surro
     assert float(term(pushed(-1.0))) == pytest.approx(np.hypot(1.0, 0.02) - 0.02, rel=1e-4)
 
 
+def test_the_observability_gate_anchors_only_unobservable_objects_and_takes_l_prior_off_them(inputs):
+    """observability_gate: L_anchor charges a moving pixel by 1 - its observability, and with anchor+prior
+    L_prior charges a pixel by its observability."""
+    trainer = Trainer(inputs, _config(anchor=1.0, anchor_form="l2", observability_gate="anchor+prior"))
+    assert trainer.observable is not None and trainer.observable.shape == inputs.dynamic_mask.shape
+    idx = torch.arange(4)
+    prior, moving = inputs.prior[idx], inputs.dynamic_mask[idx]
+    depth = prior * torch.exp(0.5 * moving[:, None])  # every moving pixel 0.5 farther in log depth
+    gate = torch.zeros_like(trainer.observable)
+    gate[..., : gate.shape[-1] // 2] = 1.0  # the left half observable
+    trainer.observable = gate
+    total, count = trainer._anchor_term(idx, depth)
+    free = moving & (gate[idx] == 0)
+    assert 0 < int(free.sum()) < int(moving.sum())
+    assert float(total / count) == pytest.approx(0.25 * float(free.sum() / moving.sum()), rel=1e-4)
+
+    def prior_term(observable) -> float:
+        trainer.observable = observable
+        trainer.generator.manual_seed(0)
+        return float(trainer.window_losses(0, True, 1.0)["prior"].detach())
+
+    ones = torch.ones_like(gate)
+    assert prior_term(ones) > 0
+    assert prior_term(torch.zeros_like(gate)) == 0.0
+    assert 0 < prior_term(gate) < prior_term(ones)
+
+
 class _Code:
     """Something a pickle would construct by running code."""
 
