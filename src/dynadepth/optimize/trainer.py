@@ -27,6 +27,7 @@ from dynadepth.model.motion import make_motion
 from dynadepth.optimize.checkpoints import read_checkpoint, write_checkpoint
 from dynadepth.optimize.inputs import ClipInputs
 from dynadepth.optimize.objective import TERMS, Objective, near_depth, prior_depth_sample, sample_map, scene_normalizer
+from dynadepth.optimize.observability import observability_map
 from dynadepth.optimize.schedule import lr_factor
 from dynadepth.optimize.stopping import stop_on_first_interrupt, stop_requested
 from dynadepth.progress import Progress
@@ -81,8 +82,6 @@ class Trainer(Objective):
         moving = data.motion_mask if data.motion_mask is not None else data.dynamic_mask
         if self.config.losses.observability_gate == "none" or moving is None:
             return None
-        from dynadepth.optimize.observability import observability_map
-
         gate = observability_map(data, moving.cpu().numpy(), self.config.schedule.gaps, self.config.schedule.seed)
         return torch.from_numpy(gate).to(self.device)
 
